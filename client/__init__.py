@@ -1,0 +1,1 @@
+"""wavetex.client: built in a later issue."""

@@ -1,0 +1,1 @@
+"""wavetex.encoder: Haar transform, tree, .wct container, reference decoder and CLI."""

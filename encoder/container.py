@@ -1,0 +1,475 @@
+"""The ``.wct`` container: a versioned JSON manifest and GPU-ready blobs in one file.
+
+File layout (little-endian)::
+
+    offset 0      header, 64 bytes
+                    magic            8s   b"WAVETEX\\0"
+                    version          u32  FORMAT_VERSION
+                    header_size      u32  64
+                    manifest_offset  u64  64
+                    manifest_size    u64
+                    manifest_sha256  32s  sha256 of the manifest bytes
+    offset 64     manifest: UTF-8 JSON (see :class:`Manifest`)
+    then          blobs, each at a multiple of 4096 (mmap- and page-aligned), in the order
+                  base, index, coeffs0, coeffs1, ...; their offset, size and sha256 in the
+                  manifest. The file ends with the last blob.
+
+A blob's bytes are exactly what glTexImage2D/3D consumes: sized internal format, rows of
+``width`` texels, no row padding, row 0 first. Node blobs (``index``, ``coeffsI``) hold
+node ``i`` at texel ``(i mod width, i div width)``; their per-level byte ranges are in the
+manifest, and levels ``b..d`` are a byte prefix. The ``base`` blob holds the pyramid
+levels ``0..b`` coarsest first, each a texture of its own:
+
+    dims 1: width S0, height 1          dims 2: width S1, height S0
+    dims 3: width S2, height S1, depth S0
+    dims 4: a 2D atlas, width S1*S3, height S0*S2: sample (i0, i1, i2, i3) at
+            x = i1*S3 + i3, y = i0*S2 + i2 (tiles of (i2, i3), hardware-filterable)
+
+Reading checks the magic, version, manifest hash, every size and offset, and each blob's
+sha256 before its first use; anything off raises :class:`ContainerError`.
+``write_container`` and :meth:`Container.open` are an inverse pair.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import mmap
+import os
+import struct
+import tempfile
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from wavetex.encoder.errors import ContainerError, UnsupportedVersion
+from wavetex.encoder.haar import MAX_CHANNELS, MAX_DIMS, level_count, level_shape
+
+MAGIC = b"WAVETEX\0"
+FORMAT_VERSION = 1
+HEADER = struct.Struct("<8sIIQQ32s")
+ALIGN = 4096
+KINDS = ("image", "volume", "brdf", "array")
+QUANTS = ("f32", "f16", "u8")
+# numpy dtype, GL internal format per component count
+_GL_FORMATS = {
+    "<f4": ("R32F", "RG32F", "RGB32F", "RGBA32F"),
+    "<f2": ("R16F", "RG16F", "RGB16F", "RGBA16F"),
+    "|i1": ("R8I", "RG8I", "RGB8I", "RGBA8I"),
+    "<u4": ("R32UI", "RG32UI", "RGB32UI", "RGBA32UI"),
+}
+QUANT_DTYPE = {"f32": "<f4", "f16": "<f2", "u8": "|i1"}
+
+
+@dataclass(frozen=True, kw_only=True)
+class BlobSpec:
+    """Where a blob lives in the file and how to upload it."""
+
+    offset: int
+    nbytes: int
+    sha256: str
+    dtype: str  # numpy dtype string, little-endian
+    components: int
+    width: int
+    height: int
+    depth: int = 1
+    gl_internal_format: str = ""
+    level_ranges: tuple[tuple[int, int], ...] = ()  # byte [start, end) per level
+
+
+@dataclass(frozen=True, kw_only=True)
+class Manifest:
+    """Everything a sampler needs, and what the encoder measured.
+
+    shape       : valid extent per spatial axis, array order
+    levels      : h, the finest level (level L has ``ceil(shape / 2**(h-L))`` texels)
+    base_levels : b; the tree holds node levels b..h-1, ``level_nodes`` one [start, end) each
+    scales      : (h-b, K) dequantization scales, value = float32(stored) * scale
+    coeff_textures : (blob, first coefficient, components) per coefficient texture
+    """
+
+    kind: str
+    name: str
+    shape: tuple[int, ...]
+    channels: int
+    axes: tuple[str, ...]
+    channel_names: tuple[str, ...]
+    source_dtype: str
+    levels: int
+    base_levels: int
+    quant: str
+    texture_width: int
+    node_count: int
+    inner_node_count: int
+    level_nodes: tuple[tuple[int, int], ...]
+    scales: tuple[tuple[float, ...], ...]
+    coeff_textures: tuple[tuple[str, int, int], ...]
+    blobs: dict[str, BlobSpec]
+    selection: dict[str, Any] = field(default_factory=dict)
+    stats: dict[str, Any] = field(default_factory=dict)
+    extra: dict[str, Any] = field(default_factory=dict)
+    version: int = FORMAT_VERSION
+
+    @property
+    def dims(self) -> int:
+        return len(self.shape)
+
+    @property
+    def coefficients(self) -> int:
+        """K: detail coefficients per node, (2**n - 1) * C."""
+        return ((1 << self.dims) - 1) * self.channels
+
+    def level_shape(self, level: int) -> tuple[int, ...]:
+        return level_shape(self.shape, self.levels, level)
+
+    def scale_array(self) -> NDArray[np.float32]:
+        return np.asarray(self.scales, np.float32).reshape(len(self.level_nodes), -1)
+
+    def to_json(self) -> dict[str, Any]:
+        out = asdict(self)
+        out["format"] = "wavetex"
+        return out
+
+
+def base_texture_size(shape: tuple[int, ...]) -> tuple[int, int, int]:
+    """(width, height, depth) of the base texture of one pyramid level of ``shape``."""
+    if len(shape) == 1:
+        return shape[0], 1, 1
+    if len(shape) == 2:
+        return shape[1], shape[0], 1
+    if len(shape) == 3:
+        return shape[2], shape[1], shape[0]
+    return shape[1] * shape[3], shape[0] * shape[2], 1
+
+
+def to_base_texture(level: NDArray[np.float32]) -> NDArray[np.float32]:
+    """(*S, C) -> texel order of :func:`base_texture_size` (the 4D atlas; others as is)."""
+    if level.ndim - 1 == 4:
+        s0, s1, s2, s3, c = level.shape
+        return level.transpose(0, 2, 1, 3, 4).reshape(s0 * s2, s1 * s3, c)
+    return level
+
+
+def from_base_texture(texels: NDArray, shape: tuple[int, ...]) -> NDArray:
+    """Inverse of :func:`to_base_texture`: texture texels -> (*shape, C)."""
+    c = texels.shape[-1]
+    if len(shape) == 4:
+        s0, s1, s2, s3 = shape
+        return texels.reshape(s0, s2, s1, s3, c).transpose(0, 2, 1, 3, 4)
+    return texels.reshape(*shape, c)
+
+
+def _fail(path: object, message: str) -> ContainerError:
+    return ContainerError(f"{path}: {message}")
+
+
+def _as_int(value: Any, what: str, path: object, lo: int = 0) -> int:
+    if not isinstance(value, int) or isinstance(value, bool) or value < lo:
+        raise _fail(path, f"manifest field {what} must be an integer >= {lo}, got {value!r}")
+    return value
+
+
+def parse_manifest(raw: Any, path: object = "<container>") -> Manifest:
+    """Validate a decoded JSON manifest and build the in-memory :class:`Manifest`."""
+    if not isinstance(raw, dict) or raw.get("format") != "wavetex":
+        raise _fail(path, "not a wavetex manifest")
+    version = raw.get("version")
+    if version != FORMAT_VERSION:
+        raise UnsupportedVersion(
+            f"{path}: container format version {version!r}; this build reads {FORMAT_VERSION}"
+        )
+    try:
+        blobs = {
+            name: BlobSpec(
+                **{**spec, "level_ranges": tuple(tuple(r) for r in spec.get("level_ranges", ()))}
+            )
+            for name, spec in raw["blobs"].items()
+        }
+        m = Manifest(
+            kind=str(raw["kind"]),
+            name=str(raw["name"]),
+            shape=tuple(_as_int(s, "shape", path, 1) for s in raw["shape"]),
+            channels=_as_int(raw["channels"], "channels", path, 1),
+            axes=tuple(str(a) for a in raw["axes"]),
+            channel_names=tuple(str(c) for c in raw["channel_names"]),
+            source_dtype=str(raw["source_dtype"]),
+            levels=_as_int(raw["levels"], "levels", path),
+            base_levels=_as_int(raw["base_levels"], "base_levels", path),
+            quant=str(raw["quant"]),
+            texture_width=_as_int(raw["texture_width"], "texture_width", path, 1),
+            node_count=_as_int(raw["node_count"], "node_count", path, 1),
+            inner_node_count=_as_int(raw["inner_node_count"], "inner_node_count", path, 1),
+            level_nodes=tuple((int(a), int(b)) for a, b in raw["level_nodes"]),
+            scales=tuple(tuple(float(v) for v in row) for row in raw["scales"]),
+            coeff_textures=tuple((str(b), int(f), int(c)) for b, f, c in raw["coeff_textures"]),
+            blobs=blobs,
+            selection=dict(raw.get("selection", {})),
+            stats=dict(raw.get("stats", {})),
+            extra=dict(raw.get("extra", {})),
+        )
+    except (KeyError, TypeError, ValueError) as exc:
+        if isinstance(exc, ContainerError):
+            raise
+        raise _fail(path, f"malformed manifest ({type(exc).__name__}: {exc})") from None
+    check_manifest(m, path)
+    return m
+
+
+def check_manifest(m: Manifest, path: object = "<container>") -> None:
+    """Check that the manifest describes a tree this module's readers can walk safely."""
+    dims = m.dims
+    if not 1 <= dims <= MAX_DIMS or not 1 <= m.channels <= MAX_CHANNELS:
+        raise _fail(path, f"unsupported shape {m.shape} x {m.channels} channels")
+    if m.kind not in KINDS or m.quant not in QUANTS:
+        raise _fail(path, f"unknown kind {m.kind!r} or quantization {m.quant!r}")
+    if len(m.axes) != dims or len(m.channel_names) != m.channels:
+        raise _fail(path, "axes / channel_names do not match shape / channels")
+    if m.levels != level_count(m.shape) or not 0 <= m.base_levels <= m.levels:
+        raise _fail(path, f"levels {m.levels} / base_levels {m.base_levels} do not fit {m.shape}")
+    z = 1 << dims
+    expected_start = z
+    if len(m.level_nodes) != m.levels - m.base_levels:
+        raise _fail(path, "level_nodes does not list one range per node level")
+    for i, (start, end) in enumerate(m.level_nodes):
+        if start != expected_start or end < start or (i == 0 and end - start != _roots(m)):
+            raise _fail(path, f"node level {m.base_levels + i} range [{start}, {end}) is invalid")
+        if i > 0 and (end - start) % z:
+            raise _fail(path, f"node level {m.base_levels + i} is not a whole number of groups")
+        expected_start = end
+    if m.node_count != expected_start:
+        raise _fail(path, f"node_count {m.node_count} != {expected_start}")
+    inner = m.level_nodes[-1][0] if m.level_nodes else z
+    if m.inner_node_count != inner:
+        raise _fail(path, f"inner_node_count {m.inner_node_count} != {inner}")
+    w = m.texture_width
+    if w & (w - 1):
+        raise _fail(path, f"texture_width {w} is not a power of two")
+    if len(m.scales) != len(m.level_nodes) or any(len(r) != m.coefficients for r in m.scales):
+        raise _fail(path, "scales must be one row of K values per node level")
+    covered = 0
+    for blob, first, comps in m.coeff_textures:
+        if first != covered or not 1 <= comps <= 4 or blob not in m.blobs:
+            raise _fail(path, f"coefficient texture {blob!r} is invalid")
+        covered += comps
+    if covered != m.coefficients:
+        raise _fail(path, "coefficient textures do not cover the K coefficients")
+    _check_node_blob(m, "index", "<u4", 1, -(-m.inner_node_count // w), path)
+    for blob, _, comps in m.coeff_textures:
+        _check_node_blob(m, blob, QUANT_DTYPE[m.quant], comps, -(-m.node_count // w), path)
+    if "base" not in m.blobs:
+        raise _fail(path, "no base blob")
+    base = m.blobs["base"]
+    sizes = [
+        4 * m.channels * int(np.prod(base_texture_size(m.level_shape(lv))))
+        for lv in range(m.base_levels + 1)
+    ]
+    if base.dtype != "<f4" or base.nbytes != sum(sizes) or len(base.level_ranges) != len(sizes):
+        raise _fail(path, "base blob does not hold the base pyramid")
+    spans = sorted((s.offset, s.offset + s.nbytes, n) for n, s in m.blobs.items())
+    for (a0, a1, n0), (b0, _, n1) in zip(spans, spans[1:], strict=False):
+        if a1 > b0:
+            raise _fail(path, f"blobs {n0} and {n1} overlap")
+    for name, spec in m.blobs.items():
+        if spec.offset % ALIGN or spec.nbytes < 0:
+            raise _fail(path, f"blob {name} is not aligned")
+
+
+def _roots(m: Manifest) -> int:
+    return int(np.prod(m.level_shape(m.base_levels)))
+
+
+def _check_node_blob(
+    m: Manifest, name: str, dtype: str, comps: int, height: int, path: object
+) -> None:
+    spec = m.blobs.get(name)
+    if spec is None:
+        raise _fail(path, f"no {name} blob")
+    itemsize = np.dtype(dtype).itemsize
+    if (
+        spec.dtype != dtype
+        or spec.components != comps
+        or spec.width != m.texture_width
+        or spec.height != height
+        or spec.nbytes != m.texture_width * height * comps * itemsize
+    ):
+        raise _fail(path, f"blob {name} does not match the node layout")
+
+
+class Container:
+    """A readable container: a manifest plus its blobs (from a file or from memory).
+
+    ``blob(name)`` returns the texels as an array ``(height, width, components)`` (or
+    ``(depth, height, width, components)``), checked against the manifest's sha256 once.
+    """
+
+    def __init__(self, manifest: Manifest, buffer: Any, path: object = "<memory>") -> None:
+        self.manifest = manifest
+        self.path = path
+        self._buffer = buffer
+        self._verified: set[str] = set()
+
+    @classmethod
+    def open(cls, path: str | os.PathLike[str]) -> Container:
+        """Open and validate a ``.wct`` file (memory-mapped, read-only)."""
+        p = Path(path)
+        try:
+            with open(p, "rb") as f:
+                size = os.fstat(f.fileno()).st_size
+                if size < HEADER.size:
+                    raise _fail(p, f"truncated: {size} bytes is shorter than the header")
+                buffer = mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ)
+        except OSError as exc:
+            raise ContainerError(f"{p}: cannot read ({exc.strerror or exc})") from None
+        return cls.from_buffer(buffer, p)
+
+    @classmethod
+    def from_buffer(cls, buffer: Any, path: object = "<memory>") -> Container:
+        """Validate a whole container held in ``buffer`` (bytes, mmap or memoryview)."""
+        view = memoryview(buffer)
+        if len(view) < HEADER.size:
+            raise _fail(path, "truncated: shorter than the header")
+        magic, version, header_size, m_off, m_size, m_sha = HEADER.unpack_from(view, 0)
+        if magic != MAGIC:
+            raise _fail(path, "not a wavetex container (bad magic)")
+        if version != FORMAT_VERSION:
+            raise UnsupportedVersion(
+                f"{path}: container format version {version}; this build reads {FORMAT_VERSION}"
+            )
+        if header_size != HEADER.size or m_off != HEADER.size or m_off + m_size > len(view):
+            raise _fail(path, "truncated or corrupt header")
+        raw = bytes(view[m_off : m_off + m_size])
+        if hashlib.sha256(raw).digest() != m_sha:
+            raise _fail(path, "corrupt manifest (sha256 mismatch)")
+        try:
+            decoded = json.loads(raw)
+        except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise _fail(path, f"corrupt manifest ({exc})") from None
+        manifest = parse_manifest(decoded, path)
+        spans = sorted((s.offset, s.offset + s.nbytes) for s in manifest.blobs.values())
+        if spans[-1][1] != len(view):
+            raise _fail(path, f"truncated or padded: {len(view)} bytes, expected {spans[-1][1]}")
+        # Padding is zero by definition, so no byte of the file goes unchecked.
+        gaps = zip([m_off + m_size] + [e for _, e in spans[:-1]], [o for o, _ in spans], strict=True)
+        for lo, hi in gaps:
+            if lo > hi or any(view[lo:hi]):
+                raise _fail(path, "corrupt container (bytes between blobs)")
+        return cls(manifest, buffer, path)
+
+    def blob_bytes(self, name: str) -> memoryview:
+        """The raw bytes of blob ``name``, sha256-checked on first access."""
+        spec = self.manifest.blobs.get(name)
+        if spec is None:
+            raise KeyError(name)
+        data = memoryview(self._buffer)[spec.offset : spec.offset + spec.nbytes]
+        if name not in self._verified:
+            if hashlib.sha256(data).hexdigest() != spec.sha256:
+                raise _fail(self.path, f"blob {name} is corrupt (sha256 mismatch)")
+            self._verified.add(name)
+        return data
+
+    def blob(self, name: str) -> NDArray:
+        spec = self.manifest.blobs[name]
+        flat = np.frombuffer(self.blob_bytes(name), dtype=np.dtype(spec.dtype))
+        shape = (spec.height, spec.width, spec.components)
+        return flat.reshape((spec.depth, *shape) if spec.depth > 1 else shape)
+
+    def base_level(self, level: int) -> NDArray[np.float32]:
+        """The base pyramid level ``level`` (0..b) as ``(*S[level], C)`` float32."""
+        m = self.manifest
+        start, end = m.blobs["base"].level_ranges[level]
+        texels = np.frombuffer(self.blob_bytes("base")[start:end], dtype="<f4")
+        return from_base_texture(texels.reshape(-1, m.channels), m.level_shape(level))
+
+
+def node_blob_spec(
+    array: NDArray, level_nodes: tuple[tuple[int, int], ...], rows_per_level: bool = True
+) -> dict[str, Any]:
+    """Upload facts of a node texture ``(height, width, comps)`` with per-level byte ranges."""
+    height, width, comps = array.shape
+    texel = comps * array.dtype.itemsize
+    limit = height * width
+    ranges = tuple((min(a, limit) * texel, min(b, limit) * texel) for a, b in level_nodes)
+    dtype = array.dtype.newbyteorder("<").str if array.dtype.itemsize > 1 else array.dtype.str
+    return {
+        "dtype": dtype,
+        "components": comps,
+        "width": width,
+        "height": height,
+        "gl_internal_format": _GL_FORMATS[dtype][comps - 1],
+        "level_ranges": ranges if rows_per_level else (),
+    }
+
+
+def write_container(
+    path: str | os.PathLike[str], manifest: Manifest, blobs: dict[str, NDArray]
+) -> None:
+    """Write ``manifest`` and ``blobs`` atomically (temporary file, fsync, rename).
+
+    The blob offsets and hashes in ``manifest`` are recomputed here.
+    """
+    data = serialize_container(manifest, blobs)
+    p = Path(path)
+    fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".part", dir=p.parent or ".")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            for chunk in data:
+                f.write(chunk)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, p)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def finalize_manifest(manifest: Manifest, blobs: dict[str, NDArray]) -> tuple[Manifest, bytes]:
+    """Fill in blob offsets, sizes and hashes; return the manifest and its JSON bytes."""
+    specs = dict(manifest.blobs)
+    raw = b""
+    for _ in range(3):  # offsets depend on the manifest's length; converges in two rounds
+        offset = _align(HEADER.size + len(raw))
+        for name, array in blobs.items():
+            buf = np.ascontiguousarray(array).view(np.uint8)
+            specs[name] = BlobSpec(
+                **{
+                    **asdict(specs[name]),
+                    "offset": offset,
+                    "nbytes": int(buf.size),
+                    "sha256": hashlib.sha256(buf).hexdigest(),
+                }
+            )
+            offset = _align(offset + buf.size)
+        manifest = Manifest(**{**manifest.__dict__, "blobs": specs})
+        new_raw = json.dumps(manifest.to_json(), separators=(",", ":"), allow_nan=False).encode()
+        if new_raw == raw:
+            break
+        raw = new_raw
+    return manifest, raw
+
+
+def serialize_container(manifest: Manifest, blobs: dict[str, NDArray]) -> list[bytes | memoryview]:
+    """The container's bytes as a list of chunks (header, manifest, padding, blobs)."""
+    manifest, raw = finalize_manifest(manifest, blobs)
+    header = HEADER.pack(
+        MAGIC, FORMAT_VERSION, HEADER.size, HEADER.size, len(raw), hashlib.sha256(raw).digest()
+    )
+    chunks: list[bytes | memoryview] = [header, raw]
+    pos = HEADER.size + len(raw)
+    for name, array in blobs.items():
+        spec = manifest.blobs[name]
+        chunks.append(b"\0" * (spec.offset - pos))
+        chunks.append(memoryview(np.ascontiguousarray(array).view(np.uint8)).cast("B"))
+        pos = spec.offset + spec.nbytes
+    return chunks
+
+
+def container_from_blobs(manifest: Manifest, blobs: dict[str, NDArray]) -> Container:
+    """An in-memory :class:`Container` with exactly the bytes a file would hold."""
+    return Container.from_buffer(b"".join(serialize_container(manifest, blobs)))
+
+
+def _align(n: int) -> int:
+    return -(-n // ALIGN) * ALIGN

@@ -1,0 +1,172 @@
+"""The numpy reference decoder: ground truth for every other decoder.
+
+It reads only the container (manifest and blobs), never the encoder's state.
+
+- :func:`decode` rebuilds the whole dataset at a level, densely, level by level (the
+  node positions follow from the pointers, so the tree is walked once per level).
+- :func:`sample` evaluates arbitrary points the way a shader does: from the base texel,
+  one node per level, ``value += sum_j sign(j, q) * coeff_j``, then ``node = pointer + q``.
+
+Coordinates: ``points`` are ``(m, n)`` in array axis order, normalized so that ``[0, 1]``
+spans the valid extent of each axis (a texel ``i`` of an axis of ``s`` texels covers
+``[i/s, (i+1)/s)``). At level ``L`` an axis has ``S = ceil(s / 2**(h-L))`` texels and a
+point falls in texel ``floor(u * s / 2**(h-L))``, clamped to ``[0, S-1]``; linear
+filtering blends the ``2**n`` texels around ``u * s / 2**(h-L) - 0.5`` with edge clamping.
+(GLSL's ``wt_sample`` takes the same coordinates in texture order, x = last axis.)
+"""
+
+from __future__ import annotations
+
+from functools import cached_property
+from typing import Literal
+
+import numpy as np
+from numpy.typing import NDArray
+
+from wavetex.encoder.container import Container, ContainerError
+from wavetex.encoder.haar import child_offsets, inverse_level, sign_matrix
+
+Filter = Literal["nearest", "linear"]
+
+
+class TreeReader:
+    """Node arrays of a container, dequantized once: coeffs (N, K) float32, pointer (N_inner,)."""
+
+    def __init__(self, container: Container) -> None:
+        self.container = container
+        self.m = container.manifest
+
+    @cached_property
+    def coeffs(self) -> NDArray[np.float32]:
+        m = self.m
+        parts = [
+            self.container.blob(name).reshape(-1, comps)[: m.node_count]
+            for name, _, comps in m.coeff_textures
+        ]
+        values = np.concatenate(parts, axis=1).astype(np.float32)
+        for i, (start, end) in enumerate(m.level_nodes):
+            values[start:end] *= m.scale_array()[i]
+        return values
+
+    @cached_property
+    def pointer(self) -> NDArray[np.int64]:
+        """Pointers, checked: each is 0 (the zero group) or starts a group of the next level.
+        Anything else is a corrupt file, refused rather than read out of bounds."""
+        m = self.m
+        ptr = self.container.blob("index").reshape(-1)[: m.inner_node_count].astype(np.int64)
+        z = 1 << m.dims
+        bad = ptr[:z] != 0
+        for i in range(len(m.level_nodes) - 1):
+            start, end = m.level_nodes[i]
+            nstart, nend = m.level_nodes[i + 1]
+            p = ptr[start:end]
+            wrong = (p != 0) & ((p < nstart) | (p + z > nend) | ((p - nstart) % z != 0))
+            bad = bad.any() or wrong.any()
+        if np.any(bad):
+            raise ContainerError(f"{self.container.path}: corrupt index texture")
+        return ptr
+
+    @cached_property
+    def base(self) -> list[NDArray[np.float32]]:
+        return [self.container.base_level(lv) for lv in range(self.m.base_levels + 1)]
+
+
+def _reader(source: Container | TreeReader) -> TreeReader:
+    return source if isinstance(source, TreeReader) else TreeReader(source)
+
+
+def decode(source: Container | TreeReader, level: int | None = None) -> NDArray[np.float32]:
+    """The dataset at ``level`` (default: finest) as ``(*S[level], C)`` float32.
+
+    Stopping at level ``L`` gives the box-filtered level ``L`` (edge-replicated per level,
+    see :mod:`wavetex.encoder.haar`).
+    """
+    r = _reader(source)
+    m = r.m
+    level = m.levels if level is None else level
+    if not 0 <= level <= m.levels:
+        raise ValueError(f"level {level} outside 0..{m.levels}")
+    if level <= m.base_levels:
+        return r.base[level].copy()
+    dims, z = m.dims, 1 << m.dims
+    offsets = child_offsets(dims)
+    averages = r.base[m.base_levels]
+    positions = np.arange(averages[..., 0].size, dtype=np.int64)  # flat, per node of the level
+    for i in range(level - m.base_levels):
+        lv = m.base_levels + i
+        start, end = m.level_nodes[i]
+        shape = m.level_shape(lv)
+        details = np.zeros((int(np.prod(shape)), m.coefficients), np.float32)
+        valid = positions >= 0
+        details[positions[valid]] = r.coeffs[start:end][valid]
+        next_shape = m.level_shape(lv + 1)
+        averages = inverse_level(averages, details.reshape(*shape, -1), next_shape)
+        if lv + 1 == level:
+            break
+        ptr = r.pointer[start:end]
+        has = (ptr != 0) & valid
+        parent = np.stack(np.unravel_index(positions[has], shape), axis=-1)
+        child = 2 * parent[:, None, :] + offsets[None]
+        limit = np.array(next_shape)
+        inside = np.all(child < limit, axis=-1)
+        flat = np.ravel_multi_index(tuple(np.minimum(child, limit - 1).reshape(-1, dims).T), next_shape)
+        nstart, nend = m.level_nodes[i + 1]
+        positions = np.full(nend - nstart, -1, np.int64)
+        rows = (ptr[has][:, None] + np.arange(z)[None, :] - nstart).reshape(-1)
+        positions[rows] = np.where(inside.reshape(-1), flat, -1)
+    return np.ascontiguousarray(averages)
+
+
+def _texel_values(r: TreeReader, texels: NDArray[np.int64], level: int) -> NDArray[np.float32]:
+    """Walk the tree for integer texel coordinates ``(m, n)`` of ``level``: ``(m, C)``."""
+    m = r.m
+    if level <= m.base_levels:
+        return r.base[level][tuple(texels.T)]
+    dims, b = m.dims, m.base_levels
+    shift = level - b
+    base_pos = texels >> shift
+    value = r.base[b][tuple(base_pos.T)].astype(np.float32)
+    node = (1 << dims) + np.ravel_multi_index(tuple(base_pos.T), m.level_shape(b))
+    signs = sign_matrix(dims)
+    d = (1 << dims) - 1
+    weights = (1 << (dims - 1 - np.arange(dims))).astype(np.int64)
+    for i in range(shift):
+        bits = (texels >> (shift - 1 - i)) & 1
+        q = bits @ weights
+        c = r.coeffs[node].reshape(-1, m.channels, d)
+        value += np.einsum("mcd,md->mc", c, signs[q])
+        if i + 1 < shift:
+            node = r.pointer[node] + q
+    return value
+
+
+def sample(
+    source: Container | TreeReader,
+    points: NDArray[np.floating],
+    level: int | None = None,
+    filter: Filter = "nearest",
+) -> NDArray[np.float32]:
+    """Sample at ``points`` ``(m, n)`` (normalized, array axis order): ``(m, C)`` float32."""
+    r = _reader(source)
+    m = r.m
+    level = m.levels if level is None else level
+    if not 0 <= level <= m.levels:
+        raise ValueError(f"level {level} outside 0..{m.levels}")
+    pts = np.asarray(points, dtype=np.float64).reshape(-1, m.dims)
+    size = np.array(m.level_shape(level), dtype=np.int64)
+    scale = np.array(m.shape, dtype=np.float64) / (1 << (m.levels - level))
+    t = pts * scale
+    if filter == "nearest":
+        return _texel_values(r, np.clip(np.floor(t).astype(np.int64), 0, size - 1), level)
+    if filter != "linear":
+        raise ValueError(f"unknown filter {filter!r}")
+    t = t - 0.5
+    lo = np.floor(t)
+    frac = (t - lo).astype(np.float32)
+    lo = lo.astype(np.int64)
+    out = np.zeros((pts.shape[0], m.channels), np.float32)
+    for corner in child_offsets(m.dims):
+        tap = np.clip(lo + corner, 0, size - 1)
+        w = np.prod(np.where(corner == 1, frac, 1 - frac), axis=1)
+        out += w[:, None] * _texel_values(r, tap, level)
+    return out

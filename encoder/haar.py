@@ -1,0 +1,120 @@
+"""The n-D Haar transform in the averaging convention, n = 1..4, any channel count.
+
+Arrays are ``(*spatial, C)``: spatial axes in array order, channels last. One level of
+the transform maps the averages ``A[L+1]`` (shape ``S[L+1]``) to the coarser averages
+``A[L]`` and the details ``D[L]`` (shape ``(*S[L], K)``, ``K = (2**n - 1) * C``)::
+
+    child q of node p  =  A[L][p] + sum_j  sign(j, q) * D[L][p, c*(2**n-1) + j-1]
+
+with ``q`` and ``j`` bit masks over the axes (axis 0 is the most significant bit, so the
+children of a node are in row-major order of their 2x..x2 block) and
+``sign(j, q) = (-1) ** popcount(j & q)``. ``j = 0`` would be the average itself.
+
+Shapes that are not powers of two: before each level, ``A[L+1]`` is extended to even
+size per axis by repeating its last slice (per-level edge replication), so
+``S[L] = ceil(S[L+1] / 2)`` and ``S[L] = ceil(s / 2**(h-L))`` for the input extent ``s``.
+Repeated slices make every detail across the boundary exactly zero, so padding costs
+nothing in the tree and never counts as error. ``h = max_i ceil(log2 s_i)``: at level 0
+every axis has one texel.
+
+``forward_level`` and ``inverse_level`` are an inverse pair.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numpy.typing import NDArray
+
+from wavetex.encoder.errors import InputError
+
+MAX_DIMS = 4
+MAX_CHANNELS = 4
+
+
+def level_count(shape: tuple[int, ...]) -> int:
+    """Number of levels ``h`` for a spatial ``shape``: the finest level index."""
+    return max(max(math.ceil(math.log2(s)), 0) if s > 1 else 0 for s in shape)
+
+
+def level_shape(shape: tuple[int, ...], levels: int, level: int) -> tuple[int, ...]:
+    """Spatial shape of level ``level`` (0 = one texel per axis, ``levels`` = ``shape``)."""
+    k = levels - level
+    return tuple(-(-s // (1 << k)) for s in shape)
+
+
+def sign_matrix(dims: int) -> NDArray[np.float32]:
+    """``(2**dims, 2**dims - 1)`` float32: ``sign(j, q)`` for child ``q`` (row), detail ``j-1``."""
+    q = np.arange(1 << dims)[:, None]
+    j = np.arange(1, 1 << dims)[None, :]
+    parity = np.vectorize(lambda v: bin(v).count("1") & 1)(q & j)
+    return (1 - 2 * parity).astype(np.float32)
+
+
+def child_offsets(dims: int) -> NDArray[np.int64]:
+    """``(2**dims, dims)`` int64: the offset of child ``q`` per axis (axis 0 = high bit)."""
+    q = np.arange(1 << dims)[:, None]
+    return ((q >> (dims - 1 - np.arange(dims))[None, :]) & 1).astype(np.int64)
+
+
+def _pad_even(a: NDArray[np.float32], dims: int) -> NDArray[np.float32]:
+    widths = [(0, s & 1) for s in a.shape[:dims]] + [(0, 0)]
+    return np.pad(a, widths, mode="edge") if any(w for _, w in widths) else a
+
+
+def forward_level(
+    a: NDArray[np.float32],
+) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
+    """One level: ``(*S, C)`` averages -> ``(*ceil(S/2), C)`` averages, ``(*ceil(S/2), K)`` details.
+
+    Computed as separable butterflies ``(x0 + x1) / 2, (x0 - x1) / 2`` per axis in the
+    input's float type, which is the same as the Hadamard form in the module docstring.
+    """
+    dims = a.ndim - 1
+    channels = a.shape[-1]
+    a = _pad_even(a, dims)
+    half = tuple(s // 2 for s in a.shape[:dims])
+    # (S0, 2, S1, 2, ..., C): each pair axis becomes a bit of j once transformed.
+    x = a.reshape([v for s in half for v in (s, 2)] + [channels])
+    for axis in range(dims):
+        pair = 2 * axis + 1
+        x0 = np.take(x, 0, axis=pair)
+        x1 = np.take(x, 1, axis=pair)
+        x = np.stack([(x0 + x1) * 0.5, (x0 - x1) * 0.5], axis=pair)
+    # -> (*half, 2, ..., 2, C) -> (*half, C, 2**n) with j in row-major bit order.
+    order = [2 * i for i in range(dims)] + [2 * dims] + [2 * i + 1 for i in range(dims)]
+    x = x.transpose(order).reshape(*half, channels, 1 << dims)
+    averages = np.ascontiguousarray(x[..., 0])
+    details = np.ascontiguousarray(x[..., 1:]).reshape(*half, channels * ((1 << dims) - 1))
+    return averages, details
+
+
+def inverse_level(
+    averages: NDArray[np.float32], details: NDArray[np.float32], shape: tuple[int, ...]
+) -> NDArray[np.float32]:
+    """Inverse of :func:`forward_level`: rebuild the finer averages, cropped to ``shape``."""
+    dims = averages.ndim - 1
+    channels = averages.shape[-1]
+    half = averages.shape[:dims]
+    d = details.reshape(*half, channels, (1 << dims) - 1)
+    x = np.concatenate([averages[..., None], d], axis=-1)
+    x = x.reshape(*half, channels, *([2] * dims))
+    # back to (S0, 2, S1, 2, ..., C)
+    order = [v for i in range(dims) for v in (i, dims + 1 + i)] + [dims]
+    x = x.transpose(order)
+    for axis in range(dims):
+        pair = 2 * axis + 1
+        lo = np.take(x, 0, axis=pair)
+        hi = np.take(x, 1, axis=pair)
+        x = np.stack([lo + hi, lo - hi], axis=pair)
+    full = x.reshape([2 * s for s in half] + [channels])
+    return full[tuple(slice(0, s) for s in shape)]
+
+
+def check_shape(shape: tuple[int, ...]) -> None:
+    """Refuse spatial shapes the transform does not take (dims 1..4, every extent >= 1)."""
+    if not 1 <= len(shape) <= MAX_DIMS:
+        raise InputError(f"{len(shape)} spatial dimensions: wavetex takes 1 to {MAX_DIMS}")
+    if any(s < 1 for s in shape):
+        raise InputError(f"empty shape {tuple(shape)}: every axis needs at least one sample")

@@ -1,0 +1,45 @@
+"""Error measures between a source and its reconstruction, as ``wavetex info`` reports them.
+
+PSNR = 20 log10(peak / rms), with ``peak`` the dtype maximum for integer sources and
+``max - min`` of the data for float sources (``max |x|``, or 1, when the data is constant).
+An exact reconstruction has rms 0 and PSNR ``None`` (JSON null: infinite).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+
+def peak_value(source_dtype: np.dtype, data: NDArray) -> float:
+    """The PSNR peak of a source of ``source_dtype`` whose values are ``data``."""
+    if np.issubdtype(source_dtype, np.integer):
+        return float(np.iinfo(source_dtype).max)
+    lo, hi = float(np.min(data)), float(np.max(data))
+    if hi > lo:
+        return hi - lo
+    return max(abs(hi), abs(lo)) or 1.0
+
+
+def psnr_db(peak: float, rms: float) -> float | None:
+    return None if rms == 0 else 20 * math.log10(peak / rms)
+
+
+def measure_error(
+    source: NDArray, decoded: NDArray[np.float32], peak: float, chunk: int = 1 << 22
+) -> dict[str, Any]:
+    """rms, psnr and max_abs_error of ``decoded`` against ``source`` (same shape), in float64,
+    chunked so no float64 copy of the whole dataset is made."""
+    flat_s = source.reshape(-1)
+    flat_d = decoded.reshape(-1)
+    sq = 0.0
+    worst = 0.0
+    for i in range(0, flat_s.size, chunk):
+        diff = flat_d[i : i + chunk].astype(np.float64) - flat_s[i : i + chunk]
+        sq += float(np.dot(diff, diff))
+        worst = max(worst, float(np.abs(diff).max(initial=0.0)))
+    rms = math.sqrt(sq / max(flat_s.size, 1))
+    return {"rms": rms, "psnr": psnr_db(peak, rms), "max_abs_error": worst, "peak": peak}

@@ -1,0 +1,84 @@
+"""Coefficient quantization: f32, f16 and 8-bit, with per-level, per-slot scales.
+
+Every mode dequantizes the same way, in float32, in every decoder (numpy, GLSL, ONNX)::
+
+    value = float32(stored) * scale[level][k]
+
+- ``f32``: stored = the coefficient, scale = 1.
+- ``f16``: scale = a power of two chosen per (level, k) so the largest magnitude lands in
+  [2**14, 2**15): no coefficient overflows half precision (HDR up to float32's range),
+  none is lost to half's subnormals needlessly, and scaling is exact.
+- ``u8``: signed 8-bit integers in [-127, 127] (stored as an integer texture, read with
+  texelFetch), scale = max |coefficient| / 127 per (level, k), rounded to nearest.
+
+Zero stays exactly zero in every mode, so the zero nodes and pruned subtrees stay exact.
+``quantize`` and ``dequantize`` are an inverse pair up to the rounding of each mode.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import numpy as np
+from numpy.typing import NDArray
+
+Quant = Literal["f32", "f16", "u8"]
+QUANT_DTYPES: dict[str, type[np.generic]] = {"f32": np.float32, "f16": np.float16, "u8": np.int8}
+
+
+def level_scales(
+    coeffs: NDArray[np.float32], level_nodes: tuple[tuple[int, int], ...], quant: Quant
+) -> NDArray[np.float32]:
+    """``(levels, K)`` float32 scales for the node rows of each level."""
+    k = coeffs.shape[1]
+    scales = np.ones((len(level_nodes), k), np.float32)
+    if quant == "f32":
+        return scales
+    for i, (start, end) in enumerate(level_nodes):
+        peak = np.abs(coeffs[start:end]).max(axis=0) if end > start else np.zeros(k)
+        if quant == "f16":
+            nonzero = peak > 0
+            exponent = np.ceil(np.log2(peak[nonzero], dtype=np.float64)) - 15
+            # float32 normal range: a tinier scale would underflow
+            scales[i, nonzero] = np.exp2(np.maximum(exponent, -126))
+        else:
+            step = (peak / np.float32(127)).astype(np.float32)
+            # a step that underflows to 0 leaves scale 1: those coefficients round to 0
+            scales[i, step > 0] = step[step > 0]
+    return scales
+
+
+def row_scales(
+    scales: NDArray[np.float32], level_nodes: tuple[tuple[int, int], ...], rows: int
+) -> NDArray[np.float32]:
+    """``(rows, K)``: the scale of each node row (rows outside every level use 1)."""
+    out = np.ones((rows, scales.shape[1]), np.float32)
+    for i, (start, end) in enumerate(level_nodes):
+        out[start:end] = scales[i]
+    return out
+
+
+def quantize(
+    coeffs: NDArray[np.float32],
+    level_nodes: tuple[tuple[int, int], ...],
+    quant: Quant,
+) -> tuple[NDArray[np.generic], NDArray[np.float32]]:
+    """``coeffs`` (N, K) float32 -> (stored (N, K) in the mode's dtype, scales (levels, K))."""
+    scales = level_scales(coeffs, level_nodes, quant)
+    if quant == "f32":
+        return coeffs.astype(np.float32, copy=False), scales
+    per_row = row_scales(scales, level_nodes, coeffs.shape[0])
+    scaled = coeffs / per_row
+    if quant == "f16":
+        return scaled.astype(np.float16), scales
+    return np.clip(np.rint(scaled), -127, 127).astype(np.int8), scales
+
+
+def dequantize(
+    stored: NDArray[np.generic], scales: NDArray[np.float32], level_nodes: tuple[tuple[int, int], ...]
+) -> NDArray[np.float32]:
+    """Inverse of :func:`quantize`: ``float32(stored) * scale`` per row and slot."""
+    values = stored.astype(np.float32)
+    for i, (start, end) in enumerate(level_nodes):
+        values[start:end] *= scales[i]
+    return values

@@ -1,0 +1,1 @@
+"""wavetex.server: built in a later issue."""

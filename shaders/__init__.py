@@ -1,0 +1,1 @@
+"""wavetex.shaders: built in a later issue."""

@@ -1,0 +1,193 @@
+"""Round trips, levels, sampling and measured errors of encode + the reference decoder."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from tests.encoder.strategies import box_level, datasets, make_data, walk_tolerance
+from wavetex.encoder.container import Container
+from wavetex.encoder.decoder import TreeReader, decode, sample
+from wavetex.encoder.encoding import EncodeOptions, encode
+from wavetex.encoder.errors import InputError, NonFiniteError, TargetError
+from wavetex.encoder.haar import forward_level, inverse_level, level_count, sign_matrix
+
+
+def _base(levels: int, draw_value: int) -> int:
+    return draw_value % (levels + 1)
+
+
+@given(data=datasets(), base=st.integers(0, 20))
+def test_lossless_round_trip(data, base):
+    levels = level_count(data.shape[:-1])
+    enc = encode(data, EncodeOptions(lossless=True, base_levels=_base(levels, base)))
+    decoded = decode(enc.container())
+    assert decoded.shape == data.shape
+    tol = walk_tolerance(data.ndim - 1, levels, float(np.abs(data).max()))
+    assert np.abs(decoded.astype(np.float64) - data).max() <= tol
+
+
+@given(data=datasets(), base=st.integers(0, 20), level=st.integers(0, 20))
+def test_decode_at_level_is_box_filtered(data, base, level):
+    levels = level_count(data.shape[:-1])
+    level = level % (levels + 1)
+    enc = encode(data, EncodeOptions(lossless=True, base_levels=_base(levels, base)))
+    got = decode(enc.container(), level)
+    want = box_level(data, levels, level)
+    assert got.shape == want.shape
+    tol = walk_tolerance(data.ndim - 1, levels, float(np.abs(data).max()))
+    assert np.abs(got - want).max() <= tol
+
+
+@given(
+    data=datasets(),
+    base=st.integers(0, 20),
+    level=st.integers(0, 20),
+    quant=st.sampled_from(["f32", "f16", "u8"]),
+    psnr=st.floats(20, 60),
+    seed=st.integers(0, 2**31),
+)
+def test_sample_agrees_with_decode(data, base, level, quant, psnr, seed):
+    """Nearest samples are the decoded texels; linear samples blend them as documented."""
+    levels = level_count(data.shape[:-1])
+    level = level % (levels + 1)
+    dims = data.ndim - 1
+    enc = encode(data, EncodeOptions(target_psnr=psnr, quant=quant,
+                                     base_levels=_base(levels, base)))
+    reader = TreeReader(enc.container())
+    grid = decode(reader, level).astype(np.float64)
+    rng = np.random.default_rng(seed)
+    pts = np.concatenate([rng.random((200, dims)), np.zeros((1, dims)), np.ones((1, dims))])
+    shape = np.array(data.shape[:-1])
+    size = np.array(grid.shape[:-1])
+    scale = shape / 2 ** (levels - level)
+    tol = walk_tolerance(dims, levels, float(np.abs(grid).max()) + float(np.abs(data).max()))
+
+    texel = np.clip(np.floor(pts * scale).astype(int), 0, size - 1)
+    near = sample(reader, pts, level, "nearest")
+    assert np.abs(near - grid[tuple(texel.T)]).max() <= tol
+
+    t = pts * scale - 0.5
+    lo = np.floor(t).astype(int)
+    w = t - lo
+    want = np.zeros((pts.shape[0], data.shape[-1]))
+    for corner in np.ndindex(*([2] * dims)):
+        c = np.array(corner)
+        tap = np.clip(lo + c, 0, size - 1)
+        weight = np.prod(np.where(c == 1, w, 1 - w), axis=1)
+        want += weight[:, None] * grid[tuple(tap.T)]
+    lin = sample(reader, pts, level, "linear")
+    assert np.abs(lin - want).max() <= tol + 1e-6 * float(np.abs(grid).max())
+
+
+@given(data=datasets(), quant=st.sampled_from(["f32", "f16", "u8"]),
+       mode=st.sampled_from(["threshold", "ratio", "psnr"]), value=st.floats(0.05, 1.0))
+def test_reported_error_is_the_measured_one(tmp_path_factory, data, quant, mode, value):
+    """The stats in the manifest are what decoding the written file gives, in float64."""
+    options = {
+        "threshold": EncodeOptions(threshold=value * float(np.ptp(data)) / 10, quant=quant),
+        "ratio": EncodeOptions(target_ratio=1 + 4 * value, quant=quant),
+        "psnr": EncodeOptions(target_psnr=20 + 40 * value, quant=quant),
+    }[mode]
+    try:
+        enc = encode(data, options)
+    except TargetError:
+        return  # a ratio the tree cannot reach for this tiny dataset: refused, checked below
+    path = tmp_path_factory.mktemp("wct") / "x.wct"
+    enc.write(str(path))
+    container = Container.open(path)
+    stats = container.manifest.stats
+    diff = decode(container).astype(np.float64) - data
+    rms = math.sqrt(float(np.mean(diff**2)))
+    assert stats["rms"] == pytest.approx(rms, rel=1e-9, abs=1e-300)
+    assert stats["max_abs_error"] == pytest.approx(float(np.abs(diff).max()), rel=1e-12)
+    gpu = sum(s.nbytes for s in container.manifest.blobs.values())
+    assert stats["gpu_bytes"] == gpu
+    assert stats["ratio"] == pytest.approx(data.nbytes / gpu)
+    if mode == "ratio":
+        assert stats["ratio"] >= 1 + 4 * value
+    if mode == "psnr" and stats["psnr"] is not None:
+        assert stats["psnr"] >= 20 + 40 * value
+
+
+def test_dropped_energy_is_the_squared_error():
+    """Selection uses orthonormal magnitudes, so with f32 and no padded boundary the
+    predicted squared error of a cut is the measured one, up to rounding."""
+    data = make_data((64, 32), 3, "float32", "smooth", 1) + make_data(
+        (64, 32), 3, "float32", "noise", 2
+    ) * 0.01
+    rounding = walk_tolerance(2, 6, float(np.abs(data).max()))
+    for psnr in (25.0, 30.0, 40.0):
+        options = EncodeOptions(target_psnr=psnr, quant="f32", base_levels=1)
+        stats = encode(data, options).manifest.stats
+        assert stats["psnr"] >= psnr
+        assert stats["predicted_rms"] > 10 * rounding
+        assert stats["predicted_rms"] == pytest.approx(stats["rms"], rel=1e-3, abs=rounding)
+
+
+def test_target_ratio_meets_budget_and_prefers_detail():
+    data = make_data((128, 96), 3, "uint8", "smooth", 3)
+    for ratio in (4.0, 8.0, 16.0):
+        enc = encode(data, EncodeOptions(target_ratio=ratio, quant="u8"))
+        assert enc.manifest.stats["ratio"] >= ratio
+    low = encode(data, EncodeOptions(target_ratio=4.0, quant="u8")).manifest.stats["psnr"]
+    high = encode(data, EncodeOptions(target_ratio=16.0, quant="u8")).manifest.stats["psnr"]
+    assert low > high
+
+
+def test_impossible_targets_are_refused():
+    data = make_data((20, 20), 1, "uint8", "noise", 4)
+    with pytest.raises(TargetError, match="not reachable"):
+        encode(data, EncodeOptions(target_ratio=10_000, base_levels=4))
+    with pytest.raises(TargetError, match="not a positive"):
+        encode(data, EncodeOptions(target_psnr=-3))
+    with pytest.raises(TargetError, match="not reachable with --quant u8"):
+        encode(make_data((20, 20), 1, "float32", "hdr", 5),
+               EncodeOptions(target_psnr=150, quant="u8", base_levels=0))
+    with pytest.raises(InputError, match="at most one"):
+        encode(data, EncodeOptions(target_psnr=30, target_ratio=3))
+
+
+def test_nonfinite_refused_with_count_and_place_or_replaced():
+    data = np.ones((6, 7, 2), np.float32)
+    data[2, 3, 1] = np.nan
+    data[4, 0, 0] = np.inf
+    with pytest.raises(NonFiniteError, match=r"2 NaN/Inf values, the first at index \(2, 3, 1\)"):
+        encode(data)
+    enc = encode(data, EncodeOptions(lossless=True, nonfinite=0.0))
+    assert enc.manifest.extra["nonfinite_replaced"] == 2
+    assert decode(enc.container())[2, 3, 1] == 0.0
+
+
+@pytest.mark.parametrize(
+    ("shape", "message"),
+    [((0, 4, 1), "empty shape"), ((2, 2, 2, 2, 2, 1), "5 spatial dimensions"),
+     ((4, 4, 5), "5 channels"), ((3,), "expected")],
+)
+def test_bad_shapes_are_refused(shape, message):
+    with pytest.raises(InputError, match=message):
+        encode(np.zeros(shape, np.float32))
+
+
+def test_f16_keeps_hdr_beyond_half_range():
+    data = make_data((33, 17), 3, "float32", "hdr", 6) * 1e3  # up to 1e9, far past 65504
+    enc = encode(data, EncodeOptions(threshold=0.0, quant="f16"))
+    decoded = decode(enc.container())
+    assert np.isfinite(decoded).all()
+    # f16 keeps 11 significant bits per coefficient: relative to the peak the error is tiny.
+    assert enc.manifest.stats["max_abs_error"] <= 2e-3 * float(data.max())
+
+
+def test_haar_levels_are_an_inverse_pair_and_match_the_hadamard_form(rng):
+    for dims in (1, 2, 3, 4):
+        x = rng.random((*([2] * dims), 2))
+        a, d = forward_level(x)
+        signs = sign_matrix(dims)
+        children = x.reshape(-1, 2)  # row-major over the block == child order q
+        recon = a.reshape(1, 2) + signs @ d.reshape(2, -1).T
+        assert np.allclose(recon, children)
+        assert np.allclose(inverse_level(a, d, x.shape[:-1]), x)
