@@ -40,8 +40,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 0 if args else 2
     name, rest = args[0], args[1:]
     if name not in commands:
-        print(f"wavetex: error: unknown command {name!r} (commands: {', '.join(sorted(commands))})",
-              file=sys.stderr)
+        print(
+            f"wavetex: error: unknown command {name!r} (commands: {', '.join(sorted(commands))})",
+            file=sys.stderr,
+        )
         return 2
     try:
         return int(commands[name].load()(rest) or 0)
@@ -78,7 +80,9 @@ def _shape(text: str) -> tuple[int, ...]:
     try:
         return tuple(int(v) for v in text.lower().replace("x", ",").split(",") if v)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a shape like 512,512,140, got {text!r}") from None
+        raise argparse.ArgumentTypeError(
+            f"expected a shape like 512,512,140, got {text!r}"
+        ) from None
 
 
 def _progress_bar() -> tuple[Callable[[float, str], None], Callable[[], None]]:
@@ -106,8 +110,10 @@ def _check_output(path: Path, suffixes: tuple[str, ...]) -> None:
 def encode_main(argv: Sequence[str]) -> int:
     """``wavetex encode INPUT -o OUT.wct [options]``."""
     p = argparse.ArgumentParser(prog="wavetex encode", description="Encode a dataset into .wct")
-    p.add_argument("input", help="image, volume, .npy, raw, MERL .binary, BRDF zip[#NAME], "
-                                 "or analytic:NAME[:RES]")
+    p.add_argument(
+        "input",
+        help="image, volume, .npy, raw, MERL .binary, BRDF zip[#NAME], or analytic:NAME[:RES]",
+    )
     p.add_argument("-o", "--output", required=True, type=Path, help="output .wct file")
     p.add_argument("--kind", choices=["image", "volume", "brdf", "array"])
     target = p.add_mutually_exclusive_group()
@@ -122,8 +128,12 @@ def encode_main(argv: Sequence[str]) -> int:
     p.add_argument("--dtype", help="raw input: numpy dtype, e.g. uint16 or >i2")
     p.add_argument("--channels-last", action="store_true", help=".npy: last axis is channels")
     p.add_argument("--material", help="BRDF zip: material name")
-    p.add_argument("--nonfinite", type=float, metavar="VALUE",
-                   help="replace NaN/Inf with VALUE (default: refuse them)")
+    p.add_argument(
+        "--nonfinite",
+        type=float,
+        metavar="VALUE",
+        help="replace NaN/Inf with VALUE (default: refuse them)",
+    )
     args = p.parse_args(argv)
 
     def body() -> int:
@@ -134,17 +144,36 @@ def encode_main(argv: Sequence[str]) -> int:
         width = args.max_width
         if width < 1 or width & (width - 1):
             raise InputError(f"--max-width {width} is not a power of two")
-        ds = read_dataset(args.input, kind=args.kind, shape=args.shape, dtype=args.dtype,
-                          channels_last=args.channels_last, material=args.material)
+        ds = read_dataset(
+            args.input,
+            kind=args.kind,
+            shape=args.shape,
+            dtype=args.dtype,
+            channels_last=args.channels_last,
+            material=args.material,
+        )
         options = EncodeOptions(
-            lossless=args.lossless, threshold=args.threshold, target_ratio=args.target_ratio,
-            target_psnr=args.target_psnr, quant=args.quant, base_levels=args.base_levels,
-            max_width=width, nonfinite=args.nonfinite,
+            lossless=args.lossless,
+            threshold=args.threshold,
+            target_ratio=args.target_ratio,
+            target_psnr=args.target_psnr,
+            quant=args.quant,
+            base_levels=args.base_levels,
+            max_width=width,
+            nonfinite=args.nonfinite,
         )
         update, close = _progress_bar()
         try:
-            encoded = encode(ds.data, options, kind=ds.kind, name=ds.name, axes=ds.axes,
-                             channel_names=ds.channel_names, extra=ds.extra, progress=update)
+            encoded = encode(
+                ds.data,
+                options,
+                kind=ds.kind,
+                name=ds.name,
+                axes=ds.axes,
+                channel_names=ds.channel_names,
+                extra=ds.extra,
+                progress=update,
+            )
         finally:
             close()
         encoded.write(str(args.output))
@@ -168,9 +197,20 @@ def info_record(m: dict[str, Any]) -> dict[str, Any]:
         "quant": m["quant"],
         "node_count": m["node_count"],
         "texture_width": m["texture_width"],
-        **{k: stats.get(k) for k in (
-            "gpu_bytes", "source_bytes", "ratio", "bits_per_texel", "rms", "psnr",
-            "max_abs_error", "peak", "encode_seconds")},
+        **{
+            k: stats.get(k)
+            for k in (
+                "gpu_bytes",
+                "source_bytes",
+                "ratio",
+                "bits_per_texel",
+                "rms",
+                "psnr",
+                "max_abs_error",
+                "peak",
+                "encode_seconds",
+            )
+        },
         "selection": m.get("selection", {}),
         "version": m["version"],
     }
@@ -179,10 +219,12 @@ def info_record(m: dict[str, Any]) -> dict[str, Any]:
 def _summary(m: dict[str, Any], path: object) -> str:
     r = info_record(m)
     psnr = "exact" if r["psnr"] is None else f"{r['psnr']:.2f} dB"
-    return (f"{path}: {r['kind']} {'x'.join(map(str, r['shape']))} x{r['channels']} {r['dtype']}, "
-            f"{r['levels']} levels (base {r['base_levels']}), {r['quant']}, {r['node_count']} nodes, "
-            f"{r['gpu_bytes']} GPU bytes, ratio {r['ratio']:.2f}, PSNR {psnr}, "
-            f"max error {r['max_abs_error']:.4g}, {r['encode_seconds']:.2f} s")
+    return (
+        f"{path}: {r['kind']} {'x'.join(map(str, r['shape']))} x{r['channels']} {r['dtype']}, "
+        f"{r['levels']} levels (base {r['base_levels']}), {r['quant']}, {r['node_count']} nodes, "
+        f"{r['gpu_bytes']} GPU bytes, ratio {r['ratio']:.2f}, PSNR {psnr}, "
+        f"max error {r['max_abs_error']:.4g}, {r['encode_seconds']:.2f} s"
+    )
 
 
 def info_main(argv: Sequence[str]) -> int:
@@ -239,8 +281,9 @@ def write_array(path: Path, data: np.ndarray, source_dtype: np.dtype) -> None:
     if data.ndim != 3:
         raise InputError(f"{path}: {data.ndim - 1}D data can be decoded to .npy only")
     if suffix == ".png" and source_dtype not in (np.dtype(np.uint8), np.dtype(np.uint16)):
-        raise InputError(f"{path}: PNG holds 8/16-bit integers; decode {source_dtype} data "
-                         "to .exr, .tif or .npy")
+        raise InputError(
+            f"{path}: PNG holds 8/16-bit integers; decode {source_dtype} data to .exr, .tif or .npy"
+        )
     if suffix == ".exr":
         pixels = data.astype(np.float32)
     elif np.issubdtype(source_dtype, np.integer) and source_dtype.itemsize <= 2:
@@ -254,8 +297,13 @@ def write_array(path: Path, data: np.ndarray, source_dtype: np.dtype) -> None:
 def _write_image(path: str, pixels: np.ndarray) -> None:
     import OpenImageIO as oiio
 
-    kinds = {np.uint8: oiio.UINT8, np.uint16: oiio.UINT16, np.int16: oiio.INT16,
-             np.int8: oiio.INT8, np.float32: oiio.FLOAT}
+    kinds = {
+        np.uint8: oiio.UINT8,
+        np.uint16: oiio.UINT16,
+        np.int16: oiio.INT16,
+        np.int8: oiio.INT8,
+        np.float32: oiio.FLOAT,
+    }
     height, width, channels = pixels.shape
     out = oiio.ImageOutput.create(path)
     if out is None:

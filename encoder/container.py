@@ -269,7 +269,7 @@ def check_manifest(m: Manifest, path: object = "<container>") -> None:
     if base.dtype != "<f4" or base.nbytes != sum(sizes) or len(base.level_ranges) != len(sizes):
         raise _fail(path, "base blob does not hold the base pyramid")
     spans = sorted((s.offset, s.offset + s.nbytes, n) for n, s in m.blobs.items())
-    for (a0, a1, n0), (b0, _, n1) in zip(spans, spans[1:], strict=False):
+    for (_, a1, n0), (b0, _, n1) in zip(spans, spans[1:], strict=False):
         if a1 > b0:
             raise _fail(path, f"blobs {n0} and {n1} overlap")
     for name, spec in m.blobs.items():
@@ -301,8 +301,7 @@ def _check_node_blob(
 class Container:
     """A readable container: a manifest plus its blobs (from a file or from memory).
 
-    ``blob(name)`` returns the texels as an array ``(height, width, components)`` (or
-    ``(depth, height, width, components)``), checked against the manifest's sha256 once.
+    Blobs are checked against the manifest's sha256 on first access.
     """
 
     def __init__(self, manifest: Manifest, buffer: Any, path: object = "<memory>") -> None:
@@ -352,7 +351,9 @@ class Container:
         if spans[-1][1] != len(view):
             raise _fail(path, f"truncated or padded: {len(view)} bytes, expected {spans[-1][1]}")
         # Padding is zero by definition, so no byte of the file goes unchecked.
-        gaps = zip([m_off + m_size] + [e for _, e in spans[:-1]], [o for o, _ in spans], strict=True)
+        gaps = zip(
+            [m_off + m_size] + [e for _, e in spans[:-1]], [o for o, _ in spans], strict=True
+        )
         for lo, hi in gaps:
             if lo > hi or any(view[lo:hi]):
                 raise _fail(path, "corrupt container (bytes between blobs)")
@@ -371,8 +372,12 @@ class Container:
         return data
 
     def blob(self, name: str) -> NDArray:
+        """Node blobs as ``(height, width, components)``; ``base`` (a pyramid of textures,
+        see :meth:`base_level`) as ``(texels, components)``."""
         spec = self.manifest.blobs[name]
         flat = np.frombuffer(self.blob_bytes(name), dtype=np.dtype(spec.dtype))
+        if name == "base":
+            return flat.reshape(-1, spec.components)
         shape = (spec.height, spec.width, spec.components)
         return flat.reshape((spec.depth, *shape) if spec.depth > 1 else shape)
 

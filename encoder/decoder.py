@@ -109,7 +109,9 @@ def decode(source: Container | TreeReader, level: int | None = None) -> NDArray[
         child = 2 * parent[:, None, :] + offsets[None]
         limit = np.array(next_shape)
         inside = np.all(child < limit, axis=-1)
-        flat = np.ravel_multi_index(tuple(np.minimum(child, limit - 1).reshape(-1, dims).T), next_shape)
+        flat = np.ravel_multi_index(
+            tuple(np.minimum(child, limit - 1).reshape(-1, dims).T), next_shape
+        )
         nstart, nend = m.level_nodes[i + 1]
         positions = np.full(nend - nstart, -1, np.int64)
         rows = (ptr[has][:, None] + np.arange(z)[None, :] - nstart).reshape(-1)

@@ -120,9 +120,10 @@ def _prepare(data: NDArray, options: EncodeOptions) -> tuple[NDArray[np.float32]
         count = int(bad.sum())
         if count:
             if options.nonfinite is None:
-                first = tuple(int(i) for i in np.argwhere(bad)[0])
+                *first, channel = (int(i) for i in np.argwhere(bad)[0])
                 raise NonFiniteError(
-                    f"{count} NaN/Inf values, the first at index {first}; "
+                    f"{count} NaN/Inf values, the first at index {tuple(first)} channel "
+                    f"{channel}; "
                     "replace them with --nonfinite VALUE"
                 )
             values = values.copy() if values is data else values
@@ -281,18 +282,26 @@ def encode(
         report(0.5, "pack")
         tree = pack_tree(pyr, sig, base_levels, threshold, options.max_width)
         manifest, blobs = _assemble(
-            pyr, tree, base_levels, quant,
+            pyr,
+            tree,
+            base_levels,
+            quant,
             meta=_Meta(
-                kind=kind, name=name,
+                kind=kind,
+                name=name,
                 axes=tuple(axes) if axes else tuple(f"a{i}" for i in range(dims)),
-                channel_names=tuple(channel_names) if channel_names
+                channel_names=tuple(channel_names)
+                if channel_names
                 else tuple(f"c{i}" for i in range(channels)),
                 extra={**(extra or {}), **notes},
             ),
             source_dtype=source_dtype,
             # threshold null: no group below the base is stored
-            selection={"mode": mode, "target": value,
-                       "threshold": threshold if math.isfinite(threshold) else None},
+            selection={
+                "mode": mode,
+                "target": value,
+                "threshold": threshold if math.isfinite(threshold) else None,
+            },
         )
         report(0.7, "measure")
         decoded = decode(container_from_blobs(manifest, blobs))
@@ -353,9 +362,15 @@ def _assemble(
     blobs["base"] = np.concatenate([p.reshape(-1) for p in base_parts]).astype("<f4")
     bw, bh, bd = base_texture_size(pyr.level_shape(base_levels))
     specs["base"] = _spec(
-        dtype="<f4", components=pyr.channels, width=bw, height=bh, depth=bd,
+        dtype="<f4",
+        components=pyr.channels,
+        width=bw,
+        height=bh,
+        depth=bd,
         gl_internal_format=("R32F", "RG32F", "RGB32F", "RGBA32F")[pyr.channels - 1],
-        level_ranges=tuple((int(a), int(b)) for a, b in zip(offsets[:-1], offsets[1:], strict=True)),
+        level_ranges=tuple(
+            (int(a), int(b)) for a, b in zip(offsets[:-1], offsets[1:], strict=True)
+        ),
     )
 
     index = np.zeros(w * hi, "<u4")

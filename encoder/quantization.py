@@ -75,7 +75,9 @@ def quantize(
 
 
 def dequantize(
-    stored: NDArray[np.generic], scales: NDArray[np.float32], level_nodes: tuple[tuple[int, int], ...]
+    stored: NDArray[np.generic],
+    scales: NDArray[np.float32],
+    level_nodes: tuple[tuple[int, int], ...],
 ) -> NDArray[np.float32]:
     """Inverse of :func:`quantize`: ``float32(stored) * scale`` per row and slot."""
     values = stored.astype(np.float32)

@@ -139,7 +139,9 @@ class Selector:
             k = sig.key[level].reshape(-1)
             order = np.argsort(k, kind="stable")
             self.sorted_key.append(k[order])
-            self.cum_energy.append(np.concatenate([[0.0], np.cumsum(sig.energy[level].reshape(-1)[order])]))
+            self.cum_energy.append(
+                np.concatenate([[0.0], np.cumsum(sig.energy[level].reshape(-1)[order])])
+            )
 
     def groups(self, base_levels: int, threshold: float) -> list[int]:
         """Stored groups for parents at levels ``base_levels .. h-2``."""

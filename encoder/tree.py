@@ -84,9 +84,7 @@ def plan_layout(
             f"{total} nodes do not fit a {max_width}x{max_width} texture: "
             "compress harder or raise the maximum texture width"
         )
-    return Layout(
-        dims=dims, coefficients=coefficients, level_nodes=tuple(level_nodes), width=width
-    )
+    return Layout(dims=dims, coefficients=coefficients, level_nodes=tuple(level_nodes), width=width)
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -56,8 +56,9 @@ def test_sample_agrees_with_decode(data, base, level, quant, psnr, seed):
     levels = level_count(data.shape[:-1])
     level = level % (levels + 1)
     dims = data.ndim - 1
-    enc = encode(data, EncodeOptions(target_psnr=psnr, quant=quant,
-                                     base_levels=_base(levels, base)))
+    enc = encode(
+        data, EncodeOptions(target_psnr=psnr, quant=quant, base_levels=_base(levels, base))
+    )
     reader = TreeReader(enc.container())
     grid = decode(reader, level).astype(np.float64)
     rng = np.random.default_rng(seed)
@@ -84,8 +85,12 @@ def test_sample_agrees_with_decode(data, base, level, quant, psnr, seed):
     assert np.abs(lin - want).max() <= tol + 1e-6 * float(np.abs(grid).max())
 
 
-@given(data=datasets(), quant=st.sampled_from(["f32", "f16", "u8"]),
-       mode=st.sampled_from(["threshold", "ratio", "psnr"]), value=st.floats(0.05, 1.0))
+@given(
+    data=datasets(),
+    quant=st.sampled_from(["f32", "f16", "u8"]),
+    mode=st.sampled_from(["threshold", "ratio", "psnr"]),
+    value=st.floats(0.05, 1.0),
+)
 def test_reported_error_is_the_measured_one(tmp_path_factory, data, quant, mode, value):
     """The stats in the manifest are what decoding the written file gives, in float64."""
     options = {
@@ -117,9 +122,10 @@ def test_reported_error_is_the_measured_one(tmp_path_factory, data, quant, mode,
 def test_dropped_energy_is_the_squared_error():
     """Selection uses orthonormal magnitudes, so with f32 and no padded boundary the
     predicted squared error of a cut is the measured one, up to rounding."""
-    data = make_data((64, 32), 3, "float32", "smooth", 1) + make_data(
-        (64, 32), 3, "float32", "noise", 2
-    ) * 0.01
+    data = (
+        make_data((64, 32), 3, "float32", "smooth", 1)
+        + make_data((64, 32), 3, "float32", "noise", 2) * 0.01
+    )
     rounding = walk_tolerance(2, 6, float(np.abs(data).max()))
     for psnr in (25.0, 30.0, 40.0):
         options = EncodeOptions(target_psnr=psnr, quant="f32", base_levels=1)
@@ -146,8 +152,10 @@ def test_impossible_targets_are_refused():
     with pytest.raises(TargetError, match="not a positive"):
         encode(data, EncodeOptions(target_psnr=-3))
     with pytest.raises(TargetError, match="not reachable with --quant u8"):
-        encode(make_data((20, 20), 1, "float32", "hdr", 5),
-               EncodeOptions(target_psnr=150, quant="u8", base_levels=0))
+        encode(
+            make_data((20, 20), 1, "float32", "hdr", 5),
+            EncodeOptions(target_psnr=150, quant="u8", base_levels=0),
+        )
     with pytest.raises(InputError, match="at most one"):
         encode(data, EncodeOptions(target_psnr=30, target_ratio=3))
 
@@ -156,7 +164,9 @@ def test_nonfinite_refused_with_count_and_place_or_replaced():
     data = np.ones((6, 7, 2), np.float32)
     data[2, 3, 1] = np.nan
     data[4, 0, 0] = np.inf
-    with pytest.raises(NonFiniteError, match=r"2 NaN/Inf values, the first at index \(2, 3, 1\)"):
+    with pytest.raises(
+        NonFiniteError, match=r"2 NaN/Inf values, the first at index \(2, 3\) channel 1"
+    ):
         encode(data)
     enc = encode(data, EncodeOptions(lossless=True, nonfinite=0.0))
     assert enc.manifest.extra["nonfinite_replaced"] == 2
@@ -165,8 +175,12 @@ def test_nonfinite_refused_with_count_and_place_or_replaced():
 
 @pytest.mark.parametrize(
     ("shape", "message"),
-    [((0, 4, 1), "empty shape"), ((2, 2, 2, 2, 2, 1), "5 spatial dimensions"),
-     ((4, 4, 5), "5 channels"), ((3,), "expected")],
+    [
+        ((0, 4, 1), "empty shape"),
+        ((2, 2, 2, 2, 2, 1), "5 spatial dimensions"),
+        ((4, 4, 5), "5 channels"),
+        ((3,), "expected"),
+    ],
 )
 def test_bad_shapes_are_refused(shape, message):
     with pytest.raises(InputError, match=message):

@@ -1,0 +1,417 @@
+"""Read input files into :class:`Dataset`: images, volumes, arrays, raw files, DEMs and BRDFs.
+
+Every reader returns data of shape (*spatial, C), channels last, C in 1..4, in the file's
+native dtype (uint8, int8, uint16, int16, uint32, int32, float32, float64; float16 becomes
+float32, bool becomes uint8; big-endian data becomes native-endian). Values are neither
+normalised nor checked for NaN/Inf. Every bad input raises :class:`InputError` with a one-line
+message that starts with the path.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import math
+import operator
+import os
+import zipfile
+import zlib
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path, PurePosixPath
+from typing import Any
+
+import h5py
+import nibabel
+import numpy as np
+import OpenImageIO as oiio
+from nibabel.filebasedimages import ImageFileError
+from numpy.typing import NDArray
+
+from wavetex.encoder import brdf
+from wavetex.encoder.errors import InputError
+
+KINDS = ("image", "volume", "brdf", "array")
+VOLUME_SUFFIXES = (".nii", ".nii.gz", ".mgz", ".mgh")
+RAW_SUFFIXES = (".raw", ".bin")
+ALLOWED_DTYPES = frozenset(
+    np.dtype(t)
+    for t in ("uint8", "int8", "uint16", "int16", "uint32", "int32", "float32", "float64")
+)
+ARRAY_AXES = {"image": ("y", "x"), "volume": ("x", "y", "z")}
+SRTM_SIZES = {2 * n * n: n for n in (1201, 3601)}
+SRTM_VOID = -32768
+MERL_DIMS = (90, 90, 180)
+MERL_SCALE = np.array([1.0 / 1500, 1.15 / 1500, 1.66 / 1500])
+NBRDF_ACTIVATIONS = ["relu", "relu", "linear"]
+# name -> (BRDF function, grid description from RES, default RES, largest RES, parameters)
+ANALYTIC = {
+    "ward": (brdf.ward_brdf, brdf.anisotropic_info, 32, 64, brdf.WARD),
+    "blinn": (brdf.blinn_brdf, lambda r: brdf.isotropic_info(r, r, 2 * r), 90, 256, brdf.BLINN),
+}
+
+
+@dataclass(frozen=True, kw_only=True)
+class Dataset:
+    """One input dataset.
+
+    data: (*spatial, C), spatial axes in array order, channels last, C in 1..4.
+    kind: "image" | "volume" | "brdf" | "array".
+    name: short name (file stem, "merl:alum-bronze", "analytic:ward").
+    axes: one name per spatial axis; channel_names: one per channel.
+    extra: JSON-serialisable metadata for the manifest (source, spacing, BRDF convention, ...).
+    """
+
+    data: NDArray
+    kind: str
+    name: str
+    axes: tuple[str, ...]
+    channel_names: tuple[str, ...]
+    extra: dict[str, Any]
+
+
+def _error(path: str, problem: str) -> InputError:
+    return InputError(" ".join(f"{path}: {problem}".split()))
+
+
+def _suffix(path: str) -> str:
+    name = Path(path).name.lower()
+    return ".nii.gz" if name.endswith(".nii.gz") else Path(name).suffix
+
+
+def _stem(path: str) -> str:
+    name = Path(path).name
+    return name[: -len(_suffix(path))] if _suffix(path) else name
+
+
+def _image_suffixes() -> frozenset[str]:
+    """File extensions OpenImageIO has a reader for (without its pseudo-formats)."""
+    suffixes = set()
+    for entry in oiio.get_string_attribute("extension_list").split(";"):
+        fmt, _, exts = entry.partition(":")
+        if fmt not in ("null", "term"):
+            suffixes.update("." + e for e in exts.split(","))
+    return frozenset(suffixes)
+
+
+def _read_bytes(path: str) -> bytes:
+    try:
+        return Path(path).read_bytes()
+    except OSError as err:
+        raise _error(path, f"cannot read file ({err.strerror or err})") from err
+
+
+def _text(name: bytes | str) -> str:
+    return name.decode() if isinstance(name, bytes) else str(name)
+
+
+def _native(data: NDArray, path: str) -> NDArray:
+    """``data`` as a native-endian array of an allowed dtype (float16 -> float32, bool -> uint8)."""
+    if data.dtype == np.bool_:
+        return data.astype(np.uint8)
+    if data.dtype == np.float16:
+        return data.astype(np.float32)
+    native = data.dtype.newbyteorder("=")
+    if native not in ALLOWED_DTYPES:
+        raise _error(path, f"unsupported data type {data.dtype}")
+    return np.asarray(data, dtype=native)
+
+
+def _dataset(path: str, data: NDArray, kind: str, axes: Sequence[str], **fields: Any) -> Dataset:
+    """Check ``data`` (*spatial, C) and wrap it; ``fields`` are name, channel_names, extra."""
+    if data.ndim < 2 or data.size == 0:
+        raise _error(path, f"empty or 0-d data (shape {data.shape})")
+    if not 1 <= data.shape[-1] <= 4:
+        raise _error(path, f"{data.shape[-1]} channels; 1 to 4 are supported")
+    if len(axes) != data.ndim - 1:
+        raise _error(path, f"kind {kind!r} needs {len(axes)} spatial axes, got shape {data.shape}")
+    return Dataset(data=_native(data, path), kind=kind, axes=tuple(axes), **fields)
+
+
+def read_dataset(
+    path: str | os.PathLike,
+    *,
+    kind: str | None = None,
+    shape: Sequence[int] | None = None,
+    dtype: str | None = None,
+    channels_last: bool = False,
+    material: str | None = None,
+) -> Dataset:
+    """Read ``path`` into a :class:`Dataset`; ``kind=None`` infers the kind from the extension.
+
+    * images (PNG, JPEG, TIFF, EXR, HDR, anything OpenImageIO reads): (H, W, C), row 0 = top.
+    * volumes (.nii, .nii.gz, .mgz, .mgh): (X, Y, Z, 1), NIfTI axis order.
+    * .npy: all axes spatial (C = 1) unless ``channels_last``; kind "array" unless given.
+    * raw (.raw, .bin, or any path when ``shape`` and ``dtype`` are given): ``shape`` in array
+      order (including the channel axis when ``channels_last``), numpy ``dtype`` string.
+    * SRTM .hgt: (N, N, 1) int16 elevation, row 0 = north edge.
+    * BRDFs: MERL .binary, neural MERL fits ``fits.zip`` / ``fits.zip#NAME`` (or ``material``),
+      and ``analytic:NAME[:RES]`` (NAME in ward, blinn); see :mod:`wavetex.encoder.brdf`.
+    """
+    text = os.fspath(path)
+    suffix = _suffix(text)
+    if kind is not None and kind not in KINDS:
+        raise _error(text, f"unknown kind {kind!r} (expected one of {', '.join(KINDS)})")
+    if (shape is None) != (dtype is None):
+        raise _error(text, "raw input needs both shape and dtype")
+    zip_path, _, zip_material = text.rpartition("#") if ".zip#" in text.lower() else (text, "", "")
+    if zip_material and material not in (None, zip_material):
+        raise _error(text, f"material {material!r} contradicts the '#{zip_material}' suffix")
+    is_zip = _suffix(zip_path) == ".zip"
+    if material is not None and not is_zip:
+        raise _error(text, "material only applies to a neural BRDF .zip")
+    raw = shape is not None or suffix in RAW_SUFFIXES
+    if channels_last and not (raw or suffix == ".npy"):
+        raise _error(text, "channels_last only applies to .npy and raw files")
+
+    if raw:
+        if shape is None:
+            raise _error(text, "raw files need shape and dtype")
+        return _read_raw(text, kind, shape, dtype, channels_last)
+    if suffix == ".npy":
+        return _read_npy(text, kind, channels_last)
+    if text.startswith("analytic:"):
+        dataset = _read_analytic(text)
+    elif is_zip:
+        dataset = _read_neural_brdf(zip_path, zip_material or material)
+    elif suffix == ".binary":
+        dataset = _read_merl(text)
+    elif suffix == ".hgt":
+        dataset = _read_hgt(text)
+    elif suffix in VOLUME_SUFFIXES:
+        dataset = _read_volume(text)
+    elif suffix in _image_suffixes() or kind == "image":
+        dataset = _read_image(text)
+    else:
+        raise _error(text, f"unsupported file extension {suffix or '(none)'!r}")
+    if kind not in (None, dataset.kind):
+        raise _error(text, f"this file holds kind {dataset.kind!r}, not {kind!r}")
+    return dataset
+
+
+def _read_image(path: str) -> Dataset:
+    """Subimage 0, miplevel 0 through OpenImageIO, native pixel type (half -> float32).
+
+    Colour values are returned as stored: PNG/TIFF alpha stays unassociated.
+    """
+    config = oiio.ImageSpec()
+    config.attribute("oiio:UnassociatedAlpha", 1)  # values as stored, alpha not premultiplied
+    inp = oiio.ImageInput.open(path, config)
+    if inp is None:
+        raise _error(path, f"cannot open image ({oiio.geterror() or 'unknown error'})")
+    try:
+        spec = inp.spec()
+        if spec.deep or spec.depth > 1:
+            raise _error(path, "deep and volumetric images are not supported")
+        # spec.format is the widest channel format when the channels differ
+        pixels = inp.read_image(0, 0, 0, spec.nchannels, spec.format)
+        if pixels is None:
+            raise _error(path, f"cannot read pixels ({inp.geterror() or oiio.geterror()})")
+    finally:
+        inp.close()
+    data = np.asarray(pixels).reshape(spec.height, spec.width, spec.nchannels)
+    extra = {"source": Path(path).name, "pixel_format": str(spec.format)}
+    return _dataset(
+        path, data, "image", ("y", "x"), name=_stem(path),
+        channel_names=tuple(spec.channelnames), extra=extra,
+    )  # fmt: skip
+
+
+def _read_volume(path: str) -> Dataset:
+    """NIfTI / MGH through nibabel; scl_slope/scl_inter applied (then float32) when non-trivial."""
+    try:
+        img = nibabel.load(path)
+        data = np.asanyarray(img.dataobj)
+    except (ImageFileError, OSError, ValueError, EOFError, zlib.error) as err:
+        raise _error(path, f"cannot read volume ({err})") from err
+    if data.ndim == 4 and data.shape[3] == 1:
+        data = data[..., 0]
+    if data.ndim != 3:
+        raise _error(path, f"expected a 3D volume (or 4D with one frame), got shape {data.shape}")
+    if data.dtype != img.get_data_dtype():  # nibabel applied a non-trivial scaling
+        data = data.astype(np.float32)
+    extra = {
+        "source": Path(path).name,
+        "spacing": [float(z) for z in img.header.get_zooms()[:3]],
+        "affine": np.asarray(img.affine, dtype=float).tolist(),
+    }
+    return _dataset(
+        path, data[..., None], "volume", ("x", "y", "z"), name=_stem(path),
+        channel_names=("value",), extra=extra,
+    )  # fmt: skip
+
+
+def _from_array(
+    path: str, data: NDArray, kind: str | None, channels_last: bool, default_kind: str
+) -> Dataset:
+    """Wrap an array read from .npy or raw: all axes spatial unless ``channels_last``."""
+    if data.ndim == 0 or data.size == 0:
+        raise _error(path, f"empty or 0-d array (shape {data.shape})")
+    if not channels_last:
+        data = data[..., None]
+    spatial = data.ndim - 1
+    if not 1 <= spatial <= 4:
+        raise _error(path, f"{spatial} spatial axes in shape {data.shape}; 1 to 4 are supported")
+    kind = kind or default_kind
+    if kind == "brdf":
+        raise _error(path, "arrays cannot be read as kind 'brdf'")
+    axes = ARRAY_AXES.get(kind, tuple(f"a{i}" for i in range(spatial)))
+    channels = data.shape[-1]
+    names = ("value",) if channels == 1 else tuple(f"c{i}" for i in range(channels))
+    extra = {"source": Path(path).name}
+    return _dataset(path, data, kind, axes, name=_stem(path), channel_names=names, extra=extra)
+
+
+def _read_npy(path: str, kind: str | None, channels_last: bool) -> Dataset:
+    try:
+        data = np.asarray(np.load(path, mmap_mode="r", allow_pickle=False))
+    except (OSError, ValueError) as err:
+        raise _error(path, f"cannot read .npy ({err})") from err
+    return _from_array(path, data, kind, channels_last, "array")
+
+
+def _read_raw(
+    path: str, kind: str | None, shape: Sequence[int], dtype: str, channels_last: bool
+) -> Dataset:
+    """Headerless file of exactly prod(shape) * itemsize bytes."""
+    try:
+        dt = np.dtype(dtype)
+        dims = tuple(operator.index(s) for s in shape)
+    except TypeError as err:
+        raise _error(path, f"bad raw shape {shape!r} or dtype {dtype!r} ({err})") from err
+    if any(d <= 0 for d in dims):
+        raise _error(path, f"raw shape {dims} has non-positive sizes")
+    raw = _read_bytes(path)
+    expected = math.prod(dims) * dt.itemsize
+    if len(raw) != expected:
+        raise _error(path, f"file has {len(raw)} bytes but shape {dims} of {dt} needs {expected}")
+    data = np.frombuffer(raw, dtype=dt).reshape(dims)
+    spatial = len(dims) - channels_last
+    return _from_array(path, data, kind, channels_last, "volume" if spatial == 3 else "array")
+
+
+def _read_hgt(path: str) -> Dataset:
+    """SRTM tile: square big-endian int16 metres, row 0 = north edge, voids = -32768 (kept)."""
+    raw = _read_bytes(path)
+    n = SRTM_SIZES.get(len(raw))
+    if n is None:
+        raise _error(path, f"{len(raw)} bytes is not an SRTM tile (1201^2 or 3601^2 int16 samples)")
+    data = np.frombuffer(raw, ">i2").reshape(n, n)
+    extra = {
+        "source": Path(path).name,
+        "units": "m",
+        "void_value": SRTM_VOID,
+        "void_count": int(np.count_nonzero(data == SRTM_VOID)),
+    }
+    return _dataset(
+        path, data[..., None], "image", ("y", "x"), name=_stem(path),
+        channel_names=("elevation",), extra=extra,
+    )  # fmt: skip
+
+
+def _read_merl(path: str) -> Dataset:
+    """MERL .binary: int32 dims (90, 90, 180), then R, G, B planes of float64, scaled.
+
+    Negative (missing) samples become 0; extra["missing_count"] counts the grid cells with at
+    least one negative channel.
+    """
+    raw = _read_bytes(path)
+    dims = tuple(int(d) for d in np.frombuffer(raw[:12], "<i4")) if len(raw) >= 12 else ()
+    if dims != MERL_DIMS:
+        raise _error(path, f"MERL header dims {dims} are not {MERL_DIMS}")
+    count = math.prod(dims)
+    if len(raw) != 12 + 3 * 8 * count:
+        raise _error(path, f"file has {len(raw)} bytes, a MERL table has {12 + 24 * count}")
+    planes = np.frombuffer(raw, "<f8", 3 * count, offset=12).reshape(3, *dims)
+    data = np.moveaxis(planes * MERL_SCALE[:, None, None, None], 0, -1).astype(np.float32)
+    missing = data < 0
+    data[missing] = 0
+    extra = {
+        "source": Path(path).name,
+        "missing_count": int(np.count_nonzero(missing.any(axis=-1))),
+        "brdf": brdf.isotropic_info(*dims),
+    }
+    return _brdf_dataset(path, data, f"merl:{_stem(path)}", extra)
+
+
+def _brdf_dataset(path: str, data: NDArray, name: str, extra: dict) -> Dataset:
+    axes = [a["name"] for a in extra["brdf"]["axes"]]
+    return _dataset(path, data, "brdf", axes, name=name, channel_names=("R", "G", "B"), extra=extra)
+
+
+def _read_neural_brdf(path: str, material: str | None) -> Dataset:
+    """A material of a Neural-BRDF zip (NAME.h5 Keras weights + NAME.json), on the MERL grid."""
+    try:
+        with zipfile.ZipFile(path) as archive:
+            models = {PurePosixPath(n).stem: n for n in archive.namelist() if n.endswith(".h5")}
+            if not models:
+                raise _error(path, "no NAME.h5 neural BRDF models in the zip")
+            name = material or min(models)
+            if name not in models:
+                known = ", ".join(sorted(models)[:5])
+                raise _error(path, f"unknown material {name!r} ({len(models)} available: {known})")
+            weights_file = archive.read(models[name])
+            description = archive.read(models[name][:-3] + ".json")
+    except (OSError, zipfile.BadZipFile, KeyError) as err:
+        raise _error(path, f"cannot read neural BRDF zip ({err})") from err
+    weights = _read_keras_weights(f"{path}#{name}", weights_file, description)
+    extra = {
+        "source": f"{Path(path).name}#{name}",
+        "material": name,
+        "model": {
+            "layers": [6, *(kernel.shape[1] for kernel, _ in weights)],
+            "activations": NBRDF_ACTIVATIONS,
+            "output": "max(exp(a3 + b3) - 1, 0)",
+        },
+        "brdf": brdf.isotropic_info(),
+    }
+    prefix = _stem(path).removesuffix("_nbrdf")
+    return _brdf_dataset(path, brdf.tabulate_neural_brdf(weights), f"{prefix}:{name}", extra)
+
+
+def _read_keras_weights(path: str, h5: bytes, description: bytes) -> list[tuple[NDArray, NDArray]]:
+    """[(kernel (in, out), bias (out,)), ...] float32 from a Keras 2 ``save_weights`` file.
+
+    Layout: attrs["layer_names"]; each layer group lists attrs["weight_names"] such as
+    "dense_1/kernel:0", stored at LAYER/dense_1/kernel:0. The JSON must describe the
+    Dense 6 -> 21 -> 21 -> 3 (relu, relu, linear) network followed by a Lambda (exp(x) - 1).
+    """
+    try:
+        layers = json.loads(description)["config"]["layers"]
+        activations = [c["config"]["activation"] for c in layers if c["class_name"] == "Dense"]
+        with h5py.File(io.BytesIO(h5), "r") as f:
+            weights = []
+            for layer in f.attrs["layer_names"]:
+                group = f[_text(layer)]
+                names = [_text(n) for n in group.attrs["weight_names"]]
+                found = {n.rsplit("/", 1)[-1].split(":")[0]: group[n][()] for n in names}
+                if found:
+                    weights.append((found["kernel"], found["bias"]))
+    except (OSError, KeyError, TypeError, ValueError) as err:
+        raise _error(path, f"cannot read the network ({err!r})") from err
+    shapes = [(k.shape, b.shape) for k, b in weights]
+    expected = [((6, 21), (21,)), ((21, 21), (21,)), ((21, 3), (3,))]
+    if (
+        shapes != expected
+        or activations != NBRDF_ACTIVATIONS
+        or layers[-1]["class_name"] != "Lambda"
+    ):
+        raise _error(path, f"not a 6-21-21-3 relu/relu/linear+exp Neural-BRDF network: {shapes}")
+    return [(k.astype(np.float32), b.astype(np.float32)) for k, b in weights]
+
+
+def _read_analytic(spec: str) -> Dataset:
+    """``analytic:NAME[:RES]``: an analytic BRDF tabulated with RES samples per axis."""
+    _, _, rest = spec.partition(":")
+    name, _, res_text = rest.partition(":")
+    if name not in ANALYTIC:
+        raise _error(spec, f"unknown analytic BRDF {name!r} (available: {', '.join(ANALYTIC)})")
+    fn, make_info, default_res, max_res, params = ANALYTIC[name]
+    if res_text and not res_text.isdigit():
+        raise _error(spec, f"resolution {res_text!r} is not an integer")
+    res = int(res_text) if res_text else default_res
+    if not 2 <= res <= max_res:
+        raise _error(spec, f"resolution {res} is outside 2..{max_res}")
+    info = make_info(res)
+    extra = {"source": spec, "model": {"name": name, **params}, "brdf": info}
+    return _brdf_dataset(spec, brdf.tabulate_brdf(fn, info), f"analytic:{name}", extra)

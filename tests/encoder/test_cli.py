@@ -1,0 +1,135 @@
+"""The ``wavetex`` command as a user runs it: real files, a real process, exit codes."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import OpenImageIO as oiio
+import pytest
+
+from tests.encoder.strategies import make_data
+
+INFO_KEYS = {
+    "kind",
+    "shape",
+    "channels",
+    "dtype",
+    "levels",
+    "base_levels",
+    "quant",
+    "node_count",
+    "gpu_bytes",
+    "source_bytes",
+    "ratio",
+    "rms",
+    "psnr",
+    "max_abs_error",
+    "encode_seconds",
+}
+
+
+def wavetex(*args: object, cwd: Path) -> subprocess.CompletedProcess[str]:
+    cmd = [sys.executable, "-m", "wavetex.encoder", *map(str, args)]
+    env = {k: v for k, v in os.environ.items() if not k.startswith("PYTEST")}
+    return subprocess.run(cmd, cwd=cwd, capture_output=True, text=True, timeout=120, env=env)
+
+
+def write_png(path: Path, pixels: np.ndarray) -> None:
+    out = oiio.ImageOutput.create(str(path))
+    h, w, c = pixels.shape
+    fmt = oiio.UINT8 if pixels.dtype == np.uint8 else oiio.UINT16
+    assert out.open(str(path), oiio.ImageSpec(w, h, c, fmt))
+    assert out.write_image(pixels)
+    out.close()
+
+
+def read_image(path: Path) -> np.ndarray:
+    inp = oiio.ImageInput.open(str(path))
+    pixels = inp.read_image(inp.spec().format)
+    inp.close()
+    return pixels
+
+
+@pytest.fixture
+def png(tmp_path: Path) -> tuple[Path, np.ndarray]:
+    pixels = make_data((75, 130), 3, "uint8", "smooth", 7)
+    path = tmp_path / "photo.png"
+    write_png(path, pixels)
+    return path, pixels
+
+
+def test_encode_info_decode_png(tmp_path, png):
+    path, pixels = png
+    r = wavetex(
+        "encode", path, "-o", "photo.wct", "--target-psnr", "38", "--quant", "u8", cwd=tmp_path
+    )
+    assert r.returncode == 0, r.stderr
+    assert "photo.wct: image 75x130 x3 uint8" in r.stdout
+    info = wavetex("info", "photo.wct", "--json", cwd=tmp_path)
+    assert info.returncode == 0, info.stderr
+    record = json.loads(info.stdout)
+    assert INFO_KEYS <= record.keys()
+    assert record["shape"] == [75, 130] and record["dtype"] == "uint8"
+    assert record["psnr"] >= 38
+
+    assert wavetex("decode", "photo.wct", "-o", "back.png", cwd=tmp_path).returncode == 0
+    back = read_image(tmp_path / "back.png")
+    assert back.dtype == np.uint8 and back.shape == pixels.shape
+    # the PNG is the float decode rounded to uint8: its PSNR is the reported one, +- rounding
+    rms = float(np.sqrt(np.mean((back.astype(float) - pixels) ** 2)))
+    assert abs(rms - record["rms"]) <= 0.5
+
+    assert (
+        wavetex("decode", "photo.wct", "-o", "lo.npy", "--level", "3", cwd=tmp_path).returncode == 0
+    )
+    assert np.load(tmp_path / "lo.npy").shape == (3, 5, 3)  # ceil(75 / 32), ceil(130 / 32)
+
+
+def test_decode_npy_keeps_the_original_shape(tmp_path):
+    vol = make_data((9, 14, 5), 1, "uint16", "noise", 3)[..., 0]
+    np.save(tmp_path / "v.npy", vol)
+    assert wavetex("encode", "v.npy", "-o", "v.wct", "--lossless", cwd=tmp_path).returncode == 0
+    assert wavetex("decode", "v.wct", "-o", "out.npy", cwd=tmp_path).returncode == 0
+    out = np.load(tmp_path / "out.npy")
+    assert out.dtype == np.float32 and out.shape == vol.shape
+    assert np.array_equal(out, vol.astype(np.float32))
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["encode", "missing.png", "-o", "x.wct"], "missing.png"),
+        (["encode", "photo.png", "-o", "x.png"], "output must end in one of .wct"),
+        (["encode", "photo.png", "-o", "nodir/x.wct"], "does not exist"),
+        (["encode", "photo.png", "-o", "x.wct", "--target-ratio", "1e9"], "not reachable"),
+        (["encode", "photo.png", "-o", "x.wct", "--target-psnr", "-1"], "not a positive"),
+        (["encode", "photo.png", "-o", "x.wct", "--max-width", "1000"], "not a power of two"),
+        (["encode", "nan.npy", "-o", "x.wct"], "1 NaN/Inf values, the first at index (1, 2)"),
+        (["info", "junk.wct"], "bad magic"),
+        (["info", "cut.wct"], "truncated"),
+        (["decode", "good.wct", "-o", "x.png", "--level", "99"], "--level 99 outside"),
+        (["decode", "good.wct", "-o", "x.jpg"], "output must end in one of"),
+        (["nosuchcommand"], "unknown command"),
+    ],
+)
+def test_user_errors_are_one_line_and_leave_no_file(tmp_path, png, args, message):
+    write_png(tmp_path / "photo.png", png[1])
+    bad = np.ones((3, 4), np.float32)
+    bad[1, 2] = np.nan
+    np.save(tmp_path / "nan.npy", bad)
+    (tmp_path / "junk.wct").write_bytes(b"\x89PNG" + bytes(100))
+    assert wavetex("encode", "photo.png", "-o", "good.wct", cwd=tmp_path).returncode == 0
+    (tmp_path / "cut.wct").write_bytes((tmp_path / "good.wct").read_bytes()[:5000])
+    before = sorted(p.name for p in tmp_path.iterdir())
+
+    r = wavetex(*args, cwd=tmp_path)
+    assert r.returncode == 2
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in r.stderr
+    assert message in lines[0]
+    assert sorted(p.name for p in tmp_path.iterdir()) == before

@@ -1,0 +1,127 @@
+"""The .wct contract: layout facts, atomic writes, and refusal of damaged files."""
+
+from __future__ import annotations
+
+import json
+import struct
+
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from tests.encoder.strategies import make_data
+from wavetex.encoder.container import ALIGN, HEADER, Container, parse_manifest
+from wavetex.encoder.decoder import TreeReader, decode
+from wavetex.encoder.encoding import EncodeOptions, encode
+from wavetex.encoder.errors import ContainerError, UnsupportedVersion
+
+
+@pytest.fixture(scope="module")
+def wct_bytes(tmp_path_factory) -> bytes:
+    data = make_data((45, 70), 3, "uint8", "smooth", 11)
+    path = tmp_path_factory.mktemp("c") / "x.wct"
+    encode(data, EncodeOptions(target_psnr=45, quant="u8", base_levels=2)).write(str(path))
+    return path.read_bytes()
+
+
+def _open_and_read(raw: bytes) -> None:
+    c = Container.from_buffer(raw)
+    decode(c)
+
+
+def test_layout_follows_the_contract(wct_bytes):
+    c = Container.from_buffer(wct_bytes)
+    m = c.manifest
+    z = 1 << m.dims
+    assert m.level_nodes[0] == (z, z + int(np.prod(m.level_shape(m.base_levels))))
+    for (_, end), (start, _) in zip(m.level_nodes, m.level_nodes[1:], strict=False):
+        assert end == start  # breadth-first: one level after the other
+    assert m.texture_width & (m.texture_width - 1) == 0
+    for name, spec in m.blobs.items():
+        assert spec.offset % ALIGN == 0
+        assert c.blob(name).nbytes == spec.nbytes
+    index = c.blob("index").reshape(-1)
+    assert (index[:z] == 0).all()  # zero nodes point at themselves
+    coeffs = TreeReader(c).coeffs
+    assert (coeffs[:z] == 0).all()
+    # levels b..d are a byte prefix of each node texture
+    for spec in (m.blobs["coeffs0"], m.blobs["index"]):
+        assert spec.level_ranges[0][0] == z * spec.components * np.dtype(spec.dtype).itemsize
+        for (_, end), (start, _) in zip(spec.level_ranges, spec.level_ranges[1:], strict=False):
+            assert end == start
+    assert m.blobs["index"].gl_internal_format == "R32UI"
+    assert m.blobs["coeffs0"].gl_internal_format == "RGBA8I"
+
+
+def test_pointers_lead_to_consecutive_children_in_parent_order(wct_bytes):
+    reader = TreeReader(Container.from_buffer(wct_bytes))
+    m = reader.m
+    z = 1 << m.dims
+    for (start, end), (nstart, nend) in zip(m.level_nodes, m.level_nodes[1:], strict=False):
+        ptr = reader.pointer[start:end]
+        stored = ptr[ptr != 0]
+        assert (np.diff(stored) == z).all()  # Z-order: groups follow their parents
+        if stored.size:
+            assert stored[0] == nstart and stored[-1] + z == nend
+
+
+def test_round_trip_through_a_file_is_bit_identical(tmp_path, wct_bytes):
+    c = Container.from_buffer(wct_bytes)
+    path = tmp_path / "again.wct"
+    enc_blobs = {name: c.blob(name) for name in c.manifest.blobs}
+    from wavetex.encoder.container import write_container
+
+    write_container(path, c.manifest, enc_blobs)
+    assert path.read_bytes() == wct_bytes
+    assert list(tmp_path.iterdir()) == [path]  # no temporary file left behind
+
+
+@given(cut=st.integers(0, 10**9))
+def test_truncated_files_are_refused(wct_bytes, cut):
+    n = cut % len(wct_bytes)
+    with pytest.raises(ContainerError):
+        _open_and_read(wct_bytes[:n])
+
+
+@given(pos=st.integers(0, 10**9), flip=st.integers(1, 255))
+def test_any_changed_byte_is_refused(wct_bytes, pos, flip):
+    raw = bytearray(wct_bytes)
+    raw[pos % len(raw)] ^= flip
+    with pytest.raises(ContainerError):
+        _open_and_read(bytes(raw))
+
+
+def test_unknown_version_is_refused_by_name(wct_bytes):
+    raw = bytearray(wct_bytes)
+    struct.pack_into("<I", raw, 8, 99)
+    with pytest.raises(UnsupportedVersion, match="version 99; this build reads 1"):
+        Container.from_buffer(bytes(raw))
+    manifest = json.loads(
+        wct_bytes[HEADER.size : HEADER.size + struct.unpack_from("<Q", wct_bytes, 24)[0]]
+    )
+    manifest["version"] = 2
+    with pytest.raises(UnsupportedVersion):
+        parse_manifest(manifest)
+
+
+def test_inconsistent_manifest_is_refused(wct_bytes):
+    size = struct.unpack_from("<Q", wct_bytes, 24)[0]
+    manifest = json.loads(wct_bytes[HEADER.size : HEADER.size + size])
+    for field, value in [
+        ("node_count", 5),
+        ("texture_width", 48),
+        ("levels", 2),
+        ("level_nodes", [[1, 2]]),
+        ("shape", [0, 3]),
+    ]:
+        with pytest.raises(ContainerError):
+            parse_manifest({**manifest, field: value})
+
+
+def test_missing_or_foreign_files_are_refused(tmp_path):
+    with pytest.raises(ContainerError, match="cannot read"):
+        Container.open(tmp_path / "nope.wct")
+    (tmp_path / "x.wct").write_bytes(b"PNG not a container" * 10)
+    with pytest.raises(ContainerError, match="bad magic"):
+        Container.open(tmp_path / "x.wct")

@@ -1,0 +1,45 @@
+"""The package layout: every folder is a mapped package, imports use the namespace."""
+
+from __future__ import annotations
+
+import re
+import tomllib
+from importlib.metadata import entry_points
+
+from tests.conftest import ROOT
+
+PARTS = ("encoder", "server", "client", "shaders")
+
+
+def _pyproject() -> dict:
+    return tomllib.loads((ROOT / "pyproject.toml").read_text())
+
+
+def test_every_part_folder_is_a_mapped_package():
+    tool = _pyproject()["tool"]["setuptools"]
+    assert sorted(tool["packages"]) == sorted(f"wavetex.{p}" for p in PARTS)
+    assert tool["package-dir"] == {f"wavetex.{p}": p for p in PARTS}
+    for part in PARTS:  # setuptools drops a subpackage it is not told about: none may exist
+        subdirs = [
+            d for d in (ROOT / part).iterdir() if d.is_dir() and (d / "__init__.py").exists()
+        ]
+        assert not subdirs, f"{part}/ has subpackages missing from packages: {subdirs}"
+
+
+def test_no_module_imports_a_bare_folder_name():
+    bare = re.compile(rf"^\s*(from|import)\s+({'|'.join(PARTS)})(\.|\s|$)", re.M)
+    for part in (*PARTS, "tests"):
+        for path in (ROOT / part).rglob("*.py"):
+            assert not bare.search(path.read_text()), f"{path} imports a bare folder name"
+
+
+def test_encoder_commands_are_registered():
+    names = {ep.name for ep in entry_points(group="wavetex.commands")}
+    assert {"encode", "info", "decode", "demo"} <= names
+
+
+def test_the_core_does_not_import_the_parts_built_on_it():
+    for path in (ROOT / "encoder").rglob("*.py"):
+        text = path.read_text()
+        for part in ("server", "client"):
+            assert f"wavetex.{part}" not in text, f"{path} imports wavetex.{part}"
