@@ -28,6 +28,7 @@ from wavetex.encoder.container import (
     Manifest,
     base_texture_size,
     container_from_blobs,
+    finalize_manifest,
     node_blob_spec,
     to_base_texture,
     write_container,
@@ -335,7 +336,7 @@ def encode(
         predicted_rms=math.sqrt(predicted),  # what the cut dropped, before quantization
         encode_seconds=time.perf_counter() - started,
     )
-    manifest = Manifest(**{**manifest.__dict__, "stats": stats})
+    manifest, _ = finalize_manifest(Manifest(**{**manifest.__dict__, "stats": stats}), blobs)
     report(1.0, "done")
     return Encoded(manifest, blobs)
 

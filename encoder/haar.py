@@ -63,31 +63,44 @@ def _pad_even(a: NDArray[np.float32], dims: int) -> NDArray[np.float32]:
     return np.pad(a, widths, mode="edge") if any(w for _, w in widths) else a
 
 
+def _butterflies(values: list[NDArray], dims: int, half: bool) -> list[NDArray]:
+    """Walsh-Hadamard over the ``2**dims`` entries, one axis at a time (axis 0 first):
+    entries ``q`` and ``q | bit`` become their sum and difference (halved when ``half``)."""
+    for axis in range(dims):
+        bit = 1 << (dims - 1 - axis)
+        out = list(values)
+        for q in range(1 << dims):
+            if not q & bit:
+                x0, x1 = values[q], values[q | bit]
+                if half:
+                    out[q], out[q | bit] = (x0 + x1) * 0.5, (x0 - x1) * 0.5
+                else:
+                    out[q], out[q | bit] = x0 + x1, x0 - x1
+        values = out
+    return values
+
+
+def _child_slices(dims: int) -> list[tuple[slice, ...]]:
+    return [tuple(slice(o, None, 2) for o in offs) for offs in child_offsets(dims)]
+
+
 def forward_level(
     a: NDArray[np.float32],
 ) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
     """One level: ``(*S, C)`` averages -> ``(*ceil(S/2), C)`` averages, ``(*ceil(S/2), K)`` details.
 
-    Computed as separable butterflies ``(x0 + x1) / 2, (x0 - x1) / 2`` per axis in the
-    input's float type, which is the same as the Hadamard form in the module docstring.
+    Separable butterflies ``(x0 + x1) / 2, (x0 - x1) / 2`` per axis in the input's float
+    type on the strided children, which is the Hadamard form of the module docstring.
     """
     dims = a.ndim - 1
     channels = a.shape[-1]
     a = _pad_even(a, dims)
-    half = tuple(s // 2 for s in a.shape[:dims])
-    # (S0, 2, S1, 2, ..., C): each pair axis becomes a bit of j once transformed.
-    x = a.reshape([v for s in half for v in (s, 2)] + [channels])
-    for axis in range(dims):
-        pair = 2 * axis + 1
-        x0 = np.take(x, 0, axis=pair)
-        x1 = np.take(x, 1, axis=pair)
-        x = np.stack([(x0 + x1) * 0.5, (x0 - x1) * 0.5], axis=pair)
-    # -> (*half, 2, ..., 2, C) -> (*half, C, 2**n) with j in row-major bit order.
-    order = [2 * i for i in range(dims)] + [2 * dims] + [2 * i + 1 for i in range(dims)]
-    x = x.transpose(order).reshape(*half, channels, 1 << dims)
-    averages = np.ascontiguousarray(x[..., 0])
-    details = np.ascontiguousarray(x[..., 1:]).reshape(*half, channels * ((1 << dims) - 1))
-    return averages, details
+    coeffs = _butterflies([a[s] for s in _child_slices(dims)], dims, half=True)
+    half = coeffs[0].shape[:dims]
+    details = np.empty((*half, channels, (1 << dims) - 1), dtype=coeffs[0].dtype)
+    for j in range(1, 1 << dims):
+        details[..., j - 1] = coeffs[j]
+    return coeffs[0], details.reshape(*half, channels * ((1 << dims) - 1))
 
 
 def inverse_level(
@@ -98,17 +111,10 @@ def inverse_level(
     channels = averages.shape[-1]
     half = averages.shape[:dims]
     d = details.reshape(*half, channels, (1 << dims) - 1)
-    x = np.concatenate([averages[..., None], d], axis=-1)
-    x = x.reshape(*half, channels, *([2] * dims))
-    # back to (S0, 2, S1, 2, ..., C)
-    order = [v for i in range(dims) for v in (i, dims + 1 + i)] + [dims]
-    x = x.transpose(order)
-    for axis in range(dims):
-        pair = 2 * axis + 1
-        lo = np.take(x, 0, axis=pair)
-        hi = np.take(x, 1, axis=pair)
-        x = np.stack([lo + hi, lo - hi], axis=pair)
-    full = x.reshape([2 * s for s in half] + [channels])
+    children = _butterflies([averages] + [d[..., j] for j in range(d.shape[-1])], dims, half=False)
+    full = np.empty([2 * s for s in half] + [channels], dtype=np.result_type(averages, details))
+    for s, child in zip(_child_slices(dims), children, strict=True):
+        full[s] = child
     return full[tuple(slice(0, s) for s in shape)]
 
 
