@@ -11,13 +11,16 @@ File layout (little-endian)::
                     manifest_sha256  32s  sha256 of the manifest bytes
     offset 64     manifest: UTF-8 JSON (see :class:`Manifest`)
     then          blobs, each at a multiple of 4096 (mmap- and page-aligned), in the order
-                  base, index, coeffs0, coeffs1, ...; their offset, size and sha256 in the
-                  manifest. The file ends with the last blob.
+                  base, children, coeffs0, coeffs1, ...; their offset, size and sha256 in
+                  the manifest. The file ends with the last blob; padding is zero.
 
 A blob's bytes are exactly what glTexImage2D/3D consumes: sized internal format, rows of
-``width`` texels, no row padding, row 0 first. Node blobs (``index``, ``coeffsI``) hold
-node ``i`` at texel ``(i mod width, i div width)``; their per-level byte ranges are in the
-manifest, and levels ``b..d`` are a byte prefix. The ``base`` blob holds the pyramid
+``width`` texels, no row padding, row 0 first. Coefficient blobs (``coeffsI``) hold node
+``i`` at texel ``(i mod width, i div width)``, for the nodes of their first ``levels``
+node levels (a prefix; later nodes have zero coefficients there). ``children`` (RG32UI)
+holds, per 32 nodes, the child mask and the rank (see :mod:`wavetex.encoder.tree`) at
+texel ``(w mod width, w div width)``. Per-level byte ranges are in the manifest, and
+levels ``b..d`` are a byte prefix of every node blob. The ``base`` blob holds the pyramid
 levels ``0..b`` coarsest first, each a texture of its own:
 
     dims 1: width S0, height 1          dims 2: width S1, height S0
@@ -38,6 +41,7 @@ import mmap
 import os
 import struct
 import tempfile
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -49,11 +53,12 @@ from wavetex.encoder.errors import ContainerError, UnsupportedVersion
 from wavetex.encoder.haar import MAX_CHANNELS, MAX_DIMS, level_count, level_shape
 
 MAGIC = b"WAVETEX\0"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
 HEADER = struct.Struct("<8sIIQQ32s")
 ALIGN = 4096
 KINDS = ("image", "volume", "brdf", "array")
 QUANTS = ("f32", "f16", "u8")
+COLOR_TRANSFORMS = ("none", "opponent")
 # numpy dtype, GL internal format per component count
 _GL_FORMATS = {
     "<f4": ("R32F", "RG32F", "RGB32F", "RGBA32F"),
@@ -88,7 +93,11 @@ class Manifest:
     levels      : h, the finest level (level L has ``ceil(shape / 2**(h-L))`` texels)
     base_levels : b; the tree holds node levels b..h-1, ``level_nodes`` one [start, end) each
     scales      : (h-b, K) dequantization scales, value = float32(stored) * scale
-    coeff_textures : (blob, first coefficient, components) per coefficient texture
+    coeff_textures : (blob, first coefficient, components, node levels) per coefficient
+                  texture: it holds coefficients first .. first+components-1 of the nodes
+                  of node levels b .. b+levels-1 (zero beyond)
+    color_transform : "none", or "opponent": channels 0-2 are Y, C1, C2 of an RGB(A)
+                  source, decoders return R = Y + C1 + C2/2, G = Y - C2, B = Y - C1 + C2/2
     """
 
     kind: str
@@ -106,7 +115,8 @@ class Manifest:
     inner_node_count: int
     level_nodes: tuple[tuple[int, int], ...]
     scales: tuple[tuple[float, ...], ...]
-    coeff_textures: tuple[tuple[str, int, int], ...]
+    coeff_textures: tuple[tuple[str, int, int, int], ...]
+    color_transform: str
     blobs: dict[str, BlobSpec]
     selection: dict[str, Any] = field(default_factory=dict)
     stats: dict[str, Any] = field(default_factory=dict)
@@ -204,7 +214,10 @@ def parse_manifest(raw: Any, path: object = "<container>") -> Manifest:
             inner_node_count=_as_int(raw["inner_node_count"], "inner_node_count", path, 1),
             level_nodes=tuple((int(a), int(b)) for a, b in raw["level_nodes"]),
             scales=tuple(tuple(float(v) for v in row) for row in raw["scales"]),
-            coeff_textures=tuple((str(b), int(f), int(c)) for b, f, c in raw["coeff_textures"]),
+            coeff_textures=tuple(
+                (str(b), int(f), int(c), int(lv)) for b, f, c, lv in raw["coeff_textures"]
+            ),
+            color_transform=str(raw["color_transform"]),
             blobs=blobs,
             selection=dict(raw.get("selection", {})),
             stats=dict(raw.get("stats", {})),
@@ -247,18 +260,26 @@ def check_manifest(m: Manifest, path: object = "<container>") -> None:
     w = m.texture_width
     if w & (w - 1):
         raise _fail(path, f"texture_width {w} is not a power of two")
+    if m.color_transform not in COLOR_TRANSFORMS or (
+        m.color_transform == "opponent" and m.channels < 3
+    ):
+        raise _fail(path, f"color transform {m.color_transform!r} does not fit the channels")
     if len(m.scales) != len(m.level_nodes) or any(len(r) != m.coefficients for r in m.scales):
         raise _fail(path, "scales must be one row of K values per node level")
     covered = 0
-    for blob, first, comps in m.coeff_textures:
-        if first != covered or not 1 <= comps <= 4 or blob not in m.blobs:
+    for blob, first, comps, levels in m.coeff_textures:
+        if first != covered or not 1 <= comps <= 4 or not 0 <= levels <= len(m.level_nodes):
             raise _fail(path, f"coefficient texture {blob!r} is invalid")
+        rows = -(-nodes_through(m, levels) // w)
+        _check_node_blob(m, blob, QUANT_DTYPE[m.quant], comps, w, rows, path)
         covered += comps
     if covered != m.coefficients:
         raise _fail(path, "coefficient textures do not cover the K coefficients")
-    _check_node_blob(m, "index", "<u4", 1, -(-m.inner_node_count // w), path)
-    for blob, _, comps in m.coeff_textures:
-        _check_node_blob(m, blob, QUANT_DTYPE[m.quant], comps, -(-m.node_count // w), path)
+    words = -(-m.inner_node_count // 32)
+    cw = m.blobs["children"].width if "children" in m.blobs else 0
+    if cw < 1 or cw & (cw - 1):
+        raise _fail(path, "children blob missing or of bad width")
+    _check_node_blob(m, "children", "<u4", 2, cw, -(-words // cw), path)
     if "base" not in m.blobs:
         raise _fail(path, "no base blob")
     base = m.blobs["base"]
@@ -281,8 +302,13 @@ def _roots(m: Manifest) -> int:
     return int(np.prod(m.level_shape(m.base_levels)))
 
 
+def nodes_through(m: Manifest, levels: int) -> int:
+    """Rows of node levels b .. b+levels-1, with the zero group."""
+    return m.level_nodes[levels - 1][1] if levels > 0 else 1 << m.dims
+
+
 def _check_node_blob(
-    m: Manifest, name: str, dtype: str, comps: int, height: int, path: object
+    m: Manifest, name: str, dtype: str, comps: int, width: int, height: int, path: object
 ) -> None:
     spec = m.blobs.get(name)
     if spec is None:
@@ -291,9 +317,9 @@ def _check_node_blob(
     if (
         spec.dtype != dtype
         or spec.components != comps
-        or spec.width != m.texture_width
+        or spec.width != width
         or spec.height != height
-        or spec.nbytes != m.texture_width * height * comps * itemsize
+        or spec.nbytes != width * height * comps * itemsize
     ):
         raise _fail(path, f"blob {name} does not match the node layout")
 
@@ -389,14 +415,13 @@ class Container:
         return from_base_texture(texels.reshape(-1, m.channels), m.level_shape(level))
 
 
-def node_blob_spec(
-    array: NDArray, level_nodes: tuple[tuple[int, int], ...], rows_per_level: bool = True
-) -> dict[str, Any]:
-    """Upload facts of a node texture ``(height, width, comps)`` with per-level byte ranges."""
+def node_blob_spec(array: NDArray, texel_ranges: Sequence[tuple[int, int]]) -> dict[str, Any]:
+    """Upload facts of a texture ``(height, width, comps)``, with per-level byte ranges from
+    texel ranges ``[start, end)`` (clipped to the texture)."""
     height, width, comps = array.shape
     texel = comps * array.dtype.itemsize
     limit = height * width
-    ranges = tuple((min(a, limit) * texel, min(b, limit) * texel) for a, b in level_nodes)
+    ranges = tuple((min(a, limit) * texel, min(b, limit) * texel) for a, b in texel_ranges)
     dtype = array.dtype.newbyteorder("<").str if array.dtype.itemsize > 1 else array.dtype.str
     return {
         "dtype": dtype,
@@ -404,7 +429,7 @@ def node_blob_spec(
         "width": width,
         "height": height,
         "gl_internal_format": _GL_FORMATS[dtype][comps - 1],
-        "level_ranges": ranges if rows_per_level else (),
+        "level_ranges": ranges,
     }
 
 

@@ -23,14 +23,15 @@ from typing import Literal
 import numpy as np
 from numpy.typing import NDArray
 
-from wavetex.encoder.container import Container, ContainerError
+from wavetex.encoder.container import Container, ContainerError, Manifest, nodes_through
 from wavetex.encoder.haar import child_offsets, inverse_level, sign_matrix
 
 Filter = Literal["nearest", "linear"]
 
 
 class TreeReader:
-    """Node arrays of a container, dequantized once: coeffs (N, K) float32, pointer (N_inner,)."""
+    """Node arrays of a container, dequantized once: ``coeffs`` (N, K) float32 and the
+    first-child row of each inner node, ``pointer`` (N_inner,) int64 (0: no children)."""
 
     def __init__(self, container: Container) -> None:
         self.container = container
@@ -39,36 +40,53 @@ class TreeReader:
     @cached_property
     def coeffs(self) -> NDArray[np.float32]:
         m = self.m
-        parts = [
-            self.container.blob(name).reshape(-1, comps)[: m.node_count]
-            for name, _, comps in m.coeff_textures
-        ]
-        values = np.concatenate(parts, axis=1).astype(np.float32)
+        values = np.zeros((m.node_count, m.coefficients), np.float32)
+        for name, first, comps, levels in m.coeff_textures:
+            rows = nodes_through(m, levels)
+            texels = self.container.blob(name).reshape(-1, comps)[:rows]
+            values[:rows, first : first + comps] = texels
+        scales = m.scale_array()
         for i, (start, end) in enumerate(m.level_nodes):
-            values[start:end] *= m.scale_array()[i]
+            values[start:end] *= scales[i]
         return values
 
     @cached_property
     def pointer(self) -> NDArray[np.int64]:
-        """Pointers, checked: each is 0 (the zero group) or starts a group of the next level.
-        Anything else is a corrupt file, refused rather than read out of bounds."""
+        """First children from the child masks and ranks, checked: every level's parents
+        must own exactly the next level's groups. Anything else is a corrupt file, refused
+        rather than read out of bounds."""
         m = self.m
-        ptr = self.container.blob("index").reshape(-1)[: m.inner_node_count].astype(np.int64)
         z = 1 << m.dims
-        bad = ptr[:z] != 0
+        words = self.container.blob("children").reshape(-1, 2)[: -(-m.inner_node_count // 32)]
+        bits = np.unpackbits(words[:, 0].astype("<u4").view(np.uint8), bitorder="little")
+        has = bits[: m.inner_node_count].astype(bool)
+        counts = bits.reshape(-1, 32).sum(axis=1, dtype=np.int64)
+        ranks = np.concatenate([[0], np.cumsum(counts)[:-1]])
+        ok = np.array_equal(words[:, 1], ranks) and not bits[m.inner_node_count :].any()
+        ok = ok and not has[:z].any()
         for i in range(len(m.level_nodes) - 1):
             start, end = m.level_nodes[i]
             nstart, nend = m.level_nodes[i + 1]
-            p = ptr[start:end]
-            wrong = (p != 0) & ((p < nstart) | (p + z > nend) | ((p - nstart) % z != 0))
-            bad = bad.any() or wrong.any()
-        if np.any(bad):
-            raise ContainerError(f"{self.container.path}: corrupt index texture")
-        return ptr
+            ok = ok and z * int(has[start:end].sum()) == nend - nstart
+        if not ok:
+            raise ContainerError(f"{self.container.path}: corrupt children texture")
+        first_group = m.level_nodes[1][0] if len(m.level_nodes) > 1 else 0
+        rank = np.cumsum(has, dtype=np.int64) - has
+        return np.where(has, first_group + z * rank, 0)
 
     @cached_property
     def base(self) -> list[NDArray[np.float32]]:
         return [self.container.base_level(lv) for lv in range(self.m.base_levels + 1)]
+
+
+def to_output_color(m: Manifest, values: NDArray[np.float32]) -> NDArray[np.float32]:
+    """Undo the container's color transform on ``(..., C)`` values (in place when possible)."""
+    if m.color_transform == "opponent":
+        y, c1, c2 = values[..., 0].copy(), values[..., 1].copy(), values[..., 2].copy()
+        values[..., 0] = y + c1 + 0.5 * c2
+        values[..., 1] = y - c2
+        values[..., 2] = y - c1 + 0.5 * c2
+    return values
 
 
 def _reader(source: Container | TreeReader) -> TreeReader:
@@ -87,7 +105,7 @@ def decode(source: Container | TreeReader, level: int | None = None) -> NDArray[
     if not 0 <= level <= m.levels:
         raise ValueError(f"level {level} outside 0..{m.levels}")
     if level <= m.base_levels:
-        return r.base[level].copy()
+        return to_output_color(m, r.base[level].copy())
     dims, z = m.dims, 1 << m.dims
     offsets = child_offsets(dims)
     averages = r.base[m.base_levels]
@@ -116,7 +134,7 @@ def decode(source: Container | TreeReader, level: int | None = None) -> NDArray[
         positions = np.full(nend - nstart, -1, np.int64)
         rows = (ptr[has][:, None] + np.arange(z)[None, :] - nstart).reshape(-1)
         positions[rows] = np.where(inside.reshape(-1), flat, -1)
-    return np.ascontiguousarray(averages)
+    return to_output_color(m, np.ascontiguousarray(averages))
 
 
 def _texel_values(r: TreeReader, texels: NDArray[np.int64], level: int) -> NDArray[np.float32]:
@@ -159,7 +177,8 @@ def sample(
     scale = np.array(m.shape, dtype=np.float64) / (1 << (m.levels - level))
     t = pts * scale
     if filter == "nearest":
-        return _texel_values(r, np.clip(np.floor(t).astype(np.int64), 0, size - 1), level)
+        texels = np.clip(np.floor(t).astype(np.int64), 0, size - 1)
+        return to_output_color(m, _texel_values(r, texels, level))
     if filter != "linear":
         raise ValueError(f"unknown filter {filter!r}")
     t = t - 0.5
@@ -171,4 +190,4 @@ def sample(
         tap = np.clip(lo + corner, 0, size - 1)
         w = np.prod(np.where(corner == 1, frac, 1 - frac), axis=1)
         out += w[:, None] * _texel_values(r, tap, level)
-    return out
+    return to_output_color(m, out)

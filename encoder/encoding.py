@@ -38,8 +38,15 @@ from wavetex.encoder.errors import InputError, NonFiniteError, TargetError
 from wavetex.encoder.haar import MAX_CHANNELS, check_shape
 from wavetex.encoder.metrics import measure_error, peak_value
 from wavetex.encoder.quantization import Quant
-from wavetex.encoder.selection import Pyramid, Selector, build_pyramid, measure_significance
-from wavetex.encoder.tree import DEFAULT_MAX_WIDTH, Layout, pack_tree, plan_layout
+from wavetex.encoder.selection import Pyramid, Selector, build_pyramid, measure_energies
+from wavetex.encoder.tree import (
+    DEFAULT_MAX_WIDTH,
+    Layout,
+    Tree,
+    children_words,
+    pack_tree,
+    plan_layout,
+)
 
 Progress = Callable[[float, str], None]
 MAX_3D_TEXTURE = 2048  # GL_MAX_3D_TEXTURE_SIZE of common drivers (Mesa llvmpipe: 2048)
@@ -55,6 +62,7 @@ class EncodeOptions:
     target_psnr: float | None = None
     quant: Quant = "f16"
     base_levels: int | Literal["auto"] = "auto"
+    color: Literal["auto", "none", "opponent"] = "auto"  # auto: opponent for 3-4 channels, lossy
     max_width: int = DEFAULT_MAX_WIDTH
     nonfinite: float | None = None  # None: refuse NaN/Inf; a number: replace them with it
 
@@ -114,9 +122,10 @@ def _prepare(data: NDArray, options: EncodeOptions) -> tuple[NDArray[np.float32]
     notes: dict[str, Any] = {}
     values = np.asarray(data, dtype=np.float32)
     if np.issubdtype(data.dtype, np.floating):
-        big = np.abs(data[np.isfinite(data)]) > np.finfo(np.float32).max
-        if big.any():
-            raise InputError(f"{int(big.sum())} values exceed the float32 range")
+        if data.dtype.itemsize > 4:
+            big = np.isinf(values) & np.isfinite(data)
+            if big.any():
+                raise InputError(f"{int(big.sum())} values exceed the float32 range")
         bad = ~np.isfinite(values)
         count = int(bad.sum())
         if count:
@@ -133,65 +142,102 @@ def _prepare(data: NDArray, options: EncodeOptions) -> tuple[NDArray[np.float32]
     return np.ascontiguousarray(values), notes
 
 
-def _base_bytes(pyr: Pyramid, base_levels: int) -> int:
-    return 4 * pyr.channels * sum(math.prod(pyr.level_shape(lv)) for lv in range(base_levels + 1))
+# Squared RGB error of a unit error in Y, C1, C2 (the columns of the inverse transform
+# are orthogonal, so these weights make the predicted RGB error exact)
+OPPONENT_WEIGHTS = (3.0, 2.0, 1.5, 1.0)
+CHROMA_CUTS = (0, 1, 2, 3)  # how many finest levels may drop chroma detail
 
 
-def _gpu_bytes(layout: Layout, base: int, quant: Quant) -> int:
-    itemsize = np.dtype(QUANT_DTYPE[quant]).itemsize
-    w = layout.width
-    return base + 4 * w * layout.index_height + w * layout.height * layout.coefficients * itemsize
+def to_opponent(values: NDArray[np.float32]) -> NDArray[np.float32]:
+    """RGB(A) -> opponent colors in place: Y = (R + G + B)/3, C1 = (R - B)/2,
+    C2 = (R - 2G + B)/3 (alpha untouched). Inverse: R = Y + C1 + C2/2, G = Y - C2,
+    B = Y - C1 + C2/2, whose columns (1,1,1), (1,0,-1), (1/2,-1,1/2) are orthogonal."""
+    r, g, b = values[..., 0].copy(), values[..., 1].copy(), values[..., 2].copy()
+    values[..., 0] = (r + g + b) / np.float32(3)
+    values[..., 1] = 0.5 * (r - b)
+    values[..., 2] = (r + b - 2 * g) / np.float32(3)
+    return values
 
 
-def _base_fits(pyr: Pyramid, base_levels: int, max_width: int) -> bool:
-    w, h, d = base_texture_size(pyr.level_shape(base_levels))
-    limit = min(max_width, MAX_3D_TEXTURE) if pyr.dims == 3 else max_width
-    return max(w, h, d) <= limit
+@dataclass(frozen=True, kw_only=True)
+class _Plan:
+    """A candidate encoding: base levels, chroma cut, threshold, and what it costs."""
+
+    base_levels: int
+    chroma_cut: int
+    threshold: float
+    gpu_bytes: int
+    dropped: float  # predicted squared error, before quantization
 
 
 class _Planner:
-    """Bytes and predicted error of each (base level, threshold), before packing."""
+    """Bytes and predicted error of each (base level, chroma cut, threshold), before packing."""
 
     def __init__(
-        self, pyr: Pyramid, selector: Selector, options: EncodeOptions, source_bytes: int
+        self,
+        pyr: Pyramid,
+        selectors: dict[int, Selector],
+        options: EncodeOptions,
+        color: str,
+        source_bytes: int,
     ) -> None:
-        self.pyr, self.selector, self.options = pyr, selector, options
+        self.pyr, self.selectors, self.options, self.color = pyr, selectors, options, color
         self.source_bytes = source_bytes
-        self.k = ((1 << pyr.dims) - 1) * pyr.channels
 
-    def bytes(self, b: int, t: float) -> int:
+    def layout(self, b: int, cut: int, t: float) -> Layout:
         pyr = self.pyr
         roots = math.prod(pyr.level_shape(b)) if b < pyr.levels else 0
-        groups = self.selector.groups(b, t)
-        layout = plan_layout(pyr.dims, self.k, roots, groups, self.options.max_width)
-        return _gpu_bytes(layout, _base_bytes(pyr, b), self.options.quant)
+        groups = self.selectors[cut].groups(b, t)
+        return plan_layout(pyr.dims, roots, groups, self.options.max_width)
 
-    def thresholds(self, b: int) -> NDArray[np.float64]:
+    def bytes(self, b: int, cut: int, t: float) -> int:
+        layout = self.layout(b, cut, t)
+        itemsize = np.dtype(QUANT_DTYPE[self.options.quant]).itemsize
+        total = _base_bytes(self.pyr, b) + 8 * layout.children_width * -(
+            -layout.children_words // layout.children_width
+        )
+        for _, comps, levels in texture_plan(self.pyr, self.color, len(layout.level_nodes), cut):
+            total += layout.width * layout.rows(layout.nodes_through(levels)) * comps * itemsize
+        return total
+
+    def plan(self, b: int, cut: int, t: float) -> _Plan:
+        return _Plan(
+            base_levels=b,
+            chroma_cut=cut,
+            threshold=t,
+            gpu_bytes=self.bytes(b, cut, t),
+            dropped=self.selectors[cut].dropped(b, t),
+        )
+
+    def thresholds(self, b: int, cut: int) -> NDArray[np.float64]:
         """Candidate thresholds, ascending: 0 (keep every non-zero group), each key, inf."""
-        keys = self.selector.candidates(b).astype(np.float64)
+        keys = self.selectors[cut].candidates(b).astype(np.float64)
         return np.concatenate([[0.0], keys, [np.inf]])
 
-    def for_budget(self, b: int, budget: float) -> float | None:
+    def for_budget(self, b: int, cut: int, budget: float) -> float | None:
         """Smallest threshold whose bytes fit ``budget`` (bytes fall as T rises), or None."""
-        cands = self.thresholds(b)
+        cands = self.thresholds(b, cut)
         lo, hi = 0, cands.size - 1
-        if self.bytes(b, cands[hi]) > budget:
+        if self.bytes(b, cut, cands[hi]) > budget:
             return None
         while lo < hi:
             mid = (lo + hi) // 2
-            if self.bytes(b, cands[mid]) <= budget:
+            if self.bytes(b, cut, cands[mid]) <= budget:
                 hi = mid
             else:
                 lo = mid + 1
         return float(cands[lo])
 
-    def for_error(self, b: int, allowed: float) -> float:
-        """Largest threshold whose dropped energy stays within ``allowed`` (error rises with T)."""
-        cands = self.thresholds(b)
+    def for_error(self, b: int, cut: int, allowed: float) -> float | None:
+        """Largest threshold whose dropped energy stays within ``allowed``, or None."""
+        sel = self.selectors[cut]
+        cands = self.thresholds(b, cut)
+        if sel.dropped(b, cands[0]) > allowed:
+            return None
         lo, hi = 0, cands.size - 1
         while lo < hi:
             mid = (lo + hi + 1) // 2
-            if self.selector.dropped(b, cands[mid]) <= allowed:
+            if sel.dropped(b, cands[mid]) <= allowed:
                 lo = mid
             else:
                 hi = mid - 1
@@ -199,35 +245,60 @@ class _Planner:
 
 
 def _choose(
-    planner: _Planner, mode: str, value: float, allowed_sq: float, candidates: list[int]
-) -> tuple[int, float]:
-    """Pick (base level, threshold): the fewest bytes for threshold/lossless/PSNR targets
-    (the deepest base within 1% of the fewest, as it evaluates fastest), the least
-    predicted error for a ratio target."""
-    options: list[tuple[int, float, int, float]] = []
-    for b in candidates:
-        if mode == "ratio":
-            t = planner.for_budget(b, planner.source_bytes / value)
-            if t is None:
+    planner: _Planner, mode: str, value: float, allowed_sq: float, bases: list[int]
+) -> _Plan:
+    """The fewest bytes for threshold, lossless and PSNR targets (the deepest base within
+    1% of the fewest, as it evaluates fastest); the least predicted error for a ratio."""
+    plans: list[_Plan] = []
+    for b in bases:
+        for cut in planner.selectors:
+            if cut > planner.pyr.levels - b:
                 continue
-        elif mode == "psnr":
-            t = planner.for_error(b, allowed_sq)
-        else:
-            t = value
-        options.append((b, t, planner.bytes(b, t), planner.selector.dropped(b, t)))
-    if not options:
-        best = min(planner.bytes(b, math.inf) for b in candidates)
+            lost = planner.selectors[cut].lost_weight
+            if mode in ("threshold", "lossless") and lost > 0 and lost >= value:
+                continue  # a cut may only drop chroma that the threshold drops anyway
+            if mode == "ratio":
+                t = planner.for_budget(b, cut, planner.source_bytes / value)
+            elif mode == "psnr":
+                t = planner.for_error(b, cut, allowed_sq)
+            else:
+                t = value
+            if t is not None:
+                plans.append(planner.plan(b, cut, t))
+    if not plans:
+        if mode == "psnr":
+            raise TargetError(f"PSNR {value:g} dB is not reachable with these options")
+        best = min(planner.bytes(b, 0, math.inf) for b in bases)
         raise TargetError(
             f"ratio {value:g} is not reachable: the smallest tree is {best} bytes "
             f"(ratio {planner.source_bytes / best:.3g})"
         )
     if mode == "ratio":
-        least = min(o[3] for o in options)
-        pick = max((o for o in options if o[3] <= least * 1.0001 + 1e-30), key=lambda o: o[0])
+        least = min(p.dropped for p in plans)
+        near = [p for p in plans if p.dropped <= least * 1.0001 + 1e-30]
     else:
-        fewest = min(o[2] for o in options)
-        pick = max((o for o in options if o[2] <= fewest * 1.01), key=lambda o: o[0])
-    return pick[0], pick[1]
+        fewest = min(p.gpu_bytes for p in plans)
+        near = [p for p in plans if p.gpu_bytes <= fewest * 1.01]
+    return max(near, key=lambda p: (p.base_levels, -p.chroma_cut))
+
+
+def texture_plan(
+    pyr: Pyramid, color: str, node_levels: int, chroma_cut: int
+) -> list[tuple[int, int, int]]:
+    """Coefficient textures as (first coefficient, components, node levels): each channel
+    class (full; opponent chroma, which stops ``chroma_cut`` levels early) packed in fours."""
+    d = (1 << pyr.dims) - 1
+    if color == "opponent":
+        classes = [(0, d, node_levels), (d, 3 * d, max(node_levels - chroma_cut, 0))]
+        if pyr.channels == 4:
+            classes.append((3 * d, 4 * d, node_levels))
+    else:
+        classes = [(0, pyr.channels * d, node_levels)]
+    return [
+        (first, min(4, end - first), levels)
+        for start, end, levels in classes
+        for first in range(start, end, 4)
+    ]
 
 
 def encode(
@@ -249,91 +320,100 @@ def encode(
     if quant not in quantization.QUANT_DTYPES:
         raise InputError(f"unknown quantization {quant!r}: use f32, f16 or u8")
     report = progress or (lambda fraction, stage: None)
-    values, notes = _prepare(data, options)
-    shape = values.shape[:-1]
-    channels = values.shape[-1]
+    source, notes = _prepare(data, options)
+    shape, channels = source.shape[:-1], source.shape[-1]
     dims = len(shape)
+    color = options.color
+    if color == "auto":
+        color = "opponent" if channels >= 3 and mode != "lossless" else "none"
+    if color == "opponent" and channels < 3:
+        raise InputError(
+            f"the opponent color transform needs 3 or 4 channels, the data has {channels}"
+        )
     source_dtype = np.dtype(np.uint8) if data.dtype == np.bool_ else data.dtype
+    peak = peak_value(source_dtype, data if np.issubdtype(source_dtype, np.integer) else source)
 
     report(0.0, "transform")
+    values = to_opponent(source.copy()) if color == "opponent" else source
     pyr = build_pyramid(values, lambda f: report(0.35 * f, "transform"))
-    sig = measure_significance(pyr)
-    selector = Selector(sig, pyr.levels)
+    weights = OPPONENT_WEIGHTS[:channels] if color == "opponent" else (1.0,) * channels
+    energies = measure_energies(pyr, weights, (1, 2) if color == "opponent" else ())
+    cuts = CHROMA_CUTS if color == "opponent" else (0,)
+    selectors = {cut: Selector(energies, dims, cut) for cut in cuts if cut <= pyr.levels}
+    del energies
     report(0.4, "select")
     opts = EncodeOptions(**{**options.__dict__, "quant": quant})
-    planner = _Planner(pyr, selector, opts, values.size * source_dtype.itemsize)
+    planner = _Planner(pyr, selectors, opts, color, source.size * source_dtype.itemsize)
     if options.base_levels == "auto":
-        candidates = [b for b in range(pyr.levels + 1) if _base_fits(pyr, b, options.max_width)]
+        bases = [b for b in range(pyr.levels + 1) if _base_fits(pyr, b, options.max_width)]
     else:
         b = int(options.base_levels)
         if not 0 <= b <= pyr.levels:
             raise InputError(f"base levels {b} outside 0..{pyr.levels} for shape {shape}")
         if not _base_fits(pyr, b, options.max_width):
             raise InputError(f"base level {b} of shape {shape} exceeds the texture size limit")
-        candidates = [b]
+        bases = [b]
 
-    peak = peak_value(source_dtype, data if np.issubdtype(source_dtype, np.integer) else values)
-    samples = values.size
-    target_sq = 0.0
-    if mode == "psnr":
-        target_sq = (peak / 10 ** (value / 20)) ** 2 * samples
+    samples = source.size
+    target_sq = (peak / 10 ** (value / 20)) ** 2 * samples if mode == "psnr" else 0.0
     allowed = target_sq
+    meta = _Meta(
+        kind=kind,
+        name=name,
+        axes=tuple(axes) if axes else tuple(f"a{i}" for i in range(dims)),
+        channel_names=tuple(channel_names)
+        if channel_names
+        else tuple(f"c{i}" for i in range(channels)),
+        extra={**(extra or {}), **notes},
+    )
     for attempt in range(8):
-        base_levels, threshold = _choose(planner, mode, value, allowed, candidates)
+        plan = _choose(planner, mode, value, allowed, bases)
         report(0.5, "pack")
-        tree = pack_tree(pyr, sig, base_levels, threshold, options.max_width)
+        tree = pack_tree(
+            pyr, selectors[plan.chroma_cut], plan.base_levels, plan.threshold, options.max_width
+        )
         manifest, blobs = _assemble(
             pyr,
             tree,
-            base_levels,
+            plan,
             quant,
-            meta=_Meta(
-                kind=kind,
-                name=name,
-                axes=tuple(axes) if axes else tuple(f"a{i}" for i in range(dims)),
-                channel_names=tuple(channel_names)
-                if channel_names
-                else tuple(f"c{i}" for i in range(channels)),
-                extra={**(extra or {}), **notes},
-            ),
+            color,
+            meta=meta,
             source_dtype=source_dtype,
             # threshold null: no group below the base is stored
             selection={
                 "mode": mode,
                 "target": value,
-                "threshold": threshold if math.isfinite(threshold) else None,
+                "chroma_cut": plan.chroma_cut,
+                "threshold": plan.threshold if math.isfinite(plan.threshold) else None,
             },
         )
         report(0.7, "measure")
-        decoded = decode(container_from_blobs(manifest, blobs))
-        stats = measure_error(values, decoded, peak)
+        stats = measure_error(source, decode(container_from_blobs(manifest, blobs)), peak)
         if mode != "psnr" or stats["psnr"] is None or stats["psnr"] >= value:
             break
         # Quantization added error on top of what was dropped: drop less, by measurement;
         # when nothing is dropped any more, only a deeper (float32) base can help.
-        dropped = selector.dropped(base_levels, threshold)
-        if dropped == 0.0:
-            candidates = [b for b in candidates if b > base_levels]
+        if plan.dropped == 0.0:
+            bases = [b for b in bases if b > plan.base_levels]
             allowed = target_sq
         else:
-            quant_sq = max(stats["rms"] ** 2 * samples - dropped, 0.0)
+            quant_sq = max(stats["rms"] ** 2 * samples - plan.dropped, 0.0)
             allowed = max((target_sq - quant_sq) * 0.97, 0.0) if attempt < 4 else 0.0
-        if not candidates:
+        if not bases:
             break
     if mode == "psnr" and stats["psnr"] is not None and stats["psnr"] < value:
         raise TargetError(
             f"PSNR {value:g} dB is not reachable with --quant {quant} "
             f"(best {stats['psnr']:.2f} dB): use f16 or f32, or more base levels"
         )
-    predicted = selector.dropped(base_levels, threshold) / samples
     gpu = sum(int(a.nbytes) for a in blobs.values())
-    source_bytes = planner.source_bytes
     stats.update(
         gpu_bytes=gpu,
-        source_bytes=source_bytes,
-        ratio=source_bytes / gpu,
+        source_bytes=planner.source_bytes,
+        ratio=planner.source_bytes / gpu,
         bits_per_texel=8 * gpu / math.prod(shape),
-        predicted_rms=math.sqrt(predicted),  # what the cut dropped, before quantization
+        predicted_rms=math.sqrt(plan.dropped / samples),  # the cut alone, before quantization
         encode_seconds=time.perf_counter() - started,
     )
     manifest, _ = finalize_manifest(Manifest(**{**manifest.__dict__, "stats": stats}), blobs)
@@ -341,27 +421,42 @@ def encode(
     return Encoded(manifest, blobs)
 
 
+def _base_bytes(pyr: Pyramid, base_levels: int) -> int:
+    return 4 * pyr.channels * sum(math.prod(pyr.level_shape(lv)) for lv in range(base_levels + 1))
+
+
+def _base_fits(pyr: Pyramid, base_levels: int, max_width: int) -> bool:
+    w, h, d = base_texture_size(pyr.level_shape(base_levels))
+    limit = min(max_width, MAX_3D_TEXTURE) if pyr.dims == 3 else max_width
+    return max(w, h, d) <= limit
+
+
 def _assemble(
     pyr: Pyramid,
-    tree: Any,
-    base_levels: int,
+    tree: Tree,
+    plan: _Plan,
     quant: Quant,
+    color: str,
     *,
     meta: _Meta,
     source_dtype: np.dtype,
     selection: dict[str, Any],
 ) -> tuple[Manifest, dict[str, NDArray]]:
     """Quantize the packed tree and lay every blob out as its texture."""
-    layout: Layout = tree.layout
-    w, h, hi = layout.width, layout.height, layout.index_height
-    stored, scales = quantization.quantize(tree.coeffs, layout.level_nodes, quant)
+    layout = tree.layout
+    w = layout.width
+    textures = texture_plan(pyr, color, len(layout.level_nodes), plan.chroma_cut)
+    coeffs = tree.coeffs
+    for first, comps, levels in textures:  # nothing beyond a texture's levels is kept
+        coeffs[layout.nodes_through(levels) :, first : first + comps] = 0
+    stored, scales = quantization.quantize(coeffs, layout.level_nodes, quant)
     blobs: dict[str, NDArray] = {}
     specs: dict[str, BlobSpec] = {}
 
-    base_parts = [to_base_texture(pyr.averages[lv]) for lv in range(base_levels + 1)]
+    base_parts = [to_base_texture(pyr.averages[lv]) for lv in range(plan.base_levels + 1)]
     offsets = np.cumsum([0] + [p.nbytes for p in base_parts])
     blobs["base"] = np.concatenate([p.reshape(-1) for p in base_parts]).astype("<f4")
-    bw, bh, bd = base_texture_size(pyr.level_shape(base_levels))
+    bw, bh, bd = base_texture_size(pyr.level_shape(plan.base_levels))
     specs["base"] = _spec(
         dtype="<f4",
         components=pyr.channels,
@@ -369,26 +464,27 @@ def _assemble(
         height=bh,
         depth=bd,
         gl_internal_format=("R32F", "RG32F", "RGB32F", "RGBA32F")[pyr.channels - 1],
-        level_ranges=tuple(
-            (int(a), int(b)) for a, b in zip(offsets[:-1], offsets[1:], strict=True)
-        ),
+        level_ranges=tuple(zip(map(int, offsets[:-1]), map(int, offsets[1:]), strict=True)),
     )
 
-    index = np.zeros(w * hi, "<u4")
-    index[: tree.pointer.size] = tree.pointer
-    blobs["index"] = index.reshape(hi, w, 1)
-    specs["index"] = _spec(**node_blob_spec(blobs["index"], layout.level_nodes[:-1]))
+    cw = layout.children_width
+    words = np.zeros((cw * -(-layout.children_words // cw), 2), "<u4")
+    words[: layout.children_words] = children_words(tree.has_children, layout.children_words)
+    blobs["children"] = words.reshape(-1, cw, 2)
+    inner_levels = layout.level_nodes[:-1]
+    specs["children"] = _spec(
+        **node_blob_spec(blobs["children"], [(a // 32, -(-b // 32)) for a, b in inner_levels])
+    )
 
     coeff_textures = []
-    k = layout.coefficients
-    for t, first in enumerate(range(0, k, 4)):
-        comps = min(4, k - first)
-        tex = np.zeros((w * h, comps), stored.dtype.newbyteorder("<"))
-        tex[: layout.node_count] = stored[:, first : first + comps]
+    for t, (first, comps, levels) in enumerate(textures):
+        rows = layout.nodes_through(levels)
+        tex = np.zeros((w * layout.rows(rows), comps), stored.dtype.newbyteorder("<"))
+        tex[:rows] = stored[:rows, first : first + comps]
         name = f"coeffs{t}"
-        blobs[name] = tex.reshape(h, w, comps)
-        specs[name] = _spec(**node_blob_spec(blobs[name], layout.level_nodes))
-        coeff_textures.append((name, first, comps))
+        blobs[name] = tex.reshape(-1, w, comps)
+        specs[name] = _spec(**node_blob_spec(blobs[name], layout.level_nodes[:levels]))
+        coeff_textures.append((name, first, comps, levels))
 
     manifest = Manifest(
         kind=meta.kind,
@@ -399,7 +495,7 @@ def _assemble(
         channel_names=meta.channel_names,
         source_dtype=np.dtype(source_dtype).name,
         levels=pyr.levels,
-        base_levels=base_levels,
+        base_levels=plan.base_levels,
         quant=quant,
         texture_width=w,
         node_count=layout.node_count,
@@ -407,6 +503,7 @@ def _assemble(
         level_nodes=layout.level_nodes,
         scales=tuple(tuple(float(v) for v in row) for row in scales),
         coeff_textures=tuple(coeff_textures),
+        color_transform=color,
         blobs=specs,
         selection=selection,
         extra=meta.extra,

@@ -1,24 +1,27 @@
-"""Which coefficients to keep: the pyramid, node significance, and the tree-consistent cut.
+"""Which coefficients to keep: the pyramid, node energies, and the tree-consistent cut.
 
-Decisions use orthonormal magnitudes: a detail ``d`` of a node at level ``L`` adds
-``d**2 * V`` to the squared L2 error when dropped, ``V`` the number of valid finest
-samples under the node (the basis functions are orthogonal, so for nodes inside the data
-this is exact; nodes straddling the padded boundary use their valid volume). The
-*significance* of a node is ``max_k |d_k| * sqrt(V / 2**n)``: in data units, so a
-threshold ``T`` drops what a finest-level detail of magnitude ``T`` would weigh.
+Decisions use orthonormal energies: a detail ``d`` of a node at level ``L`` adds
+``w_c * d**2 * V`` to the squared L2 error when dropped, ``V`` the number of valid finest
+samples under the node and ``w_c`` the weight of its channel (1, or the opponent -> RGB error
+weights). The basis functions are orthogonal, so for nodes inside the data this is exact;
+nodes straddling the padded boundary use their valid volume.
 
-The unit of selection is a *group*: the ``2**n`` children of a node, which are stored
-together or not at all. ``G[L][p]`` is the largest significance anywhere below node
-``p`` of level ``L``; the group under ``p`` is stored iff ``G[L][p] >= T`` and
-``G[L][p] > 0``. Because ``G`` of a parent is at least ``G`` of its children, every
-threshold gives a consistent tree (a kept node keeps its ancestors), and lowering ``T``
-only adds groups: byte cost and error are monotone in ``T``, so targets are met by
-bisection over the sorted ``G`` values.
+The unit of selection is a *group*: the ``2**n`` children of a node, stored together or
+not at all. A group's *weight* is ``sqrt(E / 2**n)``, ``E`` the energy of all its
+coefficients: in data units, so a group holding one finest-level detail ``d`` weighs
+``|d|``. The key ``G[L][p]`` of the group under node ``p`` of level ``L`` is the largest
+weight of that group and of every group below it; the group is stored iff
+``G >= T`` and ``G > 0``. A parent's key is at least its children's, so every threshold
+gives a consistent tree (a kept node keeps its ancestors), and lowering ``T`` only adds
+groups: byte cost and error are monotone in ``T``, and targets are met by bisection.
+
+Channel classes: *full* channels keep details down to the finest level; *short* channels
+(opponent-color chroma) stop ``chroma_cut`` levels earlier, their finer details always dropped.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -87,91 +90,96 @@ def _block_reduce(x: NDArray, dims: int, op: Callable) -> NDArray:
 
 
 @dataclass(frozen=True, kw_only=True)
-class Significance:
-    """Per node level ``L < h``: ``key[L]`` = ``G[L]`` (shape ``S[L]``) and ``energy[L]``,
-    the squared error of dropping the group under each node (its children's details)."""
+class Energies:
+    """Per node level ``L < h``: the weighted energy of each node's details, ``(*S[L])``
+    float32, split into the full-extent and the short-extent (chroma) channels."""
 
-    key: list[NDArray[np.float32]]
-    energy: list[NDArray[np.float64]]
-    node_energy: list[NDArray[np.float64]]
-
-
-def measure_significance(pyr: Pyramid) -> Significance:
-    """Compute ``G`` and group energies bottom-up over the pyramid."""
-    dims = pyr.dims
-    h = pyr.levels
-    key: list[NDArray[np.float32]] = [np.zeros(0, np.float32)] * h
-    energy: list[NDArray[np.float64]] = [np.zeros(0)] * h
-    node_energy: list[NDArray[np.float64]] = [np.zeros(0)] * h
-    below: NDArray[np.float32] | None = None  # K[L+1]: max of own and subtree significance
-    for level in range(h - 1, -1, -1):
-        d = pyr.details[level]
-        vol = valid_volume(pyr.shape, h, level)
-        sig = (np.abs(d).max(axis=-1) * np.sqrt(vol / (1 << dims))).astype(np.float32)
-        node_energy[level] = np.square(d, dtype=np.float64).sum(axis=-1) * vol
-        if below is None:
-            key[level] = np.zeros(sig.shape, np.float32)  # the finest nodes have no children
-        else:
-            key[level] = _block_reduce(below, dims, np.max)
-            energy[level] = _block_reduce(node_energy[level + 1], dims, np.sum)
-        below = np.maximum(sig, key[level])
-    return Significance(key=key, energy=energy, node_energy=node_energy)
+    full: list[NDArray[np.float32]]
+    short: list[NDArray[np.float32]]
 
 
-@dataclass(frozen=True, kw_only=True)
-class Cut:
-    """A selection: base level ``b`` and threshold ``T``, with its predicted cost."""
-
-    base_levels: int
-    threshold: float
-    groups: list[int]  # stored groups per parent level b..h-2
-    predicted_sq_error: float  # squared L2 error of what was dropped, before quantization
+def measure_energies(
+    pyr: Pyramid, weights: Sequence[float], short_channels: Sequence[int] = ()
+) -> Energies:
+    """Node energies: ``sum_k w_c(k) * d_k**2 * V`` over the full and the short channels."""
+    d_per = (1 << pyr.dims) - 1
+    w = np.repeat(np.asarray(weights, np.float32), d_per)
+    short = np.zeros(pyr.channels * d_per, bool)
+    for c in short_channels:
+        short[c * d_per : (c + 1) * d_per] = True
+    full_e, short_e = [], []
+    for level in range(pyr.levels):
+        sq = np.square(pyr.details[level]) * w
+        vol = valid_volume(pyr.shape, pyr.levels, level).astype(np.float32)
+        full_e.append(sq[..., ~short].sum(axis=-1) * vol)
+        short_e.append(sq[..., short].sum(axis=-1) * vol if short.any() else np.zeros_like(vol))
+    return Energies(full=full_e, short=short_e)
 
 
 class Selector:
-    """Counts groups and dropped energy for any (base level, threshold) in O(levels log n)."""
+    """Keys, group counts and dropped energy for any (base level, threshold) at one chroma
+    cut, each query in O(levels log n)."""
 
-    def __init__(self, sig: Significance, levels: int) -> None:
-        self.levels = levels
+    def __init__(self, energies: Energies, dims: int, chroma_cut: int = 0) -> None:
+        h = len(energies.full)
+        self.levels, self.dims, self.chroma_cut = h, dims, chroma_cut
+        node_e = [
+            energies.full[lv] + (energies.short[lv] if lv < h - chroma_cut else 0)
+            for lv in range(h)
+        ]
+        # chroma energy dropped whatever the cut, per level (the details beyond the extent)
+        self.lost = [
+            float(energies.short[lv].sum(dtype=np.float64)) if lv >= h - chroma_cut else 0.0
+            for lv in range(h)
+        ]
+        # the heaviest node's chroma dropped by the cut, in group-weight units
+        self.lost_weight = max(
+            (
+                float(np.sqrt(energies.short[lv].max() / (1 << dims)))
+                for lv in range(max(h - chroma_cut, 0), h)
+                if energies.short[lv].size
+            ),
+            default=0.0,
+        )
+        self.key: list[NDArray[np.float32]] = [np.zeros(0, np.float32)] * h
         self.sorted_key: list[NDArray[np.float32]] = []
         self.cum_energy: list[NDArray[np.float64]] = []
-        for level in range(levels - 1):
-            k = sig.key[level].reshape(-1)
-            order = np.argsort(k, kind="stable")
-            self.sorted_key.append(k[order])
-            self.cum_energy.append(
-                np.concatenate([[0.0], np.cumsum(sig.energy[level].reshape(-1)[order])])
+        below: NDArray[np.float32] | None = None
+        for lv in range(h - 2, -1, -1):
+            group_e = _block_reduce(node_e[lv + 1], dims, np.sum)
+            own = np.sqrt(group_e / np.float32(1 << dims)).astype(np.float32)
+            self.key[lv] = (
+                own if below is None else np.maximum(own, _block_reduce(below, dims, np.max))
             )
+            below = self.key[lv]
+            k = self.key[lv].reshape(-1)
+            order = np.argsort(k, kind="stable")
+            self.sorted_key.insert(0, k[order])
+            cum = np.cumsum(group_e.reshape(-1)[order], dtype=np.float64)
+            self.cum_energy.insert(0, np.concatenate([[0.0], cum]))
+        if h:
+            self.key[h - 1] = np.zeros(energies.full[h - 1].shape, np.float32)
+
+    def _first_stored(self, level: int, threshold: float) -> int:
+        k = self.sorted_key[level]
+        t = np.float32(threshold)
+        return int(np.searchsorted(k, t, "left") if t > 0 else np.searchsorted(k, 0, "right"))
 
     def groups(self, base_levels: int, threshold: float) -> list[int]:
         """Stored groups for parents at levels ``base_levels .. h-2``."""
-        t = np.float32(threshold)
-        out = []
-        for level in range(base_levels, self.levels - 1):
-            k = self.sorted_key[level]
-            lo = np.searchsorted(k, t, side="left") if t > 0 else np.searchsorted(k, 0, "right")
-            out.append(int(k.size - lo))
-        return out
+        return [
+            self.sorted_key[lv].size - self._first_stored(lv, threshold)
+            for lv in range(base_levels, self.levels - 1)
+        ]
 
     def dropped(self, base_levels: int, threshold: float) -> float:
-        """Squared L2 error of the groups not stored (coefficients of kept nodes are exact)."""
-        t = np.float32(threshold)
-        total = 0.0
-        for level in range(base_levels, self.levels - 1):
-            k = self.sorted_key[level]
-            lo = np.searchsorted(k, t, side="left") if t > 0 else np.searchsorted(k, 0, "right")
-            total += float(self.cum_energy[level][lo])
+        """Squared error of what is not stored: unstored groups and chroma beyond its cut."""
+        total = sum(self.lost[base_levels:])
+        for lv in range(base_levels, self.levels - 1):
+            total += float(self.cum_energy[lv][self._first_stored(lv, threshold)])
         return total
 
     def candidates(self, base_levels: int) -> NDArray[np.float32]:
         """Every distinct positive key at levels >= ``base_levels``, ascending."""
         keys = [k[k > 0] for k in self.sorted_key[base_levels:]]
         return np.unique(np.concatenate(keys)) if keys else np.zeros(0, np.float32)
-
-    def cut(self, base_levels: int, threshold: float) -> Cut:
-        return Cut(
-            base_levels=base_levels,
-            threshold=float(threshold),
-            groups=self.groups(base_levels, threshold),
-            predicted_sq_error=self.dropped(base_levels, threshold),
-        )

@@ -1,19 +1,21 @@
 """Packing a cut of the pyramid into the breadth-first node arrays of the format.
 
-Node arrays (one row per node, the same row in every node texture)::
+Node rows (one row per node, the same row in every coefficient texture)::
 
-    index:  0 .. Z-1        the zero group: Z = 2**n nodes, coefficients 0, pointer 0
-            Z .. Z+R-1      the roots: one per texel of the base level b, in row-major
-                            order of the base (no pointer leads to them)
-            then level b+1, b+2, ... h-1: the stored groups of each level, each group the
-                            2**n children of one parent, groups in the order of their parents
+    0 .. Z-1        the zero group: Z = 2**n nodes, coefficients 0, no children
+    Z .. Z+R-1      the roots: one per texel of the base level b, in row-major order
+    then            the stored groups of levels b+1, ..., h-1, each group the 2**n children
+                    of one parent, groups in the order of their parents
 
-    pointer[i] = first child of node i (its children are pointer[i] + q), or 0 (the zero
-                 group) when nothing below i is stored. Only nodes of levels < h-1 have a
-                 pointer, so the index array is shorter than the coefficient arrays.
+Children are found by rank, not stored as pointers: ``has_children[i]`` marks the inner
+nodes (levels < h-1) with a stored group, and because groups follow their parents in
+order across all levels, the first child of node ``i`` is::
 
-Within a level, children follow their parents, so each level is in Z-order of its stored
-nodes and the levels b..d are a prefix of every array. ``pack_tree`` writes this layout;
+    Z + R + Z * (number of nodes j < i with has_children[j])
+
+or the zero group (row 0) when ``has_children[i]`` is false. Within a level, children
+follow their parents, so each level is in Z-order of its stored nodes, and levels b..d
+are a prefix of every array. ``pack_tree`` writes this layout;
 :mod:`wavetex.encoder.decoder` reads it back without any of this module's state.
 """
 
@@ -27,9 +29,21 @@ from numpy.typing import NDArray
 
 from wavetex.encoder.errors import TargetError
 from wavetex.encoder.haar import child_offsets
-from wavetex.encoder.selection import Pyramid, Significance
+from wavetex.encoder.selection import Pyramid, Selector
 
 DEFAULT_MAX_WIDTH = 16384
+WORD_BITS = 32
+
+
+def texture_width(texels: int, max_width: int) -> int:
+    """Power-of-two width for ``texels`` texels: about square, at most ``max_width``."""
+    width = min(max_width, 1 << max(0, math.ceil(math.log2(math.sqrt(max(texels, 1))))))
+    if -(-texels // width) > max_width:
+        raise TargetError(
+            f"{texels} texels do not fit a {max_width}x{max_width} texture: "
+            "compress harder or raise the maximum texture width"
+        )
+    return width
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -37,9 +51,9 @@ class Layout:
     """Node counts and texture sizes of a tree, known before it is packed."""
 
     dims: int
-    coefficients: int  # K per node
     level_nodes: tuple[tuple[int, int], ...]  # [start, end) per node level b..h-1
-    width: int
+    width: int  # of the coefficient textures
+    children_width: int  # of the children texture
 
     @property
     def zero_nodes(self) -> int:
@@ -51,21 +65,22 @@ class Layout:
 
     @property
     def inner_node_count(self) -> int:
-        """Nodes that carry a pointer: all but the last node level."""
+        """Nodes that may have children: all but the last node level."""
         return self.level_nodes[-1][0] if self.level_nodes else self.zero_nodes
 
     @property
-    def height(self) -> int:
-        return -(-self.node_count // self.width)
+    def children_words(self) -> int:
+        return -(-self.inner_node_count // WORD_BITS)
 
-    @property
-    def index_height(self) -> int:
-        return -(-self.inner_node_count // self.width)
+    def nodes_through(self, levels: int) -> int:
+        """Rows of node levels b .. b+levels-1 (with the zero group): a prefix."""
+        return self.level_nodes[levels - 1][1] if levels > 0 else self.zero_nodes
+
+    def rows(self, nodes: int) -> int:
+        return -(-nodes // self.width)
 
 
-def plan_layout(
-    dims: int, coefficients: int, roots: int, groups: list[int], max_width: int
-) -> Layout:
+def plan_layout(dims: int, roots: int, groups: list[int], max_width: int) -> Layout:
     """Layout for ``roots`` root nodes and ``groups[i]`` stored groups under level b+i.
 
     ``roots == 0`` is the tree of a dataset held whole in its base texture (b = h).
@@ -77,31 +92,30 @@ def plan_layout(
     for c in counts:
         level_nodes.append((starts[-1], starts[-1] + c))
         starts.append(starts[-1] + c)
-    total = starts[-1]
-    width = min(max_width, 1 << max(0, math.ceil(math.log2(math.sqrt(total)))))
-    if -(-total // width) > max_width:
-        raise TargetError(
-            f"{total} nodes do not fit a {max_width}x{max_width} texture: "
-            "compress harder or raise the maximum texture width"
-        )
-    return Layout(dims=dims, coefficients=coefficients, level_nodes=tuple(level_nodes), width=width)
+    inner = level_nodes[-1][0] if level_nodes else z
+    return Layout(
+        dims=dims,
+        level_nodes=tuple(level_nodes),
+        width=texture_width(starts[-1], max_width),
+        children_width=texture_width(-(-inner // WORD_BITS), max_width),
+    )
 
 
 @dataclass(frozen=True, kw_only=True)
 class Tree:
     """Packed, unquantized node arrays.
 
-    coeffs  : (node_count, K) float32, coefficient k = c * (2**n - 1) + (j - 1)
-    pointer : (inner_node_count,) uint32
+    coeffs       : (node_count, K) float32, coefficient k = c * (2**n - 1) + (j - 1)
+    has_children : (inner_node_count,) bool
     """
 
     layout: Layout
     coeffs: NDArray[np.float32]
-    pointer: NDArray[np.uint32]
+    has_children: NDArray[np.bool_]
 
 
 def pack_tree(
-    pyr: Pyramid, sig: Significance, base_levels: int, threshold: float, max_width: int
+    pyr: Pyramid, selector: Selector, base_levels: int, threshold: float, max_width: int
 ) -> Tree:
     """Lay out the groups selected by ``threshold`` below base level ``base_levels``."""
     dims, h = pyr.dims, pyr.levels
@@ -111,26 +125,21 @@ def pack_tree(
     t = np.float32(threshold)
 
     coeff_parts = [np.zeros((z, k_count), np.float32)]
-    pointer_parts = [np.zeros(z, np.uint32)]
+    child_parts = [np.zeros(z, bool)]
     groups: list[int] = []
     pos = np.arange(math.prod(pyr.level_shape(base_levels)), dtype=np.int64)
-    start = z
     for level in range(base_levels, h):
         valid = pos >= 0
         flat = np.where(valid, pos, 0)
         c = pyr.details[level].reshape(-1, k_count)[flat]
         c[~valid] = 0
         coeff_parts.append(c)
-        start += pos.size
         if level == h - 1:
             break
-        g = sig.key[level].reshape(-1)[flat]
+        g = selector.key[level].reshape(-1)[flat]
         stored = valid & (g >= t) & (g > 0)
-        n_stored = int(stored.sum())
-        groups.append(n_stored)
-        ptr = np.zeros(pos.size, np.uint32)
-        ptr[stored] = start + z * np.arange(n_stored, dtype=np.int64)
-        pointer_parts.append(ptr)
+        groups.append(int(stored.sum()))
+        child_parts.append(stored)
         parent = np.stack(np.unravel_index(pos[stored], pyr.level_shape(level)), axis=-1)
         child = 2 * parent[:, None, :] + offsets[None, :, :]
         child_shape = np.array(pyr.level_shape(level + 1))
@@ -141,8 +150,20 @@ def pack_tree(
         pos = np.where(inside.reshape(-1), child_flat, -1)
 
     roots = math.prod(pyr.level_shape(base_levels)) if base_levels < h else 0
-    layout = plan_layout(dims, k_count, roots, groups, max_width)
+    layout = plan_layout(dims, roots, groups, max_width)
     coeffs = np.concatenate(coeff_parts)
-    pointer = np.concatenate(pointer_parts)[: layout.inner_node_count]
+    has_children = np.concatenate(child_parts)[: layout.inner_node_count]
     assert coeffs.shape[0] == layout.node_count
-    return Tree(layout=layout, coeffs=coeffs, pointer=pointer)
+    return Tree(layout=layout, coeffs=coeffs, has_children=has_children)
+
+
+def children_words(has_children: NDArray[np.bool_], words: int) -> NDArray[np.uint32]:
+    """``(words, 2)`` uint32: per 32 nodes, the child mask (bit b = node 32w+b) and the
+    rank (how many nodes before 32w have children)."""
+    bits = np.zeros(words * WORD_BITS, bool)
+    bits[: has_children.size] = has_children
+    mask = np.packbits(bits.reshape(words, WORD_BITS), axis=1, bitorder="little")
+    mask = mask.view("<u4").reshape(words)
+    counts = bits.reshape(words, WORD_BITS).sum(axis=1, dtype=np.int64)
+    rank = np.concatenate([[0], np.cumsum(counts)[:-1]]) if words else np.zeros(0, np.int64)
+    return np.stack([mask, rank.astype(np.uint32)], axis=1)

@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import given
+from hypothesis import assume, given
 from hypothesis import strategies as st
 
 from tests.encoder.strategies import box_level, datasets, make_data, walk_tolerance
@@ -48,16 +48,17 @@ def test_decode_at_level_is_box_filtered(data, base, level):
     base=st.integers(0, 20),
     level=st.integers(0, 20),
     quant=st.sampled_from(["f32", "f16", "u8"]),
-    psnr=st.floats(20, 60),
+    drop=st.floats(0, 0.3),
     seed=st.integers(0, 2**31),
 )
-def test_sample_agrees_with_decode(data, base, level, quant, psnr, seed):
+def test_sample_agrees_with_decode(data, base, level, quant, drop, seed):
     """Nearest samples are the decoded texels; linear samples blend them as documented."""
     levels = level_count(data.shape[:-1])
     level = level % (levels + 1)
     dims = data.ndim - 1
+    threshold = drop * float(np.ptp(data))
     enc = encode(
-        data, EncodeOptions(target_psnr=psnr, quant=quant, base_levels=_base(levels, base))
+        data, EncodeOptions(threshold=threshold, quant=quant, base_levels=_base(levels, base))
     )
     reader = TreeReader(enc.container())
     grid = decode(reader, level).astype(np.float64)
@@ -101,7 +102,7 @@ def test_reported_error_is_the_measured_one(tmp_path_factory, data, quant, mode,
     try:
         enc = encode(data, options)
     except TargetError:
-        return  # a ratio the tree cannot reach for this tiny dataset: refused, checked below
+        assume(False)  # a target this tiny dataset cannot reach: refused (tested below)
     path = tmp_path_factory.mktemp("wct") / "x.wct"
     enc.write(str(path))
     container = Container.open(path)

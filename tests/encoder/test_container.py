@@ -11,7 +11,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from tests.encoder.strategies import make_data
-from wavetex.encoder.container import ALIGN, HEADER, Container, parse_manifest
+from wavetex.encoder.container import ALIGN, FORMAT_VERSION, HEADER, Container, parse_manifest
 from wavetex.encoder.decoder import TreeReader, decode
 from wavetex.encoder.encoding import EncodeOptions, encode
 from wavetex.encoder.errors import ContainerError, UnsupportedVersion
@@ -41,29 +41,38 @@ def test_layout_follows_the_contract(wct_bytes):
     for name, spec in m.blobs.items():
         assert spec.offset % ALIGN == 0
         assert c.blob(name).nbytes == spec.nbytes
-    index = c.blob("index").reshape(-1)
-    assert (index[:z] == 0).all()  # zero nodes point at themselves
-    coeffs = TreeReader(c).coeffs
-    assert (coeffs[:z] == 0).all()
+    reader = TreeReader(c)
+    assert (reader.pointer[:z] == 0).all()  # the zero group has no children
+    assert (reader.coeffs[:z] == 0).all()
     # levels b..d are a byte prefix of each node texture
-    for spec in (m.blobs["coeffs0"], m.blobs["index"]):
-        assert spec.level_ranges[0][0] == z * spec.components * np.dtype(spec.dtype).itemsize
+    for name, _, comps, levels in m.coeff_textures:
+        spec = m.blobs[name]
+        assert len(spec.level_ranges) == levels
+        assert spec.level_ranges[0][0] == z * comps * np.dtype(spec.dtype).itemsize
         for (_, end), (start, _) in zip(spec.level_ranges, spec.level_ranges[1:], strict=False):
             assert end == start
-    assert m.blobs["index"].gl_internal_format == "R32UI"
-    assert m.blobs["coeffs0"].gl_internal_format == "RGBA8I"
+    assert m.blobs["children"].gl_internal_format == "RG32UI"
+    assert m.coeff_textures[0][2] == 3  # opponent luma: 3 details in an RGB texture
+    assert m.blobs["coeffs0"].gl_internal_format == "RGB8I"
+    assert m.color_transform == "opponent"
 
 
-def test_pointers_lead_to_consecutive_children_in_parent_order(wct_bytes):
-    reader = TreeReader(Container.from_buffer(wct_bytes))
+def test_children_follow_their_parents_in_order(wct_bytes):
+    """Each level's stored groups are its parents' children, in parent order (Z-order),
+    and the rank in the children texture counts the parents before each word."""
+    c = Container.from_buffer(wct_bytes)
+    reader = TreeReader(c)
     m = reader.m
     z = 1 << m.dims
     for (start, end), (nstart, nend) in zip(m.level_nodes, m.level_nodes[1:], strict=False):
         ptr = reader.pointer[start:end]
         stored = ptr[ptr != 0]
-        assert (np.diff(stored) == z).all()  # Z-order: groups follow their parents
+        assert (np.diff(stored) == z).all()
         if stored.size:
             assert stored[0] == nstart and stored[-1] + z == nend
+    words = c.blob("children").reshape(-1, 2)[: -(-m.inner_node_count // 32)]
+    popcounts = [bin(int(w)).count("1") for w in words[:, 0]]
+    assert list(words[:, 1]) == list(np.cumsum([0, *popcounts[:-1]]))
 
 
 def test_round_trip_through_a_file_is_bit_identical(tmp_path, wct_bytes):
@@ -95,12 +104,12 @@ def test_any_changed_byte_is_refused(wct_bytes, pos, flip):
 def test_unknown_version_is_refused_by_name(wct_bytes):
     raw = bytearray(wct_bytes)
     struct.pack_into("<I", raw, 8, 99)
-    with pytest.raises(UnsupportedVersion, match="version 99; this build reads 1"):
+    with pytest.raises(UnsupportedVersion, match=f"version 99; this build reads {FORMAT_VERSION}"):
         Container.from_buffer(bytes(raw))
     manifest = json.loads(
         wct_bytes[HEADER.size : HEADER.size + struct.unpack_from("<Q", wct_bytes, 24)[0]]
     )
-    manifest["version"] = 2
+    manifest["version"] = FORMAT_VERSION - 1
     with pytest.raises(UnsupportedVersion):
         parse_manifest(manifest)
 
