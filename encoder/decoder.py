@@ -17,6 +17,7 @@ filtering blends the ``2**n`` texels around ``u * s / 2**(h-L) - 0.5`` with edge
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from functools import cached_property
 from typing import Literal
 
@@ -24,7 +25,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from wavetex.encoder.container import Container, ContainerError, Manifest, nodes_through
-from wavetex.encoder.haar import child_offsets, inverse_level, sign_matrix
+from wavetex.encoder.haar import child_offsets, child_positions, inverse_level, sign_matrix
 
 Filter = Literal["nearest", "linear"]
 
@@ -81,16 +82,77 @@ class TreeReader:
 
 def to_output_color(m: Manifest, values: NDArray[np.float32]) -> NDArray[np.float32]:
     """Undo the container's color transform on ``(..., C)`` values (in place when possible)."""
-    if m.color_transform == "opponent":
-        y, c1, c2 = values[..., 0].copy(), values[..., 1].copy(), values[..., 2].copy()
-        values[..., 0] = y + c1 + 0.5 * c2
-        values[..., 1] = y - c2
-        values[..., 2] = y - c1 + 0.5 * c2
+    if m.color_transform == "opponent":  # R = Y + C1 + C2/2, G = Y - C2, B = Y - C1 + C2/2
+        inverse = np.array([[1, 1, 0.5], [1, 0, -1], [1, -1, 0.5]], np.float32)
+        values[..., :3] = values[..., :3] @ inverse.T
     return values
 
 
 def _reader(source: Container | TreeReader) -> TreeReader:
     return source if isinstance(source, TreeReader) else TreeReader(source)
+
+
+def _walk_to(r: TreeReader, level: int) -> tuple[NDArray[np.float32], NDArray[np.int64]]:
+    """Dense averages of ``level`` (b <= level < h) and the flat position of each node of
+    node level ``level`` (-1 for a padding child), following the child ranks down."""
+    m = r.m
+    z = 1 << m.dims
+    averages = r.base[m.base_levels]
+    positions = np.arange(averages[..., 0].size, dtype=np.int64)
+    for i in range(level - m.base_levels):
+        lv = m.base_levels + i
+        start, end = m.level_nodes[i]
+        shape, next_shape = m.level_shape(lv), m.level_shape(lv + 1)
+        details = np.zeros((int(np.prod(shape)), m.coefficients), np.float32)
+        valid = positions >= 0
+        details[positions[valid]] = r.coeffs[start:end][valid]
+        averages = inverse_level(averages, details.reshape(*shape, -1), next_shape)
+        ptr = r.pointer[start:end]
+        has = (ptr != 0) & valid
+        nstart, nend = m.level_nodes[i + 1]
+        children = child_positions(positions[has], shape, next_shape).reshape(-1)
+        positions = np.full(nend - nstart, -1, np.int64)
+        positions[(ptr[has][:, None] + np.arange(z)[None, :] - nstart).reshape(-1)] = children
+    return averages, positions
+
+
+def iter_bands(
+    source: Container | TreeReader, level: int | None = None
+) -> Iterator[tuple[int, NDArray[np.float32]]]:
+    """The dataset at ``level`` in bands of axis-0 rows: ``(first row, (rows, ..., C))``.
+
+    Only one band of the finest level is ever dense in memory, so a dataset can be checked
+    against its source without holding a second copy of it.
+    """
+    r = _reader(source)
+    m = r.m
+    level = m.levels if level is None else level
+    if not 0 <= level <= m.levels:
+        raise ValueError(f"level {level} outside 0..{m.levels}")
+    if level <= m.base_levels:
+        yield 0, to_output_color(m, r.base[level].copy())
+        return
+    coarse = level - 1
+    averages, positions = _walk_to(r, coarse)
+    start, end = m.level_nodes[coarse - m.base_levels]
+    shape, fine = m.level_shape(coarse), m.level_shape(level)
+    stride = int(np.prod(shape[1:]))
+    valid = positions >= 0
+    pos, coeffs = positions[valid], r.coeffs[start:end][valid]
+    order = np.argsort(pos // stride, kind="stable")
+    pos, coeffs = pos[order], coeffs[order]
+    node_rows = pos // stride
+    band = max(1, (1 << 18) // max(stride * m.channels, 1))
+    for lo in range(0, shape[0], band):
+        hi = min(lo + band, shape[0])
+        a, b = np.searchsorted(node_rows, [lo, hi])
+        details = np.zeros(((hi - lo) * stride, m.coefficients), np.float32)
+        details[pos[a:b] - lo * stride] = coeffs[a:b]
+        rows = min(2 * hi, fine[0]) - 2 * lo
+        out = inverse_level(
+            averages[lo:hi], details.reshape(hi - lo, *shape[1:], -1), (rows, *fine[1:])
+        )
+        yield 2 * lo, to_output_color(m, out)
 
 
 def decode(source: Container | TreeReader, level: int | None = None) -> NDArray[np.float32]:
@@ -100,41 +162,14 @@ def decode(source: Container | TreeReader, level: int | None = None) -> NDArray[
     see :mod:`wavetex.encoder.haar`).
     """
     r = _reader(source)
-    m = r.m
-    level = m.levels if level is None else level
-    if not 0 <= level <= m.levels:
-        raise ValueError(f"level {level} outside 0..{m.levels}")
-    if level <= m.base_levels:
-        return to_output_color(m, r.base[level].copy())
-    dims, z = m.dims, 1 << m.dims
-    offsets = child_offsets(dims)
-    averages = r.base[m.base_levels]
-    positions = np.arange(averages[..., 0].size, dtype=np.int64)  # flat, per node of the level
-    for i in range(level - m.base_levels):
-        lv = m.base_levels + i
-        start, end = m.level_nodes[i]
-        shape = m.level_shape(lv)
-        details = np.zeros((int(np.prod(shape)), m.coefficients), np.float32)
-        valid = positions >= 0
-        details[positions[valid]] = r.coeffs[start:end][valid]
-        next_shape = m.level_shape(lv + 1)
-        averages = inverse_level(averages, details.reshape(*shape, -1), next_shape)
-        if lv + 1 == level:
-            break
-        ptr = r.pointer[start:end]
-        has = (ptr != 0) & valid
-        parent = np.stack(np.unravel_index(positions[has], shape), axis=-1)
-        child = 2 * parent[:, None, :] + offsets[None]
-        limit = np.array(next_shape)
-        inside = np.all(child < limit, axis=-1)
-        flat = np.ravel_multi_index(
-            tuple(np.minimum(child, limit - 1).reshape(-1, dims).T), next_shape
-        )
-        nstart, nend = m.level_nodes[i + 1]
-        positions = np.full(nend - nstart, -1, np.int64)
-        rows = (ptr[has][:, None] + np.arange(z)[None, :] - nstart).reshape(-1)
-        positions[rows] = np.where(inside.reshape(-1), flat, -1)
-    return to_output_color(m, np.ascontiguousarray(averages))
+    level = r.m.levels if level is None else level
+    out: NDArray[np.float32] | None = None
+    for first, band in iter_bands(r, level):
+        if out is None:
+            out = np.empty((*r.m.level_shape(level), r.m.channels), np.float32)
+        out[first : first + band.shape[0]] = band
+    assert out is not None
+    return out
 
 
 def _texel_values(r: TreeReader, texels: NDArray[np.int64], level: int) -> NDArray[np.float32]:

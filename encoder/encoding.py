@@ -33,7 +33,7 @@ from wavetex.encoder.container import (
     to_base_texture,
     write_container,
 )
-from wavetex.encoder.decoder import decode
+from wavetex.encoder.decoder import iter_bands
 from wavetex.encoder.errors import InputError, NonFiniteError, TargetError
 from wavetex.encoder.haar import MAX_CHANNELS, check_shape
 from wavetex.encoder.metrics import measure_error, peak_value
@@ -108,8 +108,9 @@ class _Meta:
     extra: dict[str, Any] = field(default_factory=dict)
 
 
-def _prepare(data: NDArray, options: EncodeOptions) -> tuple[NDArray[np.float32], dict[str, Any]]:
-    """Validate ``data`` and convert it to float32, refusing or replacing NaN/Inf."""
+def _prepare(data: NDArray, options: EncodeOptions) -> tuple[NDArray, dict[str, Any]]:
+    """Validate ``data``, refusing or replacing NaN/Inf; it stays in its dtype (bands are
+    converted to float32 as the transform reads them)."""
     if data.ndim < 2:
         raise InputError(f"array of shape {data.shape}: expected (*spatial, channels)")
     check_shape(data.shape[:-1])
@@ -120,26 +121,27 @@ def _prepare(data: NDArray, options: EncodeOptions) -> tuple[NDArray[np.float32]
     if np.issubdtype(data.dtype, np.complexfloating):
         raise InputError("complex data is not supported")
     notes: dict[str, Any] = {}
-    values = np.asarray(data, dtype=np.float32)
     if np.issubdtype(data.dtype, np.floating):
+        values = data
         if data.dtype.itemsize > 4:
-            big = np.isinf(values) & np.isfinite(data)
+            with np.errstate(over="ignore"):
+                big = np.isinf(data.astype(np.float32)) & np.isfinite(data)
             if big.any():
                 raise InputError(f"{int(big.sum())} values exceed the float32 range")
-        bad = ~np.isfinite(values)
+        bad = ~np.isfinite(data)
         count = int(bad.sum())
         if count:
             if options.nonfinite is None:
                 *first, channel = (int(i) for i in np.argwhere(bad)[0])
                 raise NonFiniteError(
                     f"{count} NaN/Inf values, the first at index {tuple(first)} channel "
-                    f"{channel}; "
-                    "replace them with --nonfinite VALUE"
+                    f"{channel}; replace them with --nonfinite VALUE"
                 )
-            values = values.copy() if values is data else values
+            values = data.astype(np.float32)
             values[bad] = np.float32(options.nonfinite)
             notes["nonfinite_replaced"] = count
-    return np.ascontiguousarray(values), notes
+        return values, notes
+    return (data.astype(np.uint8) if data.dtype == np.bool_ else data), notes
 
 
 # Squared RGB error of a unit error in Y, C1, C2 (the columns of the inverse transform
@@ -148,14 +150,14 @@ OPPONENT_WEIGHTS = (3.0, 2.0, 1.5, 1.0)
 CHROMA_CUTS = (0, 1, 2, 3)  # how many finest levels may drop chroma detail
 
 
+OPPONENT = np.array([[1 / 3, 1 / 3, 1 / 3], [0.5, 0, -0.5], [1 / 3, -2 / 3, 1 / 3]], np.float32)
+
+
 def to_opponent(values: NDArray[np.float32]) -> NDArray[np.float32]:
     """RGB(A) -> opponent colors in place: Y = (R + G + B)/3, C1 = (R - B)/2,
     C2 = (R - 2G + B)/3 (alpha untouched). Inverse: R = Y + C1 + C2/2, G = Y - C2,
     B = Y - C1 + C2/2, whose columns (1,1,1), (1,0,-1), (1/2,-1,1/2) are orthogonal."""
-    r, g, b = values[..., 0].copy(), values[..., 1].copy(), values[..., 2].copy()
-    values[..., 0] = (r + g + b) / np.float32(3)
-    values[..., 1] = 0.5 * (r - b)
-    values[..., 2] = (r + b - 2 * g) / np.float32(3)
+    values[..., :3] = values[..., :3] @ OPPONENT.T
     return values
 
 
@@ -211,7 +213,7 @@ class _Planner:
 
     def thresholds(self, b: int, cut: int) -> NDArray[np.float64]:
         """Candidate thresholds, ascending: 0 (keep every non-zero group), each key, inf."""
-        keys = self.selectors[cut].candidates(b).astype(np.float64)
+        keys = self.selectors[cut].candidates.astype(np.float64)
         return np.concatenate([[0.0], keys, [np.inf]])
 
     def for_budget(self, b: int, cut: int, budget: float) -> float | None:
@@ -334,8 +336,12 @@ def encode(
     peak = peak_value(source_dtype, data if np.issubdtype(source_dtype, np.integer) else source)
 
     report(0.0, "transform")
-    values = to_opponent(source.copy()) if color == "opponent" else source
-    pyr = build_pyramid(values, lambda f: report(0.35 * f, "transform"))
+
+    def convert(band: NDArray) -> NDArray[np.float32]:
+        band = band.astype(np.float32)
+        return to_opponent(band) if color == "opponent" else band
+
+    pyr = build_pyramid(source, convert, lambda f: report(0.35 * f, "transform"))
     weights = OPPONENT_WEIGHTS[:channels] if color == "opponent" else (1.0,) * channels
     energies = measure_energies(pyr, weights, (1, 2) if color == "opponent" else ())
     cuts = CHROMA_CUTS if color == "opponent" else (0,)
@@ -389,7 +395,7 @@ def encode(
             },
         )
         report(0.7, "measure")
-        stats = measure_error(source, decode(container_from_blobs(manifest, blobs)), peak)
+        stats = measure_error(source, iter_bands(container_from_blobs(manifest, blobs)), peak)
         if mode != "psnr" or stats["psnr"] is None or stats["psnr"] >= value:
             break
         # Quantization added error on top of what was dropped: drop less, by measurement;
@@ -453,7 +459,7 @@ def _assemble(
     blobs: dict[str, NDArray] = {}
     specs: dict[str, BlobSpec] = {}
 
-    base_parts = [to_base_texture(pyr.averages[lv]) for lv in range(plan.base_levels + 1)]
+    base_parts = [to_base_texture(pyr.average(lv)) for lv in range(plan.base_levels + 1)]
     offsets = np.cumsum([0] + [p.nbytes for p in base_parts])
     blobs["base"] = np.concatenate([p.reshape(-1) for p in base_parts]).astype("<f4")
     bw, bh, bd = base_texture_size(pyr.level_shape(plan.base_levels))

@@ -23,6 +23,7 @@ every axis has one texel.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import numpy as np
 from numpy.typing import NDArray
@@ -58,9 +59,38 @@ def child_offsets(dims: int) -> NDArray[np.int64]:
     return ((q >> (dims - 1 - np.arange(dims))[None, :]) & 1).astype(np.int64)
 
 
-def _pad_even(a: NDArray[np.float32], dims: int) -> NDArray[np.float32]:
+BAND_ELEMENTS = 1 << 19  # input elements per band: temporaries stay in cache
+
+
+def child_positions(
+    parent: NDArray[np.int64], shape: tuple[int, ...], child_shape: tuple[int, ...]
+) -> NDArray[np.int64]:
+    """``(m, 2**n)``: flat positions in ``child_shape`` of the children ``q`` of the nodes at
+    flat positions ``parent`` of ``shape``; -1 for a child in the padding."""
+    dims = len(shape)
+    offsets = child_offsets(dims)
+    out = np.zeros((parent.size, 1 << dims), np.int64)
+    inside = np.ones(out.shape, bool)
+    rest, stride = parent, 1
+    for axis in range(dims - 1, -1, -1):
+        rest, coord = np.divmod(rest, shape[axis])
+        child = 2 * coord[:, None] + offsets[None, :, axis]
+        inside &= child < child_shape[axis]
+        out += child * stride
+        stride *= child_shape[axis]
+    out[~inside] = -1
+    return out
+
+
+def _pad_even(a: NDArray, dims: int) -> NDArray:
     widths = [(0, s & 1) for s in a.shape[:dims]] + [(0, 0)]
     return np.pad(a, widths, mode="edge") if any(w for _, w in widths) else a
+
+
+def _band_rows(shape: tuple[int, ...]) -> int:
+    """Even number of axis-0 rows per band of about BAND_ELEMENTS elements."""
+    row = max(1, int(np.prod(shape[1:])))
+    return max(2, (BAND_ELEMENTS // row) & ~1)
 
 
 def _butterflies(values: list[NDArray], dims: int, half: bool) -> list[NDArray]:
@@ -85,22 +115,31 @@ def _child_slices(dims: int) -> list[tuple[slice, ...]]:
 
 
 def forward_level(
-    a: NDArray[np.float32],
+    a: NDArray, convert: Callable[[NDArray], NDArray[np.float32]] | None = None
 ) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
     """One level: ``(*S, C)`` averages -> ``(*ceil(S/2), C)`` averages, ``(*ceil(S/2), K)`` details.
 
-    Separable butterflies ``(x0 + x1) / 2, (x0 - x1) / 2`` per axis in the input's float
-    type on the strided children, which is the Hadamard form of the module docstring.
+    Separable butterflies ``(x0 + x1) / 2, (x0 - x1) / 2`` per axis in float32 on the
+    strided children, which is the Hadamard form of the module docstring. Computed in bands
+    of axis-0 rows (each band's temporaries stay in cache); ``convert`` maps each band of
+    ``a`` to float32 first, so the input need not be float32 as a whole.
     """
     dims = a.ndim - 1
     channels = a.shape[-1]
-    a = _pad_even(a, dims)
-    coeffs = _butterflies([a[s] for s in _child_slices(dims)], dims, half=True)
-    half = coeffs[0].shape[:dims]
-    details = np.empty((*half, channels, (1 << dims) - 1), dtype=coeffs[0].dtype)
-    for j in range(1, 1 << dims):
-        details[..., j - 1] = coeffs[j]
-    return coeffs[0], details.reshape(*half, channels * ((1 << dims) - 1))
+    half = tuple(-(-s // 2) for s in a.shape[:dims])
+    averages = np.empty((*half, channels), np.float32)
+    details = np.empty((*half, channels, (1 << dims) - 1), np.float32)
+    rows = _band_rows(a.shape)
+    slices = _child_slices(dims)
+    for lo in range(0, a.shape[0], rows):
+        band = a[lo : lo + rows]
+        band = convert(band) if convert else band.astype(np.float32, copy=False)
+        coeffs = _butterflies([_pad_even(band, dims)[s] for s in slices], dims, half=True)
+        out = slice(lo // 2, lo // 2 + coeffs[0].shape[0])
+        averages[out] = coeffs[0]
+        for j in range(1, 1 << dims):
+            details[out, ..., j - 1] = coeffs[j]
+    return averages, details.reshape(*half, channels * ((1 << dims) - 1))
 
 
 def inverse_level(
@@ -111,11 +150,26 @@ def inverse_level(
     channels = averages.shape[-1]
     half = averages.shape[:dims]
     d = details.reshape(*half, channels, (1 << dims) - 1)
-    children = _butterflies([averages] + [d[..., j] for j in range(d.shape[-1])], dims, half=False)
-    full = np.empty([2 * s for s in half] + [channels], dtype=np.result_type(averages, details))
-    for s, child in zip(_child_slices(dims), children, strict=True):
-        full[s] = child
-    return full[tuple(slice(0, s) for s in shape)]
+    full = np.empty((*shape, channels), dtype=np.float32)
+    rows = max(1, _band_rows(full.shape) // 2)
+    slices = _child_slices(dims)
+    for lo in range(0, half[0], rows):
+        band_d = d[lo : lo + rows]
+        children = _butterflies(
+            [averages[lo : lo + rows]] + [band_d[..., j] for j in range(band_d.shape[-1])],
+            dims,
+            half=False,
+        )
+        top = min(2 * (lo + rows), shape[0])
+        target = full[2 * lo : top]
+        band_shape = (2 * children[0].shape[0], *(2 * s for s in half[1:]), channels)
+        direct = target.shape == band_shape
+        band = target if direct else np.empty(band_shape, np.float32)
+        for sl, child in zip(slices, children, strict=True):
+            band[sl] = child
+        if not direct:  # an odd edge: crop the padded band
+            target[...] = band[: top - 2 * lo, *(slice(0, s) for s in shape[1:])]
+    return full
 
 
 def check_shape(shape: tuple[int, ...]) -> None:

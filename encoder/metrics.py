@@ -8,6 +8,7 @@ An exact reconstruction has rms 0 and PSNR ``None`` (JSON null: infinite).
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable
 from typing import Any
 
 import numpy as np
@@ -29,17 +30,16 @@ def psnr_db(peak: float, rms: float) -> float | None:
 
 
 def measure_error(
-    source: NDArray, decoded: NDArray[np.float32], peak: float, chunk: int = 1 << 22
+    source: NDArray, bands: Iterable[tuple[int, NDArray[np.float32]]], peak: float
 ) -> dict[str, Any]:
-    """rms, psnr and max_abs_error of ``decoded`` against ``source`` (same shape), in float64,
-    chunked so no float64 copy of the whole dataset is made."""
-    flat_s = source.reshape(-1)
-    flat_d = decoded.reshape(-1)
+    """rms, psnr and max_abs_error of a reconstruction given as bands of axis-0 rows
+    ``(first row, values)`` against ``source``, in float64, one band at a time."""
     sq = 0.0
     worst = 0.0
-    for i in range(0, flat_s.size, chunk):
-        diff = flat_d[i : i + chunk].astype(np.float64) - flat_s[i : i + chunk]
+    for first, band in bands:
+        diff = band.astype(np.float64).reshape(-1)
+        diff -= source[first : first + band.shape[0]].reshape(-1)
         sq += float(np.dot(diff, diff))
         worst = max(worst, float(np.abs(diff).max(initial=0.0)))
-    rms = math.sqrt(sq / max(flat_s.size, 1))
+    rms = math.sqrt(sq / max(source.size, 1))
     return {"rms": rms, "psnr": psnr_db(peak, rms), "max_abs_error": worst, "peak": peak}

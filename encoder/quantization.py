@@ -48,16 +48,6 @@ def level_scales(
     return scales
 
 
-def row_scales(
-    scales: NDArray[np.float32], level_nodes: tuple[tuple[int, int], ...], rows: int
-) -> NDArray[np.float32]:
-    """``(rows, K)``: the scale of each node row (rows outside every level use 1)."""
-    out = np.ones((rows, scales.shape[1]), np.float32)
-    for i, (start, end) in enumerate(level_nodes):
-        out[start:end] = scales[i]
-    return out
-
-
 def quantize(
     coeffs: NDArray[np.float32],
     level_nodes: tuple[tuple[int, int], ...],
@@ -67,11 +57,15 @@ def quantize(
     scales = level_scales(coeffs, level_nodes, quant)
     if quant == "f32":
         return coeffs.astype(np.float32, copy=False), scales
-    per_row = row_scales(scales, level_nodes, coeffs.shape[0])
-    scaled = coeffs / per_row
-    if quant == "f16":
-        return scaled.astype(np.float16), scales
-    return np.clip(np.rint(scaled), -127, 127).astype(np.int8), scales
+    stored = np.zeros(coeffs.shape, QUANT_DTYPES[quant])
+    for i, (start, end) in enumerate(level_nodes):
+        for lo in range(start, end, 1 << 16):  # in blocks, so temporaries stay small
+            hi = min(lo + (1 << 16), end)
+            scaled = coeffs[lo:hi] / scales[i]
+            if quant == "u8":
+                np.clip(np.rint(scaled, out=scaled), -127, 127, out=scaled)
+            stored[lo:hi] = scaled
+    return stored, scales
 
 
 def dequantize(

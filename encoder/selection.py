@@ -21,6 +21,7 @@ Channel classes: *full* channels keep details down to the finest level; *short* 
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
@@ -34,15 +35,18 @@ from wavetex.encoder.haar import forward_level, level_count, level_shape
 class Pyramid:
     """The full transform of a dataset.
 
-    averages : list of ``h + 1`` arrays, ``averages[L]`` is ``(*S[L], C)`` float32
+    averages : list of ``h + 1`` arrays, ``averages[L]`` is ``(*S[L], C)`` float32, except
+               ``averages[h]``: the input as given (see :meth:`average`)
     details  : list of ``h`` arrays, ``details[L]`` is ``(*S[L], K)`` float32
+    convert  : input band -> float32 values the transform works on (type, color)
     """
 
     shape: tuple[int, ...]
     channels: int
     levels: int
-    averages: list[NDArray[np.float32]]
+    averages: list[NDArray]
     details: list[NDArray[np.float32]]
+    convert: Callable[[NDArray], NDArray[np.float32]]
 
     @property
     def dims(self) -> int:
@@ -51,23 +55,36 @@ class Pyramid:
     def level_shape(self, level: int) -> tuple[int, ...]:
         return level_shape(self.shape, self.levels, level)
 
+    def average(self, level: int) -> NDArray[np.float32]:
+        """Level ``level`` as float32 transform values ``(*S[level], C)``."""
+        a = self.averages[level]
+        return self.convert(a) if level == self.levels else a
+
 
 def build_pyramid(
-    data: NDArray[np.float32], progress: Callable[[float], None] | None = None
+    data: NDArray,
+    convert: Callable[[NDArray], NDArray[np.float32]],
+    progress: Callable[[float], None] | None = None,
 ) -> Pyramid:
-    """Transform ``data`` ``(*shape, C)`` float32 down to one texel per axis."""
+    """Transform ``data`` ``(*shape, C)`` down to one texel per axis; ``convert`` maps bands
+    of ``data`` to the float32 values to transform, so no float32 copy of it is made."""
     shape = data.shape[:-1]
     levels = level_count(shape)
-    averages: list[NDArray[np.float32]] = [data]
+    averages: list[NDArray] = [data]
     details: list[NDArray[np.float32]] = []
     for step in range(levels):
-        a, d = forward_level(averages[0])
+        a, d = forward_level(averages[0], convert if step == 0 else None)
         averages.insert(0, a)
         details.insert(0, d)
         if progress:
             progress((step + 1) / max(levels, 1))
     return Pyramid(
-        shape=shape, channels=data.shape[-1], levels=levels, averages=averages, details=details
+        shape=shape,
+        channels=data.shape[-1],
+        levels=levels,
+        averages=averages,
+        details=details,
+        convert=convert,
     )
 
 
@@ -103,30 +120,33 @@ def measure_energies(
 ) -> Energies:
     """Node energies: ``sum_k w_c(k) * d_k**2 * V`` over the full and the short channels."""
     d_per = (1 << pyr.dims) - 1
-    w = np.repeat(np.asarray(weights, np.float32), d_per)
-    short = np.zeros(pyr.channels * d_per, bool)
-    for c in short_channels:
-        short[c * d_per : (c + 1) * d_per] = True
+    w = np.asarray(weights, np.float32)
+    short = np.zeros(pyr.channels, bool)
+    short[list(short_channels)] = True
     full_e, short_e = [], []
     for level in range(pyr.levels):
-        sq = np.square(pyr.details[level]) * w
+        d = pyr.details[level]
+        per_channel = np.einsum("...cd,...cd->...c", *(d.reshape(*d.shape[:-1], -1, d_per),) * 2)
         vol = valid_volume(pyr.shape, pyr.levels, level).astype(np.float32)
-        full_e.append(sq[..., ~short].sum(axis=-1) * vol)
-        short_e.append(sq[..., short].sum(axis=-1) * vol if short.any() else np.zeros_like(vol))
+        full_e.append(per_channel[..., ~short] @ w[~short] * vol)
+        short_e.append(
+            per_channel[..., short] @ w[short] * vol if short.any() else np.zeros_like(vol)
+        )
     return Energies(full=full_e, short=short_e)
 
 
 class Selector:
     """Keys, group counts and dropped energy for any (base level, threshold) at one chroma
-    cut, each query in O(levels log n)."""
+    cut. Thresholds are searched over ``candidates``: the distinct keys, or for large trees
+    log-spaced edges 0.2% apart; each level keeps a histogram of its keys over them, so a
+    query costs O(levels) after one O(n) pass, with no sorted copy of the keys."""
+
+    MAX_EXACT = 1 << 16
+    BINS = 1 << 14
 
     def __init__(self, energies: Energies, dims: int, chroma_cut: int = 0) -> None:
         h = len(energies.full)
         self.levels, self.dims, self.chroma_cut = h, dims, chroma_cut
-        node_e = [
-            energies.full[lv] + (energies.short[lv] if lv < h - chroma_cut else 0)
-            for lv in range(h)
-        ]
         # chroma energy dropped whatever the cut, per level (the details beyond the extent)
         self.lost = [
             float(energies.short[lv].sum(dtype=np.float64)) if lv >= h - chroma_cut else 0.0
@@ -142,44 +162,76 @@ class Selector:
             default=0.0,
         )
         self.key: list[NDArray[np.float32]] = [np.zeros(0, np.float32)] * h
-        self.sorted_key: list[NDArray[np.float32]] = []
-        self.cum_energy: list[NDArray[np.float64]] = []
+        group_energy: list[NDArray[np.float32]] = [np.zeros(0, np.float32)] * h
         below: NDArray[np.float32] | None = None
         for lv in range(h - 2, -1, -1):
-            group_e = _block_reduce(node_e[lv + 1], dims, np.sum)
-            own = np.sqrt(group_e / np.float32(1 << dims)).astype(np.float32)
+            child_e = energies.full[lv + 1]
+            if lv + 1 < h - chroma_cut:
+                child_e = child_e + energies.short[lv + 1]
+            group_energy[lv] = _block_reduce(child_e, dims, np.sum)
+            own = np.sqrt(group_energy[lv] / np.float32(1 << dims))
             self.key[lv] = (
                 own if below is None else np.maximum(own, _block_reduce(below, dims, np.max))
             )
             below = self.key[lv]
-            k = self.key[lv].reshape(-1)
-            order = np.argsort(k, kind="stable")
-            self.sorted_key.insert(0, k[order])
-            cum = np.cumsum(group_e.reshape(-1)[order], dtype=np.float64)
-            self.cum_energy.insert(0, np.concatenate([[0.0], cum]))
         if h:
             self.key[h - 1] = np.zeros(energies.full[h - 1].shape, np.float32)
+        self.group_energy = group_energy
+        positive = [k[k > 0] for k in self.key[: max(h - 1, 0)]]
+        total = sum(p.size for p in positive)
+        if total <= self.MAX_EXACT:
+            edges = np.unique(np.concatenate(positive)) if total else np.zeros(0, np.float32)
+        else:
+            lo = min(float(p.min()) for p in positive if p.size)
+            hi = max(float(p.max()) for p in positive if p.size)
+            edges = np.unique(np.geomspace(lo, hi * 1.0001, self.BINS).astype(np.float32))
+            edges[0] = np.float32(lo)
+        self.candidates: NDArray[np.float32] = edges
+        # per level: stored groups and dropped energy with threshold = edges[i], i = 0..E
+        self.stored_at: list[NDArray[np.int64]] = []
+        self.dropped_at: list[NDArray[np.float64]] = []
+        for lv in range(h - 1):
+            k = self.key[lv].reshape(-1)
+            e = group_energy[lv].reshape(-1).astype(np.float64)
+            bins = np.searchsorted(edges, k, "right") - 1  # -1: key 0 (or below every edge)
+            counts = np.bincount(bins + 1, minlength=edges.size + 1)
+            energy = np.bincount(bins + 1, weights=e, minlength=edges.size + 1)
+            # threshold edges[i] stores bins >= i and drops bins < i (and the zero keys)
+            self.stored_at.append(np.concatenate([np.cumsum(counts[::-1])[::-1][1:], [0]]))
+            self.dropped_at.append(np.cumsum(energy))
 
-    def _first_stored(self, level: int, threshold: float) -> int:
-        k = self.sorted_key[level]
-        t = np.float32(threshold)
-        return int(np.searchsorted(k, t, "left") if t > 0 else np.searchsorted(k, 0, "right"))
+    def _edge(self, threshold: float) -> int | None:
+        """Index i with candidates[i] == threshold (E for inf), or None for other values."""
+        if threshold == math.inf:
+            return self.candidates.size
+        if threshold == 0:
+            return 0
+        i = int(np.searchsorted(self.candidates, np.float32(threshold)))
+        exact = i < self.candidates.size and self.candidates[i] == np.float32(threshold)
+        return i if exact else None
+
+    def _stored_mask(self, level: int, threshold: float) -> NDArray[np.bool_]:
+        k = self.key[level]
+        return (k >= np.float32(threshold)) & (k > 0)
 
     def groups(self, base_levels: int, threshold: float) -> list[int]:
         """Stored groups for parents at levels ``base_levels .. h-2``."""
+        i = self._edge(threshold)
         return [
-            self.sorted_key[lv].size - self._first_stored(lv, threshold)
+            int(self.stored_at[lv][i])
+            if i is not None
+            else int(self._stored_mask(lv, threshold).sum())
             for lv in range(base_levels, self.levels - 1)
         ]
 
     def dropped(self, base_levels: int, threshold: float) -> float:
         """Squared error of what is not stored: unstored groups and chroma beyond its cut."""
+        i = self._edge(threshold)
         total = sum(self.lost[base_levels:])
         for lv in range(base_levels, self.levels - 1):
-            total += float(self.cum_energy[lv][self._first_stored(lv, threshold)])
+            if i is not None:
+                total += float(self.dropped_at[lv][i])
+            else:
+                mask = ~self._stored_mask(lv, threshold)
+                total += float(self.group_energy[lv][mask].sum(dtype=np.float64))
         return total
-
-    def candidates(self, base_levels: int) -> NDArray[np.float32]:
-        """Every distinct positive key at levels >= ``base_levels``, ascending."""
-        keys = [k[k > 0] for k in self.sorted_key[base_levels:]]
-        return np.unique(np.concatenate(keys)) if keys else np.zeros(0, np.float32)

@@ -28,7 +28,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from wavetex.encoder.errors import TargetError
-from wavetex.encoder.haar import child_offsets
+from wavetex.encoder.haar import child_positions
 from wavetex.encoder.selection import Pyramid, Selector
 
 DEFAULT_MAX_WIDTH = 16384
@@ -121,7 +121,6 @@ def pack_tree(
     dims, h = pyr.dims, pyr.levels
     z = 1 << dims
     k_count = ((1 << dims) - 1) * pyr.channels
-    offsets = child_offsets(dims)
     t = np.float32(threshold)
 
     coeff_parts = [np.zeros((z, k_count), np.float32)]
@@ -140,14 +139,8 @@ def pack_tree(
         stored = valid & (g >= t) & (g > 0)
         groups.append(int(stored.sum()))
         child_parts.append(stored)
-        parent = np.stack(np.unravel_index(pos[stored], pyr.level_shape(level)), axis=-1)
-        child = 2 * parent[:, None, :] + offsets[None, :, :]
-        child_shape = np.array(pyr.level_shape(level + 1))
-        inside = np.all(child < child_shape, axis=-1)
-        child_flat = np.ravel_multi_index(
-            tuple(np.minimum(child, child_shape - 1).reshape(-1, dims).T), tuple(child_shape)
-        )
-        pos = np.where(inside.reshape(-1), child_flat, -1)
+        shape = pyr.level_shape(level)
+        pos = child_positions(pos[stored], shape, pyr.level_shape(level + 1)).reshape(-1)
 
     roots = math.prod(pyr.level_shape(base_levels)) if base_levels < h else 0
     layout = plan_layout(dims, roots, groups, max_width)
