@@ -26,6 +26,7 @@ from numpy.typing import NDArray
 
 from wavetex.encoder.container import Container, ContainerError, Manifest, nodes_through
 from wavetex.encoder.haar import child_offsets, child_positions, inverse_level, sign_matrix
+from wavetex.encoder.walk import walk_texels
 
 Filter = Literal["nearest", "linear"]
 
@@ -172,13 +173,20 @@ def decode(source: Container | TreeReader, level: int | None = None) -> NDArray[
     return out
 
 
-def _texel_values(r: TreeReader, texels: NDArray[np.int64], level: int) -> NDArray[np.float32]:
-    """Walk the tree for integer texel coordinates ``(m, n)`` of ``level``: ``(m, C)``."""
+def _texel_values(
+    r: TreeReader, texels: NDArray[np.int64], level: int, fast: bool = True
+) -> NDArray[np.float32]:
+    """Walk the tree for integer texel coordinates ``(m, n)`` of ``level``: ``(m, C)``.
+
+    This numpy walk is the reference; with ``fast`` and numba installed the same walk runs
+    compiled (:mod:`wavetex.encoder.walk`)."""
     m = r.m
     if level <= m.base_levels:
         return r.base[level][tuple(texels.T)]
     dims, b = m.dims, m.base_levels
     shift = level - b
+    if fast and (out := walk_texels(texels, r.base[b], r.coeffs, r.pointer, shift)) is not None:
+        return out
     base_pos = texels >> shift
     value = r.base[b][tuple(base_pos.T)].astype(np.float32)
     node = (1 << dims) + np.ravel_multi_index(tuple(base_pos.T), m.level_shape(b))
@@ -200,8 +208,12 @@ def sample(
     points: NDArray[np.floating],
     level: int | None = None,
     filter: Filter = "nearest",
+    fast: bool = True,
 ) -> NDArray[np.float32]:
-    """Sample at ``points`` ``(m, n)`` (normalized, array axis order): ``(m, C)`` float32."""
+    """Sample at ``points`` ``(m, n)`` (normalized, array axis order): ``(m, C)`` float32.
+
+    ``fast=False`` forces the numpy reference walk (otherwise the compiled one is used when
+    numba is installed; they agree to float32 rounding)."""
     r = _reader(source)
     m = r.m
     level = m.levels if level is None else level
@@ -213,7 +225,7 @@ def sample(
     t = pts * scale
     if filter == "nearest":
         texels = np.clip(np.floor(t).astype(np.int64), 0, size - 1)
-        return to_output_color(m, _texel_values(r, texels, level))
+        return to_output_color(m, _texel_values(r, texels, level, fast))
     if filter != "linear":
         raise ValueError(f"unknown filter {filter!r}")
     t = t - 0.5
@@ -224,5 +236,5 @@ def sample(
     for corner in child_offsets(m.dims):
         tap = np.clip(lo + corner, 0, size - 1)
         w = np.prod(np.where(corner == 1, frac, 1 - frac), axis=1)
-        out += w[:, None] * _texel_values(r, tap, level)
+        out += w[:, None] * _texel_values(r, tap, level, fast)
     return to_output_color(m, out)

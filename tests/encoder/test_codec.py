@@ -206,3 +206,18 @@ def test_haar_levels_are_an_inverse_pair_and_match_the_hadamard_form(rng):
         recon = a.reshape(1, 2) + signs @ d.reshape(2, -1).T
         assert np.allclose(recon, children)
         assert np.allclose(inverse_level(a, d, x.shape[:-1]), x)
+
+
+@given(data=datasets(), quant=st.sampled_from(["f32", "f16", "u8"]), seed=st.integers(0, 2**31))
+def test_compiled_walk_matches_the_numpy_walk(data, quant, seed):
+    pytest.importorskip("numba")
+    levels = level_count(data.shape[:-1])
+    reader = TreeReader(
+        encode(data, EncodeOptions(threshold=1.0, quant=quant, base_levels=0)).container()
+    )
+    pts = np.random.default_rng(seed).random((300, data.ndim - 1))
+    for level in {0, levels // 2, levels}:
+        fast = sample(reader, pts, level, fast=True)
+        ref = sample(reader, pts, level, fast=False)
+        tol = walk_tolerance(data.ndim - 1, levels, float(np.abs(ref).max()))
+        assert np.abs(fast - ref).max() <= tol
