@@ -59,6 +59,12 @@ def run_command(body: Callable[[], int | None]) -> int:
     except WavetexError as exc:
         print(f"wavetex: error: {exc}", file=sys.stderr)
         return 2
+    except MemoryError:
+        print(
+            "wavetex: error: out of memory (the dataset is too large for this machine)",
+            file=sys.stderr,
+        )
+        return 2
     except KeyboardInterrupt:
         print("wavetex: interrupted", file=sys.stderr)
         return 130
@@ -121,7 +127,12 @@ def encode_main(argv: Sequence[str]) -> int:
     target.add_argument("--target-ratio", type=float, help="source bytes / GPU bytes")
     target.add_argument("--target-psnr", type=float, help="dB, measured (default 40)")
     target.add_argument("--lossless", action="store_true", help="drop nothing, f32")
-    p.add_argument("--quant", choices=["f32", "f16", "u8"], default="f16")
+    p.add_argument(
+        "--quant",
+        choices=["auto", "f32", "f16", "u8"],
+        default="auto",
+        help="coefficients (auto: u8 for integer sources, f16 for float)",
+    )
     p.add_argument("--base-levels", type=_base_levels, default="auto", metavar="auto|N")
     p.add_argument("--max-width", type=int, default=16384, help="max texture width (pow2)")
     p.add_argument("--shape", type=_shape, help="raw input: shape, e.g. 512,512,140")

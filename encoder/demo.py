@@ -103,7 +103,7 @@ def demo_main(argv: Sequence[str]) -> int:
     p.add_argument("--out", type=Path, default=Path("out/demo"), help="where the .wct go")
     p.add_argument("--data", type=Path, default=DEFAULT_SHARED, help="shared data folder")
     p.add_argument("--target-psnr", type=float, default=40.0)
-    p.add_argument("--quant", choices=["f32", "f16", "u8"], default="u8")
+    p.add_argument("--quant", choices=["auto", "f32", "f16", "u8"], default="auto")
     args = p.parse_args(argv)
 
     def body() -> int:

@@ -60,7 +60,7 @@ class EncodeOptions:
     threshold: float | None = None
     target_ratio: float | None = None
     target_psnr: float | None = None
-    quant: Quant = "f16"
+    quant: Quant | Literal["auto"] = "auto"  # auto: u8 for integer sources, f16 for float
     base_levels: int | Literal["auto"] = "auto"
     color: Literal["auto", "none", "opponent"] = "auto"  # auto: opponent for 3-4 channels, lossy
     max_width: int = DEFAULT_MAX_WIDTH
@@ -318,7 +318,11 @@ def encode(
     started = time.perf_counter()
     options = options or EncodeOptions()
     mode, value = options.mode()
-    quant: Quant = "f32" if mode == "lossless" else options.quant
+    quant = options.quant
+    if quant == "auto":
+        quant = "u8" if np.issubdtype(data.dtype, np.integer) or data.dtype == np.bool_ else "f16"
+    if mode == "lossless":
+        quant = "f32"
     if quant not in quantization.QUANT_DTYPES:
         raise InputError(f"unknown quantization {quant!r}: use f32, f16 or u8")
     report = progress or (lambda fraction, stage: None)
