@@ -137,12 +137,11 @@ def measure_energies(
 
 class Selector:
     """Keys, group counts and dropped energy for any (base level, threshold) at one chroma
-    cut. Thresholds are searched over ``candidates``: the distinct keys, or for large trees
-    log-spaced edges 0.2% apart; each level keeps a histogram of its keys over them, so a
-    query costs O(levels) after one O(n) pass, with no sorted copy of the keys."""
+    cut. Thresholds are searched over ``candidates``, the lower edges of the histogram bins
+    that hold keys; a query costs O(levels) after one O(n) pass, with no sorted copy."""
 
-    MAX_EXACT = 1 << 16
-    BINS = 1 << 14
+    BIN_SHIFT = 15
+    BINS = (0x7F800000 >> BIN_SHIFT) + 1  # positive finite float32 bit patterns
 
     def __init__(self, energies: Energies, dims: int, chroma_cut: int = 0) -> None:
         h = len(energies.full)
@@ -177,28 +176,29 @@ class Selector:
         if h:
             self.key[h - 1] = np.zeros(energies.full[h - 1].shape, np.float32)
         self.group_energy = group_energy
-        positive = [k[k > 0] for k in self.key[: max(h - 1, 0)]]
-        total = sum(p.size for p in positive)
-        if total <= self.MAX_EXACT:
-            edges = np.unique(np.concatenate(positive)) if total else np.zeros(0, np.float32)
-        else:
-            lo = min(float(p.min()) for p in positive if p.size)
-            hi = max(float(p.max()) for p in positive if p.size)
-            edges = np.unique(np.geomspace(lo, hi * 1.0001, self.BINS).astype(np.float32))
-            edges[0] = np.float32(lo)
-        self.candidates: NDArray[np.float32] = edges
-        # per level: stored groups and dropped energy with threshold = edges[i], i = 0..E
-        self.stored_at: list[NDArray[np.int64]] = []
-        self.dropped_at: list[NDArray[np.float64]] = []
+        # Histograms over the bit patterns of the float32 keys (monotone for positive
+        # floats): bin = bits >> BIN_SHIFT, a relative resolution of 2**-8. A threshold
+        # at a bin's lowest float stores exactly the keys of that bin and above, so counts
+        # are exact; histograms of separate parts of a tree simply add up.
+        counts, energies_hist = [], []
         for lv in range(h - 1):
             k = self.key[lv].reshape(-1)
-            e = group_energy[lv].reshape(-1).astype(np.float64)
-            bins = np.searchsorted(edges, k, "right") - 1  # -1: key 0 (or below every edge)
-            counts = np.bincount(bins + 1, minlength=edges.size + 1)
-            energy = np.bincount(bins + 1, weights=e, minlength=edges.size + 1)
-            # threshold edges[i] stores bins >= i and drops bins < i (and the zero keys)
-            self.stored_at.append(np.concatenate([np.cumsum(counts[::-1])[::-1][1:], [0]]))
-            self.dropped_at.append(np.cumsum(energy))
+            e = group_energy[lv].reshape(-1)
+            positive = k > 0
+            bins = k[positive].view(np.uint32) >> self.BIN_SHIFT
+            counts.append(np.bincount(bins, minlength=self.BINS))
+            energies_hist.append(np.bincount(bins, weights=e[positive], minlength=self.BINS))
+        used = np.flatnonzero(np.any(counts, axis=0)) if counts else np.zeros(0, np.int64)
+        self.candidates: NDArray[np.float32] = (used.astype(np.uint32) << self.BIN_SHIFT).view(
+            np.float32
+        )
+        # per level, threshold candidates[i] (i = 0..E, E meaning inf): stored groups and
+        # dropped energy (groups of key 0 have no energy)
+        self.stored_at = [np.concatenate([np.cumsum(c[::-1])[::-1][used], [0]]) for c in counts]
+        self.dropped_at = [
+            np.concatenate([[0.0], np.cumsum(eh)])[np.concatenate([used, [self.BINS]])]
+            for eh in energies_hist
+        ]
 
     def _edge(self, threshold: float) -> int | None:
         """Index i with candidates[i] == threshold (E for inf), or None for other values."""
