@@ -1,0 +1,963 @@
+"""Encoder benchmark: wavetex against GPU block compression, downsampling, ZFP and pywavelets.
+
+    .venv/bin/python benchmarks/encode.py [--quick] [--data DIR] [--out DIR] [--no-large]
+
+Measured side by side in one run, on the same pixels, with one error function for every
+method (PSNR = 20 log10(peak / rms); peak = dtype maximum for integer sources, max - min for
+float sources; the error of each method is computed here from its decoded array):
+
+- Quality vs baselines, per dataset and setting: GPU bytes, bits per texel, ratio (source
+  bytes / GPU bytes), PSNR, max error, encode seconds (one run) and peak memory (RSS added
+  during the encode). Photos (../shared/data/aerial) and a synthetic image: wavetex
+  (``target_ratio`` 3, 6, 12, 18, quant u8) against BC7 (8 bits/texel) and BC1 (4 bits/texel)
+  (etcpak encodes, texture2ddecoder decodes) and against bilinear downsampling to the same
+  bytes and back up. Volumes (../shared/data/volume) and a synthetic volume: wavetex at
+  ratio 23 against ZFP fixed-rate (zfpy, its random-access mode, rate lowered until its
+  bytes fit wavetex's) and trilinear downsampling at the same bytes.
+- Speed: wavetex encode against ``pywt.wavedecn(x, "haar")`` + hard thresholding to the
+  same count of kept coefficients, each case in a subprocess (peak RSS of that process,
+  VmHWM reset after the input is made) against the float32 size of the input. The
+  16384^2 cases (smooth noise; a photo mirror-tiled) need ~10+ GB and minutes: full mode
+  only, ``--no-large`` skips them; they run once, the others give the median of 3 runs.
+- Decoder: whole-image ``decode`` against ``pywt.waverecn`` (median of 3), and random-access
+  ``sample`` throughput (nearest and linear) on a 14-level 2D RGB tree (a photo beside its
+  mirror image, 3456x9216; in quick mode a 512^2 crop, fewer levels).
+
+Downsampling baseline (own numpy code, not OpenImageIO): box/area filter with exact
+fractional overlaps to the largest size whose texels (source dtype) fit the wavetex bytes,
+rounded to the source dtype as a texture would store it, then linear interpolation back up
+with texel-centre alignment and edge clamping (GL_LINEAR). Texel bytes count 3 per RGB
+texel (no padding to RGBA), which favours the baseline.
+
+``--quick`` uses crops (a 512^2 photo, 64^3 volumes) and small synthetic data, writes to a
+temporary folder unless ``--out``, and finishes in seconds; the targets that name a size are
+then reported as n/a. Without the shared data the script runs the synthetic cases only.
+Writes OUT/encode.json and OUT/encode.md (default OUT: benchmarks/results).
+"""
+
+from __future__ import annotations
+
+import argparse
+import gc
+import importlib.metadata
+import json
+import math
+import os
+import platform
+import resource
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import etcpak
+import numpy as np
+import pywt
+import texture2ddecoder
+import zfpy
+from numpy.typing import NDArray
+
+from wavetex.encoder.container import nodes_through
+from wavetex.encoder.decoder import TreeReader, decode, sample
+from wavetex.encoder.encoding import Encoded, EncodeOptions, encode
+from wavetex.encoder.readers import read_dataset
+
+ROOT = Path(__file__).resolve().parents[1]
+DEFAULT_DATA = ROOT.parent / "shared" / "data"
+REPEATS = 3
+MIB = 1 << 20
+PHOTO_RATIOS = (3.0, 6.0, 12.0, 18.0)
+VOLUME_RATIO = 23.0
+STARTED = time.perf_counter()
+
+
+def log(msg: str) -> None:
+    print(f"[{time.perf_counter() - STARTED:7.1f} s] {msg}", file=sys.stderr, flush=True)
+
+
+# --- measuring --------------------------------------------------------------------------------
+
+
+def peak_of(data: NDArray) -> float:
+    """PSNR peak: the dtype maximum for integers, max - min for floats."""
+    if np.issubdtype(data.dtype, np.integer):
+        return float(np.iinfo(data.dtype).max)
+    return float(np.max(data) - np.min(data)) or 1.0
+
+
+def errors(src: NDArray, rec: NDArray, peak: float, chunk: int = 1 << 22) -> dict[str, Any]:
+    """rms, psnr (None: exact) and max_abs_error of ``rec`` against ``src``, in float64."""
+    s, r = src.reshape(-1), rec.reshape(-1)
+    sq = worst = 0.0
+    for i in range(0, s.size, chunk):
+        d = r[i : i + chunk].astype(np.float64) - s[i : i + chunk]
+        sq += float(d @ d)
+        worst = max(worst, float(np.abs(d).max(initial=0.0)))
+    rms = math.sqrt(sq / max(s.size, 1))
+    psnr = None if rms == 0 else 20 * math.log10(peak / rms)
+    return {"rms": rms, "psnr": psnr, "max_abs_error": worst}
+
+
+def _proc_status() -> dict[str, int]:
+    try:
+        with open("/proc/self/status") as f:
+            return {
+                k: int(v.split()[0]) * 1024
+                for k, v in (ln.split(":", 1) for ln in f)
+                if k in ("VmRSS", "VmHWM")
+            }
+    except OSError:
+        return {}
+
+
+def _reset_peak() -> bool:
+    try:
+        with open("/proc/self/clear_refs", "w") as f:
+            f.write("5")  # resets VmHWM to the current RSS (Linux)
+        return True
+    except OSError:
+        return False
+
+
+def measure(fn: Callable[[], Any], repeats: int = 1) -> tuple[Any, float, dict[str, int | None]]:
+    """Run ``fn`` ``repeats`` times: (last result, median seconds, memory), memory = RSS before,
+    the peak RSS during the runs (VmHWM, reset first) and the peak minus RSS before."""
+    times: list[float] = []
+    peak, before, result = 0, None, None
+    for _ in range(repeats):
+        result = None
+        gc.collect()
+        ok = _reset_peak()
+        before = _proc_status().get("VmRSS") if before is None else before
+        t = time.perf_counter()
+        result = fn()
+        times.append(time.perf_counter() - t)
+        peak = max(peak, (_proc_status().get("VmHWM") or 0) if ok else 0)
+    mem = {
+        "rss_before": before,
+        "peak": peak or None,
+        "extra": peak - (before or 0) if peak else None,
+    }
+    return result, statistics.median(times), mem
+
+
+# --- resampling (own numpy: area filter down, linear up) -------------------------------------
+
+
+def taps_linear(
+    n_in: int, n_out: int, smoothstep: bool = False
+) -> tuple[NDArray[np.int64], NDArray[np.float32]]:
+    """Two taps per output texel, texel centres aligned, edges clamped (GL_LINEAR); with
+    ``smoothstep`` the weights are f^2 (3 - 2f) instead of f (for the synthetic data)."""
+    x = np.clip((np.arange(n_out) + 0.5) * (n_in / n_out) - 0.5, 0, n_in - 1)
+    lo = np.floor(x).astype(np.int64)
+    f = (x - lo).astype(np.float32)
+    f = f * f * (3 - 2 * f) if smoothstep else f
+    return np.stack([lo, np.minimum(lo + 1, n_in - 1)], 1), np.stack([1 - f, f], 1)
+
+
+def taps_area(n_in: int, n_out: int) -> tuple[NDArray[np.int64], NDArray[np.float32]]:
+    s = n_in / n_out
+    a = np.arange(n_out) * s
+    j = np.floor(a).astype(np.int64)[:, None] + np.arange(math.ceil(s) + 1)[None, :]
+    w = np.clip(np.minimum(j + 1, a[:, None] + s) - np.maximum(j, a[:, None]), 0, None) / s
+    return np.minimum(j, n_in - 1), w.astype(np.float32)
+
+
+def resample_axis(a: NDArray, axis: int, taps: tuple[NDArray, NDArray]) -> NDArray[np.float32]:
+    idx, w = taps
+    shape = [1] * a.ndim
+    shape[axis] = -1
+    out = np.take(a, idx[:, 0], axis=axis) * w[:, 0].reshape(shape)
+    for k in range(1, idx.shape[1]):
+        out += np.take(a, idx[:, k], axis=axis) * w[:, k].reshape(shape)
+    return out
+
+
+def resize(a: NDArray, shape: tuple[int, ...], kind: str) -> NDArray[np.float32]:
+    """``a`` (*spatial, C) to spatial ``shape``, separably: ``kind`` "area", "linear" or
+    "smoothstep"."""
+    out = np.asarray(a, np.float32)
+    for axis, (n, m) in enumerate(zip(a.shape, shape, strict=False)):
+        if n != m:
+            taps = taps_area(n, m) if kind == "area" else taps_linear(n, m, kind == "smoothstep")
+            out = resample_axis(out, axis, taps)
+    return out
+
+
+def to_dtype(values: NDArray, dtype: np.dtype) -> NDArray:
+    if np.issubdtype(dtype, np.integer):
+        info = np.iinfo(dtype)
+        return np.clip(np.rint(values), info.min, info.max).astype(dtype)
+    return values.astype(dtype)
+
+
+# --- data -------------------------------------------------------------------------------------
+
+
+def smooth_noise(shape: tuple[int, ...], channels: int, seed: int = 0) -> NDArray[np.uint8]:
+    """uint8 smooth noise: octaves of random grids (amplitude ~ size^-0.75) summed at 1/8 of
+    ``shape``, then upsampled in slabs (so the float field is never full size); smoothstep
+    interpolation throughout, so that the data is not the linear baseline's own output."""
+    rng = np.random.default_rng(seed)
+    coarse = tuple(max(2, s // 8) for s in shape)
+    field = np.zeros((*coarse, channels), np.float32)
+    g = 2
+    while g <= max(coarse):
+        grid = rng.standard_normal((*(min(g, c) + 1 for c in coarse), channels))
+        field += resize(grid.astype(np.float32), coarse, "smoothstep") * np.float32(g**-0.75)
+        g *= 2
+    field -= field.min()
+    field *= np.float32(255 / max(float(field.max()), 1e-6))
+    out = np.empty((*shape, channels), np.uint8)
+    rows = taps_linear(coarse[0], shape[0], smoothstep=True)
+    step = max(1, (1 << 24) // (math.prod(shape[1:]) * channels))
+    for r in range(0, shape[0], step):
+        slab = resample_axis(field, 0, (rows[0][r : r + step], rows[1][r : r + step]))
+        out[r : r + step] = to_dtype(
+            resize(slab, slab.shape[:1] + shape[1:], "smoothstep"), out.dtype
+        )
+    return out
+
+
+def fit(a: NDArray, shape: tuple[int, ...]) -> NDArray:
+    """Centre-crop ``a`` to ``shape`` where larger, mirror-tile (symmetric pad) where smaller."""
+    crop = tuple(
+        slice((n - min(n, s)) // 2, (n - min(n, s)) // 2 + min(n, s))
+        for n, s in zip(a.shape, shape, strict=False)
+    )
+    a = a[crop]
+    pad = [(0, s - n) for n, s in zip(a.shape, shape, strict=False)] + [(0, 0)]
+    return np.ascontiguousarray(np.pad(a, pad, mode="symmetric") if any(p[1] for p in pad) else a)
+
+
+def datasets(data: Path | None, quick: bool) -> tuple[list, list]:
+    """(images, volumes), each a list of (name, array (*shape, C), synthetic)."""
+    images = [
+        ("synthetic smooth noise", smooth_noise((256, 256) if quick else (2048, 2048), 3), True)
+    ]
+    volumes = [
+        (
+            "synthetic smooth noise 3D",
+            smooth_noise((32,) * 3 if quick else (128,) * 3, 1, seed=1),
+            True,
+        )
+    ]
+    if data is None:
+        return images, volumes
+    photos = sorted((data / "aerial").glob("*.JPG"))[: 1 if quick else None]
+    for path in photos:
+        a = read_dataset(str(path)).data
+        a = fit(a, (512, 512)) if quick else a[: a.shape[0] // 4 * 4, : a.shape[1] // 4 * 4]
+        images.append((f"aerial/{path.name}" + (" (512^2 crop)" if quick else ""), a, False))
+    for path in sorted((data / "volume").glob("*")):
+        a = read_dataset(str(path)).data
+        volumes.append(
+            (
+                f"volume/{path.name}" + (" (64^3 crop)" if quick else ""),
+                fit(a, (64,) * 3) if quick else a,
+                False,
+            )
+        )
+    return images, volumes
+
+
+# --- methods ----------------------------------------------------------------------------------
+
+
+def bc_encode(img: NDArray[np.uint8], fmt: str) -> bytes:
+    """BC1/BC7 blocks by etcpak, from RGBA with alpha 255."""
+    h, w = img.shape[:2]
+    rgba = np.concatenate([img, np.full((h, w, 1), 255, np.uint8)], axis=-1)
+    return getattr(etcpak, f"compress_{fmt}")(rgba.tobytes(), w, h)
+
+
+def bc_decode(blocks: bytes, fmt: str, h: int, w: int) -> NDArray[np.uint8]:
+    """texture2ddecoder gives BGRA: reordered to RGB."""
+    bgra = np.frombuffer(getattr(texture2ddecoder, f"decode_{fmt}")(blocks, w, h), np.uint8)
+    return bgra.reshape(h, w, 4)[..., 2::-1]
+
+
+def downsample(a: NDArray, budget: int) -> NDArray:
+    """Area filter to the largest shape whose texels (source dtype) fit ``budget`` bytes,
+    rounded to the source dtype as the texture stores it."""
+    shape = a.shape[:-1]
+    s = (budget / (a.shape[-1] * a.dtype.itemsize * math.prod(shape))) ** (1 / len(shape))
+    return to_dtype(resize(a, tuple(max(1, math.floor(n * s)) for n in shape), "area"), a.dtype)
+
+
+def zfp_rate(x: NDArray[np.float32], itemsize: int, budget: int) -> tuple[float, float]:
+    """(rate, nominal): the nominal fixed rate 8 * itemsize / 23 bits per voxel (itemsize of
+    the source dtype), lowered until the stream zfpy produces fits ``budget`` bytes."""
+    nominal = rate = 8 * itemsize / VOLUME_RATIO
+    for _ in range(8):
+        size = len(zfpy.compress_numpy(x, rate=rate))
+        if size <= budget:
+            break
+        rate *= budget / size * 0.999
+    return rate, nominal
+
+
+def kept_values(enc: Encoded) -> int:
+    """Coefficient values the tree stores (node coefficients per texture + base values)."""
+    m = enc.manifest
+    nodes = sum(nodes_through(m, levels) * comps for _, _, comps, levels in m.coeff_textures)
+    return int(nodes + enc.blobs["base"].size)
+
+
+def pywt_threshold(data: NDArray, levels: int, keep: int) -> tuple[Any, int]:
+    """``pywt.wavedecn(float32, "haar")`` and hard thresholding keeping the ``keep`` largest
+    magnitudes: (coefficients, level used)."""
+    x = data.astype(np.float32)
+    axes = tuple(range(data.ndim - 1))
+    level = min(levels, pywt.dwtn_max_level(data.shape[:-1], "haar"))
+    coeffs = pywt.wavedecn(x, "haar", level=level, axes=axes)
+    del x
+    arrays = [coeffs[0], *(d for lv in coeffs[1:] for d in lv.values())]
+    total = sum(a.size for a in arrays)
+    mags, pos = np.empty(total, np.float32), 0
+    for a in arrays:
+        np.abs(a, out=mags[pos : pos + a.size].reshape(a.shape))
+        pos += a.size
+    cut = max(total - keep, 0)
+    mags.partition(cut)
+    threshold = float(mags[cut])
+    del mags
+    for a in arrays:
+        a[np.abs(a) < threshold] = 0
+    return coeffs, level
+
+
+def pywt_reconstruct(coeffs: Any, shape: tuple[int, ...]) -> NDArray:
+    out = pywt.waverecn(coeffs, "haar", axes=tuple(range(len(shape) - 1)))
+    return out[tuple(slice(0, n) for n in shape)]
+
+
+# --- sections ---------------------------------------------------------------------------------
+
+
+def _row(
+    name: str,
+    a: NDArray,
+    method: str,
+    setting: str,
+    ratio_for: float,
+    nbytes: int,
+    rec: NDArray,
+    seconds: float,
+    mem: dict,
+    synthetic: bool,
+    **extra: Any,
+) -> dict:
+    texels = math.prod(a.shape[:-1])
+    return {
+        "dataset": name,
+        "synthetic": synthetic,
+        "shape": list(a.shape[:-1]),
+        "channels": a.shape[-1],
+        "dtype": a.dtype.name,
+        "method": method,
+        "setting": setting,
+        "target_ratio": ratio_for,
+        "gpu_bytes": nbytes,
+        "bits_per_texel": 8 * nbytes / texels,
+        "ratio": a.nbytes / nbytes,
+        **errors(a, rec, peak_of(a)),
+        "encode_seconds": seconds,
+        "peak_extra_mib": None if mem["extra"] is None else mem["extra"] / MIB,
+        **extra,
+    }
+
+
+def _wavetex_row(name: str, a: NDArray, ratio: float, quant: str, synthetic: bool) -> dict:
+    enc, sec, mem = measure(lambda: encode(a, EncodeOptions(target_ratio=ratio, quant=quant)))
+    s = enc.manifest.stats
+    row = _row(
+        name,
+        a,
+        "wavetex",
+        f"ratio {ratio:g}, {quant}",
+        ratio,
+        s["gpu_bytes"],
+        decode(enc.container()),
+        sec,
+        mem,
+        synthetic,
+        levels=enc.manifest.levels,
+        base_levels=enc.manifest.base_levels,
+    )
+    row["psnr_agrees_with_stats"] = (
+        s["psnr"] == row["psnr"]
+        if s["psnr"] is None or row["psnr"] is None
+        else abs(s["psnr"] - row["psnr"]) < 1e-6
+    )
+    return row
+
+
+def _image_rows(name: str, a: NDArray, syn: bool) -> list[dict]:
+    rows = []
+    for ratio in PHOTO_RATIOS:
+        wt = _wavetex_row(name, a, ratio, "u8", syn)
+        small, sec, mem = measure(lambda wt=wt: downsample(a, wt["gpu_bytes"]))
+        rec = resize(small, a.shape[:-1], "linear")
+        setting = f"area down to {small.shape[0]}x{small.shape[1]}, linear up"
+        rows += [wt, _row(name, a, "bilinear", setting, ratio, small.nbytes, rec, sec, mem, syn)]
+    for fmt, ratio in (("bc7", 3.0), ("bc1", 6.0)):
+        blocks, sec, mem = measure(lambda fmt=fmt: bc_encode(a, fmt))
+        rec = bc_decode(blocks, fmt, *a.shape[:2])
+        rows.append(
+            _row(name, a, fmt.upper(), "etcpak default", ratio, len(blocks), rec, sec, mem, syn)
+        )
+    return rows
+
+
+def _volume_rows(name: str, a: NDArray, syn: bool) -> list[dict]:
+    """wavetex at ratio 23 (u8, f16), ZFP and trilinear at the bytes of the u8 result."""
+    wt = _wavetex_row(name, a, VOLUME_RATIO, "u8", syn)
+    rows = [wt, _wavetex_row(name, a, VOLUME_RATIO, "f16", syn)]
+    budget = wt["gpu_bytes"]
+    x = a[..., 0].astype(np.float32)
+    rate, nominal = zfp_rate(x, a.dtype.itemsize, budget)
+    z, sec, mem = measure(lambda: zfpy.compress_numpy(x, rate=rate))
+    rec = zfpy.decompress_numpy(z)[..., None]
+    setting = f"fixed rate {rate:.4f} bits/voxel (nominal {nominal:.4f})"
+    rows.append(_row(name, a, "ZFP", setting, VOLUME_RATIO, len(z), rec, sec, mem, syn))
+    small, sec, mem = measure(lambda: downsample(a, budget))
+    rec = resize(small, a.shape[:-1], "linear")
+    setting = "area down to " + "x".join(map(str, small.shape[:-1])) + ", linear up"
+    rows.append(_row(name, a, "trilinear", setting, VOLUME_RATIO, small.nbytes, rec, sec, mem, syn))
+    return rows
+
+
+def quality(images: list, volumes: list) -> list[dict]:
+    rows = []
+    for name, a, syn in images:
+        log(f"quality: {name} {a.shape}")
+        rows += _image_rows(name, a, syn)
+    for name, a, syn in volumes:
+        log(f"quality: {name} {a.shape} {a.dtype}")
+        rows += _volume_rows(name, a, syn)
+    return rows
+
+
+def make_input(spec: dict) -> NDArray:
+    shape = tuple(spec["shape"])
+    if spec["source"] == "photo":
+        return fit(read_dataset(spec["path"]).data, shape)
+    return smooth_noise(shape, spec["channels"])
+
+
+def child(spec: dict) -> dict:
+    """One speed case, in its own process: wavetex encode, then pywt + thresholding."""
+    if spec.get("mem_cap"):
+        resource.setrlimit(resource.RLIMIT_AS, (spec["mem_cap"], spec["mem_cap"]))
+    t = time.perf_counter()
+    a = make_input(spec)
+    out: dict[str, Any] = {
+        "input_seconds": time.perf_counter() - t,
+        "shape": list(a.shape[:-1]),
+        "channels": a.shape[-1],
+        "dtype": a.dtype.name,
+        "float32_bytes": a.size * 4,
+    }
+    opts = EncodeOptions(target_ratio=spec["ratio"], quant="u8")
+    keep, levels = a.size // int(spec["ratio"]), None
+    try:
+        enc, sec, mem = measure(lambda: encode(a, opts), spec["repeats"])
+        s = enc.manifest.stats
+        keep, levels = kept_values(enc), enc.manifest.levels
+        out["wavetex"] = {
+            "seconds": sec,
+            **mem,
+            "ratio": s["ratio"],
+            "psnr": s["psnr"],
+            "levels": levels,
+            "base_levels": enc.manifest.base_levels,
+            "kept_values": keep,
+        }
+        del enc
+    except MemoryError:
+        out["wavetex"] = {
+            "error": f"MemoryError at the address-space cap of {spec['mem_cap'] / 2**30:.1f} GiB",
+            "peak": _proc_status().get("VmHWM"),
+        }
+    levels = levels or max(math.ceil(math.log2(n)) for n in a.shape[:-1])
+    try:
+        (_, level), sec, mem = measure(lambda: pywt_threshold(a, levels, keep), spec["repeats"])
+        out["pywt"] = {"seconds": sec, **mem, "levels": level, "kept_values": keep}
+    except MemoryError:
+        out["pywt"] = {
+            "error": f"MemoryError at the address-space cap of {spec['mem_cap'] / 2**30:.1f} GiB",
+            "peak": _proc_status().get("VmHWM"),
+        }
+    return out
+
+
+def _mem_available() -> int | None:
+    try:
+        with open("/proc/meminfo") as f:
+            return next(int(ln.split()[1]) * 1024 for ln in f if ln.startswith("MemAvailable"))
+    except (OSError, StopIteration):
+        return None
+
+
+def speed(data: Path | None, quick: bool, large: bool) -> list[dict]:
+    photo = sorted((data / "aerial").glob("*.JPG"))[0] if data else None
+    n = 512 if quick else 4096
+    cases = [("smooth noise 2D RGB", {"source": "smooth", "shape": [n, n], "channels": 3}, 3)]
+    if photo:
+        shape = [512, 512] if quick else [3456, 4608]
+        cases.append(
+            (f"photo {photo.name}", {"source": "photo", "path": str(photo), "shape": shape}, 3)
+        )
+    v = 64 if quick else 512
+    cases.append(
+        (
+            "smooth noise 3D uint8",
+            {"source": "smooth", "shape": [v] * 3, "channels": 1},
+            3 if quick else 1,
+        )
+    )
+    if large and not quick:
+        big = [16384, 16384]
+        cases.append(("smooth noise 2D RGB", {"source": "smooth", "shape": big, "channels": 3}, 1))
+        if photo:
+            cases.append(
+                (
+                    f"photo {photo.name} mirror-tiled",
+                    {"source": "photo", "path": str(photo), "shape": big},
+                    1,
+                )
+            )
+    rows = []
+    for name, spec, repeats in cases:
+        cap = _mem_available()
+        cap = cap and int(cap * 0.85)
+        if cap and spec["shape"] == [16384, 16384]:  # 5x float32 + 1 GiB: fails 3x anyway
+            cap = min(cap, 5 * math.prod(spec["shape"]) * 3 * 4 + (1 << 30))
+        spec = {
+            **spec,
+            "ratio": 6.0,
+            "repeats": repeats,
+            "mem_cap": cap,
+        }
+        log(f"speed: {name} {spec['shape']} (subprocess, {repeats} run(s))")
+        try:
+            r = subprocess.run(
+                [sys.executable, __file__, "--child", json.dumps(spec)],
+                capture_output=True,
+                text=True,
+                timeout=120 if quick else 1500,
+            )
+            res = (
+                json.loads(r.stdout.strip().splitlines()[-1])
+                if r.returncode == 0
+                else {"error": f"exit {r.returncode}: {r.stderr.strip()[-500:]}"}
+            )
+        except subprocess.TimeoutExpired:
+            res = {"error": "timed out"}
+        f32 = res.get("float32_bytes", math.prod(spec["shape"]) * spec.get("channels", 3) * 4)
+        for method in ("wavetex", "pywt"):
+            m = res.get(method, {"error": res.get("error", "not run")})
+            rows.append(
+                {
+                    "case": name,
+                    "shape": spec["shape"],
+                    "runs": repeats,
+                    "method": "wavetex ratio 6 u8"
+                    if method == "wavetex"
+                    else "pywt haar + threshold",
+                    "float32_mib": f32 / MIB,
+                    "seconds": m.get("seconds"),
+                    "error": m.get("error"),
+                    "peak_mib": m["peak"] / MIB if m.get("peak") else None,
+                    "peak_over_float32": m["peak"] / f32 if m.get("peak") else None,
+                    "extra_mib": m["extra"] / MIB if m.get("extra") else None,
+                    "levels": m.get("levels"),
+                    "base_levels": m.get("base_levels"),
+                    "ratio": m.get("ratio"),
+                    "psnr": m.get("psnr"),
+                    "kept_values": m.get("kept_values"),
+                }
+            )
+        log(f"  {rows[-2]['seconds']} s, pywt {rows[-1]['seconds']} s {res.get('error', '')}")
+    return rows
+
+
+def decoder(data: Path | None, quick: bool) -> list[dict]:
+    """Whole decode vs pywt.waverecn, and sample() throughput, on one 2D RGB tree."""
+    photo = sorted((data / "aerial").glob("*.JPG"))[0] if data else None
+    if quick:
+        a = fit(read_dataset(str(photo)).data, (512, 512)) if photo else smooth_noise((512,) * 2, 3)
+        name, points = ("photo 512^2 crop" if photo else "smooth noise 512^2"), 250_000
+    elif photo:
+        p = read_dataset(str(photo)).data
+        a, name, points = (
+            np.ascontiguousarray(np.concatenate([p, p[:, ::-1]], 1)),
+            f"{photo.name} beside its mirror image",
+            10_000_000,
+        )
+    else:
+        a, name, points = smooth_noise((3456, 9216), 3), "smooth noise", 10_000_000
+    log(f"decoder: {name} {a.shape}")
+    enc = encode(a, EncodeOptions(target_ratio=6.0, quant="u8"))
+    m = enc.manifest
+    c = enc.container()
+    info = {
+        "case": name,
+        "shape": list(a.shape[:-1]),
+        "levels": m.levels,
+        "base_levels": m.base_levels,
+        "runs": REPEATS,
+    }
+    rec, dec_s, _ = measure(lambda: decode(c), REPEATS)
+    coeffs, level = pywt_threshold(a, m.levels, kept_values(enc))
+    prec, rec_s, _ = measure(lambda: pywt_reconstruct(coeffs, a.shape), REPEATS)
+    rows = [
+        {**info, "op": "wavetex decode()", "seconds": dec_s, "psnr": errors(a, rec, 255.0)["psnr"]},
+        {
+            **info,
+            "op": f"pywt.waverecn (haar, {level} levels, same kept count)",
+            "seconds": rec_s,
+            "psnr": errors(a, prec, 255.0)["psnr"],
+        },
+    ]
+    reader = TreeReader(c)
+    _ = reader.coeffs, reader.pointer, reader.base  # dequantized once, as a shader's upload
+    rng = np.random.default_rng(7)
+    check = rng.integers(0, a.shape[:2], size=(1000, 2))
+    got = sample(reader, (check + 0.5) / a.shape[:2])
+    rows[0]["sample_matches_decode"] = bool(np.allclose(got, rec[tuple(check.T)], atol=1e-3))
+    for filt, count in (("nearest", points), ("linear", points // 4)):
+        pts = rng.random((count, 2))
+        _, sec, _ = measure(lambda pts=pts, filt=filt: sample(reader, pts, filter=filt), REPEATS)
+        rows.append(
+            {
+                **info,
+                "op": f"sample() {filt}, {count} random points",
+                "seconds": sec,
+                "points": count,
+                "samples_per_s": count / sec,
+            }
+        )
+    return rows
+
+
+# --- targets and report -----------------------------------------------------------------------
+
+
+def _gaps(rows: list, ratio: float, other: str, quant: str = "u8") -> list[tuple[str, float]]:
+    """(dataset, wavetex PSNR - other PSNR) over real datasets at ``ratio``."""
+    by = {
+        (r["dataset"], r["method"], r["target_ratio"], r["setting"].split(", ")[-1]): r
+        for r in rows
+    }
+    out = []
+    for (ds, method, rt, q), r in by.items():
+        if method == "wavetex" and rt == ratio and q == quant and not r["synthetic"]:
+            o = next(v for k, v in by.items() if k[:3] == (ds, other, ratio))
+            out.append((ds, (r["psnr"] or math.inf) - (o["psnr"] or math.inf)))
+    return out
+
+
+def targets(res: dict, quick: bool) -> list[dict]:
+    """One entry per target: text, measured, margin (in ``unit``), status, and its line."""
+    out = []
+
+    def add(text: str, measured: str, margin: float | None, unit: str, na: str | None) -> None:
+        if na:
+            status = f"n/a ({na})"
+        elif margin is None:
+            status = "reported"
+        elif margin == -math.inf:
+            status = "MISSED (did not finish)"
+        else:
+            status = f"{'met' if margin >= 0 else 'MISSED'} by {abs(margin):.3g} {unit}"
+        line = f"target: {text} measured: {measured} {status}"
+        out.append(
+            {
+                "target": text,
+                "measured": measured,
+                "margin": margin,
+                "unit": unit,
+                "status": status,
+                "line": line,
+            }
+        )
+
+    def listed(g: list[tuple[str, float]]) -> str:
+        return ", ".join(f"{d.split('/')[-1]} {v:+.2f} dB" for d, v in g)
+
+    q = res["quality"]
+    crop = "quick mode: crops" if quick else None
+    if g := _gaps(q, 6.0, "BC1"):
+        add(
+            "PSNR above BC1 at 4 bits/texel (ratio 6) on every photo",
+            listed(g),
+            min(v for _, v in g),
+            "dB",
+            crop,
+        )
+    for ratio in (12.0, 18.0):
+        if g := _gaps(q, ratio, "bilinear"):
+            mean, low = statistics.mean(v for _, v in g), min(v for _, v in g)
+            add(
+                f"ratio {ratio:g}: mean >= +3 dB over bilinear at the same bytes, never below",
+                f"mean {mean:+.2f} dB, min {low:+.2f} dB ({listed(g)})",
+                min(mean - 3, low),
+                "dB",
+                crop,
+            )
+    if g := _gaps(q, VOLUME_RATIO, "ZFP"):
+        add(
+            "every volume at ratio 23: >= +4 dB over ZFP fixed-rate at the same bytes",
+            listed(g),
+            min(v for _, v in g) - 4,
+            "dB",
+            crop,
+        )
+    if g := _gaps(q, 3.0, "BC7"):
+        add(
+            "gap to BC7 at 8 bits/texel (ratio 3)",
+            f"{listed(g)}; mean {statistics.mean(v for _, v in g):+.2f} dB",
+            None,
+            "dB",
+            crop,
+        )
+    quick_na = "quick mode: small sizes" if quick else None
+    sp = res["speed"]
+    for r in sp[0::2]:
+        size = "x".join(map(str, r["shape"]))
+        na = quick_na or (None if r["shape"] in ([16384] * 2, [512] * 3) else "not a target size")
+        limit = 30.0 if len(r["shape"]) == 2 else 10.0
+        done = r["seconds"] is not None
+        add(
+            f"{r['case']} {size} encodes in <= {limit:g} s",
+            f"{r['seconds']:.2f} s" if done else f"failed: {r['error']}",
+            limit - r["seconds"] if done else -math.inf,
+            "s",
+            na,
+        )
+        if len(r["shape"]) == 2 and r["peak_over_float32"] is not None:
+            add(
+                f"{r['case']} {size} peak RSS <= 3x the float32 input",
+                f"{r['peak_over_float32']:.2f}x ({r['peak_mib']:.0f} MiB"
+                f"{'' if done else ', at the failure'})",
+                3 - r["peak_over_float32"] if done else -math.inf,
+                "x",
+                na,
+            )
+    pairs = [
+        (a, b)
+        for a, b in zip(sp[0::2], sp[1::2], strict=True)
+        if a["seconds"] is not None and b["seconds"] is not None
+    ]
+    if pairs:
+        add(
+            "encode faster than pywt haar + thresholding on the same input, every case",
+            ", ".join(
+                f"{a['case']} {'x'.join(map(str, a['shape']))}: {a['seconds']:.2f} vs "
+                f"{b['seconds']:.2f} s"
+                for a, b in pairs
+            ),
+            100 * min(b["seconds"] / a["seconds"] - 1 for a, b in pairs),
+            "% (pywt time / wavetex time - 1)",
+            quick_na,
+        )
+    dec = res["decoder"]
+    add(
+        "whole-image decode at least as fast as pywt.waverecn",
+        f"{dec[0]['seconds']:.3f} vs {dec[1]['seconds']:.3f} s",
+        100 * (dec[1]["seconds"] / dec[0]["seconds"] - 1),
+        "% (pywt time / wavetex time - 1)",
+        quick_na,
+    )
+    levels = dec[0]["levels"]
+    add(
+        "sample() >= 10M samples/s on a 14-level 2D RGB tree (nearest)",
+        f"{dec[2]['samples_per_s'] / 1e6:.2f} M/s on {levels} levels (base "
+        f"{dec[0]['base_levels']})",
+        dec[2]["samples_per_s"] / 1e6 - 10,
+        "M samples/s",
+        quick_na or (None if levels == 14 else f"{levels}-level tree"),
+    )
+    return out
+
+
+def _fmt(v: Any, spec: str = ".2f") -> str:
+    if v is None:
+        return "-"
+    return format(v, spec) if isinstance(v, float) else str(v)
+
+
+def markdown(res: dict) -> str:
+    meta = res["meta"]
+    lines = [
+        f"# wavetex encoder benchmark ({meta['mode']})",
+        "",
+        f"Machine: {meta['machine']}. Date: {meta['date']}. Commit: {meta['commit']}. "
+        f"Load average at start/end: {meta['load_start']} / {meta['load_end']}.",
+        "Versions: " + ", ".join(f"{k} {v}" for k, v in meta["versions"].items()) + ".",
+        f"Data: {meta['data']}. Wall time: {meta['wall_seconds']:.0f} s. "
+        f"Regenerate: `{meta['command']}`.",
+        "",
+        *[f"- {n}" for n in meta["notes"]],
+        "",
+        "## Quality vs baselines",
+        "",
+        "| dataset | method | setting | GPU bytes | bits/texel | ratio | PSNR dB | max err "
+        "| encode s | peak +MiB |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in res["quality"]:
+        lines.append(
+            f"| {r['dataset']} {'x'.join(map(str, r['shape']))}x{r['channels']} "
+            f"{r['dtype']} | {r['method']} | {r['setting']} | {r['gpu_bytes']} | "
+            f"{r['bits_per_texel']:.3f} | {r['ratio']:.2f} | "
+            f"{_fmt(r['psnr']) if r['psnr'] is not None else 'exact'} | "
+            f"{r['max_abs_error']:.4g} | {r['encode_seconds']:.3f} | "
+            f"{_fmt(r['peak_extra_mib'], '.0f')} |"
+        )
+    lines += [
+        "",
+        "## Speed (each case in a subprocess; peak = process VmHWM during the runs)",
+        "",
+        "| case | shape | method | runs | seconds | peak MiB | peak - RSS before, MiB "
+        "| peak / float32 input | ratio | PSNR dB | note |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in res["speed"]:
+        lines.append(
+            f"| {r['case']} | {'x'.join(map(str, r['shape']))} | {r['method']} | "
+            f"{r['runs']} | {_fmt(r['seconds'])} | {_fmt(r['peak_mib'], '.0f')} | "
+            f"{_fmt(r['extra_mib'], '.0f')} | {_fmt(r['peak_over_float32'])} | "
+            f"{_fmt(r['ratio'])} | {_fmt(r['psnr'])} | {r['error'] or ''} |"
+        )
+    lines += [
+        "",
+        "## Decoder",
+        "",
+        "| tree | levels (base) | operation | seconds | rate |",
+        "|---|---|---|---|---|",
+    ]
+    for r in res["decoder"]:
+        rate = (
+            f"{r['samples_per_s'] / 1e6:.2f} M samples/s"
+            if "samples_per_s" in r
+            else (f"PSNR {r['psnr']:.2f} dB" if r.get("psnr") else "")
+        )
+        lines.append(
+            f"| {r['case']} {'x'.join(map(str, r['shape']))} | {r['levels']} "
+            f"({r['base_levels']}) | {r['op']} | {r['seconds']:.3f} | {rate} |"
+        )
+    lines += ["", "## Targets", "", *[f"- {t['line']}" for t in res["targets"]]]
+    return "\n".join(lines) + "\n"
+
+
+def machine() -> str:
+    cpu = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo") as f:
+            cpu = next(ln.split(":", 1)[1].strip() for ln in f if ln.startswith("model name"))
+    except (OSError, StopIteration):
+        pass
+    ram = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 2**30
+    return (
+        f"{cpu}, {os.cpu_count()} cores, {ram:.1f} GiB RAM, {platform.system()} "
+        f"{platform.release()}, Python {platform.python_version()}"
+    )
+
+
+def versions() -> dict[str, str]:
+    out = {}
+    for pkg in ("numpy", "PyWavelets", "zfpy", "etcpak", "texture2ddecoder", "OpenImageIO"):
+        try:
+            out[pkg] = importlib.metadata.version(pkg)
+        except importlib.metadata.PackageNotFoundError:
+            out[pkg] = "?"
+    return out
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--quick", action="store_true", help="crops and small synthetic data")
+    p.add_argument("--data", type=Path, default=DEFAULT_DATA, help="the shared data folder")
+    p.add_argument("--out", type=Path, help="output folder (default benchmarks/results)")
+    p.add_argument("--no-large", action="store_true", help="skip the 16384^2 cases")
+    p.add_argument("--child", help=argparse.SUPPRESS)
+    args = p.parse_args()
+    if args.child:
+        print(json.dumps(child(json.loads(args.child))))
+        return 0
+    out = args.out or (
+        Path(tempfile.mkdtemp(prefix="wavetex-bench-"))
+        if args.quick
+        else ROOT / "benchmarks" / "results"
+    )
+    data = args.data if (args.data / "aerial").is_dir() or (args.data / "volume").is_dir() else None
+    if data is None:
+        log(f"{args.data} not found: synthetic data only")
+    try:
+        commit = (
+            subprocess.run(
+                ["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True, timeout=10
+            ).stdout.strip()
+            or "unknown"
+        )
+    except (OSError, subprocess.TimeoutExpired):
+        commit = "unknown"
+    load_start = " ".join(f"{v:.2f}" for v in os.getloadavg())
+    images, volumes = datasets(data, args.quick)
+    res: dict[str, Any] = {"quality": quality(images, volumes)}
+    del images, volumes
+    res["speed"] = speed(data, args.quick, not args.no_large)
+    res["decoder"] = decoder(data, args.quick)
+    flags = " ".join(f for f, on in (("--quick", args.quick), ("--no-large", args.no_large)) if on)
+    res["meta"] = {
+        "mode": "quick" if args.quick else "full",
+        "machine": machine(),
+        "versions": versions(),
+        "commit": commit,
+        "date": time.strftime("%Y-%m-%d %H:%M"),
+        "data": str(data) if data else f"{args.data} absent: synthetic data only",
+        "data_present": data is not None,
+        "repeats": REPEATS,
+        "load_start": load_start,
+        "load_end": " ".join(f"{v:.2f}" for v in os.getloadavg()),
+        "wall_seconds": time.perf_counter() - STARTED,
+        "command": f".venv/bin/python benchmarks/encode.py {flags}".strip(),
+        "notes": [
+            "PSNR: one function for every method, from its decoded array (float, unrounded for "
+            "wavetex and the resampling baselines' upsampled output); peak 255 for uint8, dtype "
+            "max for other integers, max - min for floats.",
+            "Quality: encode seconds from one run of the encoder call only (wavetex encode(), "
+            "etcpak compress, zfpy compress_numpy, the area downsample); peak +MiB = RSS "
+            "added at the peak of that call (VmHWM reset before it).",
+            f"Speed: median of {REPEATS} runs for the small cases, single runs for 512^3 and "
+            "16384^2; each case in a fresh subprocess with an address-space cap of 85% of "
+            "the memory available at its start (16384^2: at most 5x the float32 input + 1 GiB, "
+            "as a case needing more misses the 3x target anyway); pywt keeps the same count "
+            "of coefficient values as the wavetex tree stores (node coefficients + base texels). "
+            "Encode times include wavetex's own error measurement (a full decode).",
+            f"Decoder: medians of {REPEATS} runs; sample() on a TreeReader whose coefficients "
+            "were dequantized beforehand.",
+            "BC1/BC7: etcpak (default parameters) encodes RGBA with alpha 255, "
+            "texture2ddecoder decodes (BGRA, reordered to RGB).",
+        ],
+    }
+    res["targets"] = targets(res, args.quick)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "encode.json").write_text(json.dumps(res, indent=1))
+    text = markdown(res)
+    (out / "encode.md").write_text(text)
+    print(text)
+    print(f"wrote {out / 'encode.json'} and {out / 'encode.md'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
