@@ -1,1 +1,12 @@
-"""wavetex.client: built in a later issue."""
+"""wavetex.client: headless OpenGL rendering of ``.wct`` containers on EGL.
+
+PyOpenGL picks its platform on first import, so importing this package selects EGL
+(``PYOPENGL_PLATFORM=egl``); it refuses to load after OpenGL was set up for another one.
+"""
+
+import os
+import sys
+
+if "OpenGL.platform" in sys.modules and os.environ.get("PYOPENGL_PLATFORM") != "egl":
+    raise ImportError("wavetex.client needs PYOPENGL_PLATFORM=egl: import it before OpenGL")
+os.environ["PYOPENGL_PLATFORM"] = "egl"

@@ -136,7 +136,7 @@ class Manifest:
         return level_shape(self.shape, self.levels, level)
 
     def scale_array(self) -> NDArray[np.float32]:
-        return np.asarray(self.scales, np.float32).reshape(len(self.level_nodes), -1)
+        return np.asarray(self.scales, np.float32).reshape(len(self.level_nodes), self.coefficients)
 
     def to_json(self) -> dict[str, Any]:
         out = asdict(self)

@@ -85,7 +85,8 @@ def to_output_color(m: Manifest, values: NDArray[np.float32]) -> NDArray[np.floa
     """Undo the container's color transform on ``(..., C)`` values (in place when possible)."""
     if m.color_transform == "opponent":  # R = Y + C1 + C2/2, G = Y - C2, B = Y - C1 + C2/2
         inverse = np.array([[1, 1, 0.5], [1, 0, -1], [1, -1, 0.5]], np.float32)
-        values[..., :3] = values[..., :3] @ inverse.T
+        flat = values.reshape(-1, values.shape[-1])  # one 2D product, not one per row
+        flat[:, :3] = flat[:, :3] @ inverse.T
     return values
 
 

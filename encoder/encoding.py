@@ -157,7 +157,8 @@ def to_opponent(values: NDArray[np.float32]) -> NDArray[np.float32]:
     """RGB(A) -> opponent colors in place: Y = (R + G + B)/3, C1 = (R - B)/2,
     C2 = (R - 2G + B)/3 (alpha untouched). Inverse: R = Y + C1 + C2/2, G = Y - C2,
     B = Y - C1 + C2/2, whose columns (1,1,1), (1,0,-1), (1/2,-1,1/2) are orthogonal."""
-    values[..., :3] = values[..., :3] @ OPPONENT.T
+    flat = values.reshape(-1, values.shape[-1])  # one 2D product, not one per row
+    flat[:, :3] = flat[:, :3] @ OPPONENT.T
     return values
 
 

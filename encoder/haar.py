@@ -131,7 +131,8 @@ def forward_level(
     details = np.empty((*half, channels, (1 << dims) - 1), np.float32)
     rows = _band_rows(a.shape)
     slices = _child_slices(dims)
-    for lo in range(0, a.shape[0], rows):
+
+    def one_band(lo: int) -> None:
         band = a[lo : lo + rows]
         band = convert(band) if convert else band.astype(np.float32, copy=False)
         coeffs = _butterflies([_pad_even(band, dims)[s] for s in slices], dims, half=True)
@@ -139,6 +140,9 @@ def forward_level(
         averages[out] = coeffs[0]
         for j in range(1, 1 << dims):
             details[out, ..., j - 1] = coeffs[j]
+
+    for lo in range(0, a.shape[0], rows):
+        one_band(lo)
     return averages, details.reshape(*half, channels * ((1 << dims) - 1))
 
 
@@ -153,7 +157,8 @@ def inverse_level(
     full = np.empty((*shape, channels), dtype=np.float32)
     rows = max(1, _band_rows(full.shape) // 2)
     slices = _child_slices(dims)
-    for lo in range(0, half[0], rows):
+
+    def one_band(lo: int) -> None:
         band_d = d[lo : lo + rows]
         children = _butterflies(
             [averages[lo : lo + rows]] + [band_d[..., j] for j in range(band_d.shape[-1])],
@@ -169,6 +174,9 @@ def inverse_level(
             band[sl] = child
         if not direct:  # an odd edge: crop the padded band
             target[...] = band[: top - 2 * lo, *(slice(0, s) for s in shape[1:])]
+
+    for lo in range(0, half[0], rows):
+        one_band(lo)
     return full
 
 

@@ -37,8 +37,8 @@ def measure_error(
     sq = 0.0
     worst = 0.0
     for first, band in bands:
-        diff = band.astype(np.float64).reshape(-1)
-        diff -= source[first : first + band.shape[0]].reshape(-1)
+        diff = np.subtract(band, source[first : first + band.shape[0]], dtype=np.float64)
+        diff = diff.reshape(-1)
         sq += float(np.dot(diff, diff))
         worst = max(worst, float(np.abs(diff).max(initial=0.0)))
     rms = math.sqrt(sq / max(source.size, 1))

@@ -1,1 +1,90 @@
-"""wavetex.shaders: built in a later issue."""
+"""wavetex.shaders: the GLSL sampler of ``.wct`` containers (format version 2).
+
+``sampler_source(manifest)`` returns GLSL that defines ``vec4 wt_sample(WT_VEC uv)`` and
+``vec4 wt_sample_lod(WT_VEC uv, int level)`` for that container: the ``#version`` line, a
+``#define`` block built from the manifest (so only what the dataset uses is compiled) and
+``sampler.glsl``. ``uv`` is in texture order (x = the last array axis), ``[0, 1]`` over the
+valid extent. Uniforms to set (all prefixed ``wt_``):
+
+- ``wt_base[0..b]``: the base pyramid levels, ``sampler2D`` (1D, 2D, 4D atlas) or
+  ``sampler3D`` (3D), float textures of the ``base`` blob's level ranges.
+- ``wt_coeffs[t]``: blob ``coeff_textures[t]``, ``sampler2D`` (f32, f16) or ``isampler2D``
+  (u8); ``wt_children``: the ``children`` blob, ``usampler2D`` (RG32UI). All texelFetch'ed.
+- ``wt_scales``: ``vec4[node levels * textures]`` from :func:`scale_uniform` (f16, u8).
+"""
+
+from __future__ import annotations
+
+from importlib.resources import files
+from typing import Literal
+
+import numpy as np
+from numpy.typing import NDArray
+
+from wavetex.encoder.container import Manifest
+
+Filter = Literal["nearest", "linear"]
+GLSL_VERSION = "330 core"
+
+
+def _glsl(name: str) -> str:
+    return files(__package__).joinpath(name).read_text(encoding="utf-8")
+
+
+def defines(m: Manifest, filter: Filter = "nearest") -> dict[str, str]:
+    """The ``WT_`` macros of ``m``, name -> value (``WT_SHAPE`` in texture order)."""
+    if filter not in ("nearest", "linear"):
+        raise ValueError(f"unknown filter {filter!r}")
+    shape = (*reversed(m.shape), *(1,) * (4 - m.dims))
+    calls = " ".join(
+        f"WT_COEFF({t}, {first}, {comps}, {levels})"
+        for t, (_, first, comps, levels) in enumerate(m.coeff_textures)
+        if levels > 0
+    )
+    return {
+        "WT_DIMS": str(m.dims),
+        "WT_CHANNELS": str(m.channels),
+        "WT_LEVELS": str(m.levels),
+        "WT_BASE_LEVELS": str(m.base_levels),
+        "WT_NODE_LEVELS": str(len(m.level_nodes)),
+        "WT_SHAPE": f"ivec4({', '.join(map(str, shape))})",
+        **{f"WT_QUANT_{q.upper()}": str(int(m.quant == q)) for q in ("f32", "f16", "u8")},
+        "WT_TEXTURE_WIDTH_LOG2": str(m.texture_width.bit_length() - 1),
+        "WT_CHILDREN_WIDTH_LOG2": str(m.blobs["children"].width.bit_length() - 1),
+        "WT_FIRST_GROUP": str(m.level_nodes[1][0] if len(m.level_nodes) > 1 else 0),
+        "WT_COEFF_TEXTURES": str(len(m.coeff_textures)),
+        "WT_COEFF_CALLS": calls,
+        "WT_BASE_CASES": " ".join(f"WT_BASE_CASE({i})" for i in range(m.base_levels + 1)),
+        "WT_OPPONENT": str(int(m.color_transform == "opponent")),
+        "WT_LINEAR": str(int(filter == "linear")),
+    }
+
+
+def define_block(m: Manifest, filter: Filter = "nearest") -> str:
+    """``#define`` lines for :func:`defines`."""
+    return "".join(f"#define {k} {v}\n" for k, v in defines(m, filter).items())
+
+
+def sampler_source(m: Manifest, filter: Filter = "nearest", version: str = GLSL_VERSION) -> str:
+    """The whole sampler for ``m``: ``#version``, the defines, then ``sampler.glsl``; append
+    the shader that calls ``wt_sample``. ``version``: ``"330 core"`` or ``"300 es"`` (or later)."""
+    return f"#version {version}\n{define_block(m, filter)}{_glsl('sampler.glsl')}"
+
+
+def quad_sources(
+    m: Manifest, filter: Filter = "nearest", version: str = GLSL_VERSION
+) -> tuple[str, str]:
+    """Vertex and fragment shader of the full-screen quad (``quad_fragment.glsl``)."""
+    vertex = f"#version {version}\n{_glsl('quad_vertex.glsl')}"
+    return vertex, sampler_source(m, filter, version) + _glsl("quad_fragment.glsl")
+
+
+def scale_uniform(m: Manifest) -> NDArray[np.float32]:
+    """``wt_scales``: ``(node levels * textures, 4)`` float32, row ``l * T + t`` holding the
+    scales of texture ``t``'s coefficients at node level ``b + l`` (zero-padded)."""
+    # not m.scale_array(): it cannot reshape the empty scales of a tree-less container
+    scales = np.asarray(m.scales, np.float32).reshape(len(m.level_nodes), m.coefficients)
+    out = np.zeros((len(m.level_nodes), len(m.coeff_textures), 4), np.float32)
+    for t, (_, first, comps, _) in enumerate(m.coeff_textures):
+        out[:, t, :comps] = scales[:, first : first + comps]
+    return out.reshape(-1, 4)

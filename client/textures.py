@@ -1,0 +1,117 @@
+"""Upload a container's blobs, byte for byte, as the textures the GLSL sampler reads.
+
+Every texture has a sized internal format (the manifest's ``gl_internal_format``: R32F..
+RGBA32F, R16F..RGBA16F from GL_HALF_FLOAT, R8I..RGBA8I from GL_BYTE, RG32UI from
+GL_UNSIGNED_INT; integer ones through GL_*_INTEGER), one mip level and GL_NEAREST
+filtering (integer textures are incomplete otherwise), read with texelFetch only.
+"""
+
+from __future__ import annotations
+
+import ctypes
+from dataclasses import dataclass
+
+import numpy as np
+from OpenGL import GL
+from OpenGL.raw.GL.VERSION import GL_1_0, GL_1_2
+
+from wavetex.encoder.container import Container, Manifest, base_texture_size
+from wavetex.shaders import scale_uniform
+
+_TYPES = {"<f4": GL.GL_FLOAT, "<f2": GL.GL_HALF_FLOAT, "|i1": GL.GL_BYTE, "<u4": GL.GL_UNSIGNED_INT}
+_FORMATS = (GL.GL_RED, GL.GL_RG, GL.GL_RGB, GL.GL_RGBA)
+_INTEGER_FORMATS = (GL.GL_RED_INTEGER, GL.GL_RG_INTEGER, GL.GL_RGB_INTEGER, GL.GL_RGBA_INTEGER)
+
+
+def _texture(
+    target: int, internal: str, dtype: str, comps: int, size: tuple[int, int, int], data: memoryview
+) -> int:
+    """A texture of ``size`` (width, height, depth) from ``data``: rows of ``width`` texels
+    of ``comps`` components of ``dtype`` (numpy dtype string), row 0 first."""
+    fmt = (_INTEGER_FORMATS if internal.endswith("I") else _FORMATS)[comps - 1]
+    texture = int(GL.glGenTextures(1))
+    GL.glBindTexture(target, texture)
+    for name in (GL.GL_TEXTURE_MIN_FILTER, GL.GL_TEXTURE_MAG_FILTER):
+        GL.glTexParameteri(target, name, GL.GL_NEAREST)
+    GL.glTexParameteri(target, GL.GL_TEXTURE_MAX_LEVEL, 0)
+    GL.glPixelStorei(GL.GL_UNPACK_ALIGNMENT, 1)
+    pixels = np.frombuffer(data, np.uint8)
+    # the raw entry points take the bytes as they are (the wrapped ones convert by type)
+    pointer = ctypes.c_void_p(pixels.ctypes.data)
+    internal_format, (width, height, depth) = getattr(GL, f"GL_{internal}"), size
+    if target == GL.GL_TEXTURE_3D:
+        GL_1_2.glTexImage3D(
+            target, 0, internal_format, width, height, depth, 0, fmt, _TYPES[dtype], pointer
+        )
+    else:
+        GL_1_0.glTexImage2D(
+            target, 0, internal_format, width, height, 0, fmt, _TYPES[dtype], pointer
+        )
+    return texture
+
+
+def _target(m: Manifest) -> int:
+    """The base textures' target: 3D for 3D data, else 2D (1D: one row; 4D: the atlas)."""
+    return GL.GL_TEXTURE_3D if m.dims == 3 else GL.GL_TEXTURE_2D
+
+
+@dataclass(frozen=True)
+class Textures:
+    """GL texture names of one container: ``base[L]`` for levels 0..b, ``children``, and
+    ``coeffs[t]`` for the manifest's ``coeff_textures[t]``."""
+
+    manifest: Manifest
+    base: tuple[int, ...]
+    children: int
+    coeffs: tuple[int, ...]
+
+    def bind(self, program: int) -> None:
+        """Bind to units 0.. (base levels, children, coefficients) and set the sampler
+        uniforms and ``wt_scales`` of ``program``, which must be in use."""
+        b = len(self.base)
+        textures = [(_target(self.manifest), t) for t in self.base]
+        textures += [(GL.GL_TEXTURE_2D, t) for t in (self.children, *self.coeffs)]
+        for unit, (target, texture) in enumerate(textures):
+            GL.glActiveTexture(GL.GL_TEXTURE0 + unit)
+            GL.glBindTexture(target, texture)
+        for name, first, count in (
+            ("wt_base", 0, b),
+            ("wt_children", b, 1),
+            ("wt_coeffs", b + 1, len(self.coeffs)),
+        ):
+            units = np.arange(first, first + count, dtype=np.int32)
+            GL.glUniform1iv(GL.glGetUniformLocation(program, name), count, units)
+        scales = scale_uniform(self.manifest)
+        if scales.size:
+            GL.glUniform4fv(GL.glGetUniformLocation(program, "wt_scales"), len(scales), scales)
+
+    def delete(self) -> None:
+        names = [*self.base, self.children, *self.coeffs]
+        GL.glDeleteTextures(len(names), names)
+
+
+def _node_texture(container: Container, name: str) -> int:
+    s = container.manifest.blobs[name]
+    size = (s.width, s.height, 1)
+    data = container.blob_bytes(name)
+    return _texture(GL.GL_TEXTURE_2D, s.gl_internal_format, s.dtype, s.components, size, data)
+
+
+def upload(container: Container) -> Textures:
+    """Create every texture of ``container`` in the current context."""
+    m = container.manifest
+    spec, raw = m.blobs["base"], container.blob_bytes("base")
+    base = tuple(
+        _texture(
+            _target(m),
+            spec.gl_internal_format,
+            spec.dtype,
+            spec.components,
+            base_texture_size(m.level_shape(level)),
+            raw[start:end],
+        )
+        for level, (start, end) in enumerate(spec.level_ranges)
+    )
+    children = _node_texture(container, "children")
+    coeffs = tuple(_node_texture(container, name) for name, *_ in m.coeff_textures)
+    return Textures(m, base, children, coeffs)

@@ -1,0 +1,19 @@
+// Appended to the sampler: pixel (x, y) samples uv = ((x, y) + 0.5) / wt_quad_size, the
+// pixel centre; 3D datasets at uv.z = wt_quad_zw.x, 4D at (uv.z, uv.w) = wt_quad_zw.
+uniform vec2 wt_quad_size;
+uniform vec2 wt_quad_zw;
+uniform int wt_quad_level;
+out vec4 wt_quad_color;
+
+void main() {
+    vec2 uv = gl_FragCoord.xy / wt_quad_size;
+#if WT_DIMS == 1
+    wt_quad_color = wt_sample_lod(uv.x, wt_quad_level);
+#elif WT_DIMS == 2
+    wt_quad_color = wt_sample_lod(uv, wt_quad_level);
+#elif WT_DIMS == 3
+    wt_quad_color = wt_sample_lod(vec3(uv, wt_quad_zw.x), wt_quad_level);
+#else
+    wt_quad_color = wt_sample_lod(vec4(uv, wt_quad_zw), wt_quad_level);
+#endif
+}

@@ -1,0 +1,191 @@
+// wavetex sampler, container format version 2 (docs/format.md).
+//
+//   vec4 wt_sample(WT_VEC uv)                 the finest level, filter WT_LINEAR
+//   vec4 wt_sample_lod(WT_VEC uv, int level)  level 0..WT_LEVELS (clamped)
+//
+// WT_VEC is float, vec2, vec3 or vec4 for 1-4 dimensions. uv is in texture order
+// (uv.x = the last array axis), normalized so that [0, 1] spans the valid extent. The C
+// channels come back in .x, .y, ...; components past C are what GL fills in (0, 0, 1).
+// wavetex.shaders.sampler_source() puts the #version line and the WT_ defines of one
+// container before this text. Every global name starts with wt_ (macros: WT_).
+
+#ifdef GL_ES
+precision highp float;
+precision highp int;
+precision highp sampler2D;
+precision highp sampler3D;
+precision highp isampler2D;
+precision highp usampler2D;
+#endif
+
+#if !defined(GL_ES) && __VERSION__ >= 400
+#define WT_PRECISE precise
+#else
+#define WT_PRECISE
+#endif
+
+#if (!defined(GL_ES) && __VERSION__ >= 400) || (defined(GL_ES) && __VERSION__ >= 310)
+#define wt_popcount(x) bitCount(x)
+#else
+int wt_popcount(uint x) {
+    x = x - ((x >> 1) & 0x55555555u);
+    x = (x & 0x33333333u) + ((x >> 2) & 0x33333333u);
+    return int((((x + (x >> 4)) & 0x0F0F0F0Fu) * 0x01010101u) >> 24);
+}
+#endif
+
+#define WT_Z (1 << WT_DIMS)
+#if WT_DIMS == 1
+#define WT_VEC float
+#define WT_PAD(uv) vec4(uv, 0.0, 0.0, 0.0)
+#elif WT_DIMS == 2
+#define WT_VEC vec2
+#define WT_PAD(uv) vec4(uv, 0.0, 0.0)
+#elif WT_DIMS == 3
+#define WT_VEC vec3
+#define WT_PAD(uv) vec4(uv, 0.0)
+#else
+#define WT_VEC vec4
+#define WT_PAD(uv) (uv)
+#endif
+
+// Texels per axis of a level, texture order (axes past WT_DIMS: 1).
+ivec4 wt_size(int level) {
+    int k = WT_LEVELS - level;
+    return (WT_SHAPE + ((1 << k) - 1)) >> k;
+}
+
+// ---- base pyramid: level L (0..WT_BASE_LEVELS) is texture wt_base[L] ----
+#if WT_DIMS == 3
+#define WT_BASE_SAMPLER sampler3D
+#else
+#define WT_BASE_SAMPLER sampler2D
+#endif
+uniform WT_BASE_SAMPLER wt_base[WT_BASE_LEVELS + 1];
+
+vec4 wt_base_fetch(WT_BASE_SAMPLER s, ivec4 p, ivec4 size) {
+#if WT_DIMS == 1
+    return texelFetch(s, ivec2(p.x, 0), 0);
+#elif WT_DIMS == 2
+    return texelFetch(s, p.xy, 0);
+#elif WT_DIMS == 3
+    return texelFetch(s, p.xyz, 0);
+#else  // the atlas: array (i0, i1, i2, i3) = p.wzyx at x = i1*S3 + i3, y = i0*S2 + i2
+    return texelFetch(s, ivec2(p.z * size.x + p.x, p.w * size.y + p.y), 0);
+#endif
+}
+
+#define WT_BASE_CASE(i) if (level == i) return wt_base_fetch(wt_base[i], p, wt_size(i));
+vec4 wt_base_texel(int level, ivec4 p) {
+    WT_BASE_CASES
+    return vec4(0.0);
+}
+
+// ---- the tree: node levels WT_BASE_LEVELS .. WT_LEVELS-1 ----
+#if WT_NODE_LEVELS > 0
+#if WT_QUANT_U8
+#define WT_COEFF_SAMPLER isampler2D
+#else
+#define WT_COEFF_SAMPLER sampler2D
+#endif
+uniform WT_COEFF_SAMPLER wt_coeffs[WT_COEFF_TEXTURES];
+#if !WT_QUANT_F32
+// scale[level][first + i] of texture t at wt_scales[level * WT_COEFF_TEXTURES + t][i]
+uniform vec4 wt_scales[WT_NODE_LEVELS * WT_COEFF_TEXTURES];
+#endif
+
+// Adds sign(j, q) * float(stored) * scale of the comps coefficients first.. held in x
+// (coefficient k = channel * (2**n - 1) + j - 1) to the per-channel sums d, in k order.
+void wt_terms(inout vec4 d, vec4 x, int t, int first, int comps, int l, int q) {
+#if !WT_QUANT_F32
+    vec4 scale = wt_scales[l * WT_COEFF_TEXTURES + t];
+#endif
+    for (int i = 0; i < comps; ++i) {
+        int k = first + i;
+#if WT_QUANT_F32
+        float v = x[i];
+#else
+        WT_PRECISE float v = x[i] * scale[i];
+#endif
+        d[k / (WT_Z - 1)] += (wt_popcount(uint((k % (WT_Z - 1) + 1) & q)) & 1) == 0 ? v : -v;
+    }
+}
+
+// Texture t covers coefficients first .. first+comps-1 of node levels b .. b+levels-1.
+#define WT_COEFF(t, first, comps, levels) if (l < levels) wt_terms(d, vec4(texelFetch(wt_coeffs[t], at, 0)), t, first, comps, l, q);
+vec4 wt_details(int node, int l, int q) {
+    ivec2 at = ivec2(node & ((1 << WT_TEXTURE_WIDTH_LOG2) - 1), node >> WT_TEXTURE_WIDTH_LOG2);
+    vec4 d = vec4(0.0);
+    WT_COEFF_CALLS
+    return d;
+}
+
+#if WT_NODE_LEVELS > 1
+uniform usampler2D wt_children;  // RG32UI per 32 nodes: (child mask, set bits before)
+
+// Row of child q of an inner node; q itself (in the zero group) when it has none.
+int wt_child(int node, int q) {
+    int w = node >> 5;
+    ivec2 at = ivec2(w & ((1 << WT_CHILDREN_WIDTH_LOG2) - 1), w >> WT_CHILDREN_WIDTH_LOG2);
+    uvec2 word = texelFetch(wt_children, at, 0).xy;
+    uint bit = uint(node & 31);
+    if (((word.x >> bit) & 1u) == 0u) return q;
+    int rank = int(word.y) + wt_popcount(word.x & ((1u << bit) - 1u));
+    return WT_FIRST_GROUP + WT_Z * rank + q;
+}
+#endif
+#endif
+
+// The value of texel t (integer, texture order) of a level, before the color transform.
+vec4 wt_texel(ivec4 t, int level) {
+#if WT_NODE_LEVELS > 0
+    if (level > WT_BASE_LEVELS) {
+        int shift = level - WT_BASE_LEVELS;
+        ivec4 p = t >> shift;
+        ivec4 s = wt_size(WT_BASE_LEVELS);
+        vec4 value = wt_base_texel(WT_BASE_LEVELS, p);
+        int node = WT_Z + ((p.w * s.z + p.z) * s.y + p.y) * s.x + p.x;
+        for (int l = 0; l < shift; ++l) {
+            ivec4 bit = (t >> (shift - 1 - l)) & 1;
+            int q = bit.x + 2 * bit.y + 4 * bit.z + 8 * bit.w;
+            value += wt_details(node, l, q);
+#if WT_NODE_LEVELS > 1
+            if (l + 1 == shift) break;
+            node = wt_child(node, q);
+            if (node < WT_Z) break;  // the zero group adds nothing below
+#endif
+        }
+        return value;
+    }
+#endif
+    return wt_base_texel(level, t);
+}
+
+vec4 wt_sample_lod(WT_VEC uv, int level) {
+    level = clamp(level, 0, WT_LEVELS);
+    ivec4 size = wt_size(level);
+    vec4 t = WT_PAD(uv) * (vec4(WT_SHAPE) * exp2(float(level - WT_LEVELS)));
+#if WT_LINEAR
+    t -= 0.5;
+    vec4 lo = floor(t);
+    vec4 f = t - lo;
+    vec4 value = vec4(0.0);
+    for (int c = 0; c < WT_Z; ++c) {
+        ivec4 corner = (ivec4(c) >> ivec4(0, 1, 2, 3)) & 1;
+        float w = 1.0;
+        for (int i = WT_DIMS - 1; i >= 0; --i) w *= corner[i] == 1 ? f[i] : 1.0 - f[i];
+        value += w * wt_texel(clamp(ivec4(lo) + corner, ivec4(0), size - 1), level);
+    }
+#else
+    vec4 value = wt_texel(clamp(ivec4(floor(t)), ivec4(0), size - 1), level);
+#endif
+#if WT_OPPONENT
+    value.xyz = vec3(value.x + value.y + 0.5 * value.z, value.x - value.z,
+                     value.x - value.y + 0.5 * value.z);
+#endif
+    return value;
+}
+
+vec4 wt_sample(WT_VEC uv) {
+    return wt_sample_lod(uv, WT_LEVELS);
+}

@@ -1,0 +1,130 @@
+"""The sampler's GLSL text, without a GL context: its #define block and its names."""
+
+from __future__ import annotations
+
+import re
+from functools import cache
+
+import numpy as np
+import pytest
+
+from wavetex.encoder.container import Manifest
+from wavetex.encoder.encoding import EncodeOptions, encode
+from wavetex.shaders import (
+    define_block,
+    defines,
+    quad_sources,
+    sampler_source,
+    scale_uniform,
+)
+
+
+@cache
+def _manifest(shape: tuple[int, ...], channels: int, **options: object) -> Manifest:
+    rng = np.random.default_rng(3)
+    data = (rng.random((*shape, channels)) + np.linspace(0, 1, shape[-1])[:, None]) * 0.5
+    return encode(data.astype(np.float32), EncodeOptions(**options)).manifest
+
+
+def _chroma_dropped() -> Manifest:
+    """Gray noise plus a faint chroma ramp, base 3: the chroma textures keep no level."""
+    rng = np.random.default_rng(0)
+    ramp = np.linspace(0, 0.1, 53)[None, :, None] * np.array([1, 0, -1])
+    data = (np.repeat(rng.random((37, 53, 1)), 3, axis=-1) + ramp).astype(np.float32)
+    return encode(data, EncodeOptions(threshold=0.05, quant="u8", base_levels=3)).manifest
+
+
+def _globals(source: str) -> set[str]:
+    """Names the source declares at file scope: macros, functions, variables."""
+    names = set(re.findall(r"^\s*#\s*define\s+(\w+)", source, re.M))
+    text = re.sub(r"//[^\n]*|/\*.*?\*/", "", source, flags=re.S)
+    text = re.sub(r"^\s*#[^\n]*", "", text, flags=re.M)
+    depth, top = 0, []
+    for ch in text:  # drop function bodies
+        depth += (ch == "{") - (ch == "}")
+        if depth == 0 and ch not in "{}":
+            top.append(ch)
+    heads = re.compile(r"\w+\s+(\w+)\s*\([^)]*\)")
+    scope = "".join(top)
+    names |= set(heads.findall(scope))
+    for statement in heads.sub(";", scope).split(";"):
+        words = re.sub(r"\[[^\]]*\]|=.*", "", statement, flags=re.S).split()
+        if words and words[0] != "precision":
+            names.add(words[-1])
+    return names
+
+
+def test_defines_describe_the_manifest():
+    m = _manifest((37, 53), 3, threshold=0.01, quant="u8", base_levels=1, color="opponent")
+    d = defines(m, "linear")
+    assert d["WT_DIMS"] == "2" and d["WT_CHANNELS"] == "3"
+    assert d["WT_SHAPE"] == "ivec4(53, 37, 1, 1)"  # texture order: x = the last array axis
+    assert (d["WT_LEVELS"], d["WT_BASE_LEVELS"], d["WT_NODE_LEVELS"]) == ("6", "1", "5")
+    assert (d["WT_QUANT_F32"], d["WT_QUANT_F16"], d["WT_QUANT_U8"]) == ("0", "0", "1")
+    assert 1 << int(d["WT_TEXTURE_WIDTH_LOG2"]) == m.texture_width
+    assert 1 << int(d["WT_CHILDREN_WIDTH_LOG2"]) == m.blobs["children"].width
+    assert int(d["WT_FIRST_GROUP"]) == 4 + 2 * 2 == m.level_nodes[1][0]  # Z + roots of S[1]
+    assert d["WT_COEFF_TEXTURES"] == str(len(m.coeff_textures))
+    calls = [f"WT_COEFF({t}, {f}, {c}, {lv})" for t, (_, f, c, lv) in enumerate(m.coeff_textures)]
+    assert d["WT_COEFF_CALLS"] == " ".join(calls)
+    assert d["WT_BASE_CASES"] == "WT_BASE_CASE(0) WT_BASE_CASE(1)"
+    assert (d["WT_OPPONENT"], d["WT_LINEAR"]) == ("1", "1")
+    assert defines(m)["WT_LINEAR"] == "0"
+    assert define_block(m) == "".join(f"#define {k} {v}\n" for k, v in defines(m).items())
+
+
+def test_shapes_in_texture_order():
+    assert defines(_manifest((300,), 1, lossless=True))["WT_SHAPE"] == "ivec4(300, 1, 1, 1)"
+    m3 = _manifest((9, 10, 11), 1, lossless=True)
+    assert defines(m3)["WT_SHAPE"] == "ivec4(11, 10, 9, 1)"
+    m4 = _manifest((5, 6, 7, 4), 2, lossless=True)
+    assert defines(m4)["WT_SHAPE"] == "ivec4(4, 7, 6, 5)"
+
+
+def test_only_textures_with_levels_are_read():
+    m = _chroma_dropped()
+    assert [t[3] for t in m.coeff_textures] == [3, 0, 0]
+    assert defines(m)["WT_COEFF_CALLS"] == "WT_COEFF(0, 0, 3, 3)"
+    assert defines(m)["WT_COEFF_TEXTURES"] == "3"  # all are bound, two never sampled
+
+
+def test_sources_are_version_defines_then_glsl():
+    m = _manifest((37, 53), 3, lossless=True)
+    source = sampler_source(m)
+    assert source.startswith(f"#version 330 core\n{define_block(m)}// wavetex sampler")
+    assert sampler_source(m, "linear", "300 es").startswith("#version 300 es\n")
+    vertex, fragment = quad_sources(m, "linear", "300 es")
+    assert vertex.startswith("#version 300 es\n") and "WT_" not in vertex
+    assert fragment.startswith(sampler_source(m, "linear", "300 es"))
+    assert "wt_sample_lod(uv, wt_quad_level)" in fragment
+    with pytest.raises(ValueError, match="filter"):
+        sampler_source(m, "cubic")  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize(
+    ("shape", "options"),
+    [
+        ((37, 53), {"threshold": 0.01, "quant": "u8", "base_levels": 1, "color": "opponent"}),
+        ((9, 10, 11), {"threshold": 0.01, "quant": "f16", "base_levels": 0}),
+        ((5, 6, 7, 4), {"lossless": True}),
+    ],
+)
+def test_every_global_is_prefixed(shape, options):
+    m = _manifest(shape, 3, **options)
+    names = _globals(quad_sources(m, "linear")[1])
+    # the parser sees every declaration, #if'ed out or not (so the check is not vacuous)
+    assert {"wt_sample", "wt_sample_lod", "wt_base", "wt_coeffs", "wt_children"} <= names
+    assert {"wt_popcount", "wt_scales", "wt_terms", "wt_quad_color", "WT_PRECISE"} <= names
+    assert [n for n in names - {"main"} if not n.lower().startswith("wt_")] == []
+    assert _globals(quad_sources(m)[0]) == {"main"}
+
+
+def test_scale_uniform_layout():
+    m = _manifest((37, 53), 3, threshold=0.01, quant="u8", base_levels=1, color="opponent")
+    scales = np.asarray(m.scales, np.float32)
+    rows = scale_uniform(m).reshape(len(m.level_nodes), len(m.coeff_textures), 4)
+    for t, (_, first, comps, _) in enumerate(m.coeff_textures):
+        assert np.array_equal(rows[:, t, :comps], scales[:, first : first + comps])
+        assert not rows[:, t, comps:].any()
+    tree_less = _manifest((37, 53), 1, lossless=True, base_levels=6)
+    assert scale_uniform(tree_less).shape == (0, 4)
