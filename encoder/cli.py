@@ -148,7 +148,7 @@ def encode_main(argv: Sequence[str]) -> int:
     args = p.parse_args(argv)
 
     def body() -> int:
-        from wavetex.encoder.encoding import EncodeOptions, encode
+        from wavetex.encoder.encoding import EncodeOptions, encode_dataset
         from wavetex.encoder.readers import read_dataset
 
         _check_output(args.output, (".wct",))
@@ -175,16 +175,7 @@ def encode_main(argv: Sequence[str]) -> int:
         )
         update, close = _progress_bar()
         try:
-            encoded = encode(
-                ds.data,
-                options,
-                kind=ds.kind,
-                name=ds.name,
-                axes=ds.axes,
-                channel_names=ds.channel_names,
-                extra=ds.extra,
-                progress=update,
-            )
+            encoded = encode_dataset(ds, options, progress=update)
         finally:
             close()
         encoded.write(str(args.output))

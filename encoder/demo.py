@@ -18,7 +18,7 @@ import numpy as np
 from wavetex.encoder.cli import run_command
 from wavetex.encoder.container import Container
 from wavetex.encoder.decoder import decode
-from wavetex.encoder.encoding import EncodeOptions, encode
+from wavetex.encoder.encoding import EncodeOptions, encode_dataset
 from wavetex.encoder.errors import InputError
 from wavetex.encoder.readers import Dataset, read_dataset
 
@@ -114,15 +114,8 @@ def demo_main(argv: Sequence[str]) -> int:
         for label, load in samples(args.data):
             started = time.perf_counter()
             ds = load()
-            enc = encode(
-                ds.data,
-                EncodeOptions(target_psnr=args.target_psnr, quant=args.quant),
-                kind=ds.kind,
-                name=ds.name,
-                axes=ds.axes,
-                channel_names=ds.channel_names,
-                extra=ds.extra,
-            )
+            options = EncodeOptions(target_psnr=args.target_psnr, quant=args.quant)
+            enc = encode_dataset(ds, options)
             path = args.out / f"{ds.name.replace(':', '-')}.wct"
             enc.write(str(path))
             c = Container.open(path)

@@ -15,7 +15,7 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 from numpy.typing import NDArray
@@ -49,6 +49,9 @@ from wavetex.encoder.tree import (
 )
 
 Progress = Callable[[float, str], None]
+
+if TYPE_CHECKING:
+    from wavetex.encoder.readers import Dataset
 MAX_3D_TEXTURE = 2048  # GL_MAX_3D_TEXTURE_SIZE of common drivers (Mesa llvmpipe: 2048)
 
 
@@ -430,6 +433,22 @@ def encode(
     manifest, _ = finalize_manifest(Manifest(**{**manifest.__dict__, "stats": stats}), blobs)
     report(1.0, "done")
     return Encoded(manifest, blobs)
+
+
+def encode_dataset(
+    ds: Dataset, options: EncodeOptions | None = None, progress: Progress | None = None
+) -> Encoded:
+    """:func:`encode` a :class:`~wavetex.encoder.readers.Dataset` with its metadata."""
+    return encode(
+        ds.data,
+        options,
+        kind=ds.kind,
+        name=ds.name,
+        axes=ds.axes,
+        channel_names=ds.channel_names,
+        extra=ds.extra,
+        progress=progress,
+    )
 
 
 def _base_bytes(pyr: Pyramid, base_levels: int) -> int:
