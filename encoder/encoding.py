@@ -402,7 +402,12 @@ def encode(
                 "threshold": plan.threshold if math.isfinite(plan.threshold) else None,
             },
         )
+        del tree
         report(0.7, "measure")
+        if mode != "psnr":  # no second attempt: free the transform before decoding
+            pyr.details.clear()
+            pyr.averages.clear()
+            selectors.clear()
         stats = measure_error(source, iter_bands(container_from_blobs(manifest, blobs)), peak)
         if mode != "psnr" or stats["psnr"] is None or stats["psnr"] >= value:
             break
