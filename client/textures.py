@@ -1,5 +1,11 @@
 """Upload a container's blobs, byte for byte, as the textures the GLSL sampler reads.
 
+``upload(container, max_level=L)`` uploads only the prefix of each blob that levels
+``0..L`` read (:func:`wavetex.client.streaming.level_prefix`): a node texture is allocated
+with just the rows of its prefix (its width, hence every node's texel, unchanged), a base
+level above ``L`` or a texture with no prefix gets no texture (name 0, bound as "none"; the
+sampler never reads it at levels ``<= L``). Growing a view later means uploading again.
+
 Every texture has a sized internal format (the manifest's ``gl_internal_format``: R32F..
 RGBA32F, R16F..RGBA16F from GL_HALF_FLOAT, R8I..RGBA8I from GL_BYTE, RG32UI from
 GL_UNSIGNED_INT; integer ones through GL_*_INTEGER), one mip level and GL_NEAREST
@@ -15,6 +21,7 @@ import numpy as np
 from OpenGL import GL
 from OpenGL.raw.GL.VERSION import GL_1_0, GL_1_2
 
+from wavetex.client.streaming import full_bytes, level_prefix
 from wavetex.encoder.container import Container, Manifest, base_texture_size
 from wavetex.shaders import scale_uniform
 
@@ -58,12 +65,15 @@ def _target(m: Manifest) -> int:
 @dataclass(frozen=True)
 class Textures:
     """GL texture names of one container: ``base[L]`` for levels 0..b, ``children``, and
-    ``coeffs[t]`` for the manifest's ``coeff_textures[t]``."""
+    ``coeffs[t]`` for the manifest's ``coeff_textures[t]`` (0: not uploaded); they render
+    levels ``0..max_level``; ``nbytes``: the bytes uploaded."""
 
     manifest: Manifest
     base: tuple[int, ...]
     children: int
     coeffs: tuple[int, ...]
+    max_level: int
+    nbytes: int
 
     def bind(self, program: int) -> None:
         """Bind to units 0.. (base levels, children, coefficients) and set the sampler
@@ -90,16 +100,27 @@ class Textures:
         GL.glDeleteTextures(len(names), names)
 
 
-def _node_texture(container: Container, name: str) -> int:
+def _node_texture(container: Container, name: str, nbytes: int | None = None) -> int:
+    """Blob ``name`` whole, or its first ``nbytes`` (whole rows; 0: no texture)."""
     s = container.manifest.blobs[name]
-    size = (s.width, s.height, 1)
-    data = container.blob_bytes(name)
+    nbytes = s.nbytes if nbytes is None else nbytes
+    if nbytes == 0:
+        return 0
+    size = (s.width, nbytes // (s.nbytes // s.height), 1)
+    data = container.blob_bytes(name)[:nbytes]
     return _texture(GL.GL_TEXTURE_2D, s.gl_internal_format, s.dtype, s.components, size, data)
 
 
-def upload(container: Container) -> Textures:
-    """Create every texture of ``container`` in the current context."""
+def upload(container: Container, max_level: int | None = None) -> Textures:
+    """Create the textures of ``container`` in the current context: every blob whole
+    (``max_level=None``), or the prefix that renders levels ``0..max_level``."""
     m = container.manifest
+    if max_level is None:
+        need: dict[str, int] = {}
+        bases, max_level, nbytes = m.base_levels + 1, m.levels, full_bytes(m)
+    else:
+        prefix = level_prefix(m, max_level)
+        need, bases, nbytes = prefix.blobs, prefix.base_levels, prefix.nbytes
     spec, raw = m.blobs["base"], container.blob_bytes("base")
     base = tuple(
         _texture(
@@ -110,8 +131,10 @@ def upload(container: Container) -> Textures:
             base_texture_size(m.level_shape(level)),
             raw[start:end],
         )
+        if level < bases
+        else 0
         for level, (start, end) in enumerate(spec.level_ranges)
     )
-    children = _node_texture(container, "children")
-    coeffs = tuple(_node_texture(container, name) for name, *_ in m.coeff_textures)
-    return Textures(m, base, children, coeffs)
+    children = _node_texture(container, "children", need.get("children"))
+    coeffs = tuple(_node_texture(container, name, need.get(name)) for name, *_ in m.coeff_textures)
+    return Textures(m, base, children, coeffs, max_level, nbytes)

@@ -22,6 +22,7 @@ from typing import Any
 
 import numpy as np
 
+from wavetex.encoder.container import new_file_mode
 from wavetex.encoder.errors import InputError, WavetexError
 
 GROUP = "wavetex.commands"
@@ -321,6 +322,7 @@ def _atomic(path: Path, write: Callable[[str], None]) -> None:
     """Write through ``write(tmp)`` to a temporary name beside ``path``, then rename."""
     fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=path.suffix, dir=path.parent)
     os.close(fd)
+    os.chmod(tmp, new_file_mode())
     try:
         write(tmp)
         os.replace(tmp, path)

@@ -433,6 +433,14 @@ def node_blob_spec(array: NDArray, texel_ranges: Sequence[tuple[int, int]]) -> d
     }
 
 
+def new_file_mode() -> int:
+    """The mode a new file gets from ``open()`` under the current umask (mkstemp's temporary
+    files are 0600, and a user's outputs should not be)."""
+    umask = os.umask(0)
+    os.umask(umask)
+    return 0o666 & ~umask
+
+
 def write_container(
     path: str | os.PathLike[str], manifest: Manifest, blobs: dict[str, NDArray]
 ) -> None:
@@ -443,6 +451,7 @@ def write_container(
     data = serialize_container(manifest, blobs)
     p = Path(path)
     fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".part", dir=p.parent or ".")
+    os.chmod(tmp, new_file_mode())
     try:
         with os.fdopen(fd, "wb") as f:
             for chunk in data:

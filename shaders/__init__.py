@@ -75,8 +75,13 @@ def quad_sources(
     m: Manifest, filter: Filter = "nearest", version: str = GLSL_VERSION
 ) -> tuple[str, str]:
     """Vertex and fragment shader of the full-screen quad (``quad_fragment.glsl``)."""
-    vertex = f"#version {version}\n{_glsl('quad_vertex.glsl')}"
-    return vertex, sampler_source(m, filter, version) + _glsl("quad_fragment.glsl")
+    fragment = sampler_source(m, filter, version) + _glsl("quad_fragment.glsl")
+    return quad_vertex_source(version), fragment
+
+
+def quad_vertex_source(version: str = GLSL_VERSION) -> str:
+    """The full-screen quad's vertex shader (a 4-vertex triangle strip, no buffers)."""
+    return f"#version {version}\n{_glsl('quad_vertex.glsl')}"
 
 
 def scale_uniform(m: Manifest) -> NDArray[np.float32]:

@@ -1,12 +1,16 @@
-// Appended to the sampler: pixel (x, y) samples uv = ((x, y) + 0.5) / wt_quad_size, the
-// pixel centre; 3D datasets at uv.z = wt_quad_zw.x, 4D at (uv.z, uv.w) = wt_quad_zw.
+// Appended to the sampler: pixel (x, y) samples uv = ((x, y) + 0.5 + wt_quad_offset) /
+// wt_quad_size: the pixel centre over the whole texture, or, with wt_quad_size = (width,
+// height) / region extent and wt_quad_offset = region origin * wt_quad_size, over a region
+// (offset 0, the default: the whole texture); 3D datasets at uv.z = wt_quad_zw.x, 4D at
+// (uv.z, uv.w) = wt_quad_zw.
 uniform vec2 wt_quad_size;
+uniform vec2 wt_quad_offset;
 uniform vec2 wt_quad_zw;
 uniform int wt_quad_level;
 out vec4 wt_quad_color;
 
 void main() {
-    vec2 uv = gl_FragCoord.xy / wt_quad_size;
+    vec2 uv = (gl_FragCoord.xy + wt_quad_offset) / wt_quad_size;
 #if WT_DIMS == 1
     wt_quad_color = wt_sample_lod(uv.x, wt_quad_level);
 #elif WT_DIMS == 2

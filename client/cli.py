@@ -1,0 +1,242 @@
+"""``wavetex render``: draw a container with the GLSL sampler and write the frame.
+
+    wavetex render INPUT.wct [--scene quad|terrain|volume|brdf] -o OUT.png [--float OUT.npy]
+        [--width W] [--height H] [--filter nearest|linear] [--level auto|N]
+        [--region x0,y0,x1,y1] [--leading u0[,u1]] [--camera SPEC] [--frames N]
+
+The ``quad`` scene is an orthographic, texel-exact view: pixel ``(x, y)`` samples the pixel
+centre of ``region`` (normalized texture coordinates, x = the last array axis; default the
+whole dataset) with ``wt_sample_lod``; 3D/4D data at ``--leading`` coordinates of the
+leading array axes (default 0.5 each). Without ``--width``/``--height`` the frame has one
+texel of the rendered level per pixel (one given: the other keeps texels square).
+``--level auto`` renders the finest level the view can show
+(:func:`wavetex.client.streaming.quad_level`; without a size: the finest), ``--level N``
+level N; either way only the blob prefixes that level needs are uploaded.
+
+The other scenes are ``wavetex.client.scenes.render(scene, container, args)``, imported
+only for them; it returns ``(H, W, 4)`` uint8 RGBA (row 0 = top), written as the PNG, and
+its statistics (``ms_per_frame``, ``samples_per_second``, ``level``, ``bytes_uploaded``
+and ``texture_bytes``: the container's part of it).
+``args`` carries ``width``, ``height``, ``filter``, ``camera`` and ``frames`` as given
+(None: the scene's default) and ``level`` (None for auto: the finest); its ValueErrors
+(a container the scene does not draw, a bad camera) are user errors.
+
+Output (quad). ``--float``: the float32 readback ``(H, W, C)``, row 0 = the region's lowest
+y (array axis 0 ascending). PNG: the same rows top to bottom (a 2D image shows as its array
+does), 8 bits per channel, ``round(255 * clip(value / peak, 0, 1))`` with ``peak`` the
+source dtype's maximum for integer sources and the data range (max - min) for float
+sources (the manifest's ``stats.peak``, as PSNR uses it; negative values clip to 0).
+It prints the time per frame (quad: median of ``--frames`` finished draws after one
+warm-up), samples per second, and the bytes uploaded against a full upload of the container.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import statistics
+from collections.abc import Sequence
+from pathlib import Path
+from typing import NamedTuple
+
+import numpy as np
+from numpy.typing import NDArray
+
+from wavetex.client.streaming import FULL_REGION, Region, full_bytes, quad_level, texel_size
+from wavetex.encoder.cli import _atomic, _check_output, _write_image, run_command
+from wavetex.encoder.container import Container, Manifest
+from wavetex.encoder.errors import InputError
+
+SCENES = ("quad", "terrain", "volume", "brdf")
+MAX_SIZE = 16384
+
+
+class Frame(NamedTuple):
+    """A rendered frame: ``pixels`` ``(H, W, C)`` uint8 for the PNG (row 0 = top), the
+    float32 readback ``(H, W, C)`` (quad only), seconds per frame, samples per second,
+    container bytes uploaded, what was drawn (e.g. the level) and a note for the summary."""
+
+    pixels: NDArray[np.uint8]
+    image: NDArray[np.float32] | None
+    seconds: float
+    samples_per_second: float
+    uploaded: int
+    what: str
+    note: str = ""
+
+
+def _floats(text: str, what: str, count: int) -> tuple[float, ...]:
+    try:
+        values = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        raise InputError(f"{what} {text!r}: expected {count} comma-separated numbers") from None
+    if len(values) != count or not all(0.0 <= v <= 1.0 for v in values):
+        numbers = "a number" if count == 1 else f"{count} numbers"
+        raise InputError(f"{what} {text!r}: expected {numbers} in [0, 1]")
+    return values
+
+
+def _region(text: str | None) -> Region:
+    if text is None:
+        return FULL_REGION
+    x0, y0, x1, y1 = _floats(text, "--region", 4)
+    if not (x0 < x1 and y0 < y1):
+        raise InputError(f"--region {text!r}: needs x0 < x1 and y0 < y1")
+    return x0, y0, x1, y1
+
+
+def _level(text: str, m: Manifest) -> int | None:
+    """None for ``auto``, else the level, checked against ``0..h``."""
+    if text == "auto":
+        return None
+    try:
+        level = int(text)
+    except ValueError:
+        raise InputError(f"--level {text!r}: expected 'auto' or an integer") from None
+    if not 0 <= level <= m.levels:
+        raise InputError(f"--level {level} outside 0..{m.levels}")
+    return level
+
+
+def _size(
+    m: Manifest, args: argparse.Namespace, level: int | None, region: Region
+) -> tuple[tuple[int, int], int]:
+    """The quad's ``(width, height)`` and level (module docstring)."""
+    if args.width is None and args.height is None:
+        level = m.levels if level is None else level
+        size = texel_size(m, level, region)
+    else:
+        tx, ty = texel_size(m, m.levels, region)
+        if m.dims == 1:
+            size = (args.width or tx, args.height or 1)
+        else:
+            width = args.width or max(1, round(args.height * tx / ty))
+            size = (width, args.height or max(1, round(args.width * ty / tx)))
+        level = quad_level(m, size, region) if level is None else level
+    if max(size) > MAX_SIZE:
+        raise InputError(f"a {size[0]}x{size[1]} frame exceeds {MAX_SIZE} pixels a side")
+    return size, level
+
+
+def _render_quad(container: Container, args: argparse.Namespace) -> Frame:
+    m = container.manifest
+    if args.camera is not None:
+        raise InputError("the quad scene takes --region, not --camera")
+    region, level = _region(args.region), _level(args.level, m)
+    leading_count = max(m.dims - 2, 0)
+    leading = (0.5,) * leading_count
+    if args.leading is not None:
+        if not leading_count:
+            raise InputError(f"{m.dims}D data takes no --leading coordinates")
+        leading = _floats(args.leading, "--leading", leading_count)
+    size, level = _size(m, args, level, region)
+    from wavetex.client.context import GLUnavailable, HeadlessContext
+
+    try:
+        context = HeadlessContext()
+    except GLUnavailable as exc:
+        raise InputError(f"cannot render without OpenGL: {exc}") from None
+    try:
+        from wavetex.client.quad import QuadRenderer  # loads OpenGL: after the context
+
+        with QuadRenderer(container, args.filter or "nearest", max_level=level) as renderer:
+            image = renderer.render(size, level, leading, region)
+            seconds = renderer.frame_times(size, args.frames, level, leading, region)
+            uploaded = renderer.textures.nbytes
+    finally:
+        context.close()
+    median = statistics.median(seconds)
+    pixels = to_png_pixels(image, png_peak(m))
+    what = f"level {level}/{m.levels} {args.filter or 'nearest'}"
+    return Frame(pixels, image, median, size[0] * size[1] / median, uploaded, what)
+
+
+def _render_scene(container: Container, args: argparse.Namespace) -> Frame:
+    for name in ("float", "region", "leading"):
+        if getattr(args, name) is not None:
+            raise InputError(f"--{name} is for the quad scene only")
+    m = container.manifest
+    level = _level(args.level, m)
+    try:
+        scenes = importlib.import_module("wavetex.client.scenes")
+    except ImportError as exc:
+        raise InputError(
+            f"scene {args.scene!r} is not available: wavetex.client.scenes does not import ({exc})"
+        ) from None
+    given = {k: getattr(args, k) for k in ("width", "height", "filter", "camera", "frames")}
+    try:
+        pixels, stats = scenes.render(
+            args.scene, container, argparse.Namespace(**given, level=level)
+        )
+    except ValueError as exc:
+        raise InputError(f"scene {args.scene!r}: {exc}") from None
+    what = f"level {stats['level']}/{m.levels} {stats.get('filter', '')}".rstrip()
+    uploaded = stats.get("texture_bytes", stats["bytes_uploaded"])
+    other = stats["bytes_uploaded"] - uploaded
+    note = f", +{other} other bytes (meshes)" if other else ""
+    seconds = stats["ms_per_frame"] / 1e3
+    return Frame(pixels, None, seconds, stats["samples_per_second"], uploaded, what, note)
+
+
+def to_png_pixels(image: NDArray[np.float32], peak: float) -> NDArray[np.uint8]:
+    """``(H, W, C)`` values -> 8-bit: ``round(255 * clip(value / peak, 0, 1))``."""
+    return np.rint(np.clip(image / np.float32(peak), 0.0, 1.0) * 255).astype(np.uint8)
+
+
+def png_peak(m: Manifest) -> float:
+    """What maps to 255: the source dtype's maximum (integer sources), else the data range
+    (``stats.peak``; 1 when absent)."""
+    dtype = np.dtype(m.source_dtype)
+    if np.issubdtype(dtype, np.integer):
+        return float(np.iinfo(dtype).max)
+    return float(m.stats.get("peak") or 1.0)
+
+
+def render_main(argv: Sequence[str]) -> int:
+    """``wavetex render INPUT.wct -o OUT.png [options]`` (module docstring)."""
+    p = argparse.ArgumentParser(prog="wavetex render", description="Render a .wct container")
+    p.add_argument("input", type=Path)
+    p.add_argument("--scene", default="quad", help=f"{' | '.join(SCENES)} (default quad)")
+    p.add_argument("-o", "--output", required=True, type=Path, help="output .png")
+    p.add_argument("--float", type=Path, metavar="OUT.npy", help="also the float32 readback")
+    p.add_argument("--width", type=int)
+    p.add_argument("--height", type=int)
+    p.add_argument("--filter", choices=["nearest", "linear"], help="default: quad nearest")
+    p.add_argument("--level", default="auto", metavar="auto|N")
+    p.add_argument("--region", metavar="x0,y0,x1,y1", help="quad: normalized, texture order")
+    p.add_argument("--leading", metavar="u0[,u1]", help="quad: 3D/4D slice coordinates")
+    p.add_argument("--camera", help="camera of the 3D scenes (see wavetex.client.scenes)")
+    p.add_argument("--frames", type=int, default=3, help="timed frames (median)")
+    args = p.parse_args(argv)
+
+    def body() -> int:
+        if args.scene not in SCENES:
+            raise InputError(f"unknown scene {args.scene!r} (scenes: {', '.join(SCENES)})")
+        if args.frames < 1:
+            raise InputError(f"--frames {args.frames} must be >= 1")
+        for name in ("width", "height"):
+            value = getattr(args, name)
+            if value is not None and not 1 <= value <= MAX_SIZE:
+                raise InputError(f"--{name} {value} outside 1..{MAX_SIZE}")
+        _check_output(args.output, (".png",))
+        if args.float is not None:
+            _check_output(args.float, (".npy",))
+        container = Container.open(args.input)
+        m = container.manifest
+        render = _render_quad if args.scene == "quad" else _render_scene
+        frame = render(container, args)
+        _atomic(args.output, lambda tmp: _write_image(tmp, frame.pixels))
+        if args.float is not None and frame.image is not None:
+            image = frame.image
+            _atomic(args.float, lambda tmp: np.save(tmp, image))
+        height, width = frame.pixels.shape[:2]
+        full, rate = full_bytes(m), frame.samples_per_second / 1e6
+        print(
+            f"{args.output}: {args.scene} {width}x{height} {frame.what}, "
+            f"{frame.seconds * 1e3:.2f} ms/frame, {rate:.2f} M samples/s, "
+            f"uploaded {frame.uploaded} of {full} bytes ({100 * frame.uploaded / full:.1f}%)"
+            f"{frame.note}"
+        )
+        return 0
+
+    return run_command(body)

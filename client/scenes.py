@@ -1,0 +1,511 @@
+"""The paper's three applications, rendered headless with pyrender on EGL.
+
+``render(scene, container, args)`` draws one of :data:`SCENES` with the container sampled
+per fragment by the GLSL sampler (``wt_sample_lod``) through :class:`WavetexRenderer`;
+the rest of each scene (a floor) is lit by pyrender's own shader. World space: z up, each
+scene's object fits in about [-1, 1]^3; pyrender's cameras look down their -z axis.
+
+- ``terrain``: a DEM (``args.dem``: SRTM ``.hgt``, ``.npy``/``.npz`` array, or an image;
+  default matplotlib's ``jacksboro_fault_dem.npz``) as a grid mesh with exaggerated
+  elevation, textured with a 2D image container (uv over [0, 1], image row 0 = the DEM's
+  row 0 = north = +y), Lambert-lit by a directional light.
+- ``volume``: a 3D container drawn as ``args.slices`` view-aligned quads between the near
+  and far depth of its box, back to front, premultiplied alpha, through the transfer
+  function :func:`transfer_function` (``shaders/scene_volume.glsl``).
+- ``brdf``: a sphere shaded per pixel from a BRDF container (``extra["brdf"]``: the 3D
+  isotropic (theta_h, theta_d, phi_d) or 4D (theta_h, phi_h, theta_d, phi_d) grid) under a
+  point and a directional light: ``f(wi, wo) cos(theta_i) radiance`` per light, with
+  ``wi, wo`` in the frame (tangent along the parallels, bitangent, normal) and the table
+  coordinates of :func:`wavetex.encoder.brdf.brdf_coords` ported to GLSL
+  (:func:`brdf_coords_source`).
+
+Renders are ``(H, W, 4)`` uint8 RGBA, row 0 = the top row.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import time
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyrender
+import trimesh
+from numpy.typing import NDArray
+from OpenGL import EGL, GL
+from pyrender.constants import MAX_N_LIGHTS, RenderFlags
+
+from wavetex.client.context import HeadlessContext
+from wavetex.client.scene_renderer import Shading, WavetexRenderer, scene_glsl
+from wavetex.client.textures import Textures, upload
+from wavetex.encoder import brdf
+from wavetex.encoder.container import Container, Manifest
+from wavetex.encoder.readers import read_dataset
+from wavetex.shaders import Filter, sampler_source
+
+SCENES = ("terrain", "volume", "brdf")
+BACKGROUND = (0.06, 0.07, 0.09, 1.0)
+AMBIENT = (0.12, 0.12, 0.14)
+# light direction = towards the light (world), color, intensity (pyrender units)
+TERRAIN_LIGHT = ((-0.45, 0.55, 0.70), (1.0, 0.97, 0.92), 2.6)
+BRDF_POINT_LIGHT = ((2.2, -2.0, 2.6), (1.0, 0.95, 0.9), 14.0)  # position, color, intensity
+BRDF_DIRECTIONAL_LIGHT = ((-1.0, -0.7, 0.4), (0.75, 0.85, 1.0), 1.2)
+VOLUME_OPACITY = 0.35  # alpha at v = 1 for slices REFERENCE_SPACING apart
+VOLUME_LOW = (0.55, 0.12, 0.05)  # transfer function color at v = 0
+VOLUME_HIGH = (1.0, 0.93, 0.80)  # ... and at v = 1
+REFERENCE_SPACING = 1.0 / 64
+AXIS_COMPONENT = {"theta_h": "a.x", "phi_h": "a.y", "theta_d": "a.z", "phi_d": "a.w"}
+DEFAULT_DEM = ("sample_data", "jacksboro_fault_dem.npz")
+
+
+@dataclass(frozen=True)
+class Camera:
+    """A view in world units: ``eye`` looks at ``target``, ``up`` roughly up; perspective
+    with a vertical field of ``yfov`` degrees, or orthographic of half-height ``ortho``."""
+
+    eye: tuple[float, float, float]
+    target: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    up: tuple[float, float, float] = (0.0, 0.0, 1.0)
+    yfov: float = 35.0
+    ortho: float | None = None
+
+    @classmethod
+    def parse(cls, text: str) -> Camera:
+        """``"ex,ey,ez"`` or ``"ex,ey,ez,tx,ty,tz"``."""
+        values = [float(v) for v in text.split(",")]
+        if len(values) not in (3, 6):
+            raise ValueError(f"camera {text!r}: give ex,ey,ez or ex,ey,ez,tx,ty,tz")
+        return cls(eye=tuple(values[:3]), target=tuple(values[3:]) or (0.0, 0.0, 0.0))  # type: ignore[arg-type]
+
+    def pose(self) -> NDArray[np.float64]:
+        return look_at(self.eye, self.target, self.up)
+
+    def pyrender_camera(self, aspect: float) -> pyrender.Camera:
+        if self.ortho is not None:
+            return pyrender.OrthographicCamera(self.ortho * aspect, self.ortho, 0.05, 50.0)
+        return pyrender.PerspectiveCamera(np.radians(self.yfov), 0.05, 50.0, aspect)
+
+
+@dataclass(frozen=True, kw_only=True)
+class SceneArgs:
+    """What :func:`render` reads from its ``args`` (any object with some of these
+    attributes, e.g. an ``argparse.Namespace``; missing ones take these defaults)."""
+
+    width: int = 640
+    height: int = 480
+    filter: Filter = "linear"
+    level: int | None = None  # None: the finest
+    camera: Camera | str | None = None  # None: the scene's default view
+    dem: str | os.PathLike[str] | None = None  # terrain; None: matplotlib's jacksboro DEM
+    grid: int = 257  # terrain: vertices along the DEM's longer side (odd: a centre vertex)
+    relief: float = 0.35  # terrain: elevation range in world units (the width is 2)
+    slices: int = 128  # volume
+    window: tuple[float, float] | None = None  # volume: data values mapped to v = 0, 1
+    exposure: float = 1.0  # brdf
+    floor: bool = True  # a pyrender-lit floor under the volume and the sphere
+    frames: int = 1  # timed frames after the first (which compiles and uploads)
+
+
+@dataclass
+class _Built:
+    scene: pyrender.Scene
+    shaded: list[tuple[pyrender.Mesh, Shading]]
+    mesh_bytes: int
+    stats: dict[str, Any] = field(default_factory=dict)
+
+
+def look_at(eye: Sequence[float], target: Sequence[float], up: Sequence[float]) -> NDArray:
+    """A camera/light pose (4, 4) float64: columns right, up, back (-z looks at target), eye."""
+    eye_, target_ = np.asarray(eye, float), np.asarray(target, float)
+    back = eye_ - target_
+    back /= np.linalg.norm(back)
+    right = np.cross(np.asarray(up, float), back)
+    if np.linalg.norm(right) < 1e-9:  # looking along up
+        right = np.cross((0.0, 1.0, 0.0), back)
+    right /= np.linalg.norm(right)
+    pose = np.eye(4)
+    pose[:3, :3] = np.stack([right, np.cross(back, right), back], axis=1)
+    pose[:3, 3] = eye_
+    return pose
+
+
+def _glsl_float(value: float) -> str:
+    return f"{float(value):.9e}"
+
+
+def _fragment(m: Manifest, filter: Filter, *parts: str) -> str:
+    """Sampler of ``m``, the scene defines and ``scene_common.glsl``, then ``parts``."""
+    defines = (
+        f"#define WT_MAX_LIGHTS {MAX_N_LIGHTS}\n#define WT_HORIZON {_glsl_float(brdf.HORIZON)}\n"
+    )
+    return sampler_source(m, filter) + defines + scene_glsl("scene_common.glsl") + "".join(parts)
+
+
+def _level(m: Manifest, level: int | None) -> int:
+    return m.levels if level is None else int(level)
+
+
+def _value_scale(m: Manifest) -> float:
+    """1 / the dtype maximum for integer sources (8-bit images: 1/255), else 1."""
+    dtype = np.dtype(m.source_dtype)
+    return 1.0 / float(np.iinfo(dtype).max) if np.issubdtype(dtype, np.integer) else 1.0
+
+
+def _mesh(material: pyrender.Material | None = None, **arrays: NDArray) -> pyrender.Mesh:
+    return pyrender.Mesh([pyrender.Primitive(**arrays, material=material)])
+
+
+def _floor(z: float) -> pyrender.Mesh:
+    box = trimesh.creation.box(extents=(8.0, 8.0, 0.02))
+    box.apply_translation((0.0, 0.0, z - 0.01))
+    material = pyrender.MetallicRoughnessMaterial(
+        baseColorFactor=(0.55, 0.55, 0.58, 1.0), metallicFactor=0.0, roughnessFactor=0.9
+    )
+    return pyrender.Mesh.from_trimesh(box, material=material, smooth=False)
+
+
+def _light(scene: pyrender.Scene, towards: Sequence[float], color: Sequence[float], i: float):
+    scene.add(pyrender.DirectionalLight(color=np.asarray(color), intensity=i),
+              pose=look_at(towards, (0.0, 0.0, 0.0), (0.0, 0.0, 1.0)))  # fmt: skip
+
+
+def _new_scene(camera: Camera, aspect: float) -> pyrender.Scene:
+    scene = pyrender.Scene(bg_color=BACKGROUND, ambient_light=AMBIENT)
+    scene.add(camera.pyrender_camera(aspect), pose=camera.pose())
+    return scene
+
+
+def _camera(value: Camera | str | None, default: Camera) -> Camera:
+    if value is None:
+        return default
+    return Camera.parse(value) if isinstance(value, str) else value
+
+
+# ---- terrain ----
+
+
+def load_dem(path: str | os.PathLike[str] | None = None) -> NDArray[np.float64]:
+    """Elevation ``(rows, cols)`` float64, row 0 = north (the top of an image), from an SRTM
+    ``.hgt`` (voids become the lowest valid value), ``.npy``, ``.npz`` (key ``elevation`` or
+    the first array) or an image (mean of its color channels). ``None``: matplotlib's
+    ``jacksboro_fault_dem.npz``."""
+    if path is None:
+        import matplotlib
+
+        path = Path(matplotlib.get_data_path()).joinpath(*DEFAULT_DEM)
+    text = os.fspath(path)
+    if text.endswith(".npz"):
+        with np.load(text) as z:
+            data = z["elevation"] if "elevation" in z.files else z[z.files[0]]
+    elif text.endswith(".npy"):
+        data = np.load(text)
+    else:
+        dataset = read_dataset(text)
+        data = dataset.data[..., :3].astype(float).mean(axis=-1)
+        void = dataset.extra.get("void_value")
+        if void is not None:
+            data[dataset.data[..., 0] == void] = np.nan
+    data = np.asarray(data, float).squeeze()
+    if data.ndim == 3:
+        data = data[..., :3].mean(axis=-1)
+    if data.ndim != 2 or min(data.shape) < 2:
+        raise ValueError(f"{text}: a DEM must be a 2D array, got shape {data.shape}")
+    return np.where(np.isfinite(data), data, np.nanmin(data))
+
+
+def _resample(a: NDArray, rows: int, cols: int) -> NDArray:
+    """Box-reduce by the integer factor that fits, then bilinear to ``(rows, cols)``, the
+    corner samples on the corners."""
+    k = min(a.shape[0] // rows, a.shape[1] // cols)
+    if k > 1:
+        h, w = a.shape[0] // k * k, a.shape[1] // k * k
+        a = a[:h, :w].reshape(h // k, k, w // k, k).mean(axis=(1, 3))
+    y, x = np.linspace(0, a.shape[0] - 1, rows), np.linspace(0, a.shape[1] - 1, cols)
+    y0 = np.minimum(y.astype(int), a.shape[0] - 2)[:, None]
+    x0 = np.minimum(x.astype(int), a.shape[1] - 2)[None, :]
+    fy, fx = y[:, None] - y0, x[None, :] - x0
+    top = a[y0, x0] * (1 - fx) + a[y0, x0 + 1] * fx
+    bottom = a[y0 + 1, x0] * (1 - fx) + a[y0 + 1, x0 + 1] * fx
+    return top * (1 - fy) + bottom * fy
+
+
+def terrain_mesh(
+    dem: NDArray, grid: int = 257, relief: float = 0.35
+) -> tuple[NDArray, NDArray, NDArray, NDArray]:
+    """The elevation mesh of ``dem`` (rows, cols), row 0 = north: ``(positions (V, 3),
+    normals (V, 3), uv (V, 2) float32, faces (F, 3) uint32)``. Vertices are row-major over
+    ``(ny, nx)`` (odd sizes, ``grid`` along the longer side); vertex ``(i, j)`` sits at
+    ``x = (2 j/(nx-1) - 1) sx, y = (1 - 2 i/(ny-1)) sy`` (the longer side spans [-1, 1]),
+    ``z`` = elevation scaled to ``[0, relief]``, ``uv = (j/(nx-1), i/(ny-1))`` (texture
+    order: x = image column, y = image row)."""
+    rows, cols = dem.shape
+    long = max(rows, cols)
+    ny, nx = (max(3, round(grid * s / long)) | 1 for s in (rows, cols))
+    z = _resample(dem, ny, nx)
+    span = float(np.ptp(z)) or 1.0
+    u, v = np.meshgrid(np.linspace(0, 1, nx), np.linspace(0, 1, ny))
+    sx, sy = cols / long, rows / long
+    positions = np.stack([(2 * u - 1) * sx, (1 - 2 * v) * sy, (z - z.min()) / span * relief], -1)
+    i, j = np.meshgrid(np.arange(ny - 1), np.arange(nx - 1), indexing="ij")
+    a = (i * nx + j).ravel()
+    faces = np.concatenate(
+        [np.stack([a, a + nx, a + 1], -1), np.stack([a + nx, a + nx + 1, a + 1], -1)]
+    )
+    positions = positions.reshape(-1, 3)
+    normals = trimesh.Trimesh(positions, faces, process=False).vertex_normals
+    uv = np.stack([u, v], -1).reshape(-1, 2)
+    return (positions.astype(np.float32), np.asarray(normals, np.float32),
+            uv.astype(np.float32), faces.astype(np.uint32))  # fmt: skip
+
+
+def _terrain(container: Container, textures: Textures, a: SceneArgs) -> _Built:
+    m = container.manifest
+    if m.dims != 2:
+        raise ValueError(f"the terrain scene drapes a 2D image container, not {m.dims}D")
+    positions, normals, uv, faces = terrain_mesh(load_dem(a.dem), a.grid, a.relief)
+    centre = positions[len(positions) // 2]
+    default = Camera(eye=tuple(centre + 2.75 * np.array([0.22, -0.76, 0.62])), target=tuple(centre))
+    scene = _new_scene(_camera(a.camera, default), a.width / a.height)
+    _light(scene, *TERRAIN_LIGHT)
+    mesh = _mesh(positions=positions, normals=normals, texcoord_0=uv, indices=faces)
+    scene.add(mesh)
+    uniforms = {"wt_level": _level(m, a.level), "wt_value_scale": _value_scale(m)}
+    shading = Shading(_fragment(m, a.filter, scene_glsl("scene_terrain.glsl")), textures, uniforms)
+    size = sum(x.nbytes for x in (positions, normals, uv, faces))
+    ny = int(np.count_nonzero(uv[:, 0] == 0))
+    return _Built(scene, [(mesh, shading)], size, {"grid": [ny, len(uv) // ny]})
+
+
+# ---- volume ----
+
+
+def volume_box(m: Manifest) -> NDArray[np.float64]:
+    """(3, 3) float64, column i = the world vector spanning array axis i of the volume:
+    ``world = box @ (u - 0.5)`` for normalized array coordinates ``u``. Axis directions and
+    voxel sizes come from ``extra["affine"]`` (or ``extra["spacing"]``), scaled so that the
+    longest edge is 2."""
+    extra = m.extra
+    if "affine" in extra:
+        axes = np.asarray(extra["affine"], float)[:3, :3]
+    else:
+        axes = np.diag(np.asarray(extra.get("spacing", (1.0, 1.0, 1.0)), float))
+    box = axes * np.asarray(m.shape, float)[None, :]
+    return box * (2.0 / np.linalg.norm(box, axis=0).max())
+
+
+def world_to_texture(box: NDArray) -> NDArray[np.float64]:
+    """(4, 4): world position -> texture-order volume coordinates (x = array axis 2)."""
+    out = np.eye(4)
+    out[:3, :3] = np.linalg.inv(box)[::-1]
+    out[:3, 3] = 0.5
+    return out
+
+
+def transfer_function(
+    values: NDArray, window: tuple[float, float], spacing_ratio: float,
+    opacity: float = VOLUME_OPACITY,
+) -> NDArray[np.float64]:  # fmt: skip
+    """The volume transfer function (as ``scene_volume.glsl``): premultiplied RGBA
+    ``(..., 4)`` of data ``values`` (...): ``v = clamp((value - lo) / (hi - lo), 0, 1)``,
+    ``alpha = 1 - (1 - opacity v^2) ** spacing_ratio``, color ``mix(VOLUME_LOW,
+    VOLUME_HIGH, v)``; ``spacing_ratio`` = slice spacing / :data:`REFERENCE_SPACING`."""
+    lo, hi = window
+    v = np.clip((np.asarray(values, float) - lo) / (hi - lo), 0.0, 1.0)[..., None]
+    alpha = 1.0 - (1.0 - opacity * v * v) ** spacing_ratio
+    color = np.asarray(VOLUME_LOW) * (1 - v) + np.asarray(VOLUME_HIGH) * v
+    return np.concatenate([color * alpha, alpha], axis=-1)
+
+
+def auto_window(container: Container) -> tuple[float, float]:
+    """A transfer function window from the finest base level (a small box-filtered copy):
+    ``(0.25 hi, hi)``, ``hi`` its 99.5th percentile."""
+    m = container.manifest
+    values = container.base_level(m.base_levels)[..., 0]
+    hi = float(np.percentile(values, 99.5)) or 1.0
+    return 0.25 * hi, hi
+
+
+def view_slices(
+    box: NDArray, pose: NDArray, count: int, znear: float = 0.05
+) -> tuple[NDArray, NDArray, float]:
+    """``count`` quads perpendicular to the view direction of camera ``pose`` between the
+    near and far depth of the box (centred at the origin), farthest first, each covering
+    the box's bounding sphere: ``(positions (4 count, 3) float32, faces (2 count, 3)
+    uint32, spacing)`` with ``spacing`` the depth between slices (world units)."""
+    right, up, forward, eye = pose[:3, 0], pose[:3, 1], -pose[:3, 2], pose[:3, 3]
+    corners = np.stack(np.meshgrid(*[(-0.5, 0.5)] * 3, indexing="ij"), -1).reshape(-1, 3) @ box.T
+    radius = float(np.linalg.norm(corners, axis=1).max())
+    depth = (corners - eye) @ forward
+    near, far = max(float(depth.min()), 1.01 * znear), float(depth.max())
+    spacing = (far - near) / count
+    depths = far - (np.arange(count) + 0.5) * spacing
+    centres = (depths - (-eye) @ forward)[:, None] * forward  # the box centre's projections
+    offsets = np.array([(-1, -1), (1, -1), (1, 1), (-1, 1)], float) * radius
+    positions = centres[:, None, :] + offsets[None, :, :1] * right + offsets[None, :, 1:] * up
+    base = 4 * np.arange(count)[:, None]
+    faces = np.concatenate([base + (0, 1, 2), base + (0, 2, 3)], axis=1).reshape(-1, 3)
+    return positions.reshape(-1, 3).astype(np.float32), faces.astype(np.uint32), spacing
+
+
+def _volume(container: Container, textures: Textures, a: SceneArgs) -> _Built:
+    m = container.manifest
+    if m.dims != 3:
+        raise ValueError(f"the volume scene renders a 3D container, not {m.dims}D")
+    box = volume_box(m)
+    camera = _camera(a.camera, Camera(eye=(-1.7, 2.5, 1.3)))
+    scene = _new_scene(camera, a.width / a.height)
+    _light(scene, *TERRAIN_LIGHT)
+    positions, faces, spacing = view_slices(box, camera.pose(), a.slices)
+    # pyrender draws meshes with alpha < 1 after the solid ones
+    material = pyrender.MetallicRoughnessMaterial(alphaMode="BLEND", baseColorFactor=(1, 1, 1, 0.5))
+    mesh = _mesh(material, positions=positions, indices=faces)
+    scene.add(mesh)
+    if a.floor:
+        corners = np.abs(box).sum(axis=1) / 2
+        scene.add(_floor(-float(corners[2]) - 0.02))
+    window = a.window or auto_window(container)
+    uniforms = {
+        "wt_level": _level(m, a.level),
+        "wt_world_to_tex": world_to_texture(box),
+        "wt_window": np.asarray(window, float),
+        "wt_opacity": VOLUME_OPACITY,
+        "wt_spacing_ratio": spacing / REFERENCE_SPACING,
+        "wt_low_color": np.asarray(VOLUME_LOW),
+        "wt_high_color": np.asarray(VOLUME_HIGH),
+    }
+    fragment = _fragment(m, a.filter, scene_glsl("scene_volume.glsl"))
+    shading = Shading(fragment, textures, uniforms, blend="premultiplied")
+    stats = {"slices": a.slices, "slice_spacing": spacing, "window": [float(w) for w in window]}
+    return _Built(scene, [(mesh, shading)], positions.nbytes + faces.nbytes, stats)
+
+
+# ---- brdf ----
+
+
+def brdf_coords_source(kind_info: dict[str, Any]) -> str:
+    """GLSL (no ``#version``) defining ``vec4 wt_brdf_coords(vec3 wi, vec3 wo)``: the table
+    coordinates of :func:`wavetex.encoder.brdf.brdf_coords` for ``kind_info`` (a table's
+    ``extra["brdf"]``) in TEXTURE order (x = the last table axis), unused components 0, and
+    ``WT_BRDF_SWIZZLE`` (``xyz`` or ``xyzw``) selecting the table's components."""
+    axes = kind_info["axes"]
+    terms = [
+        f"wt_brdf_axis({AXIS_COMPONENT[ax['name']]}, {_glsl_float(ax['size'])}, "
+        f"{_glsl_float(ax['max'])}, {str(ax['spacing'] == 'square').lower()}, "
+        f"{str(bool(ax['periodic'])).lower()})"
+        for ax in reversed(axes)
+    ]
+    terms += ["0.0"] * (4 - len(terms))
+    head = f"#define WT_BRDF_COORDS(a) vec4({', '.join(terms)})\n"
+    head += f"#define WT_BRDF_SWIZZLE {'xyzw'[: len(axes)]}\n"
+    return head + scene_glsl("scene_brdf_coords.glsl")
+
+
+def _brdf(container: Container, textures: Textures, a: SceneArgs) -> _Built:
+    m = container.manifest
+    info = m.extra.get("brdf")
+    if info is None or len(info["axes"]) != m.dims or m.dims not in (3, 4):
+        raise ValueError("the brdf scene needs a BRDF table container (extra['brdf'], 3D or 4D)")
+    camera = _camera(a.camera, Camera(eye=(0.0, -4.0, 1.3), target=(0.0, 0.0, -0.1)))
+    scene = _new_scene(camera, a.width / a.height)
+    position, color, intensity = BRDF_POINT_LIGHT
+    light = pyrender.PointLight(color=np.asarray(color), intensity=intensity)
+    scene.add(light, pose=look_at(position, (0.0, 0.0, 0.0), (0.0, 0.0, 1.0)))
+    _light(scene, *BRDF_DIRECTIONAL_LIGHT)
+    sphere = trimesh.creation.icosphere(subdivisions=5, radius=1.0)
+    positions = np.asarray(sphere.vertices, np.float32)
+    normals = positions / np.linalg.norm(positions, axis=1, keepdims=True)
+    faces = np.asarray(sphere.faces, np.uint32)
+    mesh = _mesh(positions=positions, normals=normals, indices=faces)
+    scene.add(mesh)
+    if a.floor:
+        scene.add(_floor(-1.0))
+    uniforms = {
+        "wt_level": _level(m, a.level),
+        "wt_pole": np.array([0.0, 0.0, 1.0]),
+        "wt_exposure": float(a.exposure),
+    }
+    parts = (brdf_coords_source(info), scene_glsl("scene_brdf.glsl"))
+    shading = Shading(_fragment(m, a.filter, *parts), textures, uniforms, samples_per_fragment=2)
+    stats = {"parameterization": info["parameterization"]}
+    return _Built(scene, [(mesh, shading)], positions.nbytes * 2 + faces.nbytes, stats)
+
+
+_BUILDERS = {"terrain": _terrain, "volume": _volume, "brdf": _brdf}
+
+
+@contextlib.contextmanager
+def _context() -> Iterator[None]:
+    """The current GL context, or a new headless one for the call."""
+    if EGL.eglGetCurrentContext():
+        yield
+        return
+    with HeadlessContext():
+        yield
+
+
+def _scene_args(args: Any) -> SceneArgs:
+    if isinstance(args, SceneArgs):
+        return args
+    given = {f.name: getattr(args, f.name) for f in fields(SceneArgs) if hasattr(args, f.name)}
+    return SceneArgs(**{k: v for k, v in given.items() if v is not None or k == "level"})
+
+
+def render(
+    scene: str, container: Container, args: Any = None
+) -> tuple[NDArray[np.uint8], dict[str, Any]]:
+    """Render ``scene`` (one of :data:`SCENES`) of ``container`` as ``(height, width, 4)``
+    uint8 RGBA (row 0 = top) with statistics: ``first_frame_ms`` (compiles shaders),
+    ``ms_per_frame`` (mean of ``args.frames`` more, readback included), ``fragments``
+    (that ran the sampler, per frame, from GL_SAMPLES_PASSED), ``samples_per_frame`` and
+    ``samples_per_second`` (``wt_sample`` calls; linear filtering walks ``2**n`` texels
+    each), ``bytes_uploaded`` (texture + mesh), ``texture_bytes``, plus per-scene facts.
+    ``args``: see :class:`SceneArgs`. Uses the current GL context, else a headless one."""
+    if scene not in SCENES:
+        raise ValueError(f"unknown scene {scene!r} (one of {', '.join(SCENES)})")
+    a = _scene_args(args if args is not None else SceneArgs())
+    with _context():
+        textures = upload(container)
+        renderer = WavetexRenderer(a.width, a.height)
+        try:
+            built = _BUILDERS[scene](container, textures, a)
+            for mesh, shading in built.shaded:
+                renderer.shade(mesh, shading)
+            flags = RenderFlags.OFFSCREEN | RenderFlags.RGBA
+            start = time.perf_counter()
+            color, _ = renderer.render(built.scene, flags)
+            first = time.perf_counter() - start
+            fragments, samples = renderer.take_fragments()
+            frames = max(int(a.frames), 0)
+            start = time.perf_counter()
+            for _ in range(frames):
+                color, _ = renderer.render(built.scene, flags)
+            seconds = (time.perf_counter() - start) / frames if frames else first
+            if frames:
+                fragments, samples = (x // frames for x in renderer.take_fragments())
+            error = GL.glGetError()
+            if error != GL.GL_NO_ERROR:
+                raise RuntimeError(f"OpenGL error {error:#x} rendering {scene}")
+        finally:
+            renderer.delete()
+            textures.delete()
+    texture_bytes = sum(spec.nbytes for spec in container.manifest.blobs.values())
+    stats = {
+        "scene": scene,
+        "width": a.width,
+        "height": a.height,
+        "filter": a.filter,
+        "level": _level(container.manifest, a.level),
+        "first_frame_ms": 1e3 * first,
+        "ms_per_frame": 1e3 * seconds,
+        "fragments": fragments,
+        "samples_per_frame": samples,
+        "samples_per_second": samples / seconds if seconds > 0 else 0.0,
+        "bytes_uploaded": texture_bytes + built.mesh_bytes,
+        "texture_bytes": texture_bytes,
+        **built.stats,
+    }
+    return np.ascontiguousarray(color), stats

@@ -1,0 +1,289 @@
+"""``wavetex render``: the quad scene's PNG and float output against the reference decoder,
+the auto level and prefix upload it reports, one-line errors that leave no file, and the
+dispatch to ``wavetex.client.scenes``."""
+
+from __future__ import annotations
+
+import argparse
+import re
+import subprocess
+import sys
+from importlib.metadata import entry_points
+from pathlib import Path
+from types import ModuleType, SimpleNamespace
+
+import numpy as np
+import pytest
+
+from wavetex.client.cli import png_peak, render_main, to_png_pixels
+from wavetex.client.context import HeadlessContext
+from wavetex.client.streaming import full_bytes, level_prefix
+from wavetex.encoder.container import Container
+from wavetex.encoder.decoder import sample
+from wavetex.encoder.encoding import EncodeOptions, encode
+
+# As in test_quad.py: the shader picks the reference's texels and sums in its order, so
+# only float32 rounding of values of the order of the range differs (~1e-7 of it).
+TOLERANCE = 1e-5
+
+
+def _write(path: Path, data: np.ndarray, options: EncodeOptions) -> Path:
+    encode(data, options).write(str(path))
+    return path
+
+
+@pytest.fixture(scope="module")
+def files(tmp_path_factory: pytest.TempPathFactory) -> SimpleNamespace:
+    """An RGB u8 image 48 x 64 (h = 6, b = 2) and a float volume 12 x 16 x 20 (h = 5)."""
+    d = tmp_path_factory.mktemp("wct")
+    rng = np.random.default_rng(5)
+    y, x = np.meshgrid(np.linspace(0, 3, 48), np.linspace(0, 3, 64), indexing="ij")
+    smooth = np.stack([np.sin(x + 2 * y + c) for c in range(3)], axis=-1) * 100 + 128
+    image = np.clip(smooth + 60 * rng.random(smooth.shape) * (x < 1.5)[..., None], 0, 255)
+    grids = np.meshgrid(*[np.linspace(0, 2, s) for s in (12, 16, 20)], indexing="ij")
+    volume = (np.sin(sum(grids)) + 0.3 * rng.random(grids[0].shape))[..., None]
+    return SimpleNamespace(
+        image=_write(d / "image.wct", image.astype(np.uint8), EncodeOptions(base_levels=2)),
+        volume=_write(d / "volume.wct", volume.astype(np.float32), EncodeOptions(threshold=0.01)),
+    )
+
+
+def _run(capsys: pytest.CaptureFixture[str], *argv: object) -> tuple[int, str, str]:
+    rc = render_main([str(a) for a in argv])
+    out, err = capsys.readouterr()
+    return rc, out, err
+
+
+def _read_png(path: Path) -> np.ndarray:
+    import OpenImageIO as oiio
+
+    image = oiio.ImageInput.open(str(path))
+    assert image is not None and image.spec().format == oiio.UINT8
+    pixels = image.read_image(oiio.UINT8)
+    image.close()
+    assert isinstance(pixels, np.ndarray)
+    return pixels
+
+
+VIEWS = {  # file, extra arguments, (width, height), level, leading, region
+    "whole": ("image", [], (64, 48), 6, (), (0, 0, 1, 1)),
+    "region-level-4": (
+        "image",
+        ["--region", "0.25,0.5,0.75,1", "--level", "4"],
+        (8, 6),
+        4,
+        (),
+        (0.25, 0.5, 0.75, 1),
+    ),
+    "coarse-level-1": ("image", ["--level", "1"], (2, 2), 1, (), (0, 0, 1, 1)),
+    "auto-from-width": ("image", ["--width", "16"], (16, 12), 4, (), (0, 0, 1, 1)),
+    "zoom-in-auto": ("image", ["--width", "128", "--height", "96"], (128, 96), 6, (), (0, 0, 1, 1)),
+    "volume-slice": (
+        "volume",
+        ["--leading", "0.3125", "--region", "0,0.5,1,1"],
+        (20, 8),
+        5,
+        (0.3125,),
+        (0, 0.5, 1, 1),
+    ),
+}
+
+
+@pytest.mark.gl
+@pytest.mark.parametrize("filter", ["nearest", "linear"])
+@pytest.mark.parametrize("view", VIEWS)
+def test_quad_output_equals_reference(
+    quad: ModuleType,
+    files: SimpleNamespace,
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+    view: str,
+    filter: str,
+):
+    name, extra, size, level, leading, region = VIEWS[view]
+    path = getattr(files, name)
+    container = Container.open(path)
+    m = container.manifest
+    png, npy = tmp_path / "out.png", tmp_path / "out.npy"
+    rc, out, err = _run(capsys, path, "-o", png, "--float", npy, "--filter", filter, *extra)
+    assert rc == 0, err
+    got = np.load(npy)
+    width, height = size
+    assert got.shape == (height, width, m.channels) and got.dtype == np.float32
+    points = quad.pixel_points(m.dims, size, leading, region).reshape(-1, m.dims)
+    want = sample(container, points, level, filter).reshape(got.shape)
+    span = float(m.stats["peak"])  # u8: 255 (the data spans about that); float: max - min
+    assert float(np.abs(got.astype(np.float64) - want).max()) <= TOLERANCE * span
+    assert np.array_equal(_read_png(png), to_png_pixels(got, png_peak(m)))
+    uploaded = level_prefix(m, level).nbytes
+    assert f"{width}x{height} level {level}/{m.levels} {filter}," in out
+    assert f"uploaded {uploaded} of {full_bytes(m)} bytes" in out
+    assert re.search(r"[\d.]+ ms/frame, [\d.]+ M samples/s", out)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out.npy", "out.png"]
+
+
+def test_png_mapping():
+    image = np.array([[[-1.0, 0.0, 127.4], [127.6, 255.0, 300.0]]], np.float32)
+    assert to_png_pixels(image, 255.0).tolist() == [[[0, 0, 127], [128, 255, 255]]]
+    assert to_png_pixels(image / 255, 1.0).tolist() == [[[0, 0, 127], [128, 255, 255]]]
+
+
+def test_png_peak(files: SimpleNamespace):
+    assert png_peak(Container.open(files.image).manifest) == 255.0
+    m = Container.open(files.volume).manifest
+    assert png_peak(m) == m.stats["peak"] > 0  # the float data's range
+
+
+def _corrupt(source: Path, target: Path, offset: int) -> Path:
+    data = bytearray(source.read_bytes())
+    data[offset] ^= 0xFF
+    target.write_bytes(bytes(data))
+    return target
+
+
+ERRORS = {  # extra arguments (after INPUT -o OUT.png), expected message
+    "unknown scene": (["--scene", "teapot"], "unknown scene 'teapot'"),
+    "region order": (["--region", "0.5,0,0.25,1"], "x0 < x1"),
+    "region count": (["--region", "0,0,1"], "4 numbers"),
+    "region range": (["--region", "0,0,1,1.5"], "in [0, 1]"),
+    "region text": (["--region", "a,b,c,d"], "comma-separated"),
+    "level high": (["--level", "7"], "--level 7 outside 0..6"),
+    "level negative": (["--level", "-1"], "--level -1 outside 0..6"),
+    "level text": (["--level", "fine"], "'auto' or an integer"),
+    "leading on 2D": (["--leading", "0.5"], "takes no --leading"),
+    "width": (["--width", "0"], "--width 0 outside"),
+    "camera on quad": (["--camera", "0,0,1"], "takes --region, not --camera"),
+    "frames": (["--frames", "0"], "--frames 0"),
+    "float suffix": (["--float", "{tmp}/out.exr"], "must end in one of .npy"),
+}
+
+
+def _assert_error(rc: int, err: str, message: str, folder: Path) -> None:
+    assert rc == 2
+    assert err.count("\n") == 1 and err.startswith("wavetex: error: ") and message in err, err
+    assert list(folder.iterdir()) == [], "an error left a file"
+
+
+@pytest.mark.parametrize("case", ERRORS)
+def test_bad_arguments(
+    files: SimpleNamespace, tmp_path: Path, capsys: pytest.CaptureFixture[str], case: str
+):
+    extra, message = ERRORS[case]
+    extra = [a.format(tmp=tmp_path) for a in extra]
+    rc, _, err = _run(capsys, files.image, "-o", tmp_path / "out.png", *extra)
+    _assert_error(rc, err, message, tmp_path)
+
+
+def test_bad_inputs(files: SimpleNamespace, tmp_path: Path, capsys: pytest.CaptureFixture[str]):
+    out = tmp_path / "out" / "out.png"
+    out.parent.mkdir()
+    rc, _, err = _run(capsys, tmp_path / "missing.wct", "-o", out)
+    _assert_error(rc, err, "cannot read", out.parent)
+    rc, _, err = _run(capsys, _corrupt(files.image, tmp_path / "bad.wct", 100), "-o", out)
+    _assert_error(rc, err, "corrupt manifest", out.parent)
+    rc, _, err = _run(capsys, files.volume, "-o", out, "--leading", "0.5,0.5")
+    _assert_error(rc, err, "--leading '0.5,0.5': expected a number in [0, 1]", out.parent)
+
+
+@pytest.mark.gl
+def test_corrupt_blob(
+    gl: HeadlessContext, files: SimpleNamespace, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+):
+    """A blob's sha256 is checked on upload, with the context already made."""
+    out = tmp_path / "out" / "out.png"
+    out.parent.mkdir()
+    bad = _corrupt(files.image, tmp_path / "bad.wct", files.image.stat().st_size - 1)
+    rc, _, err = _run(capsys, bad, "-o", out)
+    _assert_error(rc, err, "sha256 mismatch", out.parent)
+
+
+def test_scene_without_scenes_module(
+    files: SimpleNamespace,
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+    monkeypatch: pytest.MonkeyPatch,
+):
+    monkeypatch.setitem(sys.modules, "wavetex.client.scenes", None)  # import fails
+    rc, _, err = _run(capsys, files.image, "-o", tmp_path / "out.png", "--scene", "terrain")
+    _assert_error(rc, err, "scene 'terrain' is not available", tmp_path)
+
+
+def _fake_scenes(monkeypatch: pytest.MonkeyPatch, calls: list[argparse.Namespace]) -> None:
+    """A ``wavetex.client.scenes`` with the real one's contract: uint8 RGBA, statistics."""
+
+    def render(scene: str, container: Container, args: argparse.Namespace) -> tuple:
+        if args.camera == "bad":
+            raise ValueError("camera 'bad': give ex,ey,ez or ex,ey,ez,tx,ty,tz")
+        calls.append(argparse.Namespace(scene=scene, name=container.manifest.name, **vars(args)))
+        stats = {"level": 6, "filter": "linear", "ms_per_frame": 2.0}
+        stats |= {"samples_per_second": 3e6, "bytes_uploaded": 1234, "texture_bytes": 1000}
+        return np.full((4, 6, 4), 255, np.uint8), stats
+
+    monkeypatch.setitem(sys.modules, "wavetex.client.scenes", SimpleNamespace(render=render))
+
+
+def test_scene_dispatch(
+    files: SimpleNamespace,
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+    monkeypatch: pytest.MonkeyPatch,
+):
+    calls: list[argparse.Namespace] = []
+    _fake_scenes(monkeypatch, calls)
+    png = tmp_path / "out.png"
+    argv = ["--scene", "terrain", "--camera", "1,2,3", "--width", "6", "--level", "4"]
+    rc, out, err = _run(capsys, files.image, "-o", png, *argv)
+    assert rc == 0, err
+    (call,) = calls
+    assert (call.scene, call.name, call.camera, call.width, call.level) == (
+        "terrain",
+        Container.open(files.image).manifest.name,
+        "1,2,3",
+        6,
+        4,
+    )
+    assert call.height is None and call.filter is None and call.frames == 3  # scene defaults
+    assert (_read_png(png) == 255).all() and _read_png(png).shape == (4, 6, 4)
+    assert "terrain 6x4 level 6/6 linear, 2.00 ms/frame, 3.00 M samples/s, uploaded 1000 of" in out
+    assert out.rstrip().endswith(", +234 other bytes (meshes)")
+    rc, _, _ = _run(capsys, files.image, "-o", png, "--scene", "volume")
+    assert rc == 0 and calls[-1].level is None  # auto: the scene's finest
+
+
+@pytest.mark.parametrize(
+    ("extra", "message"),
+    [
+        (["--camera", "bad"], "scene 'brdf': camera 'bad'"),
+        (["--float", "{tmp}/out.npy"], "--float is for the quad scene only"),
+        (["--region", "0,0,1,1"], "--region is for the quad scene only"),
+        (["--level", "9"], "--level 9 outside 0..6"),
+    ],
+)
+def test_scene_errors(
+    files: SimpleNamespace,
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+    monkeypatch: pytest.MonkeyPatch,
+    extra: list[str],
+    message: str,
+):
+    _fake_scenes(monkeypatch, [])
+    extra = [a.format(tmp=tmp_path) for a in extra]
+    rc, _, err = _run(capsys, files.image, "-o", tmp_path / "out.png", "--scene", "brdf", *extra)
+    _assert_error(rc, err, message, tmp_path)
+
+
+def test_command_is_registered_and_runs(files: SimpleNamespace, tmp_path: Path):
+    if "render" not in {ep.name for ep in entry_points(group="wavetex.commands")}:
+        pytest.skip("the render entry point is not registered (pyproject.toml)")
+    png = tmp_path / "out.png"
+    r = subprocess.run(
+        [sys.executable, "-m", "wavetex.encoder", "render", str(files.image), "-o", str(png)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    if r.returncode == 2 and "cannot render without OpenGL" in r.stderr:
+        pytest.skip(r.stderr.strip())
+    assert r.returncode == 0, r.stderr
+    assert _read_png(png).shape == (48, 64, 3)
