@@ -26,6 +26,8 @@ from wavetex.client.textures import upload
 from wavetex.encoder.container import Container
 from wavetex.shaders import GLSL_VERSION, Filter, quad_sources
 
+AUTO = -1  # the level argument that lets the shader pick the level (wt_auto_level)
+
 
 class ShaderError(RuntimeError):
     """A shader that did not compile or a program that did not link (with the GL log)."""
@@ -133,8 +135,10 @@ class QuadRenderer:
         max_level: int | None = None,
     ) -> None:
         self.manifest = container.manifest
-        self.program = link_program(*quad_sources(self.manifest, filter, version))
         self.textures = upload(container, max_level)
+        self.program = link_program(
+            *quad_sources(self.manifest, filter, version, self.textures.max_level)
+        )
         self.vao = int(GL.glGenVertexArrays(1))
 
     def use(
@@ -148,7 +152,7 @@ class QuadRenderer:
         draws into a bound ``size`` :func:`framebuffer`, e.g. :func:`timed_draws`)."""
         m = self.manifest
         level = m.levels if level is None else level
-        if not 0 <= level <= self.textures.max_level:
+        if not AUTO <= level <= self.textures.max_level:
             raise ValueError(f"level {level} outside the uploaded 0..{self.textures.max_level}")
         _check_leading(m.dims, leading)
         x0, y0, x1, y1 = region

@@ -31,8 +31,11 @@ def _glsl(name: str) -> str:
     return files(__package__).joinpath(name).read_text(encoding="utf-8")
 
 
-def defines(m: Manifest, filter: Filter = "nearest") -> dict[str, str]:
-    """The ``WT_`` macros of ``m``, name -> value (``WT_SHAPE`` in texture order)."""
+def defines(
+    m: Manifest, filter: Filter = "nearest", max_level: int | None = None
+) -> dict[str, str]:
+    """The ``WT_`` macros of ``m``, name -> value (``WT_SHAPE`` in texture order);
+    ``max_level``: the finest level uploaded, the bound of ``wt_level`` (default: all)."""
     if filter not in ("nearest", "linear"):
         raise ValueError(f"unknown filter {filter!r}")
     shape = (*reversed(m.shape), *(1,) * (4 - m.dims))
@@ -45,6 +48,7 @@ def defines(m: Manifest, filter: Filter = "nearest") -> dict[str, str]:
         "WT_DIMS": str(m.dims),
         "WT_CHANNELS": str(m.channels),
         "WT_LEVELS": str(m.levels),
+        "WT_MAX_LEVEL": str(m.levels if max_level is None else max_level),
         "WT_BASE_LEVELS": str(m.base_levels),
         "WT_NODE_LEVELS": str(len(m.level_nodes)),
         "WT_SHAPE": f"ivec4({', '.join(map(str, shape))})",
@@ -60,22 +64,30 @@ def defines(m: Manifest, filter: Filter = "nearest") -> dict[str, str]:
     }
 
 
-def define_block(m: Manifest, filter: Filter = "nearest") -> str:
+def define_block(m: Manifest, filter: Filter = "nearest", max_level: int | None = None) -> str:
     """``#define`` lines for :func:`defines`."""
-    return "".join(f"#define {k} {v}\n" for k, v in defines(m, filter).items())
+    return "".join(f"#define {k} {v}\n" for k, v in defines(m, filter, max_level).items())
 
 
-def sampler_source(m: Manifest, filter: Filter = "nearest", version: str = GLSL_VERSION) -> str:
+def sampler_source(
+    m: Manifest,
+    filter: Filter = "nearest",
+    version: str = GLSL_VERSION,
+    max_level: int | None = None,
+) -> str:
     """The whole sampler for ``m``: ``#version``, the defines, then ``sampler.glsl``; append
     the shader that calls ``wt_sample``. ``version``: ``"330 core"`` or ``"300 es"`` (or later)."""
-    return f"#version {version}\n{define_block(m, filter)}{_glsl('sampler.glsl')}"
+    return f"#version {version}\n{define_block(m, filter, max_level)}{_glsl('sampler.glsl')}"
 
 
 def quad_sources(
-    m: Manifest, filter: Filter = "nearest", version: str = GLSL_VERSION
+    m: Manifest,
+    filter: Filter = "nearest",
+    version: str = GLSL_VERSION,
+    max_level: int | None = None,
 ) -> tuple[str, str]:
     """Vertex and fragment shader of the full-screen quad (``quad_fragment.glsl``)."""
-    fragment = sampler_source(m, filter, version) + _glsl("quad_fragment.glsl")
+    fragment = sampler_source(m, filter, version, max_level) + _glsl("quad_fragment.glsl")
     return quad_vertex_source(version), fragment
 
 

@@ -2,6 +2,10 @@
 //
 //   vec4 wt_sample(WT_VEC uv)                 the finest level, filter WT_LINEAR
 //   vec4 wt_sample_lod(WT_VEC uv, int level)  level 0..WT_LEVELS (clamped)
+//   vec4 wt_sample_auto(WT_VEC uv)            the level wt_auto_level(uv) (fragment shaders)
+//   int wt_auto_level(WT_VEC uv)              the finest level with at most one texel per
+//                                             pixel, from screen-space derivatives (mipmaps
+//                                             for free), at most WT_MAX_LEVEL (the uploaded)
 //
 // WT_VEC is float, vec2, vec3 or vec4 for 1-4 dimensions. uv is in texture order
 // (uv.x = the last array axis), normalized so that [0, 1] spans the valid extent. The C
@@ -189,3 +193,23 @@ vec4 wt_sample_lod(WT_VEC uv, int level) {
 vec4 wt_sample(WT_VEC uv) {
     return wt_sample_lod(uv, WT_LEVELS);
 }
+
+// Derivatives exist in fragment shaders only: define WT_NO_DERIVATIVES before this text to
+// include the sampler in another stage.
+#ifndef WT_NO_DERIVATIVES
+// Level h - ceil(log2 rho), rho the finest-level texels per pixel along the longer screen
+// axis of the footprint (as texture() picks a mip level), clamped to 0..WT_MAX_LEVEL.
+int wt_auto_level(WT_VEC uv) {
+    vec4 texels = vec4(WT_SHAPE);
+    vec4 dx = WT_PAD(dFdx(uv)) * texels;
+    vec4 dy = WT_PAD(dFdy(uv)) * texels;
+    float rho = max(length(dx), length(dy));
+    // float rounding of the derivatives must not push an exact power of two over: 2^-10
+    int k = rho > 1.0 ? int(ceil(log2(rho) - 1.0 / 1024.0)) : 0;
+    return clamp(WT_LEVELS - k, 0, WT_MAX_LEVEL);
+}
+
+vec4 wt_sample_auto(WT_VEC uv) {
+    return wt_sample_lod(uv, wt_auto_level(uv));
+}
+#endif

@@ -12,6 +12,7 @@ from typing import Any
 import numpy as np
 import pytest
 
+from tests.encoder.strategies import make_data
 from wavetex.client.context import GLUnavailable, HeadlessContext
 from wavetex.encoder.container import Container
 from wavetex.encoder.decoder import TreeReader, sample
@@ -184,3 +185,22 @@ def test_glsl_es_300(quad: ModuleType, name: str):
                 _compare(quad, renderer, name, filter)
     finally:
         es.close()
+
+
+@pytest.mark.gl
+@pytest.mark.parametrize("size", [(53, 37), (26, 18), (13, 9), (4, 3)])
+def test_automatic_level_from_derivatives_is_the_planned_level(quad, size):
+    """wt_auto_level(uv) in the shader picks the level streaming.quad_level plans for the view
+    (at most one texel per pixel), so mipmapping needs no level from the application."""
+    from wavetex.client.streaming import FULL_REGION, quad_level
+
+    data = make_data((37, 53), 3, "uint8", "smooth", 5)
+    container = encode(data, EncodeOptions(target_psnr=45, base_levels=2)).container()
+    renderer = quad.QuadRenderer(container)
+    try:
+        level = quad_level(container.manifest, size, FULL_REGION)
+        auto = renderer.render(size, quad.AUTO)
+        assert level < container.manifest.levels or size == (53, 37)
+        assert np.array_equal(auto, renderer.render(size, level))
+    finally:
+        renderer.close()

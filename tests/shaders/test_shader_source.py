@@ -96,7 +96,7 @@ def test_sources_are_version_defines_then_glsl():
     vertex, fragment = quad_sources(m, "linear", "300 es")
     assert vertex.startswith("#version 300 es\n") and "WT_" not in vertex
     assert fragment.startswith(sampler_source(m, "linear", "300 es"))
-    assert "wt_sample_lod(uv, wt_quad_level)" in fragment
+    assert "wt_sample_lod(uv, wt_quad_level < 0 ? wt_auto_level(uv) : wt_quad_level)" in fragment
     with pytest.raises(ValueError, match="filter"):
         sampler_source(m, "cubic")  # type: ignore[arg-type]
 
