@@ -25,9 +25,10 @@ Renders are ``(H, W, 4)`` uint8 RGBA, row 0 = the top row.
 from __future__ import annotations
 
 import contextlib
+import math
 import os
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
@@ -98,7 +99,7 @@ class SceneArgs:
     width: int = 640
     height: int = 480
     filter: Filter = "linear"
-    level: int | None = None  # None: the finest
+    level: int | None = None  # None: the finest the view can show (see view_level)
     camera: Camera | str | None = None  # None: the scene's default view
     dem: str | os.PathLike[str] | None = None  # terrain; None: matplotlib's jacksboro DEM
     grid: int = 257  # terrain: vertices along the DEM's longer side (odd: a centre vertex)
@@ -108,6 +109,9 @@ class SceneArgs:
     exposure: float = 1.0  # brdf
     floor: bool = True  # a pyrender-lit floor under the volume and the sphere
     frames: int = 1  # timed frames after the first (which compiles and uploads)
+
+
+TexturesFor = Callable[[int], Textures]  # uploads the blobs' prefix down to a level
 
 
 @dataclass
@@ -147,6 +151,39 @@ def _fragment(m: Manifest, filter: Filter, *parts: str) -> str:
 
 def _level(m: Manifest, level: int | None) -> int:
     return m.levels if level is None else int(level)
+
+
+def view_level(
+    m: Manifest,
+    points: NDArray,
+    coords: NDArray,
+    pairs: NDArray,
+    camera: Camera,
+    size: tuple[int, int],
+) -> int:
+    """The finest level a view can show: ``h - ceil(log2 r)`` (clamped to 0..h), ``r`` the
+    fewest finest-level texels per pixel along any visible edge ``pairs`` (E, 2) between
+    world ``points`` (P, 3) whose normalized array coordinates are ``coords`` (P, n): where
+    the data is most magnified on screen, the level must still give one texel per pixel.
+    Occlusion is ignored (conservative: it can only ask for a finer level)."""
+    width, height = size
+    proj = camera.pyrender_camera(width / height).get_projection_matrix(width, height)
+    clip = (proj @ np.linalg.inv(camera.pose()) @ np.c_[points, np.ones(len(points))].T).T
+    front = clip[:, 3] > 1e-9
+    ndc = clip[:, :3] / np.where(front, clip[:, 3], 1.0)[:, None]
+    pixels = (ndc[:, :2] * 0.5 + 0.5) * (width, height)
+    inside = front & np.all(np.abs(ndc) <= 1.0, axis=1)
+    i, j = pairs[:, 0], pairs[:, 1]
+    seen = inside[i] | inside[j]
+    both = front[i] & front[j] & seen
+    screen = np.linalg.norm(pixels[i] - pixels[j], axis=1)[both]
+    texels = np.linalg.norm((coords[i] - coords[j]) * np.asarray(m.shape), axis=1)[both]
+    if not screen.size:
+        return m.levels
+    r = float(np.min(texels / np.maximum(screen, 1e-9)))
+    return int(
+        np.clip(m.levels - max(0, math.ceil(math.log2(r))) if r > 1 else m.levels, 0, m.levels)
+    )
 
 
 def _value_scale(m: Manifest) -> float:
@@ -262,18 +299,26 @@ def terrain_mesh(
             uv.astype(np.float32), faces.astype(np.uint32))  # fmt: skip
 
 
-def _terrain(container: Container, textures: Textures, a: SceneArgs) -> _Built:
+def _terrain(container: Container, textures_for: TexturesFor, a: SceneArgs) -> _Built:
     m = container.manifest
     if m.dims != 2:
         raise ValueError(f"the terrain scene drapes a 2D image container, not {m.dims}D")
     positions, normals, uv, faces = terrain_mesh(load_dem(a.dem), a.grid, a.relief)
     centre = positions[len(positions) // 2]
     default = Camera(eye=tuple(centre + 2.75 * np.array([0.22, -0.76, 0.62])), target=tuple(centre))
-    scene = _new_scene(_camera(a.camera, default), a.width / a.height)
+    camera = _camera(a.camera, default)
+    edges = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    level = (
+        a.level
+        if a.level is not None
+        else view_level(m, positions, uv[:, ::-1], edges, camera, (a.width, a.height))
+    )
+    textures = textures_for(level)
+    scene = _new_scene(camera, a.width / a.height)
     _light(scene, *TERRAIN_LIGHT)
     mesh = _mesh(positions=positions, normals=normals, texcoord_0=uv, indices=faces)
     scene.add(mesh)
-    uniforms = {"wt_level": _level(m, a.level), "wt_value_scale": _value_scale(m)}
+    uniforms = {"wt_level": level, "wt_value_scale": _value_scale(m)}
     shading = Shading(_fragment(m, a.filter, scene_glsl("scene_terrain.glsl")), textures, uniforms)
     size = sum(x.nbytes for x in (positions, normals, uv, faces))
     ny = int(np.count_nonzero(uv[:, 0] == 0))
@@ -351,12 +396,34 @@ def view_slices(
     return positions.reshape(-1, 3).astype(np.float32), faces.astype(np.uint32), spacing
 
 
-def _volume(container: Container, textures: Textures, a: SceneArgs) -> _Built:
+def _volume_probe(box: NDArray, n: int = 9) -> tuple[NDArray, NDArray, NDArray]:
+    """Points of an ``n``^3 lattice through the volume (world, and normalized array
+    coordinates) and its edges along each axis: where :func:`view_level` measures."""
+    u = np.stack(np.meshgrid(*[np.linspace(0, 1, n)] * 3, indexing="ij"), -1).reshape(-1, 3)
+    index = np.arange(n**3).reshape(n, n, n)
+    pairs = np.concatenate(
+        [
+            np.stack(
+                [np.take(index, range(n - 1), axis), np.take(index, range(1, n), axis)], -1
+            ).reshape(-1, 2)
+            for axis in range(3)
+        ]
+    )
+    return (u - 0.5) @ box.T, u, pairs
+
+
+def _volume(container: Container, textures_for: TexturesFor, a: SceneArgs) -> _Built:
     m = container.manifest
     if m.dims != 3:
         raise ValueError(f"the volume scene renders a 3D container, not {m.dims}D")
     box = volume_box(m)
     camera = _camera(a.camera, Camera(eye=(-1.7, 2.5, 1.3)))
+    level = (
+        a.level
+        if a.level is not None
+        else view_level(m, *_volume_probe(box), camera, (a.width, a.height))
+    )
+    textures = textures_for(level)
     scene = _new_scene(camera, a.width / a.height)
     _light(scene, *TERRAIN_LIGHT)
     positions, faces, spacing = view_slices(box, camera.pose(), a.slices)
@@ -369,7 +436,7 @@ def _volume(container: Container, textures: Textures, a: SceneArgs) -> _Built:
         scene.add(_floor(-float(corners[2]) - 0.02))
     window = a.window or auto_window(container)
     uniforms = {
-        "wt_level": _level(m, a.level),
+        "wt_level": level,
         "wt_world_to_tex": world_to_texture(box),
         "wt_window": np.asarray(window, float),
         "wt_opacity": VOLUME_OPACITY,
@@ -404,7 +471,7 @@ def brdf_coords_source(kind_info: dict[str, Any]) -> str:
     return head + scene_glsl("scene_brdf_coords.glsl")
 
 
-def _brdf(container: Container, textures: Textures, a: SceneArgs) -> _Built:
+def _brdf(container: Container, textures_for: TexturesFor, a: SceneArgs) -> _Built:
     m = container.manifest
     info = m.extra.get("brdf")
     if info is None or len(info["axes"]) != m.dims or m.dims not in (3, 4):
@@ -423,8 +490,10 @@ def _brdf(container: Container, textures: Textures, a: SceneArgs) -> _Built:
     scene.add(mesh)
     if a.floor:
         scene.add(_floor(-1.0))
+    level = _level(m, a.level)  # table coordinates follow directions, not the screen
+    textures = textures_for(level)
     uniforms = {
-        "wt_level": _level(m, a.level),
+        "wt_level": level,
         "wt_pole": np.array([0.0, 0.0, 1.0]),
         "wt_exposure": float(a.exposure),
     }
@@ -467,11 +536,18 @@ def render(
     if scene not in SCENES:
         raise ValueError(f"unknown scene {scene!r} (one of {', '.join(SCENES)})")
     a = _scene_args(args if args is not None else SceneArgs())
+    uploaded: list[Textures] = []
+
+    def textures_for(level: int) -> Textures:
+        if not 0 <= level <= container.manifest.levels:
+            raise ValueError(f"level {level} outside 0..{container.manifest.levels}")
+        uploaded.append(upload(container, max_level=level))
+        return uploaded[-1]
+
     with _context():
-        textures = upload(container)
         renderer = WavetexRenderer(a.width, a.height)
         try:
-            built = _BUILDERS[scene](container, textures, a)
+            built = _BUILDERS[scene](container, textures_for, a)
             for mesh, shading in built.shaded:
                 renderer.shade(mesh, shading)
             flags = RenderFlags.OFFSCREEN | RenderFlags.RGBA
@@ -491,14 +567,16 @@ def render(
                 raise RuntimeError(f"OpenGL error {error:#x} rendering {scene}")
         finally:
             renderer.delete()
-            textures.delete()
-    texture_bytes = sum(spec.nbytes for spec in container.manifest.blobs.values())
+            for textures in uploaded:
+                textures.delete()
+    texture_bytes = sum(t.nbytes for t in uploaded)
     stats = {
         "scene": scene,
         "width": a.width,
         "height": a.height,
         "filter": a.filter,
-        "level": _level(container.manifest, a.level),
+        "level": uploaded[0].max_level,
+        "container_bytes": sum(spec.nbytes for spec in container.manifest.blobs.values()),
         "first_frame_ms": 1e3 * first,
         "ms_per_frame": 1e3 * seconds,
         "fragments": fragments,

@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from wavetex.client.context import HeadlessContext
+from wavetex.client.streaming import level_prefix
 from wavetex.encoder import brdf
 from wavetex.encoder.container import Container
 from wavetex.encoder.decoder import sample
@@ -80,9 +81,28 @@ def test_every_scene_renders(scenes: ModuleType, tmp_path: Path) -> None:
         assert differs.mean() > 0.1, f"{name}: blank render"
         assert image[..., :3].std() > 5, name
         assert stats["fragments"] > 0 and stats["samples_per_second"] > 0
-        assert stats["texture_bytes"] == sum(
-            s.nbytes for s in containers[name].manifest.blobs.values()
-        )
+        m = containers[name].manifest
+        assert stats["texture_bytes"] == level_prefix(m, stats["level"]).nbytes
+
+
+def test_auto_level_uploads_only_what_a_distant_view_shows(scenes: ModuleType, tmp_path: Path):
+    """Seen from far away, the terrain needs a coarser level than the finest: only that
+    prefix is uploaded, and the image is the one an explicit render at that level gives."""
+    container = image_container()
+    m = container.manifest
+    base = {"width": 64, "height": 48, "dem": bump_dem(tmp_path / "d.npy"), "grid": 33}
+    far = scenes.Camera(eye=(0.6, -6.0, 5.0))
+    auto, stats = scenes.render("terrain", container, scenes.SceneArgs(**base, camera=far))
+    assert stats["level"] < m.levels
+    assert stats["texture_bytes"] == level_prefix(m, stats["level"]).nbytes
+    assert stats["texture_bytes"] < stats["container_bytes"]
+    explicit, _ = scenes.render(
+        "terrain", container, scenes.SceneArgs(**base, camera=far, level=stats["level"])
+    )
+    assert np.array_equal(auto, explicit)
+    near = scenes.Camera(eye=(0.0, -0.3, 0.25), target=(0.0, 0.0, 0.1))
+    _, close = scenes.render("terrain", container, scenes.SceneArgs(**base, camera=near))
+    assert close["level"] > stats["level"]  # closer: finer
 
 
 def test_terrain_centre_pixel(scenes: ModuleType, tmp_path: Path) -> None:
