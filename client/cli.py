@@ -17,7 +17,8 @@ The other scenes are ``wavetex.client.scenes.render(scene, container, args)``, i
 only for them; it returns ``(H, W, 4)`` uint8 RGBA (row 0 = top), written as the PNG, and
 its statistics (``ms_per_frame``, ``samples_per_second``, ``level``, ``bytes_uploaded``
 and ``texture_bytes``: the container's part of it).
-``args`` carries ``width``, ``height``, ``filter``, ``camera`` and ``frames`` as given
+``args`` carries ``width``, ``height``, ``filter``, ``camera``, ``frames``, ``dem``, ``slices``
+and ``exposure`` as given
 (None: the scene's default) and ``level`` (None for auto: the finest); its ValueErrors
 (a container the scene does not draw, a bad camera) are user errors.
 
@@ -163,7 +164,8 @@ def _render_scene(container: Container, args: argparse.Namespace) -> Frame:
         raise InputError(
             f"scene {args.scene!r} is not available: wavetex.client.scenes does not import ({exc})"
         ) from None
-    given = {k: getattr(args, k) for k in ("width", "height", "filter", "camera", "frames")}
+    keys = ("width", "height", "filter", "camera", "frames", "dem", "slices", "exposure")
+    given = {k: getattr(args, k) for k in keys}
     try:
         pixels, stats = scenes.render(
             args.scene, container, argparse.Namespace(**given, level=level)
@@ -207,6 +209,12 @@ def render_main(argv: Sequence[str]) -> int:
     p.add_argument("--leading", metavar="u0[,u1]", help="quad: 3D/4D slice coordinates")
     p.add_argument("--camera", help="camera of the 3D scenes (see wavetex.client.scenes)")
     p.add_argument("--frames", type=int, default=3, help="timed frames (median)")
+    p.add_argument(
+        "--dem",
+        help="terrain: elevation (SRTM .hgt, .npy, or an image); default: matplotlib's bundled DEM",
+    )
+    p.add_argument("--slices", type=int, help="volume: view-aligned slices (default 128)")
+    p.add_argument("--exposure", type=float, help="brdf: radiance scale (default 1)")
     args = p.parse_args(argv)
 
     def body() -> int:

@@ -235,11 +235,16 @@ def load_dem(path: str | os.PathLike[str] | None = None) -> NDArray[np.float64]:
 
         path = Path(matplotlib.get_data_path()).joinpath(*DEFAULT_DEM)
     text = os.fspath(path)
-    if text.endswith(".npz"):
-        with np.load(text) as z:
-            data = z["elevation"] if "elevation" in z.files else z[z.files[0]]
-    elif text.endswith(".npy"):
-        data = np.load(text)
+    if text.endswith((".npz", ".npy")):
+        try:
+            loaded = np.load(text)
+        except (OSError, ValueError) as exc:
+            raise ValueError(f"{text}: cannot read DEM ({exc})") from None
+        if isinstance(loaded, np.ndarray):
+            data = loaded
+        else:
+            with loaded:
+                data = loaded["elevation" if "elevation" in loaded.files else loaded.files[0]]
     else:
         dataset = read_dataset(text)
         data = dataset.data[..., :3].astype(float).mean(axis=-1)

@@ -287,3 +287,21 @@ def test_command_is_registered_and_runs(files: SimpleNamespace, tmp_path: Path):
         pytest.skip(r.stderr.strip())
     assert r.returncode == 0, r.stderr
     assert _read_png(png).shape == (48, 64, 3)
+
+
+@pytest.mark.gl
+def test_terrain_scene_takes_a_dem_file(
+    files: SimpleNamespace, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+):
+    """The real scenes module through the command: --dem drapes the image on that DEM."""
+    y, x = np.mgrid[-20:21, -25:26]
+    np.save(tmp_path / "hill.npy", 300.0 * np.exp(-(x**2 + y**2) / 200.0))
+    out = tmp_path / "t.png"
+    rc, stdout, err = _run(capsys, files.image, "--scene", "terrain", "--dem",
+                           tmp_path / "hill.npy", "-o", out, "--width", "48", "--height", "36",
+                           "--frames", "1")  # fmt: skip
+    assert rc == 0, err
+    assert "terrain 48x36" in stdout and _read_png(out).shape == (36, 48, 4)
+    rc, _, err = _run(capsys, files.image, "--scene", "terrain", "--dem", tmp_path / "no.npy",
+                      "-o", tmp_path / "u.png")  # fmt: skip
+    assert rc == 2 and "no.npy" in err and not (tmp_path / "u.png").exists()
