@@ -24,8 +24,15 @@ from typing import Literal
 import numpy as np
 from numpy.typing import NDArray
 
-from wavetex.encoder.container import Container, ContainerError, Manifest, nodes_through
+from wavetex.encoder.container import (
+    QUANT_DTYPE,
+    Container,
+    ContainerError,
+    Manifest,
+    nodes_through,
+)
 from wavetex.encoder.haar import child_offsets, child_positions, inverse_level, sign_matrix
+from wavetex.encoder.quantization import dequantize
 from wavetex.encoder.walk import walk_texels
 
 Filter = Literal["nearest", "linear"]
@@ -42,15 +49,13 @@ class TreeReader:
     @cached_property
     def coeffs(self) -> NDArray[np.float32]:
         m = self.m
-        values = np.zeros((m.node_count, m.coefficients), np.float32)
+        stored = np.zeros((m.node_count, m.coefficients), QUANT_DTYPE[m.quant])
         for name, first, comps, levels in m.coeff_textures:
             rows = nodes_through(m, levels)
-            texels = self.container.blob(name).reshape(-1, comps)[:rows]
-            values[:rows, first : first + comps] = texels
-        scales = m.scale_array()
-        for i, (start, end) in enumerate(m.level_nodes):
-            values[start:end] *= scales[i]
-        return values
+            stored[:rows, first : first + comps] = self.container.blob(name).reshape(-1, comps)[
+                :rows
+            ]
+        return dequantize(stored, m.scale_array(), m.level_nodes)
 
     @cached_property
     def pointer(self) -> NDArray[np.int64]:
