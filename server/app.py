@@ -1,0 +1,55 @@
+"""The application factory: :func:`create_app` wires settings, storage, catalog and jobs."""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+
+from fastapi import FastAPI
+
+from wavetex.server.catalog import Catalog
+from wavetex.server.errors import install_error_handlers
+from wavetex.server.jobs import JobRunner
+from wavetex.server.routes import Dependencies, bearer_auth, create_router
+from wavetex.server.settings import Settings
+from wavetex.server.storage import LocalStore, Store
+
+log = logging.getLogger("wavetex.server")
+
+
+def create_app(settings: Settings | None = None, *, store: Store | None = None) -> FastAPI:
+    """The service for ``settings`` (default: from ``WAVETEX_*``), containers in ``store``
+    (default: ``DATA/containers``), datasets and jobs in ``DATA/catalog.sqlite3``.
+
+    On startup, jobs a stopped server left queued or running are marked failed
+    ("interrupted"); datasets are never touched.
+    """
+    settings = settings or Settings()
+    settings.data_dir.mkdir(parents=True, exist_ok=True)
+    catalog = Catalog(settings.data_dir / "catalog.sqlite3")
+    store = store or LocalStore(settings.data_dir)
+    runner = JobRunner(catalog, store, settings)
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        interrupted = catalog.interrupt_unfinished()
+        if interrupted:
+            log.warning("marked %d unfinished job(s) of a previous run failed", interrupted)
+        await runner.start()
+        try:
+            yield
+        finally:
+            await runner.stop()
+
+    app = FastAPI(title="wavetex", version="1", lifespan=lifespan)
+    app.state.settings = settings
+    install_error_handlers(app)
+    deps = Dependencies(
+        catalog=lambda: catalog,
+        store=lambda: store,
+        runner=lambda: runner,
+        authorize=bearer_auth(settings),
+    )
+    app.include_router(create_router(deps, settings))
+    return app

@@ -1,0 +1,205 @@
+"""The catalog: datasets and jobs in SQLite (stdlib ``sqlite3``, WAL), shared by the server
+and its encoder processes.
+
+Every call opens its own short connection, so the catalog may be used from any thread or
+process. A dataset row exists only for a container that is completely stored: the encoder
+process moves the file into the store and inserts the row in one write transaction, and
+only while its job is still ``running`` (a job that a restart marked ``failed`` stays so).
+
+Job states: ``queued`` -> ``running`` -> ``done`` | ``failed``.
+"""
+
+from __future__ import annotations
+
+import json
+import sqlite3
+import time
+import uuid
+from collections.abc import Iterator
+from contextlib import closing, contextmanager
+from pathlib import Path
+from typing import Any
+
+from wavetex.server.errors import DatasetNotFound, JobNotFound
+from wavetex.server.storage import Store
+
+SCHEMA = """
+CREATE TABLE IF NOT EXISTS datasets (
+    id TEXT PRIMARY KEY, key TEXT NOT NULL, name TEXT NOT NULL, kind TEXT NOT NULL,
+    created REAL NOT NULL, file_bytes INTEGER NOT NULL, job_id TEXT, manifest TEXT NOT NULL
+);
+CREATE INDEX IF NOT EXISTS datasets_key ON datasets (key);
+CREATE INDEX IF NOT EXISTS datasets_created ON datasets (created, id);
+CREATE TABLE IF NOT EXISTS jobs (
+    id TEXT PRIMARY KEY, state TEXT NOT NULL, progress REAL NOT NULL, stage TEXT NOT NULL,
+    error TEXT, dataset_id TEXT, filename TEXT NOT NULL, params TEXT NOT NULL,
+    created REAL NOT NULL, updated REAL NOT NULL, pid INTEGER
+);
+"""
+TERMINAL = ("done", "failed")
+INTERRUPTED = "interrupted: the server stopped before the job finished"
+_JOB_FIELDS = "id, state, progress, stage, error, dataset_id, filename, created, updated"
+_DATASET_FIELDS = "id, key, name, kind, created, file_bytes, job_id"
+
+
+def new_id() -> str:
+    """A new dataset or job id: 32 lowercase hex digits."""
+    return uuid.uuid4().hex
+
+
+class Catalog:
+    def __init__(self, path: Path) -> None:
+        self.path = Path(path)
+        with self._connect() as db:
+            db.execute("PRAGMA journal_mode=WAL")
+            db.executescript(SCHEMA)
+
+    @contextmanager
+    def _connect(self) -> Iterator[sqlite3.Connection]:
+        with closing(sqlite3.connect(self.path, timeout=30, isolation_level=None)) as db:
+            db.row_factory = sqlite3.Row
+            db.execute("PRAGMA synchronous=NORMAL")
+            yield db
+
+    @contextmanager
+    def _write(self) -> Iterator[sqlite3.Connection]:
+        """One write transaction (taken at once, so concurrent writers queue, not deadlock)."""
+        with self._connect() as db:
+            db.execute("BEGIN IMMEDIATE")
+            try:
+                yield db
+            except BaseException:
+                db.execute("ROLLBACK")
+                raise
+            db.execute("COMMIT")
+
+    # jobs
+    def create_job(self, job_id: str, filename: str, params: dict[str, Any]) -> dict[str, Any]:
+        now = time.time()
+        with self._write() as db:
+            db.execute(
+                "INSERT INTO jobs (id, state, progress, stage, filename, params, created, updated)"
+                " VALUES (?, 'queued', 0, 'queued', ?, ?, ?, ?)",
+                (job_id, filename, json.dumps(params), now, now),
+            )
+        return self.job(job_id)
+
+    def job(self, job_id: str) -> dict[str, Any]:
+        with self._connect() as db:
+            row = db.execute(f"SELECT {_JOB_FIELDS} FROM jobs WHERE id = ?", (job_id,)).fetchone()
+        if row is None:
+            raise JobNotFound(f"no job {job_id!r}")
+        return dict(row)
+
+    def job_params(self, job_id: str) -> dict[str, Any]:
+        with self._connect() as db:
+            row = db.execute("SELECT params FROM jobs WHERE id = ?", (job_id,)).fetchone()
+        if row is None:
+            raise JobNotFound(f"no job {job_id!r}")
+        return dict(json.loads(row["params"]))
+
+    def start_job(self, job_id: str, pid: int) -> bool:
+        """queued -> running; False when the job is no longer queued."""
+        with self._write() as db:
+            cur = db.execute(
+                "UPDATE jobs SET state = 'running', stage = 'read', pid = ?, updated = ?"
+                " WHERE id = ? AND state = 'queued'",
+                (pid, time.time(), job_id),
+            )
+        return cur.rowcount == 1
+
+    def report_progress(self, job_id: str, fraction: float, stage: str) -> None:
+        with self._write() as db:
+            db.execute(
+                "UPDATE jobs SET progress = ?, stage = ?, updated = ?"
+                " WHERE id = ? AND state = 'running'",
+                (min(max(fraction, 0.0), 1.0), stage, time.time(), job_id),
+            )
+
+    def fail_job(self, job_id: str, message: str) -> bool:
+        """Mark a job that has not finished failed; False when it had."""
+        with self._write() as db:
+            cur = db.execute(
+                "UPDATE jobs SET state = 'failed', error = ?, updated = ?"
+                " WHERE id = ? AND state IN ('queued', 'running')",
+                (message, time.time(), job_id),
+            )
+        return cur.rowcount == 1
+
+    def interrupt_unfinished(self) -> int:
+        """Mark every queued or running job failed (at startup: their server is gone)."""
+        with self._write() as db:
+            cur = db.execute(
+                "UPDATE jobs SET state = 'failed', error = ?, updated = ?"
+                " WHERE state IN ('queued', 'running')",
+                (INTERRUPTED, time.time()),
+            )
+        return cur.rowcount
+
+    # datasets
+    def commit_dataset(
+        self, job_id: str, store: Store, container: Path, manifest: dict[str, Any]
+    ) -> str | None:
+        """Store ``container`` and make its dataset visible, atomically with the job's
+        ``done``; None (and ``container`` removed) when the job is no longer running."""
+        dataset_id, now = new_id(), time.time()
+        size = container.stat().st_size
+        with self._write() as db:
+            row = db.execute("SELECT state FROM jobs WHERE id = ?", (job_id,)).fetchone()
+            if row is None or row["state"] != "running":
+                container.unlink(missing_ok=True)
+                return None
+            key = store.put(container)
+            db.execute(
+                f"INSERT INTO datasets ({_DATASET_FIELDS}, manifest)"
+                " VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+                (
+                    dataset_id,
+                    key,
+                    str(manifest.get("name", "")),
+                    str(manifest.get("kind", "")),
+                    now,
+                    size,
+                    job_id,
+                    json.dumps(manifest, separators=(",", ":")),
+                ),
+            )
+            db.execute(
+                "UPDATE jobs SET state = 'done', progress = 1, stage = 'done', dataset_id = ?,"
+                " updated = ? WHERE id = ?",
+                (dataset_id, now, job_id),
+            )
+        return dataset_id
+
+    def dataset(self, dataset_id: str) -> dict[str, Any]:
+        """The dataset row with its manifest (``manifest``: the JSON form)."""
+        with self._connect() as db:
+            row = db.execute(
+                f"SELECT {_DATASET_FIELDS}, manifest FROM datasets WHERE id = ?", (dataset_id,)
+            ).fetchone()
+        if row is None:
+            raise DatasetNotFound(f"no dataset {dataset_id!r}")
+        out = dict(row)
+        out["manifest"] = json.loads(out["manifest"])
+        return out
+
+    def datasets(self, limit: int, offset: int) -> tuple[list[dict[str, Any]], int]:
+        """One page of datasets, oldest first, and the total count."""
+        with self._connect() as db:
+            rows = db.execute(
+                f"SELECT {_DATASET_FIELDS} FROM datasets ORDER BY created, id LIMIT ? OFFSET ?",
+                (limit, offset),
+            ).fetchall()
+            total = db.execute("SELECT COUNT(*) FROM datasets").fetchone()[0]
+        return [dict(r) for r in rows], int(total)
+
+    def delete_dataset(self, dataset_id: str, store: Store) -> None:
+        """Remove the dataset; its file goes when no other dataset has the same content."""
+        with self._write() as db:
+            row = db.execute("SELECT key FROM datasets WHERE id = ?", (dataset_id,)).fetchone()
+            if row is None:
+                raise DatasetNotFound(f"no dataset {dataset_id!r}")
+            db.execute("DELETE FROM datasets WHERE id = ?", (dataset_id,))
+            others = db.execute("SELECT 1 FROM datasets WHERE key = ?", (row["key"],)).fetchone()
+            if others is None:
+                store.delete(row["key"])

@@ -1,0 +1,139 @@
+"""Errors of the service and the one table that maps every error to an HTTP status.
+
+Everything below the route layer raises these (or the encoder's errors), never
+``HTTPException``; :func:`install_error_handlers` turns them into responses with the body
+``{"error": {"type": ..., "message": ...}}``::
+
+    WavetexError
+     ├── ServiceError
+     │    ├── NotFound(KeyError)                 404
+     │    │    ├── DatasetNotFound
+     │    │    ├── JobNotFound
+     │    │    └── BlobNotFound
+     │    ├── Unauthorized(PermissionError)      401 (no or a wrong bearer token)
+     │    ├── WritesDisabled(PermissionError)    403 (no token configured, not on loopback)
+     │    ├── PayloadTooLarge(ValueError)        413
+     │    ├── RangeNotSatisfiable(ValueError)    416
+     │    └── ParameterError(ValueError)         422
+     ├── InputError, TargetError (ValueError)    422 (bad encode options)
+     └── ContainerError(ValueError)              500 (a stored container is damaged)
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from wavetex.encoder.errors import ContainerError, InputError, TargetError, WavetexError
+
+
+class ServiceError(WavetexError):
+    """Base class of the errors the service raises on purpose."""
+
+    def __init__(self, message: str) -> None:
+        super().__init__(message)
+        self.message = message
+
+    def __str__(self) -> str:  # KeyError would quote the message
+        return self.message
+
+
+class NotFound(ServiceError, KeyError):
+    """An id or name that does not exist."""
+
+
+class DatasetNotFound(NotFound):
+    pass
+
+
+class JobNotFound(NotFound):
+    pass
+
+
+class BlobNotFound(NotFound):
+    pass
+
+
+class Unauthorized(ServiceError, PermissionError):
+    """A write without the configured bearer token."""
+
+
+class WritesDisabled(ServiceError, PermissionError):
+    """A write to a server that has no token and listens beyond loopback."""
+
+
+class PayloadTooLarge(ServiceError, ValueError):
+    """An upload larger than ``max_upload_bytes``."""
+
+
+class RangeNotSatisfiable(ServiceError, ValueError):
+    """A Range outside the representation; ``size`` goes into ``Content-Range``."""
+
+    def __init__(self, message: str, size: int) -> None:
+        super().__init__(message)
+        self.size = size
+
+
+class ParameterError(ServiceError, ValueError):
+    """A request parameter that is well-formed but not acceptable."""
+
+
+# Most specific first: the first matching class decides.
+STATUS: tuple[tuple[type[Exception], int], ...] = (
+    (NotFound, 404),
+    (Unauthorized, 401),
+    (WritesDisabled, 403),
+    (PayloadTooLarge, 413),
+    (RangeNotSatisfiable, 416),
+    (ParameterError, 422),
+    (InputError, 422),
+    (TargetError, 422),
+    (ContainerError, 500),
+)
+
+
+def status_of(exc: BaseException) -> int:
+    return next((code for cls, code in STATUS if isinstance(exc, cls)), 500)
+
+
+def error_body(kind: str, message: str) -> dict[str, Any]:
+    return {"error": {"type": kind, "message": message}}
+
+
+def error_headers(exc: BaseException) -> dict[str, str]:
+    if isinstance(exc, Unauthorized):
+        return {"WWW-Authenticate": "Bearer"}
+    if isinstance(exc, RangeNotSatisfiable):
+        return {"Content-Range": f"bytes */{exc.size}"}
+    return {}
+
+
+def install_error_handlers(app: Any) -> None:
+    """Install the handlers of :data:`STATUS`, request validation and routing errors."""
+    from fastapi.exceptions import RequestValidationError
+    from fastapi.responses import JSONResponse
+    from starlette.exceptions import HTTPException as StarletteHTTPException
+
+    async def on_wavetex(request: Any, exc: Exception) -> JSONResponse:
+        code = status_of(exc)
+        message = str(exc) if code < 500 else f"internal error: {exc}"
+        return JSONResponse(
+            error_body(type(exc).__name__, message), code, headers=error_headers(exc)
+        )
+
+    async def on_validation(request: Any, exc: Exception) -> JSONResponse:
+        assert isinstance(exc, RequestValidationError)
+        parts = [
+            f"{'.'.join(str(p) for p in e.get('loc', ()))}: {e.get('msg', 'invalid')}"
+            for e in exc.errors()
+        ]
+        return JSONResponse(error_body("ValidationError", "; ".join(parts)), 422)
+
+    async def on_http(request: Any, exc: Exception) -> JSONResponse:
+        assert isinstance(exc, StarletteHTTPException)
+        return JSONResponse(
+            error_body("HTTPError", str(exc.detail)), exc.status_code, headers=exc.headers
+        )
+
+    app.add_exception_handler(WavetexError, on_wavetex)
+    app.add_exception_handler(RequestValidationError, on_validation)
+    app.add_exception_handler(StarletteHTTPException, on_http)

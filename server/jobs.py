@@ -1,0 +1,101 @@
+"""Scheduling encode jobs: one encoder process per job, at most ``max_concurrent_jobs`` at
+once, started from a fork server that has the encoder imported already (so a job starts in
+milliseconds, and no process is forked from the threaded server itself).
+
+The server never waits for a job on its event loop: each job is an asyncio task that waits
+for a slot, starts the process and waits for it to exit in a thread. A process that dies
+without recording an outcome (killed, out of memory) fails its job here.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import multiprocessing
+import shutil
+from multiprocessing.process import BaseProcess
+from pathlib import Path
+from typing import Any
+
+from wavetex.server.catalog import INTERRUPTED, Catalog
+from wavetex.server.settings import Settings
+from wavetex.server.storage import Store
+
+_CONTEXT = multiprocessing.get_context("forkserver")
+_CONTEXT.set_forkserver_preload(["wavetex.server.worker"])
+
+
+def _run_job(*args: Any, **kwargs: Any) -> None:
+    """In the encoder process: :func:`wavetex.server.worker.run_job` (preloaded by the fork
+    server; the server itself never imports the encoder)."""
+    from wavetex.server.worker import run_job
+
+    run_job(*args, **kwargs)
+
+
+class JobRunner:
+    """Runs the encoder processes of the jobs submitted to it."""
+
+    def __init__(self, catalog: Catalog, store: Store, settings: Settings) -> None:
+        self.catalog, self.store, self.settings = catalog, store, settings
+        self.uploads = settings.data_dir / "uploads"
+        self.tmp = settings.data_dir / "tmp"
+        self._slots: asyncio.Semaphore | None = None
+        self._tasks: set[asyncio.Task[None]] = set()
+        self._processes: dict[str, BaseProcess] = {}
+
+    def upload_dir(self, job_id: str) -> Path:
+        return self.uploads / job_id
+
+    def discard_upload(self, folder: Path) -> None:
+        shutil.rmtree(folder, ignore_errors=True)
+
+    async def start(self) -> None:
+        """Clear what a previous server left half done and start the fork server."""
+        for folder in (self.uploads, self.tmp):
+            shutil.rmtree(folder, ignore_errors=True)
+            folder.mkdir(parents=True)
+        self._slots = asyncio.Semaphore(self.settings.max_concurrent_jobs)
+        from multiprocessing import forkserver
+
+        await asyncio.to_thread(forkserver.ensure_running)
+
+    def submit(self, job_id: str, upload: Path, filename: str) -> None:
+        task = asyncio.get_running_loop().create_task(self._run(job_id, upload, filename))
+        self._tasks.add(task)
+        task.add_done_callback(self._tasks.discard)
+
+    async def _run(self, job_id: str, upload: Path, filename: str) -> None:
+        assert self._slots is not None, "JobRunner.start() was not awaited"
+        s = self.settings
+        try:
+            async with self._slots:
+                process = _CONTEXT.Process(
+                    target=_run_job,
+                    args=(self.catalog, self.store, job_id, upload, filename, self.tmp),
+                    kwargs={"limits": (s.max_axis, s.max_samples)},
+                    name=f"wavetex-job-{job_id}",
+                )
+                self._processes[job_id] = process
+                await asyncio.to_thread(process.start)
+                await asyncio.to_thread(process.join)
+                if process.exitcode != 0:
+                    code = process.exitcode
+                    how = f"killed by signal {-code}" if code and code < 0 else f"status {code}"
+                    await asyncio.to_thread(
+                        self.catalog.fail_job, job_id, f"the encoder process died ({how})"
+                    )
+        finally:
+            self._processes.pop(job_id, None)
+            self.discard_upload(upload.parent)
+
+    async def stop(self) -> None:
+        """Stop every running encoder process; their and the queued jobs fail (interrupted)."""
+        for job_id, process in list(self._processes.items()):
+            self.catalog.fail_job(job_id, INTERRUPTED)
+            if process.is_alive():
+                process.terminate()
+        for task in list(self._tasks):
+            task.cancel()
+        if self._tasks:
+            await asyncio.wait(self._tasks, timeout=10)
+        self.catalog.interrupt_unfinished()

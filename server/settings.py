@@ -1,0 +1,49 @@
+"""Service settings, read from ``WAVETEX_*`` environment variables (and keyword arguments).
+
+Variables::
+
+    WAVETEX_DATA_DIR             containers, SQLite catalog, uploads (default ./wavetex-data)
+    WAVETEX_HOST / WAVETEX_PORT  where ``wavetex serve`` binds (127.0.0.1:8000)
+    WAVETEX_TOKEN                bearer token for writes; unset: writes only on loopback
+    WAVETEX_MAX_UPLOAD_BYTES     largest accepted upload body (413 beyond)
+    WAVETEX_MAX_CONCURRENT_JOBS  encoder processes running at once
+    WAVETEX_MAX_AXIS             largest accepted size of one spatial axis
+    WAVETEX_MAX_SAMPLES          largest accepted texel count (product of the shape)
+"""
+
+from __future__ import annotations
+
+import ipaddress
+from pathlib import Path
+from typing import Annotated
+
+from pydantic import Field, SecretStr
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+
+class Settings(BaseSettings):
+    model_config = SettingsConfigDict(env_prefix="WAVETEX_", frozen=True)
+
+    data_dir: Path = Path("wavetex-data")
+    host: str = "127.0.0.1"
+    port: Annotated[int, Field(ge=0, le=65535)] = 8000
+    token: SecretStr | None = None
+    max_upload_bytes: Annotated[int, Field(ge=1)] = 1 << 30
+    max_concurrent_jobs: Annotated[int, Field(ge=1, le=64)] = 2
+    max_axis: Annotated[int, Field(ge=1)] = 1 << 16
+    max_samples: Annotated[int, Field(ge=1)] = 1 << 28
+
+    @property
+    def loopback(self) -> bool:
+        """Whether ``host`` is a loopback address (or ``localhost``)."""
+        if self.host == "localhost":
+            return True
+        try:
+            return ipaddress.ip_address(self.host).is_loopback
+        except ValueError:
+            return False
+
+    @property
+    def writes_open(self) -> bool:
+        """Writes need no token: none is configured and only this machine can connect."""
+        return self.token is None and self.loopback

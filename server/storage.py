@@ -1,0 +1,84 @@
+"""Where container files live: a small interface and its local-directory implementation.
+
+Containers are immutable and content-addressed: a file's key is the sha256 of its bytes
+(64 lowercase hex digits), so a key names one content forever. Later implementations
+(S3-compatible object storage through fsspec) keep the same four operations.
+
+Local layout under ``root``::
+
+    containers/ab/abcdef....wct     the file whose sha256 is abcdef...
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import re
+from pathlib import Path
+from typing import BinaryIO, Protocol
+
+from wavetex.server.errors import NotFound
+
+KEY = re.compile(r"[0-9a-f]{64}")
+CHUNK = 1 << 20
+
+
+class Store(Protocol):
+    """Immutable, content-addressed container files."""
+
+    def put(self, source: Path) -> str:
+        """Move the finished file ``source`` into the store; return its key."""
+        ...
+
+    def open(self, key: str) -> BinaryIO:
+        """The file of ``key`` for reading (binary, seekable); :class:`NotFound` if absent."""
+        ...
+
+    def delete(self, key: str) -> None:
+        """Remove ``key``; a missing key is not an error."""
+        ...
+
+    def exists(self, key: str) -> bool: ...
+
+
+def sha256_file(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        while chunk := f.read(CHUNK):
+            digest.update(chunk)
+    return digest.hexdigest()
+
+
+class LocalStore:
+    """:class:`Store` in a local directory (``put`` is a rename within one file system)."""
+
+    def __init__(self, root: Path) -> None:
+        self.root = Path(root) / "containers"
+        self.root.mkdir(parents=True, exist_ok=True)
+
+    def path(self, key: str) -> Path:
+        if not KEY.fullmatch(key):
+            raise NotFound(f"no stored container {key!r}")
+        return self.root / key[:2] / f"{key}.wct"
+
+    def put(self, source: Path) -> str:
+        key = sha256_file(source)
+        target = self.path(key)
+        target.parent.mkdir(exist_ok=True)
+        if target.exists():  # the same bytes are already stored
+            source.unlink()
+        else:
+            os.replace(source, target)
+        return key
+
+    def open(self, key: str) -> BinaryIO:
+        try:
+            return open(self.path(key), "rb")
+        except FileNotFoundError:
+            raise NotFound(f"no stored container {key!r}") from None
+
+    def delete(self, key: str) -> None:
+        self.path(key).unlink(missing_ok=True)
+
+    def exists(self, key: str) -> bool:
+        return self.path(key).is_file()

@@ -1,0 +1,109 @@
+"""The encoder process: one job, from the uploaded file to a stored container.
+
+Runs in its own process (never on the server's event loop). Progress goes to the catalog,
+at most every :data:`PROGRESS_INTERVAL` seconds or on a stage change. The container is
+written under a temporary name in ``DATA/tmp``, verified by reading it back, then moved
+into the store together with the dataset row (:meth:`Catalog.commit_dataset`). A process
+whose server died exits at once, so nothing commits behind the back
+of a restarted server.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import os
+import sys
+import threading
+import time
+import traceback
+from pathlib import Path
+
+from wavetex.encoder.container import Container
+from wavetex.encoder.encoding import encode_dataset
+from wavetex.encoder.errors import WavetexError
+from wavetex.encoder.readers import read_dataset
+from wavetex.server.catalog import Catalog
+from wavetex.server.options import EncodeRequest, check_limits
+from wavetex.server.storage import Store
+
+PROGRESS_INTERVAL = 0.25  # seconds between progress writes
+
+
+def _watch_parent() -> None:
+    """Exit as soon as the server that started this process is gone (killed).
+
+    multiprocessing gives the child a sentinel of its parent (the server, even through the
+    fork server): the end of a pipe the parent holds open, readable when it dies."""
+    parent = multiprocessing.parent_process()
+    if parent is None:
+        return
+
+    def watch() -> None:
+        parent.join()
+        os._exit(3)
+
+    threading.Thread(target=watch, name="wavetex-watch-parent", daemon=True).start()
+
+
+def one_line(exc: BaseException, upload: Path, filename: str) -> str:
+    """The job's error message: one line, naming the upload by its client-side name."""
+    if isinstance(exc, MemoryError):
+        text = "out of memory (the dataset is too large for this server)"
+    elif isinstance(exc, WavetexError):
+        text = str(exc)
+    else:
+        text = f"internal error ({type(exc).__name__}: {exc})"
+    return " ".join(text.replace(str(upload), filename).split())
+
+
+def run_job(
+    catalog: Catalog,
+    store: Store,
+    job_id: str,
+    upload: Path,
+    filename: str,
+    tmp_dir: Path,
+    limits: tuple[int, int],
+) -> None:
+    """Encode the job's upload; the outcome (done or failed) is written to the catalog."""
+    _watch_parent()
+    if not catalog.start_job(job_id, os.getpid()):
+        return
+    tmp = tmp_dir / f"{job_id}.wct"
+    last_time, last_stage = 0.0, ""
+
+    def progress(fraction: float, stage: str) -> None:
+        nonlocal last_time, last_stage
+        now = time.monotonic()
+        if stage != last_stage or now - last_time >= PROGRESS_INTERVAL:
+            last_time, last_stage = now, stage
+            catalog.report_progress(job_id, 0.05 + 0.9 * fraction, stage)
+
+    try:
+        request = EncodeRequest.from_json(catalog.job_params(job_id))
+        ds = read_dataset(
+            upload,
+            kind=request.kind,
+            shape=request.shape,
+            dtype=request.dtype,
+            channels_last=request.channels_last,
+            material=request.material,
+        )
+        check_limits(tuple(ds.data.shape[:-1]), *limits)
+        catalog.report_progress(job_id, 0.05, "transform")
+        encoded = encode_dataset(ds, request.options(), progress=progress)
+        del ds
+        catalog.report_progress(job_id, 0.95, "store")
+        encoded.write(str(tmp))
+        check = Container.open(tmp)  # read back: every blob against its sha256
+        for name in check.manifest.blobs:
+            check.blob_bytes(name)
+        manifest = check.manifest.to_json()
+        del check, encoded
+        catalog.commit_dataset(job_id, store, tmp, manifest)
+    except BaseException as exc:  # the job records every failure; the process exits cleanly
+        if not isinstance(exc, WavetexError | MemoryError):
+            traceback.print_exc(file=sys.stderr)
+        catalog.fail_job(job_id, one_line(exc, upload, filename))
+    finally:
+        tmp.unlink(missing_ok=True)

@@ -1,0 +1,82 @@
+"""A killed or stopped server: on restart every dataset stays, the job it ran has failed."""
+
+from __future__ import annotations
+
+import os
+import signal
+import sqlite3
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tests.server.conftest import encode_file, npy_bytes, start_server, upload
+
+EXIT_TIMEOUT = 10.0
+
+
+def _children(pid: int) -> list[int]:
+    out = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid:
+            out.append(int(stat.parent.name))
+    return out
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"
+
+
+def _wait_running(data: Path, job_id: str) -> int:
+    """The encoder process id of ``job_id`` once it runs (read from the catalog)."""
+    deadline = time.monotonic() + 30
+    with sqlite3.connect(data / "catalog.sqlite3") as db:
+        while time.monotonic() < deadline:
+            row = db.execute("SELECT state, pid FROM jobs WHERE id = ?", (job_id,)).fetchone()
+            if row and row[0] == "running":
+                return int(row[1])
+            assert row is None or row[0] == "queued", row
+            time.sleep(0.02)
+    raise AssertionError("the job never ran")
+
+
+@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGTERM], ids=["kill", "term"])
+def test_restart_keeps_datasets_and_fails_the_interrupted_job(tmp_path: Path, sig: int):
+    data = tmp_path / "data"
+    first = start_server(data, max_upload_bytes="50000000")
+    try:
+        helpers = _children(first.process.pid)  # the fork server and resource tracker
+        with first.client() as c:
+            kept = encode_file(c, npy_bytes(np.eye(16, dtype=np.float32)), "kept.npy")
+            big = np.random.default_rng(3).random((3000, 3000), np.float32)  # seconds to encode
+            job = upload(c, npy_bytes(big), "big.npy")
+        worker = _wait_running(data, job["id"])
+    finally:
+        first.stop(sig)
+    deadline = time.monotonic() + EXIT_TIMEOUT  # the encoder and fork server follow it
+    while any(map(_alive, [worker, *helpers])) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert not any(map(_alive, [worker, *helpers])), "processes outlived a killed server"
+
+    second = start_server(data)
+    try:
+        with second.client() as c:
+            state = c.get(f"/v1/jobs/{job['id']}").json()
+            assert state["state"] == "failed" and state["error"].startswith("interrupted")
+            assert state["dataset_id"] is None
+            page = c.get("/v1/datasets").json()
+            assert [item["id"] for item in page["items"]] == [kept]
+            assert c.get(f"/v1/datasets/{kept}/blobs/base").status_code == 200
+    finally:
+        second.stop()
+    assert not list((data / "tmp").iterdir()) and not list((data / "uploads").iterdir())
+    assert os.path.exists(data / "catalog.sqlite3")

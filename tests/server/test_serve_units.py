@@ -1,0 +1,144 @@
+"""The parts below the routes, in process: ranges, ETags, settings, the write policy."""
+
+from __future__ import annotations
+
+import asyncio
+
+import numpy as np
+import pytest
+
+from wavetex.server.blobs import etag_matches, parse_range
+from wavetex.server.catalog import Catalog
+from wavetex.server.cli import serve_main, write_policy
+from wavetex.server.errors import STATUS, RangeNotSatisfiable, status_of
+from wavetex.server.options import EncodeRequest, check_limits
+from wavetex.server.settings import Settings
+from wavetex.server.storage import LocalStore
+from wavetex.server.uploads import safe_filename
+
+
+@pytest.mark.parametrize(
+    ("header", "span"),
+    [
+        (None, None),
+        ("bytes=0-0", (0, 1)),
+        ("bytes=2-", (2, 10)),
+        ("bytes=-3", (7, 10)),
+        ("bytes=-30", (0, 10)),
+        ("bytes=4-400", (4, 10)),
+        ("bytes = 1-2", (1, 3)),
+        ("bytes=1-2,5-6", None),
+        ("bytes=3-1", None),
+        ("bytes=a-b", None),
+        ("bits=1-2", None),
+        ("bytes=-", None),
+    ],
+)
+def test_parse_range(header, span):
+    assert parse_range(header, 10) == span
+
+
+@pytest.mark.parametrize("header", ["bytes=10-", "bytes=11-20", "bytes=-0"])
+def test_unsatisfiable_ranges(header):
+    with pytest.raises(RangeNotSatisfiable) as info:
+        parse_range(header, 10)
+    assert info.value.size == 10 and status_of(info.value) == 416
+
+
+def test_etag_matching():
+    assert etag_matches('"a"', '"a"') and etag_matches('W/"a", "b"', '"a"')
+    assert etag_matches("*", '"a"') and not etag_matches('"b"', '"a"')
+    assert not etag_matches(None, '"a"')
+
+
+def test_every_error_class_maps_to_its_own_status_and_builtin():
+    codes = [code for _, code in STATUS]
+    assert all(400 <= c < 600 for c in codes)
+    assert status_of(KeyError("plain")) == 500  # only our errors are client errors
+
+
+def test_safe_filename():
+    assert safe_filename("../../a b/c?.png") == "c_.png"
+    assert safe_filename("..") == "upload" and safe_filename(None) == "upload"
+    assert safe_filename("C:\\x\\scan.nii.gz") == "scan.nii.gz"
+
+
+def test_settings_from_environment(monkeypatch, tmp_path):
+    monkeypatch.setenv("WAVETEX_DATA_DIR", str(tmp_path))
+    monkeypatch.setenv("WAVETEX_TOKEN", "t0ken-value")
+    monkeypatch.setenv("WAVETEX_MAX_CONCURRENT_JOBS", "3")
+    s = Settings()
+    assert s.data_dir == tmp_path and s.max_concurrent_jobs == 3 and not s.writes_open
+    assert s.token is not None and s.token.get_secret_value() == "t0ken-value"
+    assert "t0ken" not in repr(s)
+    assert Settings(token=None).writes_open and not Settings(host="0.0.0.0").loopback
+    assert Settings(host="::1").loopback and Settings(host="localhost").loopback
+
+
+def test_write_policy_lines():
+    assert "Bearer" in write_policy("0.0.0.0", True, False)
+    assert "open" in write_policy("127.0.0.1", False, True)
+    assert "refused" in write_policy("0.0.0.0", False, False)
+
+
+def test_writes_are_refused_without_token_beyond_loopback(tmp_path):
+    import httpx
+
+    from wavetex.server.app import create_app
+
+    app = create_app(Settings(data_dir=tmp_path, host="0.0.0.0"))
+
+    async def post() -> httpx.Response:  # ASGI in process, no lifespan: nothing starts
+        transport = httpx.ASGITransport(app=app)
+        async with httpx.AsyncClient(transport=transport, base_url="http://test") as c:
+            return await c.post("/v1/datasets", content=b"x")
+
+    r = asyncio.run(post())
+    assert r.status_code == 403 and r.json()["error"]["type"] == "WritesDisabled"
+    assert "WAVETEX_TOKEN" in r.json()["error"]["message"]
+
+
+def test_deleting_one_of_two_datasets_of_the_same_bytes_keeps_the_file(tmp_path):
+    catalog, store = Catalog(tmp_path / "c.sqlite3"), LocalStore(tmp_path)
+    ids = []
+    for job in ("a" * 32, "b" * 32):
+        catalog.create_job(job, "x.npy", {})
+        assert catalog.start_job(job, pid=1)
+        (tmp_path / "x.wct").write_bytes(b"same bytes")
+        ids.append(catalog.commit_dataset(job, store, tmp_path / "x.wct", {"name": "x"}))
+        assert catalog.job(job)["state"] == "done"
+    key = catalog.dataset(ids[0])["key"]
+    assert catalog.dataset(ids[1])["key"] == key and store.exists(key)
+    catalog.delete_dataset(ids[0], store)
+    assert store.exists(key)
+    catalog.delete_dataset(ids[1], store)
+    assert not store.exists(key) and catalog.datasets(10, 0) == ([], 0)
+
+
+def test_a_job_failed_meanwhile_never_commits(tmp_path):
+    catalog, store = Catalog(tmp_path / "c.sqlite3"), LocalStore(tmp_path)
+    catalog.create_job("c" * 32, "x.npy", {})
+    assert catalog.start_job("c" * 32, pid=1)
+    assert catalog.interrupt_unfinished() == 1
+    (tmp_path / "x.wct").write_bytes(b"late")
+    assert catalog.commit_dataset("c" * 32, store, tmp_path / "x.wct", {}) is None
+    assert not (tmp_path / "x.wct").exists() and catalog.datasets(10, 0) == ([], 0)
+    assert catalog.job("c" * 32)["error"].startswith("interrupted")
+
+
+def test_serve_refuses_bad_settings_in_one_line(capsys, tmp_path):
+    assert serve_main(["--data", str(tmp_path), "--port", "70000"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("wavetex: error: bad settings: WAVETEX_PORT") and "\n" not in err
+
+
+def test_encode_request_round_trips_and_checks_limits():
+    r = EncodeRequest(kind="array", shape=(4, 5, 2), dtype="uint8", channels_last=True)
+    assert EncodeRequest.from_json(r.to_json()) == r
+    r.check(max_axis=8, max_samples=20)
+    with pytest.raises(ValueError, match="limit of 4"):
+        r.check(max_axis=4, max_samples=100)
+    with pytest.raises(ValueError, match="texels"):
+        check_limits((4, 5), 8, 19)
+    with pytest.raises(ValueError):
+        check_limits(tuple(np.array([0, 3]).tolist()), 8, 100)
