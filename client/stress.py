@@ -1,0 +1,418 @@
+"""Numerical stress cases: every decoder against a float64 walk and the error budget.
+
+Each :class:`Case` builds data meant to break float32 decoding (HDR ranges, subnormals,
+the f16 limit, near-constant data, large offsets, deep trees, high frequencies,
+quantization extremes, error growth across levels), encodes it and checks, at random
+points (and, for sparse trees, points inside the detail), every decoder against
+:func:`wavetex.client.validate.reference_sample`'s per-point bound. The ``encode`` row
+holds the float64 walk against the source to the encoder's budget (docs/error_budget.md);
+``rint`` rows check lossless integer sources round back exactly.
+
+``CASES`` has a ``ci`` size (seconds in all) and a ``full`` size (``benchmarks/stress.py``,
+minutes: 1D 2**20, 2D 16384**2).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from wavetex.client.validate import (
+    SAFETY,
+    U32,
+    Check,
+    Filter,
+    Float64Walk,
+    a_priori_bound,
+    check_points,
+    check_render,
+    reference_sample,
+)
+from wavetex.encoder.container import Container
+from wavetex.encoder.encoding import EncodeOptions, encode
+from wavetex.encoder.errors import NonFiniteError
+
+Make = Callable[[np.random.Generator, bool], NDArray]
+U16 = 2.0**-11  # float16 unit roundoff
+SUB32 = 2.0**-149  # float32 subnormal quantum
+
+
+@dataclass(frozen=True)
+class Case:
+    name: str
+    make: Make  # (rng, full) -> data (*shape, C)
+    options: EncodeOptions
+    note: str = ""
+    hot: Callable[[tuple[int, ...]], tuple[NDArray, NDArray]] | None = None  # boxes to sample
+    exact_rint: bool = False  # lossless integer source: rint(decoded) == source
+
+
+@dataclass
+class Row:
+    case: str
+    decoder: str
+    worst: float
+    bound: float
+    ratio: float  # worst error / per-point bound
+    passed: bool
+    note: str = ""
+
+
+@dataclass
+class Result:
+    case: Case
+    rows: list[Row] = field(default_factory=list)
+    levels: int = 0
+    shape: tuple[int, ...] = ()
+    quant: str = ""
+    nodes: int = 0
+
+
+def _grid(shape: tuple[int, ...]) -> list[NDArray]:
+    return list(np.meshgrid(*[np.arange(s) for s in shape], indexing="ij", sparse=True))
+
+
+def _walsh(shape: tuple[int, ...]) -> NDArray:
+    """Sum over bit k of the coordinates of (-1)**(sum of bit k): a detail of magnitude 1
+    on the all-ones slot at every level, so every level adds as much as it can."""
+    grids = _grid(shape)
+    levels = max(max(s - 1, 1).bit_length() for s in shape)
+    out = np.zeros(shape)
+    for k in range(levels):
+        out = out + (1 - 2 * (sum((g >> k) & 1 for g in grids) & 1))
+    return out
+
+
+def _size(full: bool, ci: int, big: int) -> int:
+    return big if full else ci
+
+
+def _cases() -> list[Case]:
+    f32 = EncodeOptions(lossless=True, base_levels=0)
+
+    def keep(quant: str, base: int = 0, color: str = "none") -> EncodeOptions:
+        return EncodeOptions(threshold=0.0, quant=quant, base_levels=base, color=color)
+
+    def hdr(r: np.random.Generator, full: bool) -> NDArray:
+        s = _size(full, 64, 1024)
+        return (10.0 ** r.uniform(-8, 8, (s, s, 1))).astype(np.float32)
+
+    def subnormal(r: np.random.Generator, full: bool) -> NDArray:
+        s = _size(full, 64, 512)
+        return (r.random((s, s, 1)) * 1e-39).astype(np.float32)
+
+    def f16_limit(r: np.random.Generator, full: bool) -> NDArray:
+        s = _size(full, 64, 512)
+        return (65504.0 + r.uniform(-3e4, 3e4, (s, s, 2))).astype(np.float32)
+
+    def tiny(r: np.random.Generator, full: bool) -> NDArray:
+        s = _size(full, 64, 512)
+        return (r.random((s, s, 1)) * 1e-30).astype(np.float32)
+
+    def f32_limit(r: np.random.Generator, full: bool) -> NDArray:
+        s = _size(full, 16, 256)
+        return r.uniform(2e38, 3.4e38, (s, s, 1)).astype(np.float32)
+
+    def near_constant(r: np.random.Generator, full: bool) -> NDArray:
+        s = _size(full, 64, 1024)
+        return (1.0 + 1e-6 * r.standard_normal((s, s, 1))).astype(np.float32)
+
+    def offset(r: np.random.Generator, full: bool) -> NDArray:
+        s = _size(full, 64, 1024)
+        return (1e6 + r.random((s, s, 1))).astype(np.float32)
+
+    def deep_1d(r: np.random.Generator, full: bool) -> NDArray:
+        return r.standard_normal((1 << _size(full, 16, 20), 1)).astype(np.float32)
+
+    def sparse_2d(s: int) -> NDArray:
+        """Piecewise constant u8 (zero details) with a noise and a checkerboard patch."""
+        data = np.full((s, s, 1), 64, np.uint8)
+        data[: s // 2, s // 2 :] = 192
+        a, w = s // 3, 64
+        rng = np.random.default_rng(s)
+        data[a : a + w, a : a + w, 0] = rng.integers(0, 256, (w, w), dtype=np.uint8)
+        i, j = _grid((w, w))
+        data[-w - 1 : -1, 5 : 5 + w, 0] = 255 * ((i + j) & 1)
+        return data
+
+    def deep_2d(r: np.random.Generator, full: bool) -> NDArray:
+        return sparse_2d(_size(full, 512, 16384))
+
+    def deep_hot(shape: tuple[int, ...]) -> tuple[NDArray, NDArray]:
+        s, a, w = shape[0], shape[0] // 3, 64
+        lo = np.array([[a, a], [s - w - 1, 5]]) / s
+        return lo, lo + w / s
+
+    def checker(r: np.random.Generator, full: bool) -> NDArray:
+        s = _size(full, 128, 2048)
+        i, j = _grid((s, s))
+        return (1000.0 * (1 - 2 * ((i + j) & 1)))[..., None].astype(np.float32)
+
+    def noise_3d(r: np.random.Generator, full: bool) -> NDArray:
+        s = _size(full, 24, 128)
+        return r.uniform(-1e3, 1e3, (s, s, s, 1)).astype(np.float32)
+
+    def noise_4d(r: np.random.Generator, full: bool) -> NDArray:
+        s = _size(full, 8, 24)
+        return r.uniform(-1, 1, (s, s, s, s, 3)).astype(np.float32)
+
+    def spike(r: np.random.Generator, full: bool) -> NDArray:
+        s = _size(full, 64, 512)
+        data = 1e-3 * r.standard_normal((s, s, 1))
+        data[s // 2, s // 3] = 1e3
+        return data.astype(np.float32)
+
+    def growth_4d(r: np.random.Generator, full: bool) -> NDArray:
+        s = _size(full, 16, 32)
+        return (1e3 + 1e2 * _walsh((s,) * 4))[..., None].astype(np.float32)
+
+    def growth_1d(r: np.random.Generator, full: bool) -> NDArray:
+        return (1e3 * _walsh((1 << _size(full, 14, 20),)))[:, None].astype(np.float32)
+
+    def rgb(r: np.random.Generator, full: bool) -> NDArray:
+        s = _size(full, 48, 512)
+        i, j = _grid((s, s))
+        base = np.stack([np.sin(i / 5 + c) * np.cos(j / 7) for c in range(3)], -1)
+        return (base * 100 + r.random((s, s, 3))).astype(np.float32)
+
+    def rgba_u8(r: np.random.Generator, full: bool) -> NDArray:
+        s = _size(full, 48, 512)
+        return r.integers(0, 256, (s, s, 4), dtype=np.uint8)
+
+    def u8_src(r: np.random.Generator, full: bool) -> NDArray:
+        s = _size(full, 128, 4096)
+        return r.integers(0, 256, (s, s, 1), dtype=np.uint8)
+
+    def u16_src(r: np.random.Generator, full: bool) -> NDArray:
+        s = _size(full, 64, 2048)
+        return r.integers(0, 65536, (s, s, 1), dtype=np.uint16)
+
+    def u16_3d(r: np.random.Generator, full: bool) -> NDArray:
+        s = _size(full, 24, 128)
+        return r.integers(0, 65536, (s, s, s, 1), dtype=np.uint16)
+
+    return [
+        Case("hdr-1e-8..1e8-f32", hdr, f32, "10**U(-8, 8), lossless"),
+        Case("hdr-1e-8..1e8-f16", hdr, keep("f16")),
+        Case("subnormal-f32", subnormal, f32, "U(0, 1e-39): float32 subnormals"),
+        Case("subnormal-f16", subnormal, keep("f16")),
+        Case("tiny-1e-30-f32", tiny, f32, "U(0, 1e-30): normal floats, d**2 underflows"),
+        Case("f32-limit-f32", f32_limit, f32, "U(2e38, 3.4e38): x0 + x1 overflows"),
+        Case("f16-limit-f16", f16_limit, keep("f16", 1), "65504 +- 3e4, 2 channels"),
+        Case("near-constant-f32", near_constant, f32, "1 + 1e-6 N(0, 1)"),
+        Case("near-constant-f16", near_constant, keep("f16")),
+        Case("near-constant-u8", near_constant, keep("u8")),
+        Case("offset-1e6-f32", offset, f32, "1e6 + U(0, 1): float32 cancellation"),
+        Case("deep-1d-f32", deep_1d, f32, "N(0, 1), 2**16 (full 2**20)"),
+        Case("deep-1d-u8", deep_1d, keep("u8")),
+        Case("deep-2d-f16", deep_2d, keep("f16"), "sparse u8 512**2 (full 16384**2)", deep_hot),
+        Case("checkerboard-f32", checker, f32, "+-1000, finest level only"),
+        Case("checkerboard-u8", checker, keep("u8", 2)),
+        Case("noise-3d-f32", noise_3d, f32, "U(-1e3, 1e3)"),
+        Case("noise-4d-rgb-f16", noise_4d, keep("f16", 1, "opponent"), "opponent colors"),
+        Case("spike-u8", spike, keep("u8"), "1e-3 noise, one 1e3 spike: u8 step"),
+        Case("spike-f16", spike, keep("f16"), "f16 subnormal slots"),
+        Case("growth-4d-f32", growth_4d, f32, "Walsh sum: a full detail at every level"),
+        Case("growth-4d-u8", growth_4d, keep("u8")),
+        Case("growth-1d-f32", growth_1d, f32, "Walsh sum, 2**14 (full 2**20)"),
+        Case("rgb-opponent-f16", rgb, keep("f16", 2, "opponent")),
+        Case("rgba-u8-opponent", rgba_u8, keep("u8", 1, "opponent")),
+        Case("u8-source-f32", u8_src, f32, "lossless u8 source", exact_rint=True),
+        Case("u16-source-f32", u16_src, f32, "lossless u16 source", exact_rint=True),
+        Case("u16-3d-source-f32", u16_3d, f32, "lossless u16 3D source", exact_rint=True),
+    ]
+
+
+CASES = {case.name: case for case in _cases()}
+# Encoder problems these cases expose (reported, not fixed here; see docs/error_budget.md):
+# lossless drops details whose float32 energy d**2 * V underflows (|d| < ~1e-22), and
+# averaging values above ~1.7e38 overflows to inf (the manifest's JSON then fails).
+KNOWN_ENCODER_ISSUES = {"subnormal-f32", "subnormal-f16", "tiny-1e-30-f32", "f32-limit-f32"}
+
+
+def encode_bound(walk: Float64Walk, texels: NDArray[np.int64], peak: float) -> NDArray:
+    """Per point: the budget for float64(decoded) - source at finest ``texels`` ``(M, n)``:
+    the lossless transform ``1.01 h (Z-1) (u max|x| + 2**-149)`` plus each coefficient's
+    rounding on the walk (f16: ``2**-11 |d| + 2**-25 scale``; u8: ``scale / 2``)."""
+    m = walk.m
+    z, b, h = 1 << m.dims, m.base_levels, m.levels
+    out = np.full((texels.shape[0], m.channels), SAFETY * h * (z - 1) * (U32 * peak + SUB32))
+    if m.quant == "f32":
+        return out
+    shift = h - b
+    p = texels >> shift
+    node = z + np.ravel_multi_index(tuple(p.T), m.level_shape(b))
+    first_group = m.level_nodes[1][0] if len(m.level_nodes) > 1 else 0
+    for lv in range(shift):
+        d = np.abs(walk.coefficients(node, lv))
+        scale = walk.scales[lv].reshape(m.channels, z - 1)
+        stored = node >= z
+        if m.quant == "f16":
+            step = U16 * (1 + 2 * U16) * d + 2.0**-25 * scale
+        else:
+            step = 0.5 * (1 + 2.0**-16) * np.broadcast_to(scale, d.shape)
+        out += np.where(stored[:, None], step.sum(axis=2), 0.0)
+        if lv + 1 < shift:
+            bits = (texels >> (shift - 1 - lv)) & 1
+            q = (bits << np.arange(m.dims - 1, -1, -1)).sum(axis=1)
+            mask, rank = walk.words[node >> 5].T
+            bit = node & 31
+            has = (mask >> bit) & 1
+            below = np.bitwise_count(mask & ((1 << bit) - 1))
+            node = has * (first_group + z * (rank + below)) + q
+    return out
+
+
+def _points(case: Case, shape: tuple[int, ...], count: int, rng: np.random.Generator) -> NDArray:
+    pts = rng.random((count, len(shape)))
+    if case.hot is not None:
+        lo, hi = case.hot(shape)
+        box = rng.integers(0, lo.shape[0], count // 2)
+        pts[: count // 2] = lo[box] + rng.random((count // 2, len(shape))) * (hi[box] - lo[box])
+    return pts
+
+
+def _row(case: str, decoder: str, check: Check, bound: float, note: str = "") -> Row:
+    worst, ratio = check.worst(decoder)
+    return Row(case, decoder, worst, bound, ratio, ratio <= 1.0 and worst <= bound, note)
+
+
+def run_case(
+    case: Case,
+    full: bool = False,
+    points: int = 2000,
+    gl: bool = False,
+    filters: Sequence[Filter] = ("nearest", "linear"),
+    seed: int = 0,
+) -> Result:
+    """Encode the case and check every decoder (``gl``: also the GLSL quad render)."""
+    rng = np.random.default_rng(seed)
+    data = case.make(rng, full)
+    try:
+        with np.errstate(over="ignore", invalid="ignore"):
+            container: Container = encode(data, case.options).container()
+    except (ValueError, FloatingPointError, RuntimeWarning) as exc:
+        note = f"{type(exc).__name__}: {exc}".replace("|", "/")[:120]
+        row = Row(case.name, "encode", math.inf, 0.0, math.inf, False, note)
+        return Result(case, [row], shape=data.shape[:-1])
+    m = container.manifest
+    result = Result(case, levels=m.levels, shape=m.shape, quant=m.quant, nodes=m.node_count)
+    walk = Float64Walk(container)
+    pts = _points(case, m.shape, points, rng)
+    for filter in filters:
+        check = check_points(container, pts, None, filter)
+        ref = check.reference
+        for name in check.values:
+            bound = a_priori_bound(m, m.levels, ref.partial, ref.coeff, filter)
+            result.rows.append(
+                _row(case.name, f"{name} {filter}", _rename(check, name, filter), bound)
+            )
+        if gl:
+            render = check_render(container, None, filter)
+            rref = render.reference
+            bound = a_priori_bound(m, m.levels, rref.partial, rref.coeff, filter)
+            result.rows.append(
+                _row(
+                    case.name,
+                    f"glsl {filter}",
+                    _rename(render, "glsl", filter),
+                    bound,
+                    "quad render",
+                )
+            )
+    if m.color_transform == "none":
+        texels = np.minimum(
+            np.floor(pts * np.array(m.shape)).astype(np.int64), np.array(m.shape) - 1
+        )
+        source = data[tuple(texels.T)].astype(np.float64)
+        peak = float(np.abs(data).max())
+        ref = reference_sample(walk, (texels + 0.5) / np.array(m.shape))
+        allowed = encode_bound(walk, texels, peak)
+        err = np.abs(ref.values - source)
+        ratio = float((err / allowed).max())
+        result.rows.append(
+            Row(
+                case.name,
+                "encode (float64 vs source)",
+                float(err.max()),
+                float(allowed.max()),
+                ratio,
+                ratio <= 1.0,
+            )
+        )
+    if case.exact_rint:
+        from wavetex.encoder.decoder import decode
+
+        worst = float(np.abs(np.rint(decode(container)) - data).max())
+        result.rows.append(
+            Row(case.name, "numpy decode, rint", worst, 0.0, 0.0, worst == 0.0, "exact")
+        )
+    return result
+
+
+def _rename(check: Check, name: str, filter: str) -> Check:
+    return Check({f"{name} {filter}": check.values[name]}, check.reference)
+
+
+def nonfinite_rows() -> list[Row]:
+    """NaN and Inf are refused by default (NonFiniteError) and replaced on request."""
+    rows = []
+    for label, bad in (("nan", np.nan), ("inf", np.inf), ("-inf", -np.inf)):
+        data = np.ones((16, 16, 1), np.float32)
+        data[3, 5] = bad
+        try:
+            encode(data, EncodeOptions(lossless=True))
+            refused = False
+        except NonFiniteError:
+            refused = True
+        replaced = encode(data, EncodeOptions(lossless=True, nonfinite=0.0)).container()
+        from wavetex.encoder.decoder import decode
+
+        out = decode(replaced)
+        ok = refused and out[3, 5, 0] == 0.0 and bool(np.isfinite(out).all())
+        rows.append(
+            Row(
+                f"{label}-refused",
+                "encode",
+                0.0,
+                0.0,
+                0.0,
+                ok,
+                "NonFiniteError; nonfinite=0 decodes 0 there",
+            )
+        )
+    return rows
+
+
+def _fmt(v: float) -> str:
+    return "0" if v == 0 else f"{v:.3g}"
+
+
+def table(results: Sequence[Result], extra: Sequence[Row] = ()) -> str:
+    """The markdown table of every row."""
+    lines = [
+        "| case | data | decoder | worst error | bound | worst err / point bound | pass |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for r in results:
+        info = f"{'x'.join(map(str, r.shape))}, h={r.levels}, {r.quant}, {r.nodes} nodes" + (
+            f"; {r.case.note}" if r.case.note else ""
+        )
+        for row in r.rows:
+            if row.note and row.decoder == "encode":
+                info = f"{'x'.join(map(str, r.shape))}; {r.case.note}; {row.note}"
+            lines.append(
+                f"| {row.case} | {info} | {row.decoder} | {_fmt(row.worst)} | "
+                f"{_fmt(row.bound)} | {_fmt(row.ratio)} | "
+                f"{'yes' if row.passed else '**NO**'} |"
+            )
+    for row in extra:
+        lines.append(
+            f"| {row.case} | {row.note} | {row.decoder} | - | - | - | "
+            f"{'yes' if row.passed else '**NO**'} |"
+        )
+    return "\n".join(lines)

@@ -1,0 +1,109 @@
+"""The reduced stress set: every case at CI size through numpy and ONNX (GLSL on a few,
+where EGL exists), each decoder within the documented bound; the encoder's own budget
+holds except for the known encoder issues, which must still fail (so a fix is noticed)."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from functools import cache
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("onnxruntime")
+from wavetex.client.stress import (  # noqa: E402
+    CASES,
+    KNOWN_ENCODER_ISSUES,
+    Result,
+    nonfinite_rows,
+    run_case,
+)
+from wavetex.client.validate import check_points  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[2]
+pytestmark = pytest.mark.stress
+
+
+@cache
+def _result(name: str) -> Result:
+    return run_case(CASES[name], points=500)
+
+
+@pytest.mark.parametrize("name", CASES)
+def test_decoders_within_the_bound(name: str):
+    rows = [r for r in _result(name).rows if not r.decoder.startswith(("encode", "numpy decode"))]
+    if name == "f32-limit-f32":  # the encoder cannot encode it (a known issue)
+        assert not rows
+        return
+    assert {r.decoder for r in rows} >= {"numpy nearest", "onnx nearest", "onnx linear"}
+    for r in rows:
+        assert r.passed, f"{name} {r.decoder}: {r.worst:.3g} (bound {r.bound:.3g}, {r.ratio:.3g})"
+
+
+@pytest.mark.parametrize("name", CASES)
+def test_encoder_budget(name: str):
+    rows = [r for r in _result(name).rows if r.decoder.startswith(("encode", "numpy decode"))]
+    failed = [r.decoder for r in rows if not r.passed]
+    if name in KNOWN_ENCODER_ISSUES:
+        assert failed, f"{name} passes now: remove it from KNOWN_ENCODER_ISSUES"
+    else:
+        assert not failed, f"{name}: {failed}"
+
+
+def test_nonfinite_refused():
+    assert all(r.passed for r in nonfinite_rows())
+
+
+def test_bound_catches_a_wrong_coefficient():
+    """The bound is tight enough to see one coefficient's worth of error (1e-3 of the data)."""
+    from wavetex.encoder.encoding import EncodeOptions, encode
+
+    data = np.random.default_rng(0).random((64, 64, 1)).astype(np.float32)
+    c = encode(data, EncodeOptions(lossless=True)).container()
+    check = check_points(c, np.random.default_rng(1).random((200, 2)), decoders=("numpy",))
+    check.values["numpy"][7] += 1e-3
+    assert not check.passed("numpy")
+
+
+@pytest.mark.gl
+@pytest.mark.parametrize(
+    "name", ["hdr-1e-8..1e8-f32", "offset-1e6-f32", "growth-4d-f32", "spike-f16", "subnormal-f16"]
+)
+def test_glsl_within_the_bound(name: str):
+    import wavetex.client  # noqa: F401
+    from wavetex.client.context import GLUnavailable, HeadlessContext
+
+    try:
+        HeadlessContext().close()
+    except (GLUnavailable, ModuleNotFoundError) as exc:
+        pytest.skip(f"no EGL context: {exc}")
+    result = run_case(CASES[name], points=200, gl=True, filters=("nearest",))
+    rows = [r for r in result.rows if r.decoder.startswith("glsl")]
+    assert rows and all(r.passed for r in rows), rows
+
+
+def test_script_writes_the_table(tmp_path: Path):
+    r = subprocess.run(
+        [
+            sys.executable,
+            str(ROOT / "benchmarks" / "stress.py"),
+            "--quick",
+            "--no-gl",
+            "--points",
+            "100",
+            "--case",
+            "deep-1d-u8",
+            "--case",
+            "subnormal-f32",
+            "--out",
+            str(tmp_path),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert r.returncode == 0, r.stderr  # the subnormal failure is a known issue
+    text = (tmp_path / "stress.md").read_text()
+    assert "| deep-1d-u8 |" in text and "| onnx linear |" in text and "**NO**" in text
