@@ -43,10 +43,12 @@ from typing import NamedTuple
 import numpy as np
 from numpy.typing import NDArray
 
-from wavetex.client.streaming import FULL_REGION, Region, full_bytes, quad_level, texel_size
+from wavetex.client.remote import RemoteContainer
+from wavetex.client.streaming import FULL_REGION, Region, View, quad_level, texel_size
 from wavetex.encoder.cli import _atomic, _check_output, _write_image, run_command
 from wavetex.encoder.container import Container, Manifest
 from wavetex.encoder.errors import InputError
+from wavetex.encoder.plan import full_bytes
 
 SCENES = ("quad", "terrain", "volume", "brdf")
 MAX_SIZE = 16384
@@ -140,7 +142,9 @@ def _render_quad(container: Container, args: argparse.Namespace) -> Frame:
     try:
         from wavetex.client.quad import QuadRenderer  # loads OpenGL: after the context
 
-        with QuadRenderer(container, args.filter or "nearest", max_level=level) as renderer:
+        view = View(region, leading)
+        filter = args.filter or "nearest"
+        with QuadRenderer(container, filter, max_level=level, view=view) as renderer:
             image = renderer.render(size, level, leading, region)
             seconds = renderer.frame_times(size, args.frames, level, leading, region)
             uploaded = renderer.textures.nbytes
@@ -194,10 +198,17 @@ def png_peak(m: Manifest) -> float:
     return float(m.stats.get("peak") or 1.0)
 
 
+def open_input(text: str) -> Container:
+    """A local ``.wct`` file, or a dataset on a server (``http(s)://.../v1/datasets/ID``)."""
+    if text.startswith(("http://", "https://")):
+        return RemoteContainer.open(text)
+    return Container.open(Path(text))
+
+
 def render_main(argv: Sequence[str]) -> int:
     """``wavetex render INPUT.wct -o OUT.png [options]`` (module docstring)."""
     p = argparse.ArgumentParser(prog="wavetex render", description="Render a .wct container")
-    p.add_argument("input", type=Path)
+    p.add_argument("input", help="a .wct file, or a dataset URL http://HOST/v1/datasets/ID")
     p.add_argument("--scene", default="quad", help=f"{' | '.join(SCENES)} (default quad)")
     p.add_argument("-o", "--output", required=True, type=Path, help="output .png")
     p.add_argument("--float", type=Path, metavar="OUT.npy", help="also the float32 readback")
@@ -229,10 +240,14 @@ def render_main(argv: Sequence[str]) -> int:
         _check_output(args.output, (".png",))
         if args.float is not None:
             _check_output(args.float, (".npy",))
-        container = Container.open(args.input)
+        container = open_input(args.input)
         m = container.manifest
         render = _render_quad if args.scene == "quad" else _render_scene
-        frame = render(container, args)
+        try:
+            frame = render(container, args)
+        finally:
+            if isinstance(container, RemoteContainer):
+                container.close()
         _atomic(args.output, lambda tmp: _write_image(tmp, frame.pixels))
         if args.float is not None and frame.image is not None:
             image = frame.image
@@ -245,6 +260,14 @@ def render_main(argv: Sequence[str]) -> int:
             f"uploaded {frame.uploaded} of {full} bytes ({100 * frame.uploaded / full:.1f}%)"
             f"{frame.note}"
         )
+        if isinstance(container, RemoteContainer):
+            st = container.stats
+            print(
+                f"fetched {st.fetched_bytes} of {container.file_bytes} bytes "
+                f"({100 * st.fetched_bytes / max(container.file_bytes, 1):.1f}%) in "
+                f"{st.requests} requests ({st.wire_bytes} on the wire), "
+                f"{st.cached_bytes} bytes from the cache"
+            )
         return 0
 
     return run_command(body)

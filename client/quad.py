@@ -21,7 +21,7 @@ from numpy.typing import NDArray
 from OpenGL import GL
 from OpenGL.raw.GL.VERSION import GL_1_0
 
-from wavetex.client.streaming import FULL_REGION, Region
+from wavetex.client.streaming import FULL_REGION, Region, View
 from wavetex.client.textures import upload
 from wavetex.encoder.container import Container
 from wavetex.shaders import GLSL_VERSION, Filter, quad_sources
@@ -124,7 +124,8 @@ class QuadRenderer:
     ``filter`` is compiled in (``"nearest"`` or ``"linear"``), as in ``wt_sample``;
     ``version`` is the GLSL ``#version`` of the shaders; ``max_level``: upload only the
     blob prefixes of levels ``0..max_level`` (:func:`wavetex.client.textures.upload`),
-    which are then the only levels it renders.
+    which are then the only levels it renders; ``view``: of those, only what that view shows
+    (a streamed container fetches no more; any other view renders wrong).
     """
 
     def __init__(
@@ -133,9 +134,10 @@ class QuadRenderer:
         filter: Filter = "nearest",
         version: str = GLSL_VERSION,
         max_level: int | None = None,
+        view: View | None = None,
     ) -> None:
         self.manifest = container.manifest
-        self.textures = upload(container, max_level)
+        self.textures = upload(container, max_level, view)
         self.program = link_program(
             *quad_sources(self.manifest, filter, version, self.textures.max_level)
         )

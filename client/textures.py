@@ -1,7 +1,7 @@
 """Upload a container's blobs, byte for byte, as the textures the GLSL sampler reads.
 
 ``upload(container, max_level=L)`` uploads only the prefix of each blob that levels
-``0..L`` read (:func:`wavetex.client.streaming.level_prefix`): a node texture is allocated
+``0..L`` read (:func:`wavetex.encoder.plan.level_prefix`): a node texture is allocated
 with just the rows of its prefix (its width, hence every node's texel, unchanged), a base
 level above ``L`` or a texture with no prefix gets no texture (name 0, bound as "none"; the
 sampler never reads it at levels ``<= L``). Growing a view later means uploading again.
@@ -16,13 +16,14 @@ from __future__ import annotations
 
 import ctypes
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from OpenGL import GL
 from OpenGL.raw.GL.VERSION import GL_1_0, GL_1_2
 
-from wavetex.client.streaming import full_bytes, level_prefix
 from wavetex.encoder.container import Container, Manifest, base_texture_size
+from wavetex.encoder.plan import full_bytes, level_prefix
 from wavetex.shaders import scale_uniform
 
 _TYPES = {"<f4": GL.GL_FLOAT, "<f2": GL.GL_HALF_FLOAT, "|i1": GL.GL_BYTE, "<u4": GL.GL_UNSIGNED_INT}
@@ -111,10 +112,13 @@ def _node_texture(container: Container, name: str, nbytes: int | None = None) ->
     return _texture(GL.GL_TEXTURE_2D, s.gl_internal_format, s.dtype, s.components, size, data)
 
 
-def upload(container: Container, max_level: int | None = None) -> Textures:
+def upload(container: Container, max_level: int | None = None, view: Any = None) -> Textures:
     """Create the textures of ``container`` in the current context: every blob whole
-    (``max_level=None``), or the prefix that renders levels ``0..max_level``."""
+    (``max_level=None``), or the prefix that renders levels ``0..max_level``. A streamed
+    container first fetches what they need (of ``view`` only, when given:
+    :meth:`~wavetex.encoder.container.Container.require`)."""
     m = container.manifest
+    container.require(m.levels if max_level is None else max_level, view)
     if max_level is None:
         need: dict[str, int] = {}
         bases, max_level, nbytes = m.base_levels + 1, m.levels, full_bytes(m)

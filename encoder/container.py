@@ -385,6 +385,11 @@ class Container:
                 raise _fail(path, "corrupt container (bytes between blobs)")
         return cls(manifest, buffer, path)
 
+    def require(self, level: int, view: Any = None) -> None:
+        """Make the bytes that render ``level`` (of ``view``: a region, where the container
+        knows one) readable. Every byte of a file or buffer already is; a container that
+        streams its bytes (the render client's remote container) fetches them here."""
+
     def blob_bytes(self, name: str) -> memoryview:
         """The raw bytes of blob ``name``, sha256-checked on first access."""
         spec = self.manifest.blobs.get(name)

@@ -1,28 +1,24 @@
-"""``wavetex demo``: encode sample datasets any fresh machine has, and print what it made.
+"""The demo's sample datasets (``wavetex demo`` runs them through the service).
 
-Samples: matplotlib's bundled photo, DEM and MRI slice, a synthetic 3D volume, an analytic
-anisotropic 4D BRDF, and, when ``../shared/data`` (or ``--data DIR``) is present, one real
-dataset of each kind there. Each is encoded, written, reopened, decoded and checked.
+Samples any fresh machine has: matplotlib's bundled photo, DEM and MRI slice, a synthetic
+3D volume, an analytic anisotropic 4D BRDF; and, when ``../shared/data`` is present, one
+real dataset of each kind there.
 """
 
 from __future__ import annotations
 
-import argparse
 import gzip
-import time
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from wavetex.encoder.cli import run_command
-from wavetex.encoder.container import Container
-from wavetex.encoder.decoder import decode
-from wavetex.encoder.encoding import EncodeOptions, encode_dataset
 from wavetex.encoder.errors import InputError
 from wavetex.encoder.readers import Dataset, read_dataset
 
 DEFAULT_SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+WARD = "analytic:ward:24"
 
 
 def _mpl_sample(name: str) -> Path:
@@ -51,12 +47,21 @@ def _synthetic_volume(n: int = 96) -> Dataset:
     )
 
 
-def samples(shared: Path | None) -> Iterator[tuple[str, Callable[[], Dataset]]]:
-    """(label, loader) pairs; loaders run lazily so one failure names its sample."""
-    yield (
-        "photo (matplotlib grace_hopper.jpg)",
-        lambda: read_dataset(_mpl_sample("grace_hopper.jpg")),
-    )
+@dataclass(frozen=True)
+class Sample:
+    """A demo dataset: ``label``, its ``role`` in the demo (photo, dem, mri, volume, brdf,
+    ...), a loader, and the file it is read from (None: made in memory)."""
+
+    label: str
+    role: str
+    load: Callable[[], Dataset]
+    path: Path | None = None
+
+
+def samples(shared: Path | None) -> Iterator[Sample]:
+    """The samples; loaders run lazily so one failure names its sample."""
+    photo = _mpl_sample("grace_hopper.jpg")
+    yield Sample("photo (matplotlib grace_hopper.jpg)", "photo", lambda: read_dataset(photo), photo)
 
     def dem() -> Dataset:
         elevation = np.load(_mpl_sample("jacksboro_fault_dem.npz"))["elevation"]
@@ -81,54 +86,19 @@ def samples(shared: Path | None) -> Iterator[tuple[str, Callable[[], Dataset]]]:
             extra={},
         )
 
-    yield "DEM (matplotlib jacksboro_fault_dem.npz)", dem
-    yield "MRI slice (matplotlib s1045.ima.gz)", mri
-    yield "volume (synthetic 96^3)", _synthetic_volume
-    yield "BRDF (analytic anisotropic Ward, 4D)", lambda: read_dataset("analytic:ward:24")
+    yield Sample("DEM (matplotlib jacksboro_fault_dem.npz)", "dem", dem)
+    yield Sample("MRI slice (matplotlib s1045.ima.gz)", "mri", mri)
+    yield Sample("volume (synthetic 96^3)", "volume", _synthetic_volume)
+    yield Sample("BRDF (analytic anisotropic Ward, 4D)", "brdf", lambda: read_dataset(WARD))
     if shared is None or not shared.is_dir():
         return
-    for label, rel in [
-        ("aerial photo", "aerial/IMG_2168.JPG"),
-        ("HDR photo", "hdr/ScanLines_Tree.exr"),
-        ("SRTM tile", "dem/N37W118.hgt"),
-        ("MRI volume", "volume/brainmask.mgz"),
-        ("neural MERL BRDF", "brdf/merl_nbrdf.zip"),
+    for label, role, rel in [
+        ("aerial photo", "photo", "aerial/IMG_2168.JPG"),
+        ("HDR photo", "hdr", "hdr/ScanLines_Tree.exr"),
+        ("SRTM tile", "dem", "dem/N37W118.hgt"),
+        ("MRI volume", "volume", "volume/brainmask.mgz"),
+        ("neural MERL BRDF", "merl", "brdf/merl_nbrdf.zip"),
     ]:
-        if (shared / rel).exists():
-            yield f"{label} (shared/data/{rel})", lambda p=shared / rel: read_dataset(p)
-
-
-def demo_main(argv: Sequence[str]) -> int:
-    p = argparse.ArgumentParser(prog="wavetex demo", description=__doc__.splitlines()[0])
-    p.add_argument("--out", type=Path, default=Path("out/demo"), help="where the .wct go")
-    p.add_argument("--data", type=Path, default=DEFAULT_SHARED, help="shared data folder")
-    p.add_argument("--target-psnr", type=float, default=40.0)
-    p.add_argument("--quant", choices=["auto", "f32", "f16", "u8"], default="auto")
-    args = p.parse_args(argv)
-
-    def body() -> int:
-        args.out.mkdir(parents=True, exist_ok=True)
-        header = f"{'dataset':48} {'shape':>18} {'ratio':>7} {'PSNR dB':>8} {'bits/t':>7} {'s':>6}"
-        print(header)
-        print("-" * len(header))
-        for label, load in samples(args.data):
-            started = time.perf_counter()
-            ds = load()
-            options = EncodeOptions(target_psnr=args.target_psnr, quant=args.quant)
-            enc = encode_dataset(ds, options)
-            path = args.out / f"{ds.name.replace(':', '-')}.wct"
-            enc.write(str(path))
-            c = Container.open(path)
-            if decode(c).shape != ds.data.shape:
-                raise InputError(f"{path}: decoded shape differs from the source")
-            s = c.manifest.stats
-            shape = "x".join(map(str, ds.data.shape))
-            psnr = "exact" if s["psnr"] is None else f"{s['psnr']:.2f}"
-            print(
-                f"{label[:48]:48} {shape:>18} {s['ratio']:7.2f} {psnr:>8} "
-                f"{s['bits_per_texel']:7.2f} {time.perf_counter() - started:6.2f}"
-            )
-        print(f"\ncontainers in {args.out}/ (inspect with: wavetex info FILE.wct --json)")
-        return 0
-
-    return run_command(body)
+        path = shared / rel
+        if path.exists():
+            yield Sample(f"{label} (shared/data/{rel})", role, lambda p=path: read_dataset(p), path)

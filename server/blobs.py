@@ -1,46 +1,35 @@
 """Serving blob bytes: level prefixes, strong ETags, conditional and Range requests.
 
 **Level prefix** (``?levels=d``, ``0 <= d <= h``): the bytes of a blob that render every
-level ``<= d``, the same rule as :func:`wavetex.client.streaming.level_prefix` (see
-docs/format.md: levels ``b..d`` are a byte prefix of every node blob):
+level ``<= d``, :func:`wavetex.encoder.plan.level_prefix` (levels ``b..d`` are a byte
+prefix of every node blob, rounded up to whole texture rows). A prefix is its own
+representation: ETag ``"<blob sha256>.levels-<d>"``, immutable like the whole blob, and
+Range requests apply within it.
 
-- ``base``: pyramid levels ``0 .. min(d, b)``, i.e. up to ``level_ranges[min(d, b)][1]``;
-- ``coeffsT``: node levels ``b .. d-1`` (at most the texture's own ``levels``), up to
-  ``level_ranges[m-1][1]`` with ``m = min(levels, d - b)``, 0 bytes when ``m <= 0``;
-- ``children``: node levels ``b .. d-2`` (no child step is taken from level ``d-1``).
-
-Node-blob prefixes are rounded up to whole texture rows (the upload unit), capped at the
-blob. A prefix is its own representation: ETag ``"<blob sha256>.levels-<d>"``, immutable
-like the whole blob, and Range requests apply within it.
+**Compression**: a whole representation (no Range) goes zstd- or gzip-compressed where
+``Accept-Encoding`` allows, with its own ETag (``...+zstd"``) and ``Vary: Accept-Encoding``.
 """
 
 from __future__ import annotations
 
+import zlib
 from collections.abc import Iterator
-from typing import BinaryIO
+from typing import Any, BinaryIO
 
 from wavetex.encoder.container import Manifest
+from wavetex.encoder.plan import level_prefix
 from wavetex.server.errors import ParameterError, RangeNotSatisfiable
 
 CHUNK = 256 * 1024
+ZSTD_LEVEL = 3
+GZIP_LEVEL = 6
 
 
 def prefix_length(m: Manifest, name: str, level: int) -> int:
     """Bytes of blob ``name`` needed to render every level ``0 .. level`` (module docstring)."""
     if not 0 <= level <= m.levels:
         raise ParameterError(f"levels={level} outside 0..{m.levels}")
-    spec, b = m.blobs[name], m.base_levels
-    if name == "base":
-        return spec.level_ranges[min(level, b)][1]
-    walked = max(level - b, 0)
-    if name == "children":
-        levels = max(walked - 1, 0)
-    else:
-        own = next(lv for blob, _, _, lv in m.coeff_textures if blob == name)
-        levels = min(own, walked)
-    end = spec.level_ranges[levels - 1][1] if levels > 0 else 0
-    row = spec.nbytes // spec.height
-    return min(-(-end // row) * row, spec.nbytes)
+    return level_prefix(m, level).blobs[name]
 
 
 def blob_etag(sha256: str, level: int | None) -> str:
@@ -92,3 +81,48 @@ def iter_file(f: BinaryIO, offset: int, length: int) -> Iterator[bytes]:
                 raise OSError(f"{f.name}: ended {length} bytes early")
             length -= len(chunk)
             yield chunk
+
+
+def choose_encoding(accept: str | None) -> str | None:
+    """``zstd`` (when :mod:`zstandard` is installed) or ``gzip`` if ``Accept-Encoding``
+    allows it (a ``q=0`` refuses), else None (identity)."""
+    if not accept:
+        return None
+    allowed = set()
+    for item in accept.split(","):
+        token, _, params = item.strip().partition(";")
+        try:
+            q = float(params.strip().removeprefix("q=")) if params.strip() else 1.0
+        except ValueError:
+            continue
+        if q > 0:
+            allowed.add(token.strip().lower())
+    if "zstd" in allowed and _zstd() is not None:
+        return "zstd"
+    return "gzip" if "gzip" in allowed else None
+
+
+def encoded_etag(etag: str, coding: str) -> str:
+    """The strong ETag of the ``coding`` form of a representation (its bytes differ)."""
+    return f'{etag[:-1]}+{coding}"'
+
+
+def _zstd() -> Any:
+    try:
+        import zstandard
+    except ImportError:
+        return None
+    return zstandard
+
+
+def iter_compressed(chunks: Iterator[bytes], coding: str) -> Iterator[bytes]:
+    """``chunks`` compressed as one ``zstd`` or ``gzip`` stream."""
+    if coding == "zstd":
+        compressor = _zstd().ZstdCompressor(level=ZSTD_LEVEL).compressobj()
+    else:
+        compressor = zlib.compressobj(GZIP_LEVEL, zlib.DEFLATED, 31)
+    for chunk in chunks:
+        out = compressor.compress(chunk)
+        if out:
+            yield out
+    yield compressor.flush()

@@ -11,15 +11,27 @@ request and response types. Errors raised below become responses through the one
 import asyncio
 import hmac
 import json
+import mmap
 from collections.abc import AsyncIterator, Callable
 from dataclasses import dataclass
+from functools import lru_cache
 from typing import Annotated, Any, Literal
 
 from fastapi import APIRouter, Depends, Header, Path, Query, Request, Response
 from fastapi.responses import JSONResponse, StreamingResponse
 
-from wavetex.encoder.container import parse_manifest
-from wavetex.server.blobs import blob_etag, etag_matches, iter_file, parse_range, prefix_length
+from wavetex.encoder.container import Container, parse_manifest
+from wavetex.encoder.plan import DEFAULT_GAP, level_prefix, quad_box, region_plan
+from wavetex.server.blobs import (
+    blob_etag,
+    choose_encoding,
+    encoded_etag,
+    etag_matches,
+    iter_compressed,
+    iter_file,
+    parse_range,
+    prefix_length,
+)
 from wavetex.server.catalog import TERMINAL, Catalog, new_id
 from wavetex.server.errors import (
     BlobNotFound,
@@ -38,6 +50,7 @@ BLOB_NAME = r"^[A-Za-z0-9_]{1,64}$"
 IMMUTABLE = "public, max-age=31536000, immutable"
 EVENT_INTERVAL = 0.2  # seconds between job polls of an event stream
 KEEPALIVE = 15.0  # seconds between comment lines of an idle event stream
+CONTAINER_CACHE = 16  # stored containers kept open (memory-mapped) for plans
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -78,6 +91,29 @@ def _shape(text: str | None) -> tuple[int, ...] | None:
         return tuple(int(v) for v in text.lower().replace("x", ",").split(",") if v)
     except ValueError:
         raise ParameterError(f"shape: expected e.g. 512,512,140, got {text!r}") from None
+
+
+def _numbers(text: str, what: str, count: int) -> list[float]:
+    try:
+        values = [float(v) for v in text.split(",")]
+    except ValueError:
+        values = []
+    if len(values) != count or not all(0.0 <= v <= 1.0 for v in values):
+        raise ParameterError(f"{what}: expected {count} comma-separated numbers in [0, 1]")
+    return values
+
+
+@lru_cache(maxsize=CONTAINER_CACHE)
+def _open_container(store: Store, key: str) -> Container:
+    f = store.open(key)
+    with f:
+        buffer = mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ)
+    return Container.from_buffer(buffer, key)
+
+
+def open_container(store: Store, key: str) -> Container:
+    """The stored container of ``key`` (memory-mapped; the last few stay open)."""
+    return _open_container(store, key)
 
 
 def encode_request(
@@ -201,8 +237,11 @@ def create_router(deps: Dependencies, settings: Settings) -> APIRouter:
         range_: Annotated[str | None, Header(alias="range")] = None,
         if_none_match: Annotated[str | None, Header()] = None,
         if_range: Annotated[str | None, Header()] = None,
+        accept_encoding: Annotated[str | None, Header()] = None,
     ) -> Response:
-        """A blob's bytes (``?levels=d``: the prefix for levels 0..d), immutable."""
+        """A blob's bytes (``?levels=d``: the prefix for levels 0..d), immutable. A whole
+        representation is sent zstd- or gzip-compressed where the client accepts it (its
+        own ETag); a Range answer is never compressed."""
         row = catalog.dataset(dataset_id)
         m = parse_manifest(row["manifest"], f"dataset {dataset_id}")
         spec = m.blobs.get(name)
@@ -210,21 +249,81 @@ def create_router(deps: Dependencies, settings: Settings) -> APIRouter:
             raise BlobNotFound(f"dataset {dataset_id} has no blob {name!r}")
         size = spec.nbytes if levels is None else prefix_length(m, name, levels)
         etag = blob_etag(spec.sha256, levels)
-        headers = {"ETag": etag, "Cache-Control": IMMUTABLE, "Accept-Ranges": "bytes"}
+        span = parse_range(range_, size) if if_range in (None, etag) else None
+        coding = None if span is not None else choose_encoding(accept_encoding)
+        if coding is not None:
+            etag = encoded_etag(etag, coding)
+        headers = {
+            "ETag": etag,
+            "Cache-Control": IMMUTABLE,
+            "Accept-Ranges": "bytes",
+            "Vary": "Accept-Encoding",
+        }
         if etag_matches(if_none_match, etag):
             return Response(status_code=304, headers=headers)
-        span = parse_range(range_, size) if if_range in (None, etag) else None
         start, end = span or (0, size)
-        headers["Content-Length"] = str(end - start)
+        f = store.open(row["key"])
+        body = iter_file(f, spec.offset + start, end - start)
+        if coding is not None:
+            headers["Content-Encoding"] = coding
+            body = iter_compressed(body, coding)
+        else:
+            headers["Content-Length"] = str(end - start)
         if span is not None:
             headers["Content-Range"] = f"bytes {start}-{end - 1}/{size}"
-        f = store.open(row["key"])
         return StreamingResponse(
-            iter_file(f, spec.offset + start, end - start),
-            206 if span else 200,
-            headers,
-            media_type="application/octet-stream",
+            body, 206 if span else 200, headers, media_type="application/octet-stream"
         )
+
+    @router.get("/datasets/{dataset_id}/plan")
+    def get_plan(
+        dataset_id: DatasetId,
+        catalog: CatalogDep,
+        store: StoreDep,
+        level: Annotated[int, Query(ge=0, le=64)],
+        region: Annotated[str | None, Query(max_length=128)] = None,
+        leading: Annotated[str | None, Query(max_length=128)] = None,
+        full: Annotated[int | None, Query(ge=0, le=64)] = None,
+        gap: Annotated[int, Query(ge=0, le=1 << 24)] = DEFAULT_GAP,
+    ) -> dict[str, Any]:
+        """The byte ranges of each blob that render levels ``0..level``: every byte of
+        the level prefix, or with ``region`` (``x0,y0,x1,y1``, normalized, texture order;
+        3D/4D: ``leading`` coordinates of the slice) only the nodes under it below level
+        ``full`` (default: the base levels). Ranges less than ``gap`` bytes apart are
+        merged."""
+        row = catalog.dataset(dataset_id)
+        m = parse_manifest(row["manifest"], f"dataset {dataset_id}")
+        if level > m.levels or (full is not None and full > level):
+            raise ParameterError(f"need 0 <= full <= level <= {m.levels}")
+        out: dict[str, Any]
+        if region is None:
+            if leading is not None or full is not None:
+                raise ParameterError("leading and full need a region")
+            prefix = level_prefix(m, level)
+            out = {
+                "level": level,
+                "full_level": level,
+                "bytes": prefix.nbytes,
+                "prefix_bytes": prefix.nbytes,
+                "blobs": {
+                    name: {"size": n, "ranges": [[0, n]] if n else []}
+                    for name, n in prefix.blobs.items()
+                },
+            }
+        else:
+            x0, y0, x1, y1 = _numbers(region, "region", 4)
+            if not (x0 <= x1 and y0 <= y1):
+                raise ParameterError("region: needs x0 <= x1 and y0 <= y1")
+            if leading is not None and m.dims < 3:
+                raise ParameterError(f"{m.dims}D data takes no leading coordinates")
+            points = _numbers(leading, "leading", m.dims - 2) if leading is not None else ()
+            box = quad_box(m.dims, (x0, y0, x1, y1), points)
+            container = open_container(store, row["key"])
+            out = region_plan(container, level, box, full, gap).to_json()
+        out["full_bytes"] = sum(spec.nbytes for spec in m.blobs.values())
+        for name, blob in out["blobs"].items():
+            blob["etag"] = blob_etag(m.blobs[name].sha256, None)
+        return out
 
     @router.get("/jobs/{job_id}")
     def get_job(job_id: JobId, catalog: CatalogDep) -> dict[str, Any]:

@@ -1,5 +1,8 @@
 """The encoder process: one job, from the uploaded file to a stored container.
 
+An upload that is a ``.wct`` container already (its magic bytes) is verified (every blob
+against its sha256) and stored unchanged; any other file is read and encoded.
+
 Runs in its own process (never on the server's event loop). Progress goes to the catalog,
 at most every :data:`PROGRESS_INTERVAL` seconds or on a stage change. The container is
 written under a temporary name in ``DATA/tmp``, verified by reading it back, then moved
@@ -18,7 +21,7 @@ import time
 import traceback
 from pathlib import Path
 
-from wavetex.encoder.container import Container
+from wavetex.encoder.container import MAGIC, Container
 from wavetex.encoder.encoding import encode_dataset
 from wavetex.encoder.errors import WavetexError
 from wavetex.encoder.readers import read_dataset
@@ -56,6 +59,11 @@ def one_line(exc: BaseException, upload: Path, filename: str) -> str:
     return " ".join(text.replace(str(upload), filename).split())
 
 
+def _is_container(path: Path) -> bool:
+    with open(path, "rb") as f:
+        return f.read(len(MAGIC)) == MAGIC
+
+
 def run_job(
     catalog: Catalog,
     store: Store,
@@ -80,6 +88,16 @@ def run_job(
             catalog.report_progress(job_id, 0.05 + 0.9 * fraction, stage)
 
     try:
+        if _is_container(upload):  # encoded already: checked and stored as it is
+            catalog.report_progress(job_id, 0.5, "verify")
+            check = Container.open(upload)
+            for name in check.manifest.blobs:
+                check.blob_bytes(name)
+            check_limits(check.manifest.shape, *limits)
+            manifest = check.manifest.to_json()
+            del check
+            catalog.commit_dataset(job_id, store, upload, manifest)
+            return
         request = EncodeRequest.from_json(catalog.job_params(job_id))
         ds = read_dataset(
             upload,

@@ -1,12 +1,17 @@
-"""Shared test fixtures: where the real datasets are, and small synthetic data."""
+"""Shared test fixtures: where the real datasets are, small synthetic data, and one headless
+EGL context for the session (skipped only without EGL, never in CI)."""
 
 from __future__ import annotations
 
+import os
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, settings
+
+from wavetex.client.context import GLUnavailable, HeadlessContext
 
 ROOT = Path(__file__).resolve().parents[1]
 SHARED_DATA = ROOT.parent / "shared" / "data"
@@ -29,3 +34,22 @@ def shared_data() -> Path:
 @pytest.fixture
 def rng() -> np.random.Generator:
     return np.random.default_rng(20261213)
+
+
+@pytest.fixture(scope="session")
+def gl_session() -> Iterator[HeadlessContext]:
+    try:
+        context = HeadlessContext()
+    except GLUnavailable as exc:  # a machine without EGL; any other failure fails the test
+        if os.environ.get("CI"):  # CI installs Mesa's EGL: there a missing context is a bug
+            pytest.fail(f"no EGL context in CI: {exc}")
+        pytest.skip(f"no EGL context: {exc}")
+    yield context
+    context.close()
+
+
+@pytest.fixture
+def gl(gl_session: HeadlessContext) -> HeadlessContext:
+    """The session's OpenGL 3.3+ core context, current."""
+    gl_session.make_current()
+    return gl_session

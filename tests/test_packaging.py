@@ -39,7 +39,7 @@ def test_encoder_commands_are_registered():
 
 
 def test_the_core_does_not_import_the_parts_built_on_it():
+    above = re.compile(r"^\s*(from|import)\s+wavetex\.(server|client)\b", re.M)
     for path in (ROOT / "encoder").rglob("*.py"):
-        text = path.read_text()
-        for part in ("server", "client"):
-            assert f"wavetex.{part}" not in text, f"{path} imports wavetex.{part}"
+        found = above.search(path.read_text())
+        assert not found, f"{path} imports wavetex.{found and found[2]}"

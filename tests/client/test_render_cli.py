@@ -17,10 +17,10 @@ import pytest
 
 from wavetex.client.cli import png_peak, render_main, to_png_pixels
 from wavetex.client.context import HeadlessContext
-from wavetex.client.streaming import full_bytes, level_prefix
 from wavetex.encoder.container import Container
 from wavetex.encoder.decoder import sample
 from wavetex.encoder.encoding import EncodeOptions, encode
+from wavetex.encoder.plan import full_bytes, level_prefix
 
 # As in test_quad.py: the shader picks the reference's texels and sums in its order, so
 # only float32 rounding of values of the order of the range differs (~1e-7 of it).

@@ -13,11 +13,11 @@ import numpy as np
 import pytest
 
 from wavetex.client.context import HeadlessContext
-from wavetex.client.streaming import level_prefix
 from wavetex.encoder import brdf
 from wavetex.encoder.container import Container
 from wavetex.encoder.decoder import sample
 from wavetex.encoder.encoding import EncodeOptions, encode
+from wavetex.encoder.plan import level_prefix
 from wavetex.encoder.readers import read_dataset
 
 pytestmark = pytest.mark.gl

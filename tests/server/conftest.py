@@ -34,7 +34,10 @@ class Server:
     log: Path
 
     def client(self, token: str | None = None) -> httpx.Client:
-        headers = {"Authorization": f"Bearer {token}"} if token else {}
+        """A client that asks for uncompressed answers (compression: test_streaming.py)."""
+        headers = {"Accept-Encoding": "identity"}
+        if token:
+            headers["Authorization"] = f"Bearer {token}"
         return httpx.Client(base_url=self.url, headers=headers, timeout=JOB_TIMEOUT)
 
     def stop(self, sig: int = signal.SIGTERM) -> None:

@@ -112,7 +112,7 @@ def test_conditional_and_range_requests(client: httpx.Client, image_id: str):
 
 
 def test_level_prefix_is_the_clients_prefix(client: httpx.Client, image_id: str):
-    from wavetex.client.streaming import level_prefix
+    from wavetex.encoder.plan import level_prefix
 
     info = client.get(f"/v1/datasets/{image_id}").json()
     m = parse_manifest(info["manifest"])

@@ -1,0 +1,287 @@
+"""What a view needs from a container: level prefixes and region plans (docs/format.md).
+
+**Prefix of a level.** Rendering any level ``<= L`` (base levels ``b``) reads:
+
+- ``base``: the pyramid levels ``0 .. min(L, b)`` (each a whole texture, coarsest first,
+  so a byte prefix of the blob);
+- ``coeffs{t}``: the nodes of node levels ``b .. L-1`` (of the texture's own first
+  ``levels``), i.e. rows ``[0, level_nodes[m-1][1])``, ``m = min(levels, L - b)``;
+- ``children``: the child words of node levels ``b .. L-2`` (their children lie at node
+  levels up to ``L-1``; the walk takes no child step from level ``L-1``).
+
+Levels ``b..d`` are a byte prefix of every node blob, so each need is the end of one entry
+of the blob's ``level_ranges``, rounded up to whole texture rows (the upload unit; capped at
+the blob). A texture with no need is not uploaded at all, even at ``L = h`` (a coefficient
+texture whose ``levels`` is 0, the children of a one-level tree). The prefix is also what a
+client allocates and uploads; a region plan fills only part of it.
+
+**Region plan.** A view of a box (normalized coordinates per array axis) at level ``L``
+reads, below a level ``F`` fetched whole (default ``b``), only the nodes whose texels at
+``L`` meet the box widened by one texel on every side (the taps of linear filtering, and
+the rounding of a pixel centre), and their ancestors. Inside a level the children of a node
+are consecutive and follow their parents' order, which starts row-major at the roots: the
+nodes under a box are a few contiguous runs of node indices (Z-order within each root's
+subtree). :func:`region_plan` walks the child words of those nodes only, so its cost is
+the size of the answer, not of the tree, and turns the runs into byte ranges of each blob,
+merging ranges less than ``gap`` bytes apart (fewer requests for a few more bytes).
+Every range lies inside the level prefix of ``L``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from wavetex.encoder.container import Container, Manifest
+from wavetex.encoder.haar import child_positions
+
+Box = Sequence[tuple[float, float]]  # (lo, hi) per array axis, normalized to [0, 1]
+Ranges = list[tuple[int, int]]  # [start, end) byte ranges within one blob, sorted, disjoint
+DEFAULT_GAP = 4096
+WORD_BYTES = 8  # one (mask, rank) RG32UI child word per 32 nodes
+
+
+def _rows_bytes(m: Manifest, blob: str, end: int) -> int:
+    """``end`` bytes of a node blob rounded up to whole texture rows (capped at the blob)."""
+    spec = m.blobs[blob]
+    row = spec.nbytes // spec.height
+    return min(-(-end // row) * row, spec.nbytes)
+
+
+def _ranges_end(ranges: Sequence[tuple[int, int]], levels: int) -> int:
+    return ranges[levels - 1][1] if levels > 0 else 0
+
+
+@dataclass(frozen=True)
+class Prefix:
+    """The bytes of each blob that render every level ``0 .. level``.
+
+    ``base_levels``: how many base pyramid textures (levels ``0 .. base_levels-1``);
+    ``blobs``: blob name -> byte count (whole textures for ``base``, whole rows for node
+    blobs; 0: not needed)."""
+
+    level: int
+    base_levels: int
+    blobs: dict[str, int]
+
+    @property
+    def nbytes(self) -> int:
+        return sum(self.blobs.values())
+
+    def rows(self, m: Manifest, blob: str) -> int:
+        """Texture rows of node blob ``blob`` in the prefix."""
+        spec = m.blobs[blob]
+        return self.blobs[blob] // (spec.nbytes // spec.height)
+
+    def ranges(self) -> dict[str, Ranges]:
+        """The prefix as one range per needed blob."""
+        return {name: [(0, n)] for name, n in self.blobs.items() if n}
+
+
+def check_level(m: Manifest, level: int) -> None:
+    if not 0 <= level <= m.levels:
+        raise ValueError(f"level {level} outside 0..{m.levels}")
+
+
+def level_prefix(m: Manifest, level: int) -> Prefix:
+    """The :class:`Prefix` of ``level`` (0..h; module docstring)."""
+    check_level(m, level)
+    b = m.base_levels
+    walked = max(level - b, 0)  # node levels b .. level-1
+    base = min(level, b) + 1
+    blobs = {"base": m.blobs["base"].level_ranges[base - 1][1]}
+    steps = max(walked - 1, 0)  # inner node levels with a child step
+    blobs["children"] = _rows_bytes(
+        m, "children", _ranges_end(m.blobs["children"].level_ranges, steps)
+    )
+    for name, _, _, levels in m.coeff_textures:
+        end = _ranges_end(m.blobs[name].level_ranges, min(levels, walked))
+        blobs[name] = _rows_bytes(m, name, end)
+    return Prefix(level, base, blobs)
+
+
+def full_bytes(m: Manifest) -> int:
+    """Bytes of a full upload: every blob whole."""
+    return sum(spec.nbytes for spec in m.blobs.values())
+
+
+@dataclass(frozen=True)
+class Plan:
+    """The byte ranges of each blob that render ``box`` at every level ``<= level``, levels
+    ``<= full_level`` whole; ``prefix``: the extents to allocate (:func:`level_prefix`)."""
+
+    level: int
+    full_level: int
+    prefix: Prefix
+    ranges: dict[str, Ranges]
+
+    @property
+    def nbytes(self) -> int:
+        return sum(e - s for rs in self.ranges.values() for s, e in rs)
+
+    def to_json(self) -> dict[str, object]:
+        return {
+            "level": self.level,
+            "full_level": self.full_level,
+            "bytes": self.nbytes,
+            "prefix_bytes": self.prefix.nbytes,
+            "blobs": {
+                name: {"size": size, "ranges": [list(r) for r in self.ranges.get(name, [])]}
+                for name, size in self.prefix.blobs.items()
+            },
+        }
+
+
+def _texel_box(m: Manifest, box: Box) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    """Finest-level texels ``[lo, hi)`` per array axis covered by ``box``."""
+    if len(box) != m.dims:
+        raise ValueError(f"a box of {len(box)} axes for {m.dims}D data")
+    for lo, hi in box:
+        if not 0.0 <= lo <= hi <= 1.0:
+            raise ValueError(f"box axis ({lo}, {hi}) is not 0 <= lo <= hi <= 1")
+    shape = np.asarray(m.shape, np.float64)
+    lo = np.floor(np.array([a for a, _ in box]) * shape).astype(np.int64)
+    hi = np.ceil(np.array([b for _, b in box]) * shape).astype(np.int64)
+    return lo, np.maximum(hi, lo + 1)
+
+
+def _box_at(
+    m: Manifest, texels: tuple[NDArray[np.int64], NDArray[np.int64]], level: int, view: int
+) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    """The positions ``[lo, hi)`` at ``level`` under the box, widened by one texel of the
+    view level ``view`` (then taken up to the ancestors at ``level``)."""
+    lo, hi = texels
+    shift = m.levels - view
+    lo_v, hi_v = (lo >> shift) - 1, -(-hi // (1 << shift)) + 1
+    up = view - level
+    size = np.asarray(m.level_shape(level), np.int64)
+    return np.clip(lo_v >> up, 0, size), np.clip(-(-hi_v // (1 << up)), 0, size)
+
+
+def _popcount32(x: NDArray[np.uint64]) -> NDArray[np.int64]:
+    x = x - ((x >> 1) & 0x55555555)
+    x = (x & 0x33333333) + ((x >> 2) & 0x33333333)
+    x = (x + (x >> 4)) & 0x0F0F0F0F
+    return ((x * 0x01010101) & 0xFFFFFFFF) >> 24
+
+
+def region_nodes(
+    m: Manifest, words: NDArray[np.uint32], level: int, box: Box
+) -> list[NDArray[np.int64]]:
+    """Sorted node indices under ``box`` (module docstring) for each node level
+    ``b .. level-1``; ``words``: the child words ``(count, 2)`` (mask, rank)."""
+    check_level(m, level)
+    b, z = m.base_levels, 1 << m.dims
+    if level <= b:
+        return []
+    texels = _texel_box(m, box)
+    lo, hi = _box_at(m, texels, b, level)
+    grids = np.meshgrid(*(np.arange(a, c) for a, c in zip(lo, hi, strict=True)), indexing="ij")
+    shape = m.level_shape(b)
+    positions = np.ravel_multi_index(tuple(g.reshape(-1) for g in grids), shape).astype(np.int64)
+    nodes = m.level_nodes[0][0] + positions
+    first_group = m.level_nodes[1][0] if len(m.level_nodes) > 1 else 0
+    out = [nodes]
+    for lv in range(b, level - 1):
+        word = words[nodes >> 5].astype(np.uint64)
+        bit = (nodes & 31).astype(np.uint64)
+        has = ((word[:, 0] >> bit) & 1).astype(bool)
+        below = word[:, 0] & ((np.uint64(1) << bit) - np.uint64(1))
+        rank = word[:, 1].astype(np.int64) + _popcount32(below).astype(np.int64)
+        first = first_group + z * rank[has]
+        children = child_positions(positions[has], m.level_shape(lv), m.level_shape(lv + 1))
+        c_lo, c_hi = _box_at(m, texels, lv + 1, level)
+        coords = np.unravel_index(np.maximum(children, 0), m.level_shape(lv + 1))
+        inside = children >= 0
+        for axis, c in enumerate(coords):
+            inside &= (c >= c_lo[axis]) & (c < c_hi[axis])
+        node_ids = first[:, None] + np.arange(z)[None, :]
+        nodes, positions = node_ids[inside], children[inside]
+        order = np.argsort(nodes, kind="stable")
+        nodes, positions = nodes[order], positions[order]
+        out.append(nodes)
+    return out
+
+
+def quad_box(
+    dims: int, region: Sequence[float] = (0.0, 0.0, 1.0, 1.0), leading: Sequence[float] = ()
+) -> Box:
+    """The box of a quad view of ``region`` ``(x0, y0, x1, y1)`` (normalized, texture order:
+    x = the last array axis) through the slice at ``leading`` (3D/4D: the leading array
+    axes, default 0.5 each), in array axis order."""
+    x0, y0, x1, y1 = region
+    if dims == 1:
+        return [(x0, x1)]
+    if len(leading) > dims - 2:
+        raise ValueError(f"{len(leading)} leading coordinates for {dims}D data")
+    points = list(leading) + [0.5] * (dims - 2 - len(leading))
+    return [(u, u) for u in points] + [(y0, y1), (x0, x1)]
+
+
+def _runs(indices: NDArray[np.int64]) -> NDArray[np.int64]:
+    """``(k, 2)`` runs ``[start, end)`` of sorted unique ``indices``."""
+    if indices.size == 0:
+        return np.zeros((0, 2), np.int64)
+    breaks = np.flatnonzero(np.diff(indices) != 1)
+    starts = np.concatenate([[indices[0]], indices[breaks + 1]])
+    ends = np.concatenate([indices[breaks], [indices[-1]]]) + 1
+    return np.stack([starts, ends], axis=1)
+
+
+def merge_ranges(ranges: Sequence[tuple[int, int]], gap: int = 0) -> Ranges:
+    """Sorted, disjoint ranges: overlapping ones, and ones less than ``gap`` bytes apart,
+    merged."""
+    out: Ranges = []
+    for start, end in sorted(r for r in ranges if r[1] > r[0]):
+        if out and start - out[-1][1] <= gap:
+            out[-1] = (out[-1][0], max(out[-1][1], end))
+        else:
+            out.append((start, end))
+    return out
+
+
+def region_plan(
+    container: Container,
+    level: int,
+    box: Box,
+    full_level: int | None = None,
+    gap: int = DEFAULT_GAP,
+) -> Plan:
+    """The :class:`Plan` of ``box`` at ``level`` (module docstring); ``full_level``
+    (default ``b``, at most ``level``): levels fetched whole."""
+    m = container.manifest
+    check_level(m, level)
+    full = min(m.base_levels if full_level is None else full_level, level)
+    check_level(m, full)
+    prefix, whole = level_prefix(m, level), level_prefix(m, full)
+    words = container.blob("children").reshape(-1, 2)
+    per_level = region_nodes(m, words, level, box)
+    walked = full - m.base_levels  # node levels fetched whole
+    nodes = np.concatenate(per_level[max(walked, 0) :] or [np.zeros(0, np.int64)])
+    steps = max(level - m.base_levels - 1, 0)
+    stepped = np.concatenate(per_level[max(walked, 0) : steps] or [np.zeros(0, np.int64)])
+    ranges: dict[str, Ranges] = {"base": [(0, prefix.blobs["base"])]}
+    word_runs = _runs(np.unique(stepped >> 5)) * WORD_BYTES
+    ranges["children"] = _clip(whole.blobs["children"], word_runs, prefix.blobs["children"], gap)
+    z = 1 << m.dims
+    walked_all = max(level - m.base_levels, 0)
+    for name, _, comps, levels in m.coeff_textures:
+        size = prefix.blobs[name]
+        if size == 0:
+            ranges[name] = []
+            continue
+        node_bytes = comps * np.dtype(m.blobs[name].dtype).itemsize
+        end = _ranges_end(m.blobs[name].level_ranges, min(levels, walked_all))
+        mine = nodes[nodes < end // node_bytes]  # the levels this texture holds
+        runs = np.concatenate([[[0, z]], _runs(mine)]) * node_bytes
+        ranges[name] = _clip(whole.blobs[name], runs, size, gap)
+    return Plan(level, full, prefix, ranges)
+
+
+def _clip(whole: int, runs: NDArray[np.int64], size: int, gap: int) -> Ranges:
+    """The prefix ``[0, whole)`` and ``runs``, merged, within ``[0, size)``."""
+    spans = [(0, whole)] + [(int(s), min(int(e), size)) for s, e in runs]
+    return merge_ranges(spans, gap)
