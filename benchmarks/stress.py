@@ -5,18 +5,22 @@
 Runs every case of :mod:`wavetex.client.stress` at its full size (1D 2**20, 2D 16384**2;
 minutes), or with ``--quick`` at the CI size (seconds), through the numpy decoder, the ONNX
 decoder and, where an EGL context exists, the GLSL sampler (a quad render), and writes
-OUT/stress.md (default OUT: benchmarks/results): per case and decoder the worst error
-against the float64 walk, the a-priori bound of docs/error_budget.md, the worst ratio to
-the per-point bound, and whether it passed. Exit status 1 when a row fails outside the
-known encoder issues listed in the file.
+OUT/stress.md and OUT/stress.json (default OUT: benchmarks/results): per case and decoder
+the worst error against the float64 walk, the a-priori bound of docs/error_budget.md, the
+worst ratio to the per-point bound, and whether it passed, with the machine, date, commit
+and command. Exit status 1 when any row fails.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import os
 import platform
+import subprocess
 import sys
 import time
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -24,15 +28,37 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _gl_available() -> bool:
+def _gl_renderer() -> str | None:
+    """The GL renderer of a headless EGL context, or None where there is none."""
     try:
         import wavetex.client  # noqa: F401  (EGL before any OpenGL import)
         from wavetex.client.context import HeadlessContext
 
-        HeadlessContext().close()
-        return True
+        with HeadlessContext():
+            from OpenGL import GL
+
+            return GL.glGetString(GL.GL_RENDERER).decode()
     except Exception:  # no EGL here: the GLSL rows are left out
-        return False
+        return None
+
+
+def _commit(paths: tuple[str, ...] = ("encoder", "client", "shaders", "benchmarks")) -> str:
+    """HEAD, and the files under ``paths`` that differ from it (the run used those)."""
+
+    def git(*args: str) -> str:
+        r = subprocess.run(["git", *args], cwd=ROOT, capture_output=True, text=True)
+        return r.stdout
+
+    head = git("rev-parse", "--short", "HEAD").strip() or "unknown"
+    dirty = [line[3:] for line in git("status", "--porcelain", "--", *paths).splitlines()]
+    return head + (f" + uncommitted changes to {', '.join(dirty)}" if dirty else "")
+
+
+def machine() -> str:
+    return (
+        f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
+        f"{platform.system()} {platform.release()}, Python {platform.python_version()}"
+    )
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -47,12 +73,16 @@ def main(argv: list[str] | None = None) -> int:
     import onnx
     import onnxruntime
 
-    from wavetex.client.stress import CASES, KNOWN_ENCODER_ISSUES, nonfinite_rows, run_case, table
+    from wavetex.client.stress import CASES, refused_rows, run_case, table
 
     full = not args.quick
     points = args.points or (2000 if args.quick else 20000)
-    gl = not args.no_gl and _gl_available()
-    results, failed = [], []
+    renderer = None if args.no_gl else _gl_renderer()
+    gl = renderer is not None
+    unknown = sorted(set(args.case or ()) - set(CASES))
+    if unknown:
+        p.error(f"unknown cases {unknown}; known: {', '.join(CASES)}")
+    results, failed, seconds = [], [], {}
     started = time.perf_counter()
     for name, case in CASES.items():
         if args.case and name not in args.case:
@@ -60,40 +90,66 @@ def main(argv: list[str] | None = None) -> int:
         t0 = time.perf_counter()
         result = run_case(case, full=full, points=points, gl=gl)
         results.append(result)
+        seconds[name] = time.perf_counter() - t0
         bad = [r.decoder for r in result.rows if not r.passed]
-        if bad and name not in KNOWN_ENCODER_ISSUES:
+        if bad:
             failed.append(name)
-        print(
-            f"{name}: {time.perf_counter() - t0:.1f} s" + (f", FAILED {bad}" if bad else ""),
-            flush=True,
-        )
-    extra = nonfinite_rows()
+        print(f"{name}: {seconds[name]:.1f} s" + (f", FAILED {bad}" if bad else ""), flush=True)
+    extra = refused_rows()
     failed += [r.case for r in extra if not r.passed]
     elapsed = time.perf_counter() - started
+    command = "benchmarks/stress.py" + "".join(
+        f" {a}" if " " not in a else f" '{a}'" for a in (argv if argv is not None else sys.argv[1:])
+    )
+    meta = {
+        "command": f".venv/bin/python {command}",
+        "machine": machine(),
+        "date": time.strftime("%Y-%m-%d"),
+        "commit": _commit(),
+        "sizes": "CI" if args.quick else "full",
+        "points": points,
+        "seconds": round(elapsed, 1),
+        "numpy": np.__version__,
+        "onnx": onnx.__version__,
+        "onnxruntime": onnxruntime.__version__,
+        "glsl": renderer,
+    }
+    ratios: dict[str, float] = {}
+    for r in results:
+        for row in r.rows:
+            kind = row.decoder.split(" (")[0].split(",")[0]
+            ratios[kind] = max(ratios.get(kind, 0.0), row.ratio)
+    worst = ", ".join(f"{k} {v:.3g}" for k, v in ratios.items())
     text = f"""# Numerical stress suite
 
-Generated by `.venv/bin/python benchmarks/stress.py{" --quick" if args.quick else ""}` \
-({"CI" if args.quick else "full"} sizes, {points} random points per case and filter, half
-of them inside the detail patches of sparse trees; {elapsed:.0f} s on {platform.machine()},
-numpy {np.__version__}, onnx {onnx.__version__}, onnxruntime {onnxruntime.__version__};
-GLSL {"through a headless EGL quad render" if gl else "not run (no EGL context)"}).
+Generated by `{meta["command"]}` ({meta["sizes"]} sizes, {points} random points per case
+and filter, half of them inside the detail patches of sparse trees; GLSL
+{f"through a headless EGL quad render on {meta['glsl']}" if gl else "not run (no EGL context)"}).
+Machine: {meta["machine"]}. Date: {meta["date"]}. Commit: {meta["commit"]}. {elapsed:.0f} s in
+all; numpy {np.__version__}, onnx {onnx.__version__}, onnxruntime {onnxruntime.__version__}.
 
 *worst error*: max |decoder - float64 walk| over points and channels (the `encode` row:
 float64 walk - source). *bound*: the a-priori bound of `docs/error_budget.md` for the case
 (levels, dimensions, max |partial sum|, max |coefficient| met). *worst err / point bound*:
 the largest ratio to the per-point bound (`wavetex.client.validate.reference_sample`);
 *pass*: that ratio <= 1 and the worst error <= the bound. `rint` rows: lossless integer
-sources decode back exactly after rounding.
+sources decode back exactly after rounding. The last rows: inputs the encoder refuses.
 
-Known encoder issues (reported, not fixed by this suite; their rows fail on purpose):
-{", ".join(sorted(KNOWN_ENCODER_ISSUES))}. Lossless mode drops details whose float32
-energy `d**2 * V` underflows (|d| below about 1e-22: subnormal and tiny data decode to
-their averages), and values above about 1.7e38 overflow the averaging `x0 + x1`.
+Worst err / point bound per decoder over all cases: {worst}.
+{f"FAILED: {', '.join(failed)}" if failed else "Every row passes."}
 
 {table(results, extra)}
 """
+    record = {
+        **meta,
+        "worst_ratio": ratios,
+        "failed": failed,
+        "case_seconds": {k: round(v, 2) for k, v in seconds.items()},
+        "rows": [asdict(row) for r in results for row in r.rows] + [asdict(r) for r in extra],
+    }
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "stress.md").write_text(text)
+    (args.out / "stress.json").write_text(json.dumps(record, indent=1, default=float) + "\n")
     print(
         f"wrote {args.out / 'stress.md'} in {elapsed:.0f} s"
         + (f"; FAILED: {', '.join(failed)}" if failed else "")

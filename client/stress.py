@@ -34,7 +34,8 @@ from wavetex.client.validate import (
 )
 from wavetex.encoder.container import Container
 from wavetex.encoder.encoding import EncodeOptions, encode
-from wavetex.encoder.errors import NonFiniteError
+from wavetex.encoder.errors import InputError, NonFiniteError
+from wavetex.encoder.haar import MAX_ABS
 
 Make = Callable[[np.random.Generator, bool], NDArray]
 U16 = 2.0**-11  # float16 unit roundoff
@@ -114,8 +115,18 @@ def _cases() -> list[Case]:
         return (r.random((s, s, 1)) * 1e-30).astype(np.float32)
 
     def f32_limit(r: np.random.Generator, full: bool) -> NDArray:
+        """U(-1, 1) * 2**123, both ends of the limit included."""
         s = _size(full, 16, 256)
-        return r.uniform(2e38, 3.4e38, (s, s, 1)).astype(np.float32)
+        data = (r.uniform(-1, 1, (s, s, 1)) * MAX_ABS).astype(np.float32)
+        data[0, 0], data[-1, -1] = MAX_ABS, -MAX_ABS
+        return data
+
+    def f32_limit_4d(r: np.random.Generator, full: bool) -> NDArray:
+        """+-2**123 with random signs, G opposite to R and B: opponent chroma at 4/3 of the
+        limit, details as large as the data at every level, in 4D (16 terms per level)."""
+        s = _size(full, 8, 16)
+        sign = np.where(r.random((s,) * 4) < 0.5, -1.0, 1.0)
+        return (MAX_ABS * np.stack([sign, -sign, sign], -1)).astype(np.float32)
 
     def near_constant(r: np.random.Generator, full: bool) -> NDArray:
         s = _size(full, 64, 1024)
@@ -201,7 +212,9 @@ def _cases() -> list[Case]:
         Case("subnormal-f32", subnormal, f32, "U(0, 1e-39): float32 subnormals"),
         Case("subnormal-f16", subnormal, keep("f16")),
         Case("tiny-1e-30-f32", tiny, f32, "U(0, 1e-30): normal floats, d**2 underflows"),
-        Case("f32-limit-f32", f32_limit, f32, "U(2e38, 3.4e38): x0 + x1 overflows"),
+        Case("f32-limit-f32", f32_limit, f32, "U(-1, 1) 2**123: the largest data accepted"),
+        Case("f32-limit-4d-opponent-u8", f32_limit_4d, keep("u8", 0, "opponent"), "+-2**123"),
+        Case("f32-limit-4d-f16", f32_limit_4d, keep("f16"), "+-2**123, 4D RGB"),
         Case("f16-limit-f16", f16_limit, keep("f16", 1), "65504 +- 3e4, 2 channels"),
         Case("near-constant-f32", near_constant, f32, "1 + 1e-6 N(0, 1)"),
         Case("near-constant-f16", near_constant, keep("f16")),
@@ -228,10 +241,6 @@ def _cases() -> list[Case]:
 
 
 CASES = {case.name: case for case in _cases()}
-# Encoder problems these cases expose (reported, not fixed here; see docs/error_budget.md):
-# lossless drops details whose float32 energy d**2 * V underflows (|d| < ~1e-22), and
-# averaging values above ~1.7e38 overflows to inf (the manifest's JSON then fails).
-KNOWN_ENCODER_ISSUES = {"subnormal-f32", "subnormal-f16", "tiny-1e-30-f32", "f32-limit-f32"}
 
 
 def encode_bound(walk: Float64Walk, texels: NDArray[np.int64], peak: float) -> NDArray:
@@ -293,8 +302,7 @@ def run_case(
     rng = np.random.default_rng(seed)
     data = case.make(rng, full)
     try:
-        with np.errstate(over="ignore", invalid="ignore"):
-            container: Container = encode(data, case.options).container()
+        container: Container = encode(data, case.options).container()
     except (ValueError, FloatingPointError, RuntimeWarning) as exc:
         note = f"{type(exc).__name__}: {exc}".replace("|", "/")[:120]
         row = Row(case.name, "encode", math.inf, 0.0, math.inf, False, note)
@@ -358,8 +366,14 @@ def _rename(check: Check, name: str, filter: str) -> Check:
     return Check({f"{name} {filter}": check.values[name]}, check.reference)
 
 
-def nonfinite_rows() -> list[Row]:
-    """NaN and Inf are refused by default (NonFiniteError) and replaced on request."""
+_LIMIT = np.float32(MAX_ABS), np.float32(np.inf)
+
+
+def refused_rows() -> list[Row]:
+    """NaN and Inf are refused by default (NonFiniteError) and replaced on request; data
+    beyond the encoder's limit (|x| > 2**123) is refused with a one-line InputError."""
+    from wavetex.encoder.decoder import decode
+
     rows = []
     for label, bad in (("nan", np.nan), ("inf", np.inf), ("-inf", -np.inf)):
         data = np.ones((16, 16, 1), np.float32)
@@ -370,21 +384,24 @@ def nonfinite_rows() -> list[Row]:
         except NonFiniteError:
             refused = True
         replaced = encode(data, EncodeOptions(lossless=True, nonfinite=0.0)).container()
-        from wavetex.encoder.decoder import decode
-
         out = decode(replaced)
         ok = refused and out[3, 5, 0] == 0.0 and bool(np.isfinite(out).all())
-        rows.append(
-            Row(
-                f"{label}-refused",
-                "encode",
-                0.0,
-                0.0,
-                0.0,
-                ok,
-                "NonFiniteError; nonfinite=0 decodes 0 there",
-            )
-        )
+        note = "NonFiniteError; nonfinite=0 decodes 0 there"
+        rows.append(Row(f"{label}-refused", "encode", 0.0, 0.0, 0.0, ok, note))
+    rng = np.random.default_rng(0)
+    for label, data in (
+        ("beyond-limit-refused", rng.uniform(2e38, 3.4e38, (16, 16, 1)).astype(np.float32)),
+        ("float64-beyond-f32-refused", np.full((4, 4, 1), -1e300)),
+        ("limit-next-float-refused", np.full((4, 4, 1), np.nextafter(*_LIMIT), np.float32)),
+    ):
+        try:
+            encode(data, EncodeOptions(lossless=True))
+            message = ""
+        except InputError as exc:
+            message = str(exc)
+        ok = "2**123" in message and "\n" not in message
+        note = "InputError naming the limit abs(x) <= 2**123, one line"
+        rows.append(Row(label, "encode", 0.0, 0.0, 0.0, ok, note))
     return rows
 
 

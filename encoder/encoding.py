@@ -35,10 +35,10 @@ from wavetex.encoder.container import (
 )
 from wavetex.encoder.decoder import iter_bands
 from wavetex.encoder.errors import InputError, NonFiniteError, TargetError
-from wavetex.encoder.haar import MAX_CHANNELS, check_shape
+from wavetex.encoder.haar import MAX_CHANNELS, check_range, check_shape
 from wavetex.encoder.metrics import measure_error, peak_value
 from wavetex.encoder.quantization import Quant
-from wavetex.encoder.selection import Pyramid, Selector, build_pyramid, measure_energies
+from wavetex.encoder.selection import Pyramid, Selector, build_pyramid, measure_norms
 from wavetex.encoder.tree import (
     DEFAULT_MAX_WIDTH,
     Layout,
@@ -126,14 +126,12 @@ def _prepare(data: NDArray, options: EncodeOptions) -> tuple[NDArray, dict[str, 
     notes: dict[str, Any] = {}
     if np.issubdtype(data.dtype, np.floating):
         values = data
-        if data.dtype.itemsize > 4:
-            with np.errstate(over="ignore"):
-                big = np.isinf(data.astype(np.float32)) & np.isfinite(data)
-            if big.any():
-                raise InputError(f"{int(big.sum())} values exceed the float32 range")
-        bad = ~np.isfinite(data)
-        count = int(bad.sum())
-        if count:
+        # min and max are NaN or infinite exactly when a NaN or Inf is present, so the
+        # full-size mask is only built for data that has them
+        lo, hi = float(np.min(data)), float(np.max(data))
+        if not (math.isfinite(lo) and math.isfinite(hi)):
+            bad = ~np.isfinite(data)
+            count = int(bad.sum())
             if options.nonfinite is None:
                 *first, channel = (int(i) for i in np.argwhere(bad)[0])
                 raise NonFiniteError(
@@ -143,6 +141,8 @@ def _prepare(data: NDArray, options: EncodeOptions) -> tuple[NDArray, dict[str, 
             values = data.astype(np.float32)
             values[bad] = np.float32(options.nonfinite)
             notes["nonfinite_replaced"] = count
+            lo, hi = float(np.min(values)), float(np.max(values))
+        check_range(lo, hi)  # also refuses float64 beyond float32's range
         return values, notes
     return (data.astype(np.uint8) if data.dtype == np.bool_ else data), notes
 
@@ -351,10 +351,10 @@ def encode(
 
     pyr = build_pyramid(source, convert, lambda f: report(0.35 * f, "transform"))
     weights = OPPONENT_WEIGHTS[:channels] if color == "opponent" else (1.0,) * channels
-    energies = measure_energies(pyr, weights, (1, 2) if color == "opponent" else ())
+    norms = measure_norms(pyr, weights, (1, 2) if color == "opponent" else ())
     cuts = CHROMA_CUTS if color == "opponent" else (0,)
-    selectors = {cut: Selector(energies, dims, cut) for cut in cuts if cut <= pyr.levels}
-    del energies
+    selectors = {cut: Selector(norms, dims, cut) for cut in cuts if cut <= pyr.levels}
+    del norms
     report(0.4, "select")
     opts = EncodeOptions(**{**options.__dict__, "quant": quant})
     planner = _Planner(pyr, selectors, opts, color, source.size * source_dtype.itemsize)

@@ -32,6 +32,9 @@ from wavetex.encoder.errors import InputError
 
 MAX_DIMS = 4
 MAX_CHANNELS = 4
+# Largest |value| the encoder takes: every float32 sum of the transform and of the decoders'
+# walks stays below 16 * (4/3) * 2**123 < 2**128 (docs/error_budget.md, "Range").
+MAX_ABS = 2.0**123
 
 
 def level_count(shape: tuple[int, ...]) -> int:
@@ -178,6 +181,19 @@ def inverse_level(
     for lo in range(0, half[0], rows):
         one_band(lo)
     return full
+
+
+def check_range(lo: float, hi: float) -> None:
+    """Refuse data whose smallest ``lo`` or largest ``hi`` value exceeds :data:`MAX_ABS`
+    in magnitude: a decoder's partial sums (up to ``2**n`` times the data, 4/3 more in
+    opponent chroma) would overflow float32."""
+    peak = max(-lo, hi)
+    if peak > MAX_ABS:
+        raise InputError(
+            f"values up to {peak:.4g} in magnitude: wavetex encodes |x| <= 2**123 "
+            f"(about {MAX_ABS:.3g}, float32's largest / 32, so no decoder's partial sum "
+            "overflows); scale the data down"
+        )
 
 
 def check_shape(shape: tuple[int, ...]) -> None:

@@ -15,6 +15,11 @@ weight of that group and of every group below it; the group is stored iff
 gives a consistent tree (a kept node keeps its ancestors), and lowering ``T`` only adds
 groups: byte cost and error are monotone in ``T``, and targets are met by bisection.
 
+No float32 square is ever formed: node norms ``sqrt(sum w d**2 V)`` are summed in float64
+(:func:`measure_norms`) and group weights combine them scaled by the block's largest norm
+(:func:`group_weights`), so a group holding any nonzero coefficient has a positive key,
+however tiny (subnormal) it is. Threshold 0, and lossless mode, keep every such group.
+
 Channel classes: *full* channels keep details down to the finest level; *short* channels
 (opponent-color chroma) stop ``chroma_cut`` levels earlier, their finer details always dropped.
 """
@@ -88,16 +93,6 @@ def build_pyramid(
     )
 
 
-def valid_volume(shape: tuple[int, ...], levels: int, level: int) -> NDArray[np.float64]:
-    """``S[level]`` float64: how many valid finest samples each node of ``level`` covers."""
-    size = 1 << (levels - level)
-    vol = np.ones((), dtype=np.float64)
-    for s, n in zip(shape, level_shape(shape, levels, level), strict=True):
-        lo = np.arange(n, dtype=np.int64) * size
-        vol = np.multiply.outer(vol, np.minimum(lo + size, s) - lo)
-    return vol
-
-
 def _block_reduce(x: NDArray, dims: int, op: Callable) -> NDArray:
     """Reduce each 2x..x2 block of ``x`` ``(*S)`` with ``op`` (zero-padded to even)."""
     widths = [(0, s & 1) for s in x.shape]
@@ -106,33 +101,111 @@ def _block_reduce(x: NDArray, dims: int, op: Callable) -> NDArray:
     return op(x, axis=tuple(2 * i + 1 for i in range(dims)))
 
 
+F32_MAX = float(np.finfo(np.float32).max)
+F32_TINY = np.float32(2.0**-149)  # the smallest positive float32
+BAND_NODES = 1 << 16  # nodes per band of measure_norms: float64 temporaries stay small
+
+
 @dataclass(frozen=True, kw_only=True)
-class Energies:
-    """Per node level ``L < h``: the weighted energy of each node's details, ``(*S[L])``
-    float32, split into the full-extent and the short-extent (chroma) channels."""
+class Norms:
+    """Per node level ``L < h``: each node's weighted detail norm ``sqrt(sum w d**2 V)``,
+    ``(*S[L])`` float32 in data units, split into the full-extent and the short-extent
+    (chroma) channels.
+
+    Norms, not energies: a float32 ``d**2`` underflows for ``|d| < 2**-75`` (and overflows
+    above ``2**64``), a norm is at least ``|d|`` (``w, V >= 1``), so every node with a
+    nonzero detail has a positive norm. Norms beyond float32 (``|d| sqrt(V) > 3.4e38``,
+    data near the encoder's limit) are clipped to its largest finite value.
+    """
 
     full: list[NDArray[np.float32]]
     short: list[NDArray[np.float32]]
 
 
-def measure_energies(
+def measure_norms(
     pyr: Pyramid, weights: Sequence[float], short_channels: Sequence[int] = ()
-) -> Energies:
-    """Node energies: ``sum_k w_c(k) * d_k**2 * V`` over the full and the short channels."""
+) -> Norms:
+    """Node norms ``sqrt(sum_k w_c(k) * d_k**2 * V)`` over the full and the short channels,
+    summed in float64 over bands of axis-0 rows (no float64 copy of a level)."""
     d_per = (1 << pyr.dims) - 1
-    w = np.asarray(weights, np.float32)
+    w = np.asarray(weights, np.float64)
     short = np.zeros(pyr.channels, bool)
     short[list(short_channels)] = True
-    full_e, short_e = [], []
+    full_n, short_n = [], []
     for level in range(pyr.levels):
         d = pyr.details[level]
-        per_channel = np.einsum("...cd,...cd->...c", *(d.reshape(*d.shape[:-1], -1, d_per),) * 2)
-        vol = valid_volume(pyr.shape, pyr.levels, level).astype(np.float32)
-        full_e.append(per_channel[..., ~short] @ w[~short] * vol)
-        short_e.append(
-            per_channel[..., short] @ w[short] * vol if short.any() else np.zeros_like(vol)
-        )
-    return Energies(full=full_e, short=short_e)
+        shape = d.shape[:-1]
+        size = 1 << (pyr.levels - level)
+        counts = []  # valid finest samples per node along each axis
+        for s, n in zip(pyr.shape, shape, strict=True):
+            lo = np.arange(n, dtype=np.int64) * size
+            counts.append((np.minimum(lo + size, s) - lo).astype(np.float64))
+        full = np.empty(shape, np.float32)
+        part = np.empty(shape, np.float32) if short.any() else None
+        row = max(1, math.prod(shape[1:]))
+        rows = max(1, BAND_NODES // row)
+        for r0 in range(0, shape[0], rows):
+            band = d[r0 : r0 + rows]
+            c = band.reshape(*band.shape[:-1], pyr.channels, d_per)
+            per_channel = np.einsum("...cd,...cd->...c", c, c, dtype=np.float64)
+            vol = counts[0][r0 : r0 + rows]
+            for extra in counts[1:]:
+                vol = np.multiply.outer(vol, extra)
+            for out, sel in ((full, ~short), (part, short)):
+                if out is not None:
+                    norm = np.sqrt(per_channel[..., sel] @ w[sel] * vol)
+                    out[r0 : r0 + rows] = np.minimum(norm, F32_MAX)
+        full_n.append(full)
+        short_n.append(part if part is not None else np.zeros(shape, np.float32))
+    return Norms(full=full_n, short=short_n)
+
+
+def _blocks(x: NDArray, dims: int) -> NDArray:
+    """``x`` ``(*S)`` zero-padded to even as ``(*ceil(S/2), 2, ..., 2)``: its 2x..x2 blocks."""
+    widths = [(0, s & 1) for s in x.shape]
+    x = np.pad(x, widths) if any(w for _, w in widths) else x
+    x = x.reshape([v for s in x.shape for v in (s // 2, 2)])
+    return x.transpose(*range(0, 2 * dims, 2), *range(1, 2 * dims, 2))
+
+
+def group_weights(norms: NDArray[np.float32], dims: int) -> NDArray[np.float32]:
+    """Per 2x..x2 block of node ``norms`` ``(*S)``: the group weight ``sqrt(sum n**2 / 2**dims)``
+    (zero-padded to even), positive wherever the block holds a positive norm.
+
+    The squares are taken with the level's largest norm scaled to ``[2**59, 2**60)`` (a
+    power of two: exact), so none overflows; blocks whose weight falls below ``2**-120``
+    of it, where squares turn subnormal or vanish, are redone each scaled by its own
+    largest norm. Typical data has none, so this costs one scaled sum of squares."""
+    z = np.float32(1 << dims)
+    top = float(norms.max(initial=0))
+    if top == 0:
+        return np.zeros(tuple(-(-s // 2) for s in norms.shape), np.float32)
+    shift = 60 - math.frexp(top)[1]
+    sq = np.ldexp(norms, shift)
+    np.square(sq, out=sq)
+    own = np.ldexp(np.sqrt(_block_reduce(sq, dims, np.sum) / z), -shift).astype(np.float32)
+    suspect = own < np.float32(math.ldexp(top, -120))
+    if np.count_nonzero(sq) == np.count_nonzero(norms):
+        suspect &= own > 0  # no square vanished: zero weights are zero blocks
+    if suspect.any():
+        block = _blocks(norms, dims)[suspect].reshape(-1, 1 << dims)
+        peak = block.max(axis=1)
+        exp = np.frexp(peak)[1]
+        ratio = np.ldexp(block, -exp[:, None])
+        redo = np.ldexp(np.sqrt(np.square(ratio).sum(axis=1) / z), exp).astype(np.float32)
+        redo[(redo == 0) & (peak > 0)] = F32_TINY  # rounded below the smallest float32
+        own[suspect] = redo
+    return own
+
+
+def _sum_squares(x: NDArray[np.float32]) -> float:
+    """``sum x**2`` in float64, in chunks (no float64 copy of ``x``)."""
+    flat = x.reshape(-1)
+    total = 0.0
+    for i in range(0, flat.size, BAND_NODES):
+        part = flat[i : i + BAND_NODES].astype(np.float64)
+        total += float(np.dot(part, part))
+    return total
 
 
 class Selector:
@@ -143,39 +216,41 @@ class Selector:
     BIN_SHIFT = 15
     BINS = (0x7F800000 >> BIN_SHIFT) + 1  # positive finite float32 bit patterns
 
-    def __init__(self, energies: Energies, dims: int, chroma_cut: int = 0) -> None:
-        h = len(energies.full)
+    def __init__(self, norms: Norms, dims: int, chroma_cut: int = 0) -> None:
+        h = len(norms.full)
+        z = 1 << dims
         self.levels, self.dims, self.chroma_cut = h, dims, chroma_cut
         # chroma energy dropped whatever the cut, per level (the details beyond the extent)
         self.lost = [
-            float(energies.short[lv].sum(dtype=np.float64)) if lv >= h - chroma_cut else 0.0
-            for lv in range(h)
+            _sum_squares(norms.short[lv]) if lv >= h - chroma_cut else 0.0 for lv in range(h)
         ]
         # the heaviest node's chroma dropped by the cut, in group-weight units
         self.lost_weight = max(
             (
-                float(np.sqrt(energies.short[lv].max() / (1 << dims)))
+                float(norms.short[lv].max()) / math.sqrt(z)
                 for lv in range(max(h - chroma_cut, 0), h)
-                if energies.short[lv].size
+                if norms.short[lv].size
             ),
             default=0.0,
         )
         self.key: list[NDArray[np.float32]] = [np.zeros(0, np.float32)] * h
-        group_energy: list[NDArray[np.float32]] = [np.zeros(0, np.float32)] * h
+        # per parent level, each group's own weight sqrt(E / Z) (its energy: Z * weight**2)
+        weight: list[NDArray[np.float32]] = [np.zeros(0, np.float32)] * h
         below: NDArray[np.float32] | None = None
         for lv in range(h - 2, -1, -1):
-            child_e = energies.full[lv + 1]
+            child = norms.full[lv + 1]
             if lv + 1 < h - chroma_cut:
-                child_e = child_e + energies.short[lv + 1]
-            group_energy[lv] = _block_reduce(child_e, dims, np.sum)
-            own = np.sqrt(group_energy[lv] / np.float32(1 << dims))
+                child = np.hypot(child, norms.short[lv + 1])
+            weight[lv] = group_weights(child, dims)
             self.key[lv] = (
-                own if below is None else np.maximum(own, _block_reduce(below, dims, np.max))
+                weight[lv]
+                if below is None
+                else np.maximum(weight[lv], _block_reduce(below, dims, np.max))
             )
             below = self.key[lv]
         if h:
-            self.key[h - 1] = np.zeros(energies.full[h - 1].shape, np.float32)
-        self.group_energy = group_energy
+            self.key[h - 1] = np.zeros(norms.full[h - 1].shape, np.float32)
+        self.weight = weight
         # Histograms over the bit patterns of the float32 keys (monotone for positive
         # floats): bin = bits >> BIN_SHIFT, a relative resolution of 2**-8. A threshold
         # at a bin's lowest float stores exactly the keys of that bin and above, so counts
@@ -183,11 +258,11 @@ class Selector:
         counts, energies_hist = [], []
         for lv in range(h - 1):
             k = self.key[lv].reshape(-1)
-            e = group_energy[lv].reshape(-1)
             positive = k > 0
             bins = k[positive].view(np.uint32) >> self.BIN_SHIFT
+            e = np.square(weight[lv].reshape(-1)[positive], dtype=np.float64) * z
             counts.append(np.bincount(bins, minlength=self.BINS))
-            energies_hist.append(np.bincount(bins, weights=e[positive], minlength=self.BINS))
+            energies_hist.append(np.bincount(bins, weights=e, minlength=self.BINS))
         used = np.flatnonzero(np.any(counts, axis=0)) if counts else np.zeros(0, np.int64)
         self.candidates: NDArray[np.float32] = (used.astype(np.uint32) << self.BIN_SHIFT).view(
             np.float32
@@ -232,6 +307,6 @@ class Selector:
             if i is not None:
                 total += float(self.dropped_at[lv][i])
             else:
-                mask = ~self._stored_mask(lv, threshold)
-                total += float(self.group_energy[lv][mask].sum(dtype=np.float64))
+                dropped = self.weight[lv][~self._stored_mask(lv, threshold)]
+                total += (1 << self.dims) * _sum_squares(dropped)
         return total

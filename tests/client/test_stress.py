@@ -1,9 +1,10 @@
 """The reduced stress set: every case at CI size through numpy and ONNX (GLSL on a few,
-where EGL exists), each decoder within the documented bound; the encoder's own budget
-holds except for the known encoder issues, which must still fail (so a fix is noticed)."""
+where EGL exists), each decoder within the documented bound and the encoder within its
+own budget; NaN, Inf and data beyond the encoder's limit are refused clearly."""
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 from functools import cache
@@ -15,9 +16,8 @@ import pytest
 pytest.importorskip("onnxruntime")
 from wavetex.client.stress import (  # noqa: E402
     CASES,
-    KNOWN_ENCODER_ISSUES,
     Result,
-    nonfinite_rows,
+    refused_rows,
     run_case,
 )
 from wavetex.client.validate import check_points  # noqa: E402
@@ -34,9 +34,6 @@ def _result(name: str) -> Result:
 @pytest.mark.parametrize("name", CASES)
 def test_decoders_within_the_bound(name: str):
     rows = [r for r in _result(name).rows if not r.decoder.startswith(("encode", "numpy decode"))]
-    if name == "f32-limit-f32":  # the encoder cannot encode it (a known issue)
-        assert not rows
-        return
     assert {r.decoder for r in rows} >= {"numpy nearest", "onnx nearest", "onnx linear"}
     for r in rows:
         assert r.passed, f"{name} {r.decoder}: {r.worst:.3g} (bound {r.bound:.3g}, {r.ratio:.3g})"
@@ -45,15 +42,17 @@ def test_decoders_within_the_bound(name: str):
 @pytest.mark.parametrize("name", CASES)
 def test_encoder_budget(name: str):
     rows = [r for r in _result(name).rows if r.decoder.startswith(("encode", "numpy decode"))]
-    failed = [r.decoder for r in rows if not r.passed]
-    if name in KNOWN_ENCODER_ISSUES:
-        assert failed, f"{name} passes now: remove it from KNOWN_ENCODER_ISSUES"
-    else:
-        assert not failed, f"{name}: {failed}"
+    failed = [(r.decoder, r.note) for r in rows if not r.passed]
+    assert rows or CASES[name].options.color == "opponent"  # no encode row in opponent colors
+    assert not failed, f"{name}: {failed}"
 
 
-def test_nonfinite_refused():
-    assert all(r.passed for r in nonfinite_rows())
+def test_refused_inputs():
+    rows = refused_rows()
+    assert {"nan-refused", "beyond-limit-refused", "limit-next-float-refused"} <= {
+        r.case for r in rows
+    }
+    assert all(r.passed for r in rows), [r.case for r in rows if not r.passed]
 
 
 def test_bound_catches_a_wrong_coefficient():
@@ -104,6 +103,9 @@ def test_script_writes_the_table(tmp_path: Path):
         text=True,
         timeout=120,
     )
-    assert r.returncode == 0, r.stderr  # the subnormal failure is a known issue
+    assert r.returncode == 0, r.stderr
     text = (tmp_path / "stress.md").read_text()
-    assert "| deep-1d-u8 |" in text and "| onnx linear |" in text and "**NO**" in text
+    assert "| deep-1d-u8 |" in text and "| onnx linear |" in text and "**NO**" not in text
+    assert "benchmarks/stress.py --quick --no-gl" in text and "commit" in text
+    record = json.loads((tmp_path / "stress.json").read_text())
+    assert {r["case"] for r in record["rows"]} >= {"deep-1d-u8", "subnormal-f32"}

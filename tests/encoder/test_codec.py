@@ -14,7 +14,13 @@ from wavetex.encoder.container import Container
 from wavetex.encoder.decoder import TreeReader, decode, sample
 from wavetex.encoder.encoding import EncodeOptions, encode
 from wavetex.encoder.errors import InputError, NonFiniteError, TargetError
-from wavetex.encoder.haar import forward_level, inverse_level, level_count, sign_matrix
+from wavetex.encoder.haar import (
+    MAX_ABS,
+    forward_level,
+    inverse_level,
+    level_count,
+    sign_matrix,
+)
 
 
 def _base(levels: int, draw_value: int) -> int:
@@ -186,6 +192,55 @@ def test_nonfinite_refused_with_count_and_place_or_replaced():
 def test_bad_shapes_are_refused(shape, message):
     with pytest.raises(InputError, match=message):
         encode(np.zeros(shape, np.float32))
+
+
+def test_lossless_keeps_one_subnormal_detail():
+    """A lone 2**-140 (its details: subnormals whose squares underflow float32) survives
+    lossless and threshold 0 exactly; nothing else is stored."""
+    data = np.zeros((8, 8, 1), np.float32)
+    data[3, 5] = 2.0**-140
+    for options in (
+        EncodeOptions(lossless=True, base_levels=0),
+        EncodeOptions(threshold=0.0, quant="f32", base_levels=0),
+    ):
+        enc = encode(data, options)
+        np.testing.assert_array_equal(decode(enc.container()), data)
+        assert enc.manifest.node_count == 4 + 1 + 2 * 4  # zero group, root, one path
+
+
+@pytest.mark.parametrize("scale", [1e-39, 1e-30, 1e30])
+def test_lossless_is_scale_free(scale):
+    """Subnormal, tiny and huge data decode to the same relative error as data near 1."""
+    data = make_data((37, 29), 2, "float32", "noise", 4)
+    scaled = (data.astype(np.float64) * scale).astype(np.float32)
+    got = decode(encode(scaled, EncodeOptions(lossless=True, base_levels=0)).container())
+    peak = float(np.abs(scaled).max())
+    tol = walk_tolerance(2, 6, peak) + 6 * 3 * 2.0**-149  # subnormal quanta per level
+    assert np.abs(got.astype(np.float64) - scaled).max() <= tol
+
+
+def test_range_limit():
+    """|x| <= 2**123 is encoded and decodes finite; one float32 step beyond is refused
+    with a one-line message naming the limit, as is float64 beyond float32's range."""
+    data = np.random.default_rng(0).uniform(-1, 1, (16, 16, 3)).astype(np.float32) * MAX_ABS
+    data[0, 0], data[1, 1] = MAX_ABS, -MAX_ABS
+    for options in (
+        EncodeOptions(lossless=True),
+        EncodeOptions(threshold=0.0, quant="u8", color="opponent"),
+        EncodeOptions(),
+    ):
+        enc = encode(data, options)
+        assert np.isfinite(decode(enc.container())).all()
+        assert math.isfinite(enc.manifest.stats["rms"])
+    above = np.nextafter(np.float32(MAX_ABS), np.float32(np.inf))
+    for bad in (np.full((4, 4, 1), -above, np.float32), np.full((4, 4, 1), 1e300)):
+        with pytest.raises(InputError, match=r"2\*\*123") as info:
+            encode(bad)
+        assert "\n" not in str(info.value)
+    nan = np.ones((4, 4, 1), np.float32)
+    nan[1, 2] = np.nan
+    with pytest.raises(InputError, match=r"2\*\*123"):
+        encode(nan, EncodeOptions(nonfinite=1e38))
 
 
 def test_f16_keeps_hdr_beyond_half_range():
