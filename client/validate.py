@@ -245,15 +245,17 @@ def check_render(
     level: int | None = None,
     filter: Filter = "nearest",
     leading: Sequence[float] | None = None,
+    cap: int = 512,
 ) -> Check:
     """A quad render through GLSL (headless EGL) beside numpy, ONNX and float64 at its
-    pixel centres (leading coordinates of 3D/4D default to 0.5)."""
+    pixel centres (leading coordinates of 3D/4D default to 0.5), at most ``cap`` pixels
+    per side (see :func:`render_size`)."""
     import wavetex.client  # noqa: F401  (selects EGL before any OpenGL import)
     from wavetex.client.context import GLUnavailable, HeadlessContext
 
     m = container.manifest
     lead = tuple(leading) if leading is not None else (0.5,) * max(m.dims - 2, 0)
-    size = render_size(m.shape)
+    size = render_size(m.shape, cap)
     try:
         context = HeadlessContext()
     except (GLUnavailable, ModuleNotFoundError) as exc:

@@ -243,3 +243,21 @@ def test_glsl_within_the_bound(egl: None, name: str, filter: str):
 def test_validate_render(egl: None, wct: Path, capsys: pytest.CaptureFixture[str]):
     assert validate_main([str(wct), "--points", "100", "--render"]) == 0
     assert "glsl-float64" in capsys.readouterr().out
+
+
+@pytest.mark.data
+def test_validate_shared_script(shared_data: Path, tmp_path: Path):
+    """benchmarks/validate_shared.py on one real dataset writes its table and passes."""
+    import json
+
+    script = Path(__file__).resolve().parents[2] / "benchmarks" / "validate_shared.py"
+    cmd = [sys.executable, str(script), "--no-gl", "--points", "300", "--out", str(tmp_path)]
+    cmd += ["--data", str(shared_data), "--dataset", "dem/N37W118.hgt"]
+    env = {k: v for k, v in os.environ.items() if not k.startswith("PYTEST")}
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=300, env=env)
+    assert r.returncode == 0, r.stdout + r.stderr
+    record = json.loads((tmp_path / "validate_shared.json").read_text())
+    assert record["passed"] == 1 and not record["failed"]
+    pairs = {x["pair"] for x in record["datasets"][0]["rows"]}
+    assert pairs == {"numpy-float64", "onnx-float64", "numpy-onnx"}
+    assert "| dem/N37W118.hgt |" in (tmp_path / "validate_shared.md").read_text()

@@ -1,0 +1,261 @@
+"""Every dataset in ../shared/data through the three decoders, against the float64 walk.
+
+    .venv/bin/python benchmarks/validate_shared.py [--data DIR] [--out DIR] [--points N]
+                                                    [--render-cap N] [--materials N] [--no-gl]
+
+Each dataset (found as :mod:`benchmarks.shared_data` finds them) is encoded with the
+defaults into a temporary .wct, opened from the file, and checked as ``wavetex validate
+--render`` checks it, with both filters at the finest level: the numpy and the ONNX
+decoder at N random points, and a GLSL quad render (headless EGL, at most
+``render-cap`` pixels a side; 3D and 4D: the slice through 0.5 of the leading axes)
+beside numpy, ONNX and float64 at its pixel centres. Each decoder is held to the
+per-point bound of docs/error_budget.md (:func:`wavetex.client.validate.reference_sample`),
+and each pair of decoders to twice it (both within the bound of the same float64 value).
+Writes OUT/validate_shared.json and .md (default OUT: benchmarks/results): per dataset
+and decoder pair the max abs and rel difference, the bound, the worst difference / per-point
+bound and pass. Exit status 1 when any pair fails or any dataset cannot be checked.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import json
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+HERE = Path(__file__).resolve().parent
+FILTERS = ("nearest", "linear")
+PAIRS = (
+    "numpy-float64",
+    "onnx-float64",
+    "glsl-float64",
+    "numpy-onnx",
+    "glsl-numpy",
+    "glsl-onnx",
+)
+
+
+def _sibling(name: str) -> Any:
+    """A module of benchmarks/ (a folder of scripts, not a package)."""
+    spec = importlib.util.spec_from_file_location(name, HERE / f"{name}.py")
+    assert spec and spec.loader
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def pair_rows(check: Any, where: str) -> list[dict[str, Any]]:
+    """One record per decoder pair of ``check``: differences, bound, worst ratio, pass."""
+    from wavetex.client.validate import differences
+
+    ref = check.reference
+    values = {**check.values, "float64": ref.values}
+    names = list(check.values)
+    pairs = [(a, "float64") for a in names] + [
+        (a, b) for i, a in enumerate(names) for b in names[i + 1 :]
+    ]
+    rows = []
+    for a, b in pairs:
+        if b != "float64" and a != "glsl" and b == "glsl":
+            a, b = b, a  # glsl first, as PAIRS names them
+        allowed = ref.bound * (1.0 if b == "float64" else 2.0)
+        err = np.abs(values[a].astype(np.float64) - values[b])
+        ratio = np.divide(err, allowed, out=np.where(err > 0, np.inf, 0.0), where=allowed > 0)
+        worst = float(ratio.max(initial=0))
+        rows.append(
+            {
+                "check": where,
+                "pair": f"{a}-{b}",
+                **{k: v for k, v in differences(values[a], values[b]).items() if "max" in k},
+                "bound": float(allowed.max(initial=0)),
+                "ratio": worst,
+                "passed": worst <= 1.0,
+            }
+        )
+    return rows
+
+
+def validate_dataset(
+    source: str, tmp: str, points: int, cap: int, gl: bool, seed: int
+) -> dict[str, Any]:
+    """Encode ``source`` with the defaults, write and reopen it, and check every decoder."""
+    from wavetex.client.validate import check_points, check_render
+    from wavetex.encoder.container import Container
+    from wavetex.encoder.encoding import encode_dataset
+    from wavetex.encoder.readers import read_dataset
+
+    t0 = time.perf_counter()
+    path = os.path.join(tmp, "x.wct")
+    encode_dataset(read_dataset(source)).write(path)
+    encode_s = time.perf_counter() - t0
+    container = Container.open(path)
+    m = container.manifest
+    pts = np.random.default_rng(seed).random((points, m.dims))
+    rows = []
+    for filter in FILTERS:
+        rows += pair_rows(check_points(container, pts, None, filter), f"{points} random, {filter}")
+        if gl:
+            render = check_render(container, None, filter, cap=cap)
+            where = f"render {render.reference.values.shape[0]} px, {filter}"
+            rows += pair_rows(render, where)
+    return {
+        "shape": list(m.shape),
+        "channels": m.channels,
+        "quant": m.quant,
+        "color": m.color_transform,
+        "levels": m.levels,
+        "base_levels": m.base_levels,
+        "nodes": m.node_count,
+        "encode_s": round(encode_s, 2),
+        "check_s": round(time.perf_counter() - t0 - encode_s, 2),
+        "rows": rows,
+    }
+
+
+def _fmt(v: float) -> str:
+    return "0" if v == 0 else f"{v:.3g}"
+
+
+def markdown(record: dict[str, Any]) -> str:
+    """The summary, the worst ratio per pair, and per dataset the worst of each pair."""
+    results = record["datasets"]
+    lines = [
+        "# Decoders against float64 on ../shared/data",
+        "",
+        f"Generated by `{record['command']}`. Machine: {record['machine']}. "
+        f"Date: {record['date']}. Commit: {record['commit']}. GLSL: {record['glsl']}. "
+        f"{record['seconds']:.0f} s in all.",
+        "",
+        "Each dataset encoded with the defaults (`wavetex encode FILE`), written and reopened; "
+        f"at the finest level, nearest and linear: numpy and ONNX at {record['points']} random "
+        "points, and a GLSL quad render (at most "
+        f"{record['render_cap']} px a side, two pixels per texel where smaller; 3D/4D: the "
+        "slice through 0.5 of the leading axes) beside numpy, ONNX and float64 at its pixel "
+        "centres. *bound*: the largest per-point bound met (`reference_sample`, "
+        "docs/error_budget.md) for a decoder against float64, twice it for a pair of "
+        "decoders; *diff / bound*: the worst ratio of a difference to its own point's bound; "
+        "*pass*: that ratio <= 1. *max rel diff*: relative to the larger magnitude of the two "
+        "(1 where one of them is 0). Rows: the worst over both filters and both point sets.",
+        "",
+        f"**{record['passed']} of {len(results)} datasets pass, {len(record['failed'])} fail**"
+        + (f": {', '.join(record['failed'])}" if record["failed"] else "")
+        + ".",
+        "",
+        "| pair | worst diff / bound | dataset |",
+        "|---|---|---|",
+    ]
+    for pair, (ratio, where) in record["worst"].items():
+        lines.append(f"| {pair} | {_fmt(ratio)} | {where} |")
+    lines += [
+        "",
+        "| dataset | data | pair | max abs diff | max rel diff | bound | diff / bound | pass |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for r in results:
+        if "error" in r:
+            lines.append(f"| {r['dataset']} | FAILED: {r['error']} | | | | | | **NO** |")
+            continue
+        data = (
+            f"{'x'.join(map(str, r['shape']))} x{r['channels']}, {r['quant']}, "
+            f"b={r['base_levels']}/{r['levels']}, {r['color']}"
+        )
+        for pair in PAIRS:
+            rows = [x for x in r["rows"] if x["pair"] == pair]
+            if not rows:
+                continue
+            lines.append(
+                f"| {r['dataset']} | {data} | {pair} "
+                f"| {_fmt(max(x['max_abs'] for x in rows))} "
+                f"| {_fmt(max(x['max_rel'] for x in rows))} "
+                f"| {_fmt(max(x['bound'] for x in rows))} "
+                f"| {_fmt(max(x['ratio'] for x in rows))} "
+                f"| {'yes' if all(x['passed'] for x in rows) else '**NO**'} |"
+            )
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--data", type=Path, default=ROOT.parent / "shared" / "data")
+    p.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results")
+    p.add_argument("--points", type=int, default=4000, help="random points per filter")
+    p.add_argument("--render-cap", type=int, default=256, help="largest render side, pixels")
+    p.add_argument("--materials", type=int, default=1000, help="BRDF materials to run")
+    p.add_argument("--no-gl", action="store_true", help="leave the GLSL sampler out")
+    p.add_argument("--dataset", action="append", help="run only these labels")
+    args = p.parse_args(argv)
+
+    shared, stress = _sibling("shared_data"), _sibling("stress")
+    import onnxruntime  # noqa: F401  (the ONNX decoder is required here)
+
+    renderer = None if args.no_gl else stress._gl_renderer()
+    found = shared.datasets(args.data, args.materials)
+    if not found:
+        p.error(f"no datasets under {args.data}")
+    results, failed = [], []
+    started = time.perf_counter()
+    with tempfile.TemporaryDirectory() as tmp:
+        for i, (label, source, _) in enumerate(found):
+            if args.dataset and label not in args.dataset:
+                continue
+            try:
+                r = validate_dataset(
+                    source, tmp, args.points, args.render_cap, renderer is not None, i
+                )
+            except Exception as exc:  # reported as a failed dataset, never skipped
+                r = {"error": f"{type(exc).__name__}: {exc}".replace("|", "/")[:200]}
+            r = {"dataset": label, **r}
+            results.append(r)
+            ok = "error" not in r and all(x["passed"] for x in r["rows"])
+            if not ok:
+                failed.append(label)
+            top = max((x["ratio"] for x in r.get("rows", [])), default=float("nan"))
+            print(
+                f"{label}: {'ok' if ok else 'FAILED'} worst diff/bound {top:.3g}"
+                + (f" encode {r['encode_s']} s, check {r['check_s']} s" if "rows" in r else "")
+                + (f" {r['error']}" if "error" in r else ""),
+                flush=True,
+            )
+    found_worst: dict[str, tuple[float, str]] = {}
+    for r in results:
+        for x in r.get("rows", []):
+            if x["ratio"] > found_worst.get(x["pair"], (-1.0, ""))[0]:
+                where = r["dataset"] if x["ratio"] > 0 else "(all 0)"
+                found_worst[x["pair"]] = (x["ratio"], where)
+    worst = {pair: found_worst[pair] for pair in PAIRS if pair in found_worst}
+    given = argv if argv is not None else sys.argv[1:]
+    record = {
+        "command": " ".join([".venv/bin/python benchmarks/validate_shared.py", *given]),
+        "machine": stress.machine(),
+        "date": time.strftime("%Y-%m-%d"),
+        "commit": stress._commit(),
+        "glsl": f"headless EGL on {renderer}" if renderer else "not run (no EGL context)",
+        "points": args.points,
+        "render_cap": args.render_cap,
+        "seconds": round(time.perf_counter() - started, 1),
+        "passed": len(results) - len(failed),
+        "failed": failed,
+        "worst": worst,
+        "datasets": results,
+    }
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "validate_shared.json").write_text(json.dumps(record, indent=1) + "\n")
+    (args.out / "validate_shared.md").write_text(markdown(record))
+    print(
+        f"{len(results)} datasets, {len(failed)} failed {failed}; "
+        f"worst diff/bound {', '.join(f'{k} {v[0]:.3g}' for k, v in worst.items())}; "
+        f"{record['seconds']:.0f} s"
+    )
+    return 1 if failed or not results else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
