@@ -8,6 +8,7 @@ from contextlib import asynccontextmanager
 
 from fastapi import FastAPI
 
+from wavetex.server.blobs import ServedCache
 from wavetex.server.catalog import Catalog
 from wavetex.server.errors import install_error_handlers
 from wavetex.server.jobs import JobRunner
@@ -30,6 +31,7 @@ def create_app(settings: Settings | None = None, *, store: Store | None = None) 
     catalog = Catalog(settings.data_dir / "catalog.sqlite3")
     store = store or LocalStore(settings.data_dir)
     runner = JobRunner(catalog, store, settings)
+    served = ServedCache(catalog, store)
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
@@ -44,10 +46,12 @@ def create_app(settings: Settings | None = None, *, store: Store | None = None) 
 
     app = FastAPI(title="wavetex", version="1", lifespan=lifespan)
     app.state.settings = settings
+    app.state.served = served
     install_error_handlers(app)
     deps = Dependencies(
         catalog=lambda: catalog,
         store=lambda: store,
+        served=lambda: served,
         runner=lambda: runner,
         authorize=bearer_auth(settings),
     )

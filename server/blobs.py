@@ -12,15 +12,23 @@ Range requests apply within it.
 
 from __future__ import annotations
 
+import mmap
+import threading
 import zlib
+from collections import OrderedDict
 from collections.abc import Iterator
-from typing import Any, BinaryIO
+from dataclasses import dataclass, field
+from typing import Any
 
-from wavetex.encoder.container import Manifest
+from wavetex.encoder.container import BlobSpec, Container, Manifest
 from wavetex.encoder.plan import level_prefix
-from wavetex.server.errors import ParameterError, RangeNotSatisfiable
+from wavetex.server.catalog import Catalog
+from wavetex.server.errors import BlobNotFound, ParameterError, RangeNotSatisfiable
+from wavetex.server.storage import Store
 
 CHUNK = 256 * 1024
+IMMUTABLE = "public, max-age=31536000, immutable"
+SERVED_DATASETS = 256  # datasets kept open (memory-mapped) for reads
 ZSTD_LEVEL = 3
 GZIP_LEVEL = 6
 
@@ -71,18 +79,6 @@ def parse_range(header: str | None, size: int) -> tuple[int, int] | None:
     return start, end
 
 
-def iter_file(f: BinaryIO, offset: int, length: int) -> Iterator[bytes]:
-    """``length`` bytes of ``f`` from ``offset`` in chunks; closes ``f``."""
-    with f:
-        f.seek(offset)
-        while length > 0:
-            chunk = f.read(min(CHUNK, length))
-            if not chunk:
-                raise OSError(f"{f.name}: ended {length} bytes early")
-            length -= len(chunk)
-            yield chunk
-
-
 def choose_encoding(accept: str | None) -> str | None:
     """``zstd`` (when :mod:`zstandard` is installed) or ``gzip`` if ``Accept-Encoding``
     allows it (a ``q=0`` refuses), else None (identity)."""
@@ -126,3 +122,115 @@ def iter_compressed(chunks: Iterator[bytes], coding: str) -> Iterator[bytes]:
         if out:
             yield out
     yield compressor.flush()
+
+
+@dataclass(frozen=True)
+class Served:
+    """A stored dataset, open for reads: its container (memory-mapped; for plans) and the
+    container file's bytes (``data``; blob bytes are served from it unverified: the encoder
+    process verified them before the dataset became visible)."""
+
+    container: Container
+    data: memoryview
+    memo: dict[tuple[str, int | None], tuple[BlobSpec, int, str]] = field(default_factory=dict)
+
+    @property
+    def manifest(self) -> Manifest:
+        return self.container.manifest
+
+    def representation(self, name: str, levels: int | None) -> tuple[BlobSpec, int, str]:
+        """Blob ``name`` (``levels``: its prefix): its spec, byte count and ETag."""
+        key = (name, levels)
+        known = self.memo.get(key)
+        if known is None:
+            m = self.manifest
+            spec = m.blobs.get(name)
+            if spec is None:
+                raise BlobNotFound(f"{self.container.path} has no blob {name!r}")
+            size = spec.nbytes if levels is None else prefix_length(m, name, levels)
+            known = self.memo[key] = (spec, size, blob_etag(spec.sha256, levels))
+        return known
+
+
+class ServedCache:
+    """The last :data:`SERVED_DATASETS` datasets read, by id (thread-safe). Datasets are
+    immutable, so an entry stays right until the dataset is deleted: :meth:`forget`."""
+
+    def __init__(self, catalog: Catalog, store: Store, size: int = SERVED_DATASETS) -> None:
+        self.catalog, self.store, self.size = catalog, store, size
+        self._entries: OrderedDict[str, Served] = OrderedDict()
+        self._lock = threading.Lock()
+
+    def get(self, dataset_id: str) -> Served:
+        with self._lock:
+            served = self._entries.get(dataset_id)
+            if served is not None:
+                self._entries.move_to_end(dataset_id)
+                return served
+        row = self.catalog.dataset(dataset_id)  # DatasetNotFound
+        with self.store.open(row["key"]) as f:
+            buffer = mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ)
+        served = Served(Container.from_buffer(buffer, f"dataset {dataset_id}"), memoryview(buffer))
+        with self._lock:
+            self._entries[dataset_id] = served
+            while len(self._entries) > self.size:
+                self._entries.popitem(last=False)
+        return served
+
+    def forget(self, dataset_id: str) -> None:
+        with self._lock:
+            self._entries.pop(dataset_id, None)
+
+
+@dataclass(frozen=True)
+class Answer:
+    """An HTTP answer: ``body`` whole (bytes) or as a stream of chunks."""
+
+    status: int
+    headers: dict[str, str]
+    body: bytes | Iterator[bytes]
+
+
+def _chunks(view: memoryview) -> Iterator[bytes]:
+    for start in range(0, len(view), CHUNK):
+        yield bytes(view[start : start + CHUNK])
+
+
+def answer_blob(
+    served: Served,
+    name: str,
+    levels: int | None = None,
+    range_: str | None = None,
+    if_none_match: str | None = None,
+    if_range: str | None = None,
+    accept_encoding: str | None = None,
+    whole_limit: int = 4 * CHUNK,
+) -> Answer:
+    """The answer to ``GET .../blobs/NAME[?levels=d]`` with these request headers (module
+    docstring); identity bodies up to ``whole_limit`` bytes come whole, larger ones and
+    compressed ones as streams."""
+    spec, size, etag = served.representation(name, levels)
+    span = parse_range(range_, size) if range_ and if_range in (None, etag) else None
+    coding = None if span is not None else choose_encoding(accept_encoding)
+    if coding is not None:
+        etag = encoded_etag(etag, coding)
+    headers = {
+        "ETag": etag,
+        "Cache-Control": IMMUTABLE,
+        "Accept-Ranges": "bytes",
+        "Vary": "Accept-Encoding",
+    }
+    if etag_matches(if_none_match, etag):
+        return Answer(304, headers, b"")
+    start, end = span or (0, size)
+    view = served.data[spec.offset + start : spec.offset + end]
+    body: bytes | Iterator[bytes]
+    if coding is not None:
+        headers["Content-Encoding"] = coding
+        body = iter_compressed(_chunks(view), coding)
+    else:
+        headers["Content-Length"] = str(end - start)
+        body = bytes(view) if len(view) <= whole_limit else _chunks(view)
+    if span is not None:
+        headers["Content-Range"] = f"bytes {start}-{end - 1}/{size}"
+    return Answer(206 if span else 200, headers, body)

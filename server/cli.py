@@ -39,6 +39,7 @@ def serve_main(argv: Sequence[str]) -> int:
             from pydantic import ValidationError
 
             from wavetex.server.app import create_app
+            from wavetex.server.fastpath import fast_blobs
             from wavetex.server.settings import Settings
         except ImportError as exc:
             raise InputError(
@@ -54,7 +55,13 @@ def serve_main(argv: Sequence[str]) -> int:
             raise InputError(f"bad settings: {problems}") from None
         policy = write_policy(settings.host, settings.token is not None, settings.loopback)
         print(f"wavetex serve: data in {settings.data_dir.resolve()}; {policy}", file=sys.stderr)
-        uvicorn.run(create_app(settings), host=settings.host, port=settings.port)
+        app = create_app(settings)
+        uvicorn.run(
+            fast_blobs(app, app.state.served),
+            host=settings.host,
+            port=settings.port,
+            access_log=settings.access_log,
+        )
         return 0
 
     return run_command(body)

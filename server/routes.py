@@ -11,30 +11,17 @@ request and response types. Errors raised below become responses through the one
 import asyncio
 import hmac
 import json
-import mmap
 from collections.abc import AsyncIterator, Callable
 from dataclasses import dataclass
-from functools import lru_cache
 from typing import Annotated, Any, Literal
 
 from fastapi import APIRouter, Depends, Header, Path, Query, Request, Response
 from fastapi.responses import JSONResponse, StreamingResponse
 
-from wavetex.encoder.container import Container, parse_manifest
 from wavetex.encoder.plan import DEFAULT_GAP, level_prefix, quad_box, region_plan
-from wavetex.server.blobs import (
-    blob_etag,
-    choose_encoding,
-    encoded_etag,
-    etag_matches,
-    iter_compressed,
-    iter_file,
-    parse_range,
-    prefix_length,
-)
+from wavetex.server.blobs import ServedCache, answer_blob, blob_etag
 from wavetex.server.catalog import TERMINAL, Catalog, new_id
 from wavetex.server.errors import (
-    BlobNotFound,
     ParameterError,
     Unauthorized,
     WritesDisabled,
@@ -47,10 +34,9 @@ from wavetex.server.uploads import receive_upload
 
 ID = r"^[0-9a-f]{32}$"
 BLOB_NAME = r"^[A-Za-z0-9_]{1,64}$"
-IMMUTABLE = "public, max-age=31536000, immutable"
+MEDIA = "application/octet-stream"
 EVENT_INTERVAL = 0.2  # seconds between job polls of an event stream
 KEEPALIVE = 15.0  # seconds between comment lines of an idle event stream
-CONTAINER_CACHE = 16  # stored containers kept open (memory-mapped) for plans
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -59,6 +45,7 @@ class Dependencies:
 
     catalog: Callable[[], Catalog]
     store: Callable[[], Store]
+    served: Callable[[], ServedCache]
     runner: Callable[[], JobRunner]
     authorize: Callable[..., None]  # raises Unauthorized / WritesDisabled, or returns
 
@@ -101,19 +88,6 @@ def _numbers(text: str, what: str, count: int) -> list[float]:
     if len(values) != count or not all(0.0 <= v <= 1.0 for v in values):
         raise ParameterError(f"{what}: expected {count} comma-separated numbers in [0, 1]")
     return values
-
-
-@lru_cache(maxsize=CONTAINER_CACHE)
-def _open_container(store: Store, key: str) -> Container:
-    f = store.open(key)
-    with f:
-        buffer = mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ)
-    return Container.from_buffer(buffer, key)
-
-
-def open_container(store: Store, key: str) -> Container:
-    """The stored container of ``key`` (memory-mapped; the last few stay open)."""
-    return _open_container(store, key)
 
 
 def encode_request(
@@ -173,6 +147,7 @@ def dataset_json(row: dict[str, Any]) -> dict[str, Any]:
 def create_router(deps: Dependencies, settings: Settings) -> APIRouter:
     CatalogDep = Annotated[Catalog, Depends(deps.catalog)]
     StoreDep = Annotated[Store, Depends(deps.store)]
+    ServedDep = Annotated[ServedCache, Depends(deps.served)]
     RunnerDep = Annotated[JobRunner, Depends(deps.runner)]
     DatasetId = Annotated[str, Path(pattern=ID)]
     JobId = Annotated[str, Path(pattern=ID)]
@@ -223,16 +198,18 @@ def create_router(deps: Dependencies, settings: Settings) -> APIRouter:
         return dataset_json(catalog.dataset(dataset_id))
 
     @router.delete("/datasets/{dataset_id}", status_code=204, dependencies=writer)
-    def delete_dataset(dataset_id: DatasetId, catalog: CatalogDep, store: StoreDep) -> Response:
+    def delete_dataset(
+        dataset_id: DatasetId, catalog: CatalogDep, store: StoreDep, served: ServedDep
+    ) -> Response:
         catalog.delete_dataset(dataset_id, store)
+        served.forget(dataset_id)
         return Response(status_code=204)
 
     @router.get("/datasets/{dataset_id}/blobs/{name}")
     def get_blob(
         dataset_id: DatasetId,
         name: Annotated[str, Path(pattern=BLOB_NAME)],
-        catalog: CatalogDep,
-        store: StoreDep,
+        served: ServedDep,
         levels: Annotated[int | None, Query(ge=0, le=64)] = None,
         range_: Annotated[str | None, Header(alias="range")] = None,
         if_none_match: Annotated[str | None, Header()] = None,
@@ -242,44 +219,19 @@ def create_router(deps: Dependencies, settings: Settings) -> APIRouter:
         """A blob's bytes (``?levels=d``: the prefix for levels 0..d), immutable. A whole
         representation is sent zstd- or gzip-compressed where the client accepts it (its
         own ETag); a Range answer is never compressed."""
-        row = catalog.dataset(dataset_id)
-        m = parse_manifest(row["manifest"], f"dataset {dataset_id}")
-        spec = m.blobs.get(name)
-        if spec is None:
-            raise BlobNotFound(f"dataset {dataset_id} has no blob {name!r}")
-        size = spec.nbytes if levels is None else prefix_length(m, name, levels)
-        etag = blob_etag(spec.sha256, levels)
-        span = parse_range(range_, size) if if_range in (None, etag) else None
-        coding = None if span is not None else choose_encoding(accept_encoding)
-        if coding is not None:
-            etag = encoded_etag(etag, coding)
-        headers = {
-            "ETag": etag,
-            "Cache-Control": IMMUTABLE,
-            "Accept-Ranges": "bytes",
-            "Vary": "Accept-Encoding",
-        }
-        if etag_matches(if_none_match, etag):
-            return Response(status_code=304, headers=headers)
-        start, end = span or (0, size)
-        f = store.open(row["key"])
-        body = iter_file(f, spec.offset + start, end - start)
-        if coding is not None:
-            headers["Content-Encoding"] = coding
-            body = iter_compressed(body, coding)
-        else:
-            headers["Content-Length"] = str(end - start)
-        if span is not None:
-            headers["Content-Range"] = f"bytes {start}-{end - 1}/{size}"
-        return StreamingResponse(
-            body, 206 if span else 200, headers, media_type="application/octet-stream"
+        answer = answer_blob(
+            served.get(dataset_id), name, levels, range_, if_none_match, if_range, accept_encoding
         )
+        if answer.status == 304:
+            return Response(status_code=304, headers=answer.headers)
+        if isinstance(answer.body, bytes):
+            return Response(answer.body, answer.status, answer.headers, MEDIA)
+        return StreamingResponse(answer.body, answer.status, answer.headers, MEDIA)
 
     @router.get("/datasets/{dataset_id}/plan")
     def get_plan(
         dataset_id: DatasetId,
-        catalog: CatalogDep,
-        store: StoreDep,
+        served: ServedDep,
         level: Annotated[int, Query(ge=0, le=64)],
         region: Annotated[str | None, Query(max_length=128)] = None,
         leading: Annotated[str | None, Query(max_length=128)] = None,
@@ -291,8 +243,8 @@ def create_router(deps: Dependencies, settings: Settings) -> APIRouter:
         3D/4D: ``leading`` coordinates of the slice) only the nodes under it below level
         ``full`` (default: the base levels). Ranges less than ``gap`` bytes apart are
         merged."""
-        row = catalog.dataset(dataset_id)
-        m = parse_manifest(row["manifest"], f"dataset {dataset_id}")
+        dataset = served.get(dataset_id)
+        m = dataset.manifest
         if level > m.levels or (full is not None and full > level):
             raise ParameterError(f"need 0 <= full <= level <= {m.levels}")
         out: dict[str, Any]
@@ -318,8 +270,7 @@ def create_router(deps: Dependencies, settings: Settings) -> APIRouter:
                 raise ParameterError(f"{m.dims}D data takes no leading coordinates")
             points = _numbers(leading, "leading", m.dims - 2) if leading is not None else ()
             box = quad_box(m.dims, (x0, y0, x1, y1), points)
-            container = open_container(store, row["key"])
-            out = region_plan(container, level, box, full, gap).to_json()
+            out = region_plan(dataset.container, level, box, full, gap).to_json()
         out["full_bytes"] = sum(spec.nbytes for spec in m.blobs.values())
         for name, blob in out["blobs"].items():
             blob["etag"] = blob_etag(m.blobs[name].sha256, None)

@@ -9,6 +9,7 @@ Variables::
     WAVETEX_MAX_CONCURRENT_JOBS  encoder processes running at once
     WAVETEX_MAX_AXIS             largest accepted size of one spatial axis
     WAVETEX_MAX_SAMPLES          largest accepted texel count (product of the shape)
+    WAVETEX_ACCESS_LOG           log every request (true)
 """
 
 from __future__ import annotations
@@ -32,6 +33,7 @@ class Settings(BaseSettings):
     max_concurrent_jobs: Annotated[int, Field(ge=1, le=64)] = 2
     max_axis: Annotated[int, Field(ge=1)] = 1 << 16
     max_samples: Annotated[int, Field(ge=1)] = 1 << 28
+    access_log: bool = True
 
     @property
     def loopback(self) -> bool:

@@ -80,3 +80,27 @@ def test_restart_keeps_datasets_and_fails_the_interrupted_job(tmp_path: Path, si
         second.stop()
     assert not list((data / "tmp").iterdir()) and not list((data / "uploads").iterdir())
     assert os.path.exists(data / "catalog.sqlite3")
+
+
+def test_a_killed_encoder_fails_its_job_and_leaves_nothing(tmp_path: Path):
+    """The encoder process dies (out of memory, killed) while the server lives on."""
+    data = tmp_path / "data"
+    server = start_server(data, max_upload_bytes="50000000")
+    try:
+        with server.client() as c:
+            big = np.random.default_rng(4).random((3000, 3000), np.float32)
+            job = upload(c, npy_bytes(big), "big.npy")
+            os.kill(_wait_running(data, job["id"]), signal.SIGKILL)
+            deadline = time.monotonic() + EXIT_TIMEOUT
+            while c.get(f"/v1/jobs/{job['id']}").json()["state"] != "failed":
+                assert time.monotonic() < deadline, "the job did not fail"
+                time.sleep(0.05)
+            state = c.get(f"/v1/jobs/{job['id']}").json()
+            assert state["error"] == "the encoder process died (killed by signal 9)"
+            assert state["dataset_id"] is None and c.get("/v1/datasets").json()["total"] == 0
+            after = encode_file(c, npy_bytes(np.eye(8, dtype=np.float32)), "after.npy")
+            assert c.get(f"/v1/datasets/{after}").status_code == 200  # still serving
+    finally:
+        server.stop()
+    assert not list((data / "tmp").iterdir()) and not list((data / "uploads").iterdir())
+    assert len(list((data / "containers").rglob("*.wct"))) == 1

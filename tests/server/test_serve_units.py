@@ -142,3 +142,58 @@ def test_encode_request_round_trips_and_checks_limits():
         check_limits((4, 5), 8, 19)
     with pytest.raises(ValueError):
         check_limits(tuple(np.array([0, 3]).tolist()), 8, 100)
+
+
+def test_the_fast_read_path_answers_as_the_route_does(tmp_path):
+    """Every blob request, through the ASGI layer and through the FastAPI route alone:
+    the same status, headers and bytes (errors and streams: the layer hands them on)."""
+    import httpx
+
+    from wavetex.encoder.encoding import EncodeOptions, encode
+    from wavetex.server.app import create_app
+    from wavetex.server.fastpath import fast_blobs
+
+    app = create_app(Settings(data_dir=tmp_path))
+    catalog, store = Catalog(tmp_path / "catalog.sqlite3"), LocalStore(tmp_path)
+    data = np.random.default_rng(4).random((64, 80, 3), dtype=np.float32)
+    encoded = encode(data, EncodeOptions(target_ratio=3, quant="u8"))
+    encoded.write(str(tmp_path / "x.wct"))
+    catalog.create_job("d" * 32, "x.npy", {})
+    assert catalog.start_job("d" * 32, pid=1)
+    manifest = encoded.container().manifest
+    dataset = catalog.commit_dataset("d" * 32, store, tmp_path / "x.wct", manifest.to_json())
+    etag = f'"{manifest.blobs["coeffs0"].sha256}"'
+    blob = f"/v1/datasets/{dataset}/blobs/coeffs0"
+    requests = [
+        (blob, {}),
+        (blob, {"Range": "bytes=100-299"}),
+        (blob, {"Range": "bytes=-50"}),
+        (blob, {"Range": "bytes=99999999-"}),
+        (blob, {"Range": "bytes=1-2,4-5"}),
+        (blob, {"If-None-Match": etag}),
+        (blob, {"Range": "bytes=0-9", "If-Range": '"other"'}),
+        (blob, {"Accept-Encoding": "zstd"}),
+        (f"{blob}?levels=3", {}),
+        (f"{blob}?levels=3", {"Range": "bytes=0-9"}),
+        (f"{blob}?levels=99", {}),
+        (f"{blob}?levels=x", {}),
+        (f"{blob}?other=1", {}),
+        (f"/v1/datasets/{dataset}/blobs/nothere", {}),
+        (f"/v1/datasets/{'e' * 32}/blobs/coeffs0", {}),
+        (f"/v1/datasets/{dataset}", {}),
+    ]
+
+    async def fetch(asgi, path: str, headers: dict) -> httpx.Response:
+        transport = httpx.ASGITransport(app=asgi)
+        async with httpx.AsyncClient(transport=transport, base_url="http://test") as c:
+            return await c.get(path, headers={"Accept-Encoding": "identity", **headers})
+
+    fast = fast_blobs(app, app.state.served)
+    for path, headers in requests:
+        direct, layered = (asyncio.run(fetch(a, path, headers)) for a in (app, fast))
+        assert direct.status_code == layered.status_code, path
+        drop = {"content-length"} if direct.headers.get("transfer-encoding") else set()
+        assert {k: v for k, v in direct.headers.items() if k not in drop} == {
+            k: v for k, v in layered.headers.items() if k not in drop
+        }, (path, headers)
+        assert direct.content == layered.content, (path, headers)

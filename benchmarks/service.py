@@ -1,0 +1,466 @@
+"""Service benchmark: ``wavetex serve`` against nginx on loopback, side by side in one run.
+
+1. **Range GETs.** A dataset is uploaded and encoded; the blobs of its container are also
+   written as plain files that nginx (Debian's package: sendfile on, one worker per core)
+   serves. wrk (Debian's package) sends ``Range`` requests of 64 KiB at random 64 KiB-aligned
+   offsets of the largest blob over C keep-alive connections for D seconds, alternating
+   between the two servers for R rounds; reported: requests/s and MiB/s (median of the
+   rounds), latency p50 / p99 (of the median round), non-2xx answers.
+2. **Streamed upload.** A 1 GiB raw volume (uint8, 1024^3) is uploaded with a streaming
+   client while the server process's RSS is sampled from /proc every 20 ms (the encoder
+   runs in its own process, reported apart); then the job is followed to its end.
+3. **Compressed transfer.** The bytes on the wire for every blob of the dataset, whole,
+   with ``Accept-Encoding: zstd`` and ``gzip`` against identity.
+
+    .venv/bin/python benchmarks/service.py [--data ../shared/data] [--seconds 10]
+        [--rounds 3] [--connections 16] [--no-upload] [--out benchmarks/results]
+
+Needs nginx and wrk on PATH (``apt-get install nginx-light wrk``). Writes service.md and
+service.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import re
+import shutil
+import socket
+import statistics
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from datetime import datetime
+from pathlib import Path
+from typing import Any
+
+import httpx
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+DEFAULT_DATA = ROOT.parent / "shared" / "data"
+CHUNK = 64 * 1024
+NGINX_CONF = """
+worker_processes auto;
+pid {dir}/nginx.pid;
+error_log {dir}/error.log;
+events {{ worker_connections 1024; }}
+http {{
+    access_log off;
+    sendfile on;
+    tcp_nopush on;
+    keepalive_requests 1000000;
+    default_type application/octet-stream;
+    server {{
+        listen 127.0.0.1:{port};
+        root {root};
+    }}
+}}
+"""
+WRK_SCRIPT = """
+local size, chunk, path = {size}, {chunk}, "{path}"
+local blocks = math.floor(size / chunk)
+local threads = 0
+setup = function(thread) threads = threads + 1; thread:set("seed", threads) end
+init = function(args) math.randomseed(os.time() * 100 + seed) end
+request = function()
+  local offset = math.random(0, blocks - 1) * chunk
+  local range = "bytes=" .. offset .. "-" .. (offset + chunk - 1)
+  return wrk.format("GET", path, {{["Range"] = range}})
+end
+"""
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def rss_mib(pid: int) -> float:
+    with open(f"/proc/{pid}/status") as f:
+        for line in f:
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024
+    return float("nan")
+
+
+def children(pid: int) -> list[int]:
+    try:
+        return [int(p) for p in Path(f"/proc/{pid}/task/{pid}/children").read_text().split()]
+    except OSError:
+        return []
+
+
+class Sampler(threading.Thread):
+    """Peak RSS of ``pid`` (and, apart, of its children) every ``interval`` seconds."""
+
+    def __init__(self, pid: int, interval: float = 0.02) -> None:
+        super().__init__(daemon=True)
+        self.pid, self.interval = pid, interval
+        self.peak = self.children_peak = 0.0
+        self.stop_event = threading.Event()
+
+    def run(self) -> None:
+        while not self.stop_event.is_set():
+            try:
+                self.peak = max(self.peak, rss_mib(self.pid))
+                kids = sum(rss_mib(c) for c in children(self.pid) for c in [c, *children(c)])
+                self.children_peak = max(self.children_peak, kids)
+            except OSError:
+                pass
+            time.sleep(self.interval)
+
+    def stop(self) -> None:
+        self.stop_event.set()
+        self.join()
+
+
+def start_wavetex(data: Path, log: Path, **env: str) -> tuple[subprocess.Popen[bytes], str]:
+    port = free_port()
+    environ = {k: v for k, v in os.environ.items() if not k.startswith("WAVETEX_")}
+    environ.update({f"WAVETEX_{k.upper()}": v for k, v in env.items()})
+    cmd = [sys.executable, "-m", "wavetex.server", "--data", str(data), "--port", str(port)]
+    with open(log, "wb") as out:
+        process = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, env=environ)
+    url = f"http://127.0.0.1:{port}"
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline:
+        try:
+            if httpx.get(f"{url}/v1/health", timeout=1).status_code == 200:
+                return process, url
+        except httpx.TransportError:
+            time.sleep(0.1)
+    process.kill()
+    raise RuntimeError(f"wavetex serve did not start: {log.read_text()}")
+
+
+def start_nginx(work: Path, root: Path) -> tuple[subprocess.Popen[bytes], str]:
+    port = free_port()
+    conf = work / "nginx.conf"
+    conf.write_text(NGINX_CONF.format(dir=work, port=port, root=root))
+    process = subprocess.Popen(["nginx", "-c", str(conf), "-g", "daemon off;"])
+    url = f"http://127.0.0.1:{port}"
+    deadline = time.monotonic() + 20
+    while time.monotonic() < deadline:
+        try:
+            httpx.get(url, timeout=1)
+            return process, url
+        except httpx.TransportError:
+            time.sleep(0.1)
+    process.kill()
+    raise RuntimeError("nginx did not start")
+
+
+def stop(process: subprocess.Popen[bytes]) -> None:
+    if process.poll() is None:
+        process.terminate()
+        try:
+            process.wait(15)
+        except subprocess.TimeoutExpired:
+            process.kill()
+            process.wait()
+
+
+def wrk(url: str, path: str, size: int, seconds: float, connections: int, work: Path) -> dict:
+    script = work / "range.lua"
+    script.write_text(WRK_SCRIPT.format(size=size, chunk=CHUNK, path=path))
+    cmd = ["wrk", "-t2", f"-c{connections}", f"-d{round(seconds)}s", "--latency", "-s", str(script)]
+    out = subprocess.run([*cmd, url], capture_output=True, text=True, check=True).stdout
+    rps = float(re.search(r"Requests/sec:\s+([\d.]+)", out)[1])
+    transfer = re.search(r"Transfer/sec:\s+([\d.]+)([KMG]B)", out)
+    scale = {"KB": 1 / 1024, "MB": 1.0, "GB": 1024.0}[transfer[2]]
+    non2xx = re.search(r"Non-2xx or 3xx responses:\s+(\d+)", out)
+    errors = re.search(r"Socket errors:.*", out)
+
+    def latency(q: str) -> float:
+        found = re.search(rf"^\s+{q}%\s+([\d.]+)(us|ms|s)", out, re.M)
+        value, unit = float(found[1]), found[2]
+        return value * {"us": 1e-3, "ms": 1.0, "s": 1e3}[unit]
+
+    return {
+        "requests_per_second": rps,
+        "mib_per_second": float(transfer[1]) * scale,
+        "p50_ms": latency("50"),
+        "p99_ms": latency("99"),
+        "non_2xx": int(non2xx[1]) if non2xx else 0,
+        "socket_errors": errors[0] if errors else "",
+    }
+
+
+def upload_and_wait(url: str, path: Path, params: dict[str, Any]) -> dict[str, Any]:
+    def chunks() -> Any:
+        with open(path, "rb") as f:
+            while block := f.read(1 << 20):
+                yield block
+
+    headers = {"Content-Length": str(path.stat().st_size)}
+    with httpx.Client(base_url=url, timeout=600) as http:
+        started = time.perf_counter()
+        r = http.post("/v1/datasets", params=params, content=chunks(), headers=headers)
+        uploaded = time.perf_counter() - started
+        r.raise_for_status()
+        job = r.json()
+        while job["state"] not in ("done", "failed"):
+            time.sleep(0.2)
+            job = http.get(f"/v1/jobs/{job['id']}").json()
+    return {"job": job, "upload_seconds": uploaded, "total_seconds": time.perf_counter() - started}
+
+
+def dataset_source(data: Path, work: Path) -> tuple[Path, dict[str, Any], str]:
+    photo = data / "aerial" / "IMG_2168.JPG"
+    if photo.exists():
+        return photo, {"target_ratio": 3, "quant": "u8"}, f"{photo.name} at ratio 3, u8"
+    rng = np.random.default_rng(0)
+    field = np.cumsum(np.cumsum(rng.standard_normal((2048, 2048)), 0), 1)
+    image = ((field - field.min()) / np.ptp(field) * 255).astype(np.uint8)
+    path = work / "synthetic.npy"
+    np.save(path, image)
+    return path, {"target_ratio": 3, "quant": "u8"}, "synthetic 2048^2 at ratio 3, u8"
+
+
+def compression(url: str, dataset: dict[str, Any]) -> list[dict[str, Any]]:
+    rows = []
+    with httpx.Client(timeout=60) as http:
+        for name, link in dataset["links"]["blobs"].items():
+            row: dict[str, Any] = {"blob": name}
+            for coding in ("identity", "zstd", "gzip"):
+                started = time.perf_counter()
+                r = http.get(f"{url}{link}", headers={"Accept-Encoding": coding})
+                r.raise_for_status()
+                row[coding] = r.num_bytes_downloaded
+                row[f"{coding}_seconds"] = time.perf_counter() - started
+            rows.append(row)
+    return rows
+
+
+def machine() -> str:
+    cpu = "unknown CPU"
+    for line in Path("/proc/cpuinfo").read_text().splitlines():
+        if line.startswith("model name"):
+            cpu = line.split(":", 1)[1].strip()
+            break
+    mem = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 2**30
+    return f"{cpu}, {os.cpu_count()} cores, {mem:.1f} GiB RAM, Linux {platform.release()}"
+
+
+def versions() -> str:
+    nginx = subprocess.run(["nginx", "-v"], capture_output=True, text=True).stderr.strip()
+    wrk_v = subprocess.run(["wrk", "-v"], capture_output=True, text=True).stdout.split("\n")[0]
+    import fastapi
+    import uvicorn
+
+    return f"{nginx}; {wrk_v.strip()}; uvicorn {uvicorn.__version__}; fastapi {fastapi.__version__}"
+
+
+def report(result: dict[str, Any]) -> str:
+    lines = [
+        "# wavetex service benchmark",
+        "",
+        f"Machine: {result['machine']}. Date: {result['date']}. Commit: {result['commit']}.",
+        f"Versions: {result['versions']}.",
+        f"Regenerate: `{result['command']}`. Wall time: {result['wall_seconds']:.0f} s.",
+        "",
+        "## Range GETs of 64 KiB (random aligned offsets), loopback",
+        "",
+        f"Dataset: {result['dataset']}; blob `{result['blob']}`, {result['blob_bytes']} bytes. "
+        f"wrk -t2 -c{result['connections']}, {result['seconds']} s per round, "
+        f"{result['rounds']} rounds alternating; the load generator shares the 2 cores.",
+        "",
+        "| server | req/s (median) | MiB/s | p50 ms | p99 ms | non-2xx | rounds req/s |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for name in ("wavetex", "nginx"):
+        rounds = result["ranges"][name]
+        rps = [r["requests_per_second"] for r in rounds]
+        mid = sorted(rounds, key=lambda r: r["requests_per_second"])[len(rounds) // 2]
+        lines.append(
+            f"| {name} | {statistics.median(rps):.0f} | {mid['mib_per_second']:.1f} | "
+            f"{mid['p50_ms']:.2f} | {mid['p99_ms']:.2f} | "
+            f"{sum(r['non_2xx'] for r in rounds)} | {', '.join(f'{v:.0f}' for v in rps)} |"
+        )
+    ratio = result["ranges_ratio"]
+    verdict = "met" if ratio >= 0.5 else "MISSED"
+    lines += ["", f"wavetex / nginx requests per second: {ratio:.3f} (target >= 0.5: {verdict})."]
+    if "upload" in result:
+        u = result["upload"]
+        lines += [
+            "",
+            "## Streamed upload of 1 GiB",
+            "",
+            f"{u['bytes']} bytes (raw uint8 volume {u['shape']}), streamed in 1 MiB chunks.",
+            "",
+            "| measure | value |",
+            "|---|---|",
+            f"| server RSS before | {u['rss_before_mib']:.0f} MiB |",
+            f"| server peak RSS during upload and encode | {u['rss_peak_mib']:.0f} MiB |",
+            f"| server RSS growth | {u['rss_peak_mib'] - u['rss_before_mib']:.0f} MiB |",
+            f"| encoder process peak RSS (its own process) | {u['worker_peak_mib']:.0f} MiB |",
+            f"| upload seconds | {u['upload_seconds']:.1f} ({u['upload_mib_s']:.0f} MiB/s) |",
+            f"| upload + encode seconds | {u['total_seconds']:.1f} |",
+            f"| job | {u['state']}; ratio {u['ratio']}, PSNR {u['psnr']} |",
+        ]
+    lines += [
+        "",
+        "## Compressed transfer of whole blobs",
+        "",
+        "| blob | identity bytes | zstd bytes | zstd ratio | gzip bytes | gzip ratio |",
+        "|---|---|---|---|---|---|",
+    ]
+    total = {"identity": 0, "zstd": 0, "gzip": 0}
+    for row in result["compression"]:
+        for k in total:
+            total[k] += row[k]
+        lines.append(
+            f"| {row['blob']} | {row['identity']} | {row['zstd']} | "
+            f"{row['identity'] / row['zstd']:.2f} | {row['gzip']} | "
+            f"{row['identity'] / row['gzip']:.2f} |"
+        )
+    lines.append(
+        f"| all | {total['identity']} | {total['zstd']} | {total['identity'] / total['zstd']:.2f}"
+        f" | {total['gzip']} | {total['identity'] / total['gzip']:.2f} |"
+    )
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--data", type=Path, default=DEFAULT_DATA)
+    p.add_argument("--seconds", type=int, default=10)
+    p.add_argument("--rounds", type=int, default=3)
+    p.add_argument("--connections", type=int, default=16)
+    p.add_argument("--no-upload", action="store_true", help="skip the 1 GiB upload")
+    p.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results")
+    args = p.parse_args(argv)
+    for tool in ("nginx", "wrk"):
+        if shutil.which(tool) is None:
+            print(f"service.py needs {tool}: apt-get install nginx-light wrk", file=sys.stderr)
+            return 2
+    started = time.perf_counter()
+    commit = subprocess.run(
+        ["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True
+    ).stdout.strip()
+    result: dict[str, Any] = {
+        "machine": machine(),
+        "versions": versions(),
+        "date": datetime.now().strftime("%Y-%m-%d %H:%M"),
+        "commit": commit,
+        "command": "python benchmarks/service.py " + " ".join(argv or sys.argv[1:]),
+        "seconds": args.seconds,
+        "rounds": args.rounds,
+        "connections": args.connections,
+    }
+    with tempfile.TemporaryDirectory(prefix="wavetex-service-") as tmp:
+        work = Path(tmp)
+        server, url = start_wavetex(
+            work / "data",
+            work / "serve.log",
+            max_upload_bytes=str(2 << 30),
+            access_log="false",
+            max_samples=str(1 << 31),
+        )
+        nginx = None
+        try:
+            source, params, label = dataset_source(args.data, work)
+            done = upload_and_wait(url, source, {**params, "filename": source.name})
+            if done["job"]["state"] != "done":
+                raise RuntimeError(f"encode failed: {done['job']}")
+            dataset_id = done["job"]["dataset_id"]
+            info = httpx.get(f"{url}/v1/datasets/{dataset_id}").json()
+            blobs = info["manifest"]["blobs"]
+            blob = max(blobs, key=lambda n: blobs[n]["nbytes"])
+            size = blobs[blob]["nbytes"]
+            files = work / "www"
+            files.mkdir()
+            for name in blobs:  # the same bytes, as plain files
+                (files / name).write_bytes(
+                    httpx.get(
+                        f"{url}/v1/datasets/{dataset_id}/blobs/{name}",
+                        headers={"Accept-Encoding": "identity"},
+                    ).content
+                )
+            for path in (work, files, *files.iterdir()):  # nginx's workers run as www-data
+                path.chmod(0o755)
+            nginx, nginx_url = start_nginx(work, files)
+            result.update(dataset=label, blob=blob, blob_bytes=size)
+            paths = {
+                "wavetex": (url, f"/v1/datasets/{dataset_id}/blobs/{blob}"),
+                "nginx": (nginx_url, f"/{blob}"),
+            }
+            for name, (base, path) in paths.items():  # answers agree before timing
+                r = httpx.get(f"{base}{path}", headers={"Range": f"bytes={CHUNK}-{2 * CHUNK - 1}"})
+                assert r.status_code == 206 and len(r.content) == CHUNK, (name, r.status_code)
+            ranges: dict[str, list[dict[str, Any]]] = {"wavetex": [], "nginx": []}
+            for _ in range(args.rounds):
+                for name, (base, path) in paths.items():
+                    ranges[name].append(wrk(base, path, size, args.seconds, args.connections, work))
+                    print(name, ranges[name][-1], flush=True)
+            result["ranges"] = ranges
+            medians = {
+                n: statistics.median(r["requests_per_second"] for r in rs)
+                for n, rs in ranges.items()
+            }
+            result["ranges_ratio"] = medians["wavetex"] / medians["nginx"]
+            result["compression"] = compression(url, info)
+            stop(nginx)
+            nginx = None
+            if not args.no_upload:
+                volume = work / "volume.raw"
+                with open(volume, "wb") as f:
+                    rng = np.random.default_rng(1)
+                    base = np.linspace(0, 200, 1024, dtype=np.float32)
+                    for z in range(1024):  # a smooth ramp with noise: 1 MiB per slice
+                        plane = base[None, :] + base[:, None] * 0.2 + z * 0.05
+                        noise = rng.integers(0, 8, (1024, 1024))
+                        f.write(np.clip(plane + noise, 0, 255).astype(np.uint8).tobytes())
+                sampler = Sampler(server.pid)
+                before = rss_mib(server.pid)
+                sampler.start()
+                up = upload_and_wait(
+                    url,
+                    volume,
+                    {
+                        "filename": "volume.raw",
+                        "kind": "volume",
+                        "shape": "1024,1024,1024",
+                        "dtype": "uint8",
+                        "target_ratio": 6,
+                    },
+                )
+                sampler.stop()
+                job = up["job"]
+                stats = {}
+                if job["state"] == "done":
+                    stats = httpx.get(f"{url}/v1/datasets/{job['dataset_id']}").json()["stats"]
+                result["upload"] = {
+                    "bytes": volume.stat().st_size,
+                    "shape": "1024^3",
+                    "rss_before_mib": before,
+                    "rss_peak_mib": sampler.peak,
+                    "worker_peak_mib": sampler.children_peak,
+                    "upload_seconds": up["upload_seconds"],
+                    "upload_mib_s": volume.stat().st_size / 2**20 / up["upload_seconds"],
+                    "total_seconds": up["total_seconds"],
+                    "state": job["state"] if job["state"] == "done" else f"failed: {job['error']}",
+                    "ratio": f"{stats.get('ratio', float('nan')):.2f}",
+                    "psnr": f"{stats.get('psnr', float('nan')):.2f}",
+                }
+                print(result["upload"], flush=True)
+        finally:
+            if nginx is not None:
+                stop(nginx)
+            stop(server)
+    result["wall_seconds"] = time.perf_counter() - started
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "service.json").write_text(json.dumps(result, indent=1))
+    (args.out / "service.md").write_text(report(result))
+    print(report(result))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
