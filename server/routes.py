@@ -17,6 +17,7 @@ from typing import Annotated, Any, Literal
 
 from fastapi import APIRouter, Depends, Header, Path, Query, Request, Response
 from fastapi.responses import JSONResponse, StreamingResponse
+from pydantic import BaseModel
 
 from wavetex.encoder.plan import DEFAULT_GAP, level_prefix, quad_box, region_plan
 from wavetex.server.blobs import ServedCache, answer_blob, blob_etag
@@ -37,6 +38,46 @@ BLOB_NAME = r"^[A-Za-z0-9_]{1,64}$"
 MEDIA = "application/octet-stream"
 EVENT_INTERVAL = 0.2  # seconds between job polls of an event stream
 KEEPALIVE = 15.0  # seconds between comment lines of an idle event stream
+
+
+class ErrorDetail(BaseModel):
+    type: str
+    message: str
+
+
+class ErrorBody(BaseModel):
+    """Every error answer: ``{"error": {"type": ..., "message": ...}}``."""
+
+    error: ErrorDetail
+
+
+_ERRORS = {
+    401: "no or a wrong bearer token",
+    403: "writes are disabled (no token, not on loopback)",
+    404: "no such dataset, job or blob",
+    413: "the upload exceeds the server's limit",
+    416: "the range lies outside the representation",
+    422: "a bad parameter or encode option",
+}
+
+
+def errors(*codes: int) -> dict[int | str, dict[str, Any]]:
+    """OpenAPI descriptions of the error answers ``codes`` (and of 422 always)."""
+    return {
+        code: {"model": ErrorBody, "description": _ERRORS[code]} for code in sorted({*codes, 422})
+    }
+
+
+BYTES = {"content": {"application/octet-stream": {}}}
+BLOB_RESPONSES: dict[int | str, dict[str, Any]] = {
+    200: {**BYTES, "description": "the blob (or its level prefix), maybe zstd/gzip-encoded"},
+    206: {**BYTES, "description": "the requested range"},
+    304: {"description": "not modified (If-None-Match)"},
+    **errors(404, 416),
+}
+EVENTS = {
+    200: {"content": {"text/event-stream": {}}, "description": "progress, then done or failed"}
+}
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -158,7 +199,7 @@ def create_router(deps: Dependencies, settings: Settings) -> APIRouter:
     def health() -> dict[str, str]:
         return {"status": "ok"}
 
-    @router.post("/datasets", status_code=202, dependencies=writer)
+    @router.post("/datasets", status_code=202, dependencies=writer, responses=errors(401, 403, 413))
     async def upload_dataset(
         request: Request,
         catalog: CatalogDep,
@@ -179,7 +220,7 @@ def create_router(deps: Dependencies, settings: Settings) -> APIRouter:
         runner.submit(job_id, upload, upload.name)
         return JSONResponse(job_json(job), 202, headers={"Location": f"/v1/jobs/{job_id}"})
 
-    @router.get("/datasets")
+    @router.get("/datasets", responses=errors())
     def list_datasets(
         catalog: CatalogDep,
         limit: Annotated[int, Query(ge=1, le=1000)] = 100,
@@ -193,11 +234,16 @@ def create_router(deps: Dependencies, settings: Settings) -> APIRouter:
             "offset": offset,
         }
 
-    @router.get("/datasets/{dataset_id}")
+    @router.get("/datasets/{dataset_id}", responses=errors(404))
     def get_dataset(dataset_id: DatasetId, catalog: CatalogDep) -> dict[str, Any]:
         return dataset_json(catalog.dataset(dataset_id))
 
-    @router.delete("/datasets/{dataset_id}", status_code=204, dependencies=writer)
+    @router.delete(
+        "/datasets/{dataset_id}",
+        status_code=204,
+        dependencies=writer,
+        responses=errors(401, 403, 404),
+    )
     def delete_dataset(
         dataset_id: DatasetId, catalog: CatalogDep, store: StoreDep, served: ServedDep
     ) -> Response:
@@ -205,7 +251,7 @@ def create_router(deps: Dependencies, settings: Settings) -> APIRouter:
         served.forget(dataset_id)
         return Response(status_code=204)
 
-    @router.get("/datasets/{dataset_id}/blobs/{name}")
+    @router.get("/datasets/{dataset_id}/blobs/{name}", responses=BLOB_RESPONSES)
     def get_blob(
         dataset_id: DatasetId,
         name: Annotated[str, Path(pattern=BLOB_NAME)],
@@ -228,7 +274,7 @@ def create_router(deps: Dependencies, settings: Settings) -> APIRouter:
             return Response(answer.body, answer.status, answer.headers, MEDIA)
         return StreamingResponse(answer.body, answer.status, answer.headers, MEDIA)
 
-    @router.get("/datasets/{dataset_id}/plan")
+    @router.get("/datasets/{dataset_id}/plan", responses=errors(404))
     def get_plan(
         dataset_id: DatasetId,
         served: ServedDep,
@@ -276,11 +322,11 @@ def create_router(deps: Dependencies, settings: Settings) -> APIRouter:
             blob["etag"] = blob_etag(m.blobs[name].sha256, None)
         return out
 
-    @router.get("/jobs/{job_id}")
+    @router.get("/jobs/{job_id}", responses=errors(404))
     def get_job(job_id: JobId, catalog: CatalogDep) -> dict[str, Any]:
         return job_json(catalog.job(job_id))
 
-    @router.get("/jobs/{job_id}/events")
+    @router.get("/jobs/{job_id}/events", responses={**EVENTS, **errors(404)})
     def job_events(job_id: JobId, catalog: CatalogDep) -> StreamingResponse:
         """Server-sent events: ``progress`` on each change, then one ``done`` or ``failed``."""
         first = catalog.job(job_id)

@@ -197,3 +197,37 @@ def test_the_fast_read_path_answers_as_the_route_does(tmp_path):
             k: v for k, v in layered.headers.items() if k not in drop
         }, (path, headers)
         assert direct.content == layered.content, (path, headers)
+
+
+def test_the_openapi_schema_describes_every_answer(tmp_path):
+    from wavetex.server.app import create_app
+
+    schema = create_app(Settings(data_dir=tmp_path)).openapi()
+    paths = schema["paths"]
+    expected = {
+        ("/v1/datasets", "post"): {"202", "401", "403", "413", "422"},
+        ("/v1/datasets", "get"): {"200", "422"},
+        ("/v1/datasets/{dataset_id}", "get"): {"200", "404", "422"},
+        ("/v1/datasets/{dataset_id}", "delete"): {"204", "401", "403", "404", "422"},
+        ("/v1/datasets/{dataset_id}/blobs/{name}", "get"): {
+            "200",
+            "206",
+            "304",
+            "404",
+            "416",
+            "422",
+        },
+        ("/v1/datasets/{dataset_id}/plan", "get"): {"200", "404", "422"},
+        ("/v1/jobs/{job_id}", "get"): {"200", "404", "422"},
+        ("/v1/jobs/{job_id}/events", "get"): {"200", "404", "422"},
+    }
+    for (path, method), codes in expected.items():
+        responses = paths[path][method]["responses"]
+        assert set(responses) == codes, (path, method)
+        for code in codes & {"401", "403", "404", "413", "416"}:
+            ref = responses[code]["content"]["application/json"]["schema"]["$ref"]
+            assert ref.endswith("/ErrorBody"), (path, method, code)
+    assert (
+        "text/event-stream"
+        in paths["/v1/jobs/{job_id}/events"]["get"]["responses"]["200"]["content"]
+    )
