@@ -42,7 +42,10 @@ def _gl_renderer() -> str | None:
         return None
 
 
-def _commit(paths: tuple[str, ...] = ("encoder", "client", "shaders", "benchmarks")) -> str:
+CODE = ("encoder", "client", "shaders", "benchmarks/stress.py")  # what a run depends on
+
+
+def _commit(paths: tuple[str, ...] = CODE) -> str:
     """HEAD, and the files under ``paths`` that differ from it (the run used those)."""
 
     def git(*args: str) -> str:

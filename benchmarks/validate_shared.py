@@ -236,7 +236,9 @@ def main(argv: list[str] | None = None) -> int:
         "command": " ".join([".venv/bin/python benchmarks/validate_shared.py", *given]),
         "machine": stress.machine(),
         "date": time.strftime("%Y-%m-%d"),
-        "commit": stress._commit(),
+        "commit": stress._commit(
+            (*stress.CODE, "benchmarks/validate_shared.py", "benchmarks/shared_data.py")
+        ),
         "glsl": f"headless EGL on {renderer}" if renderer else "not run (no EGL context)",
         "points": args.points,
         "render_cap": args.render_cap,
