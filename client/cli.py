@@ -164,9 +164,10 @@ def _render_scene(container: Container, args: argparse.Namespace) -> Frame:
     level = _level(args.level, m)
     try:
         scenes = importlib.import_module("wavetex.client.scenes")
-    except ImportError as exc:
+    except Exception as exc:  # a missing package or system library (pyrender, pyglet, GL)
         raise InputError(
-            f"scene {args.scene!r} is not available: wavetex.client.scenes does not import ({exc})"
+            f"scene {args.scene!r} is not available: wavetex.client.scenes does not import"
+            f" ({type(exc).__name__}: {exc})"
         ) from None
     keys = ("width", "height", "filter", "camera", "frames", "dem", "slices", "exposure")
     given = {k: getattr(args, k) for k in keys}
