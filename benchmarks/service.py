@@ -41,6 +41,8 @@ from typing import Any
 import httpx
 import numpy as np
 
+from wavetex.client.api import LocalServer
+
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_DATA = ROOT.parent / "shared" / "data"
 CHUNK = 64 * 1024
@@ -55,12 +57,51 @@ http {{
     tcp_nopush on;
     keepalive_requests 1000000;
     default_type application/octet-stream;
+    proxy_cache_path {dir}/cache keys_zone=wavetex:10m max_size=2g use_temp_path=off;
     server {{
         listen 127.0.0.1:{port};
         root {root};
     }}
+    server {{
+        listen 127.0.0.1:{proxy_port};
+        location / {{
+            proxy_pass {upstream};
+            proxy_http_version 1.1;
+            proxy_set_header Connection "";
+            proxy_set_header Accept-Encoding "";  # one variant, identity: ranges from it
+            proxy_ignore_headers Vary;
+            proxy_cache wavetex;
+            add_header X-Cache $upstream_cache_status;
+            tcp_nopush off;  # with it, ranges of cached files stall on delayed ACKs (40 ms)
+        }}
+    }}
 }}
 """
+# The ceiling of the Python side: a minimal ASGI app on the same uvicorn (uvloop,
+# httptools) answering the same Range requests from memory with the same headers.
+CEILING_APP = """
+import os
+data = open(os.environ["BLOB"], "rb").read()
+HEADERS = [(b"etag", b'"' + b"0" * 64 + b'"'),
+           (b"cache-control", b"public, max-age=31536000, immutable"),
+           (b"accept-ranges", b"bytes"), (b"vary", b"Accept-Encoding"),
+           (b"content-type", b"application/octet-stream")]
+async def app(scope, receive, send):
+    if scope["type"] != "http":
+        return
+    spec = dict(scope["headers"])[b"range"].decode()[6:]
+    a, b = (int(v) for v in spec.split("-"))
+    head = [(b"content-length", str(b + 1 - a).encode()),
+            (b"content-range", f"bytes {a}-{b}/{len(data)}".encode())]
+    await send({"type": "http.response.start", "status": 206, "headers": HEADERS + head})
+    await send({"type": "http.response.body", "body": data[a : b + 1]})
+"""
+SERVERS = {
+    "wavetex": "wavetex serve (fast read path, uvicorn with uvloop + httptools, 1 process)",
+    "nginx": "nginx serving the same bytes as static files (sendfile, 2 workers)",
+    "ceiling": "a minimal ASGI app on the same uvicorn, answering from memory (context)",
+    "nginx cache + wavetex": "nginx proxy_cache in front of wavetex serve (the CDN path)",
+}
 WRK_SCRIPT = """
 local size, chunk, path = {size}, {chunk}, "{path}"
 local blocks = math.floor(size / chunk)
@@ -89,17 +130,27 @@ def rss_mib(pid: int) -> float:
     return float("nan")
 
 
-def children(pid: int) -> list[int]:
-    try:
-        return [int(p) for p in Path(f"/proc/{pid}/task/{pid}/children").read_text().split()]
-    except OSError:
-        return []
+def descendants(pid: int) -> list[int]:
+    """Every process below ``pid`` (from /proc: the encoder runs under the fork server)."""
+    parents: dict[int, int] = {}
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            parents[int(stat.parent.name)] = int(stat.read_text().rsplit(")", 1)[1].split()[1])
+        except (OSError, ValueError, IndexError):
+            continue
+    out, frontier = [], [pid]
+    while frontier:
+        kids = [p for p, parent in parents.items() if parent in frontier]
+        out += kids
+        frontier = kids
+    return out
 
 
 class Sampler(threading.Thread):
-    """Peak RSS of ``pid`` (and, apart, of its children) every ``interval`` seconds."""
+    """Peak RSS of ``pid`` (and, apart, of all its descendants together) every
+    ``interval`` seconds."""
 
-    def __init__(self, pid: int, interval: float = 0.02) -> None:
+    def __init__(self, pid: int, interval: float = 0.05) -> None:
         super().__init__(daemon=True)
         self.pid, self.interval = pid, interval
         self.peak = self.children_peak = 0.0
@@ -109,7 +160,7 @@ class Sampler(threading.Thread):
         while not self.stop_event.is_set():
             try:
                 self.peak = max(self.peak, rss_mib(self.pid))
-                kids = sum(rss_mib(c) for c in children(self.pid) for c in [c, *children(c)])
+                kids = sum(rss_mib(c) for c in descendants(self.pid))
                 self.children_peak = max(self.children_peak, kids)
             except OSError:
                 pass
@@ -120,36 +171,19 @@ class Sampler(threading.Thread):
         self.join()
 
 
-def start_wavetex(data: Path, log: Path, **env: str) -> tuple[subprocess.Popen[bytes], str]:
-    port = free_port()
-    environ = {k: v for k, v in os.environ.items() if not k.startswith("WAVETEX_")}
-    environ.update({f"WAVETEX_{k.upper()}": v for k, v in env.items()})
-    cmd = [sys.executable, "-m", "wavetex.server", "--data", str(data), "--port", str(port)]
-    with open(log, "wb") as out:
-        process = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, env=environ)
-    url = f"http://127.0.0.1:{port}"
-    deadline = time.monotonic() + 60
-    while time.monotonic() < deadline:
-        try:
-            if httpx.get(f"{url}/v1/health", timeout=1).status_code == 200:
-                return process, url
-        except httpx.TransportError:
-            time.sleep(0.1)
-    process.kill()
-    raise RuntimeError(f"wavetex serve did not start: {log.read_text()}")
-
-
-def start_nginx(work: Path, root: Path) -> tuple[subprocess.Popen[bytes], str]:
-    port = free_port()
+def start_nginx(work: Path, root: Path, upstream: str) -> tuple[subprocess.Popen[bytes], str, str]:
+    port, proxy_port = free_port(), free_port()
     conf = work / "nginx.conf"
-    conf.write_text(NGINX_CONF.format(dir=work, port=port, root=root))
+    conf.write_text(
+        NGINX_CONF.format(dir=work, port=port, root=root, proxy_port=proxy_port, upstream=upstream)
+    )
     process = subprocess.Popen(["nginx", "-c", str(conf), "-g", "daemon off;"])
     url = f"http://127.0.0.1:{port}"
     deadline = time.monotonic() + 20
     while time.monotonic() < deadline:
         try:
             httpx.get(url, timeout=1)
-            return process, url
+            return process, url, f"http://127.0.0.1:{proxy_port}"
         except httpx.TransportError:
             time.sleep(0.1)
     process.kill()
@@ -263,7 +297,8 @@ def report(result: dict[str, Any]) -> str:
         "",
         f"Machine: {result['machine']}. Date: {result['date']}. Commit: {result['commit']}.",
         f"Versions: {result['versions']}.",
-        f"Regenerate: `{result['command']}`. Wall time: {result['wall_seconds']:.0f} s.",
+        f"Regenerate: `{result['command']}`. Wall time: {result['wall_seconds']:.0f} s. "
+        f"Load average at start / end: {result['load_start']} / {result['load_end']}.",
         "",
         "## Range GETs of 64 KiB (random aligned offsets), loopback",
         "",
@@ -274,7 +309,7 @@ def report(result: dict[str, Any]) -> str:
         "| server | req/s (median) | MiB/s | p50 ms | p99 ms | non-2xx | rounds req/s |",
         "|---|---|---|---|---|---|---|",
     ]
-    for name in ("wavetex", "nginx"):
+    for name in result["ranges"]:
         rounds = result["ranges"][name]
         rps = [r["requests_per_second"] for r in rounds]
         mid = sorted(rounds, key=lambda r: r["requests_per_second"])[len(rounds) // 2]
@@ -286,6 +321,7 @@ def report(result: dict[str, Any]) -> str:
     ratio = result["ranges_ratio"]
     verdict = "met" if ratio >= 0.5 else "MISSED"
     lines += ["", f"wavetex / nginx requests per second: {ratio:.3f} (target >= 0.5: {verdict})."]
+    lines += [""] + [f"- {name}: {text}" for name, text in result["servers"].items()]
     if "upload" in result:
         u = result["upload"]
         lines += [
@@ -299,7 +335,7 @@ def report(result: dict[str, Any]) -> str:
             f"| server RSS before | {u['rss_before_mib']:.0f} MiB |",
             f"| server peak RSS during upload and encode | {u['rss_peak_mib']:.0f} MiB |",
             f"| server RSS growth | {u['rss_peak_mib'] - u['rss_before_mib']:.0f} MiB |",
-            f"| encoder process peak RSS (its own process) | {u['worker_peak_mib']:.0f} MiB |",
+            f"| encoder side peak RSS (fork server + encoder) | {u['worker_peak_mib']:.0f} MiB |",
             f"| upload seconds | {u['upload_seconds']:.1f} ({u['upload_mib_s']:.0f} MiB/s) |",
             f"| upload + encode seconds | {u['total_seconds']:.1f} |",
             f"| job | {u['state']}; ratio {u['ratio']}, PSNR {u['psnr']} |",
@@ -349,21 +385,24 @@ def main(argv: list[str] | None = None) -> int:
         "versions": versions(),
         "date": datetime.now().strftime("%Y-%m-%d %H:%M"),
         "commit": commit,
-        "command": "python benchmarks/service.py " + " ".join(argv or sys.argv[1:]),
+        "command": " ".join([".venv/bin/python benchmarks/service.py", *(argv or sys.argv[1:])]),
+        "load_start": " ".join(f"{v:.2f}" for v in os.getloadavg()),
         "seconds": args.seconds,
         "rounds": args.rounds,
         "connections": args.connections,
     }
     with tempfile.TemporaryDirectory(prefix="wavetex-service-") as tmp:
         work = Path(tmp)
-        server, url = start_wavetex(
+        server = LocalServer(
             work / "data",
             work / "serve.log",
             max_upload_bytes=str(2 << 30),
             access_log="false",
             max_samples=str(1 << 31),
-        )
+        ).start()
+        url = server.url
         nginx = None
+        extra: list[subprocess.Popen[bytes]] = []
         try:
             source, params, label = dataset_source(args.data, work)
             done = upload_and_wait(url, source, {**params, "filename": source.name})
@@ -385,16 +424,48 @@ def main(argv: list[str] | None = None) -> int:
                 )
             for path in (work, files, *files.iterdir()):  # nginx's workers run as www-data
                 path.chmod(0o755)
-            nginx, nginx_url = start_nginx(work, files)
-            result.update(dataset=label, blob=blob, blob_bytes=size)
+            nginx, nginx_url, proxy_url = start_nginx(work, files, url)
+            (work / "ceiling.py").write_text(CEILING_APP)
+            ceiling_port = free_port()
+            ceiling = subprocess.Popen(
+                [
+                    sys.executable,
+                    "-m",
+                    "uvicorn",
+                    "ceiling:app",
+                    "--app-dir",
+                    str(work),
+                    "--port",
+                    str(ceiling_port),
+                    "--log-level",
+                    "warning",
+                    "--no-access-log",
+                ],
+                env={**os.environ, "BLOB": str(files / blob)},
+            )
+            extra.append(ceiling)
+            result.update(dataset=label, blob=blob, blob_bytes=size, servers=SERVERS)
+            blob_path = f"/v1/datasets/{dataset_id}/blobs/{blob}"
             paths = {
-                "wavetex": (url, f"/v1/datasets/{dataset_id}/blobs/{blob}"),
+                "wavetex": (url, blob_path),
                 "nginx": (nginx_url, f"/{blob}"),
+                "ceiling": (f"http://127.0.0.1:{ceiling_port}", "/"),
+                "nginx cache + wavetex": (proxy_url, blob_path),
             }
+            deadline = time.monotonic() + 20
+            while True:  # the ceiling app up
+                try:
+                    httpx.get(paths["ceiling"][0], headers={"Range": "bytes=0-1"}, timeout=1)
+                    break
+                except httpx.TransportError:
+                    assert time.monotonic() < deadline, "the ceiling app did not start"
+                    time.sleep(0.1)
+            base, path = paths["nginx cache + wavetex"]  # fill the cache: a miss answers 200
+            assert httpx.get(f"{base}{path}").status_code == 200
             for name, (base, path) in paths.items():  # answers agree before timing
                 r = httpx.get(f"{base}{path}", headers={"Range": f"bytes={CHUNK}-{2 * CHUNK - 1}"})
                 assert r.status_code == 206 and len(r.content) == CHUNK, (name, r.status_code)
-            ranges: dict[str, list[dict[str, Any]]] = {"wavetex": [], "nginx": []}
+            ranges: dict[str, list[dict[str, Any]]] = {name: [] for name in paths}
             for _ in range(args.rounds):
                 for name, (base, path) in paths.items():
                     ranges[name].append(wrk(base, path, size, args.seconds, args.connections, work))
@@ -408,6 +479,8 @@ def main(argv: list[str] | None = None) -> int:
             result["compression"] = compression(url, info)
             stop(nginx)
             nginx = None
+            for process in extra:
+                stop(process)
             if not args.no_upload:
                 volume = work / "volume.raw"
                 with open(volume, "wb") as f:
@@ -417,8 +490,8 @@ def main(argv: list[str] | None = None) -> int:
                         plane = base[None, :] + base[:, None] * 0.2 + z * 0.05
                         noise = rng.integers(0, 8, (1024, 1024))
                         f.write(np.clip(plane + noise, 0, 255).astype(np.uint8).tobytes())
-                sampler = Sampler(server.pid)
-                before = rss_mib(server.pid)
+                sampler = Sampler(server.process.pid)
+                before = rss_mib(server.process.pid)
                 sampler.start()
                 up = upload_and_wait(
                     url,
@@ -451,10 +524,12 @@ def main(argv: list[str] | None = None) -> int:
                 }
                 print(result["upload"], flush=True)
         finally:
-            if nginx is not None:
-                stop(nginx)
-            stop(server)
+            for process in [nginx, *extra]:
+                if process is not None:
+                    stop(process)
+            server.stop()
     result["wall_seconds"] = time.perf_counter() - started
+    result["load_end"] = " ".join(f"{v:.2f}" for v in os.getloadavg())
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "service.json").write_text(json.dumps(result, indent=1))
     (args.out / "service.md").write_text(report(result))

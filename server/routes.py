@@ -209,6 +209,11 @@ def create_router(deps: Dependencies, settings: Settings) -> APIRouter:
     ) -> JSONResponse:
         """Upload a file (raw body or multipart field ``file``) and queue its encoding."""
         await asyncio.to_thread(params.check, settings.max_axis, settings.max_samples)
+        if await asyncio.to_thread(catalog.unfinished_jobs) >= settings.max_queued_jobs:
+            raise ParameterError(
+                f"{settings.max_queued_jobs} jobs are queued or running, this server's limit"
+                " (WAVETEX_MAX_QUEUED_JOBS): try again later"
+            )
         job_id = new_id()
         folder = runner.upload_dir(job_id)
         try:

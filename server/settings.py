@@ -7,6 +7,7 @@ Variables::
     WAVETEX_TOKEN                bearer token for writes; unset: writes only on loopback
     WAVETEX_MAX_UPLOAD_BYTES     largest accepted upload body (413 beyond)
     WAVETEX_MAX_CONCURRENT_JOBS  encoder processes running at once
+    WAVETEX_MAX_QUEUED_JOBS      jobs queued or running at once (an upload beyond: 422)
     WAVETEX_MAX_AXIS             largest accepted size of one spatial axis
     WAVETEX_MAX_SAMPLES          largest accepted texel count (product of the shape)
     WAVETEX_ACCESS_LOG           log every request (true)
@@ -31,6 +32,7 @@ class Settings(BaseSettings):
     token: SecretStr | None = None
     max_upload_bytes: Annotated[int, Field(ge=1)] = 1 << 30
     max_concurrent_jobs: Annotated[int, Field(ge=1, le=64)] = 2
+    max_queued_jobs: Annotated[int, Field(ge=1)] = 64
     max_axis: Annotated[int, Field(ge=1)] = 1 << 16
     max_samples: Annotated[int, Field(ge=1)] = 1 << 28
     access_log: bool = True

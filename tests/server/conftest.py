@@ -3,20 +3,16 @@
 from __future__ import annotations
 
 import json
-import os
-import signal
-import socket
-import subprocess
-import sys
 import time
 from collections.abc import Iterator
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import httpx
 import numpy as np
 import pytest
+
+from wavetex.client.api import LocalServer
 
 pytest.importorskip("fastapi")
 pytest.importorskip("uvicorn")
@@ -26,58 +22,22 @@ JOB_TIMEOUT = 60.0
 TOKEN = "s3cret-token"
 
 
-@dataclass
-class Server:
-    url: str
-    data: Path
-    process: subprocess.Popen[bytes]
-    log: Path
+class Server(LocalServer):
+    """A started ``wavetex serve`` (:class:`wavetex.client.api.LocalServer`)."""
 
     def client(self, token: str | None = None) -> httpx.Client:
-        """A client that asks for uncompressed answers (compression: test_streaming.py)."""
+        """A client that asks for uncompressed answers (compression: test_remote.py)."""
         headers = {"Accept-Encoding": "identity"}
         if token:
             headers["Authorization"] = f"Bearer {token}"
         return httpx.Client(base_url=self.url, headers=headers, timeout=JOB_TIMEOUT)
 
-    def stop(self, sig: int = signal.SIGTERM) -> None:
-        if self.process.poll() is None:
-            self.process.send_signal(sig)
-            try:
-                self.process.wait(10)
-            except subprocess.TimeoutExpired:
-                self.process.kill()
-                self.process.wait(10)
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
 
 def start_server(data: Path, **env: str) -> Server:
     """Start ``wavetex serve`` on a free loopback port and wait until it answers."""
-    port = free_port()
-    log = data.with_name(f"{data.name}-{port}.log")
-    environ = {k: v for k, v in os.environ.items() if not k.startswith("WAVETEX_")}
-    environ.update({f"WAVETEX_{k.upper()}": v for k, v in env.items()})
-    cmd = [sys.executable, "-m", "wavetex.server", "--data", str(data), "--port", str(port)]
-    with open(log, "wb") as out:
-        process = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, env=environ)
-    server = Server(f"http://127.0.0.1:{port}", data, process, log)
-    deadline = time.monotonic() + START_TIMEOUT
-    while time.monotonic() < deadline:
-        if process.poll() is not None:
-            raise RuntimeError(f"server exited with {process.returncode}:\n{log.read_text()}")
-        try:
-            if httpx.get(f"{server.url}/v1/health", timeout=1).status_code == 200:
-                return server
-        except httpx.TransportError:
-            pass
-        time.sleep(0.05)
-    server.stop(signal.SIGKILL)
-    raise RuntimeError(f"server did not answer in {START_TIMEOUT} s:\n{log.read_text()}")
+    server = Server(data, **env)
+    server.start(START_TIMEOUT)
+    return server
 
 
 @pytest.fixture(scope="module")

@@ -104,3 +104,27 @@ def test_a_killed_encoder_fails_its_job_and_leaves_nothing(tmp_path: Path):
         server.stop()
     assert not list((data / "tmp").iterdir()) and not list((data / "uploads").iterdir())
     assert len(list((data / "containers").rglob("*.wct"))) == 1
+
+
+def test_uploads_beyond_the_job_limit_are_422_and_lose_nothing(tmp_path: Path):
+    data = tmp_path / "data"
+    server = start_server(
+        data, max_upload_bytes="50000000", max_concurrent_jobs="1", max_queued_jobs="1"
+    )
+    try:
+        with server.client() as c:
+            big = np.random.default_rng(5).random((2000, 2000), np.float32)
+            job = upload(c, npy_bytes(big), "big.npy")
+            r = c.post("/v1/datasets", params={"filename": "x.npy"}, content=npy_bytes(big))
+            assert (
+                r.status_code == 422 and "WAVETEX_MAX_QUEUED_JOBS" in r.json()["error"]["message"]
+            )
+            deadline = time.monotonic() + 60
+            while c.get(f"/v1/jobs/{job['id']}").json()["state"] not in ("done", "failed"):
+                assert time.monotonic() < deadline
+                time.sleep(0.1)
+            assert c.get(f"/v1/jobs/{job['id']}").json()["state"] == "done"
+            assert encode_file(c, npy_bytes(np.eye(8, dtype=np.float32)), "after.npy")
+    finally:
+        server.stop()
+    assert not list((data / "uploads").iterdir())
