@@ -16,6 +16,9 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import signal
+import socket
+import subprocess
 import sys
 import time
 from collections.abc import Iterator, Sequence
@@ -41,6 +44,63 @@ ENCODE_OPTIONS = (
     ("dtype", str),
     ("material", str),
 )
+
+
+class LocalServer:
+    """``wavetex serve`` in a child process on a free 127.0.0.1 port (``url``), with the
+    data directory ``data`` and ``settings`` as ``WAVETEX_*`` variables (none inherited);
+    output to ``log``. :meth:`start` waits until it answers; a context manager stops it."""
+
+    def __init__(self, data: Path, log: Path | None = None, **settings: str) -> None:
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            self.port = int(s.getsockname()[1])
+        self.url, self.data = f"http://127.0.0.1:{self.port}", Path(data)
+        self.log = log or self.data.with_name(f"{self.data.name}-{self.port}.log")
+        self.settings = settings
+        self.process: subprocess.Popen[bytes] | None = None
+
+    def start(self, timeout: float = 60.0) -> LocalServer:
+        import httpx
+
+        env = {k: v for k, v in os.environ.items() if not k.startswith("WAVETEX_")}
+        env.update({f"WAVETEX_{k.upper()}": str(v) for k, v in self.settings.items()})
+        cmd = [sys.executable, "-m", "wavetex.server", "--data", str(self.data)]
+        cmd += ["--host", "127.0.0.1", "--port", str(self.port)]
+        with open(self.log, "wb") as out:
+            self.process = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, env=env)
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if self.process.poll() is not None:
+                raise InputError(
+                    f"wavetex serve exited ({self.process.returncode}): {self._tail()}"
+                )
+            try:
+                if httpx.get(f"{self.url}/v1/health", timeout=1).status_code == 200:
+                    return self
+            except httpx.TransportError:
+                pass
+            time.sleep(0.05)
+        self.stop(signal.SIGKILL)
+        raise InputError(f"wavetex serve did not answer in {timeout:.0f} s: {self._tail()}")
+
+    def _tail(self) -> str:
+        return " | ".join(self.log.read_text(errors="replace").strip().splitlines()[-5:])
+
+    def stop(self, sig: int = signal.SIGTERM, timeout: float = 15.0) -> None:
+        if self.process is not None and self.process.poll() is None:
+            self.process.send_signal(sig)
+            try:
+                self.process.wait(timeout)
+            except subprocess.TimeoutExpired:
+                self.process.kill()
+                self.process.wait()
+
+    def __enter__(self) -> LocalServer:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
 
 
 def server_url(given: str | None) -> str:

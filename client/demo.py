@@ -18,10 +18,6 @@ from __future__ import annotations
 import argparse
 import os
 import shutil
-import signal
-import socket
-import subprocess
-import sys
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -29,61 +25,11 @@ from typing import Any
 
 import numpy as np
 
-from wavetex.client.api import _client, _request, wait_for
+from wavetex.client.api import LocalServer, _client, _request, wait_for
 from wavetex.encoder.cli import run_command
 from wavetex.encoder.demo import DEFAULT_SHARED, Sample, samples
 from wavetex.encoder.encoding import EncodeOptions, encode_dataset
 from wavetex.encoder.errors import InputError
-
-START_TIMEOUT = 60.0
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-class LocalServer:
-    """``wavetex serve`` in a child process on 127.0.0.1 (a context manager)."""
-
-    def __init__(self, data: Path, log: Path) -> None:
-        self.port = _free_port()
-        self.url = f"http://127.0.0.1:{self.port}"
-        env = {k: v for k, v in os.environ.items() if not k.startswith("WAVETEX_")}
-        cmd = [sys.executable, "-m", "wavetex.server", "--data", str(data)]
-        cmd += ["--host", "127.0.0.1", "--port", str(self.port)]
-        self.log = log
-        with open(log, "wb") as out:
-            self.process = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, env=env)
-
-    def __enter__(self) -> LocalServer:
-        import httpx
-
-        deadline = time.monotonic() + START_TIMEOUT
-        while time.monotonic() < deadline:
-            if self.process.poll() is not None:
-                raise InputError(f"wavetex serve exited at start; see {self.log}")
-            try:
-                if httpx.get(f"{self.url}/v1/health", timeout=1).status_code == 200:
-                    return self
-            except httpx.TransportError:
-                pass
-            time.sleep(0.1)
-        self.stop()
-        raise InputError(f"wavetex serve did not answer in {START_TIMEOUT:.0f} s; see {self.log}")
-
-    def __exit__(self, *exc: object) -> None:
-        self.stop()
-
-    def stop(self) -> None:
-        if self.process.poll() is None:
-            self.process.send_signal(signal.SIGTERM)
-            try:
-                self.process.wait(15)
-            except subprocess.TimeoutExpired:
-                self.process.kill()
-                self.process.wait()
 
 
 def _upload_file(sample: Sample, folder: Path) -> tuple[Path, dict[str, Any]]:
@@ -117,7 +63,7 @@ def demo_main(argv: Sequence[str]) -> int:
         (out / "uploads").mkdir(parents=True, exist_ok=True)
         width, height = (320, 240) if args.quick else (640, 480)
         os.environ.setdefault("WAVETEX_CACHE_DIR", str(out / "cache"))
-        with LocalServer(out / "server", out / "server.log") as server:
+        with LocalServer(out / "server", out / "server.log").start() as server:
             print(f"wavetex serve on {server.url} (data in {out / 'server'})\n")
             jobs = []
             with _client(server.url) as http:
