@@ -183,6 +183,11 @@ class RemoteContainer(Container):
             raise KeyError(name)
         return self.blobs[name].view()
 
+    def base_level(self, level: int) -> Any:
+        """As :meth:`Container.base_level`, fetching the base textures first if needed."""
+        self.require(min(level, self.manifest.base_levels))
+        return super().base_level(level)
+
     def require(self, level: int, view: Any = None) -> None:
         """Fetch what rendering ``level`` of ``view`` (a :class:`View`; None: everything
         up to the level) needs and the cache lacks (module docstring)."""
