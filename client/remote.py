@@ -234,12 +234,16 @@ class RemoteContainer(Container):
         prefix when ``level`` is given, else one Range request)."""
         spec = self.manifest.blobs[name]
         url = f"{self.url}/blobs/{name}"
-        if level is not None:
-            response = self.http.get(url, params={"levels": level})
-            expected = 200
-        else:
-            response = self.http.get(url, headers={"Range": f"bytes={start}-{end - 1}"})
-            expected = 206
+        import httpx
+
+        try:
+            if level is not None:
+                response, expected = self.http.get(url, params={"levels": level}), 200
+            else:
+                range_ = {"Range": f"bytes={start}-{end - 1}"}
+                response, expected = self.http.get(url, headers=range_), 206
+        except httpx.TransportError as exc:
+            raise InputError(f"{url}: cannot reach the server ({exc})") from None
         if response.status_code != expected:
             raise InputError(f"{url}: HTTP {response.status_code} {_message(response)}")
         etag = response.headers.get("etag", "")
