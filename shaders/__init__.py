@@ -32,10 +32,15 @@ def _glsl(name: str) -> str:
 
 
 def defines(
-    m: Manifest, filter: Filter = "nearest", max_level: int | None = None
+    m: Manifest,
+    filter: Filter = "nearest",
+    max_level: int | None = None,
+    early_exit: bool = True,
 ) -> dict[str, str]:
     """The ``WT_`` macros of ``m``, name -> value (``WT_SHAPE`` in texture order);
-    ``max_level``: the finest level uploaded, the bound of ``wt_level`` (default: all)."""
+    ``max_level``: the finest level uploaded, the bound of ``wt_level`` (default: all);
+    ``early_exit=False`` adds ``WT_NO_EARLY_EXIT``: the walk goes on through the zero group
+    (same values, more fetches; for benchmarks)."""
     if filter not in ("nearest", "linear"):
         raise ValueError(f"unknown filter {filter!r}")
     shape = (*reversed(m.shape), *(1,) * (4 - m.dims))
@@ -61,12 +66,16 @@ def defines(
         "WT_BASE_CASES": " ".join(f"WT_BASE_CASE({i})" for i in range(m.base_levels + 1)),
         "WT_OPPONENT": str(int(m.color_transform == "opponent")),
         "WT_LINEAR": str(int(filter == "linear")),
+        **({} if early_exit else {"WT_NO_EARLY_EXIT": "1"}),
     }
 
 
-def define_block(m: Manifest, filter: Filter = "nearest", max_level: int | None = None) -> str:
+def define_block(
+    m: Manifest, filter: Filter = "nearest", max_level: int | None = None, early_exit: bool = True
+) -> str:
     """``#define`` lines for :func:`defines`."""
-    return "".join(f"#define {k} {v}\n" for k, v in defines(m, filter, max_level).items())
+    items = defines(m, filter, max_level, early_exit).items()
+    return "".join(f"#define {k} {v}\n" for k, v in items)
 
 
 def sampler_source(
@@ -74,10 +83,12 @@ def sampler_source(
     filter: Filter = "nearest",
     version: str = GLSL_VERSION,
     max_level: int | None = None,
+    early_exit: bool = True,
 ) -> str:
     """The whole sampler for ``m``: ``#version``, the defines, then ``sampler.glsl``; append
     the shader that calls ``wt_sample``. ``version``: ``"330 core"`` or ``"300 es"`` (or later)."""
-    return f"#version {version}\n{define_block(m, filter, max_level)}{_glsl('sampler.glsl')}"
+    block = define_block(m, filter, max_level, early_exit)
+    return f"#version {version}\n{block}{_glsl('sampler.glsl')}"
 
 
 def quad_sources(
@@ -85,9 +96,11 @@ def quad_sources(
     filter: Filter = "nearest",
     version: str = GLSL_VERSION,
     max_level: int | None = None,
+    early_exit: bool = True,
 ) -> tuple[str, str]:
     """Vertex and fragment shader of the full-screen quad (``quad_fragment.glsl``)."""
-    fragment = sampler_source(m, filter, version, max_level) + _glsl("quad_fragment.glsl")
+    sampler = sampler_source(m, filter, version, max_level, early_exit)
+    fragment = sampler + _glsl("quad_fragment.glsl")
     return quad_vertex_source(version), fragment
 
 

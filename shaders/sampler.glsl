@@ -7,6 +7,10 @@
 //                                             pixel, from screen-space derivatives (mipmaps
 //                                             for free), at most WT_MAX_LEVEL (the uploaded)
 //
+// WT_NO_EARLY_EXIT (defined before this text) makes the walk go on through the zero group
+// (which adds 0) instead of stopping at a node without children: the same values, for
+// measuring what the early exit saves.
+//
 // WT_VEC is float, vec2, vec3 or vec4 for 1-4 dimensions. uv is in texture order
 // (uv.x = the last array axis), normalized so that [0, 1] spans the valid extent. The C
 // channels come back in .x, .y, ...; components past C are what GL fills in (0, 0, 1).
@@ -156,7 +160,9 @@ vec4 wt_texel(ivec4 t, int level) {
 #if WT_NODE_LEVELS > 1
             if (l + 1 == shift) break;
             node = wt_child(node, q);
+#ifndef WT_NO_EARLY_EXIT
             if (node < WT_Z) break;  // the zero group adds nothing below
+#endif
 #endif
         }
         return value;
