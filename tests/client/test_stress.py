@@ -106,6 +106,6 @@ def test_script_writes_the_table(tmp_path: Path):
     assert r.returncode == 0, r.stderr
     text = (tmp_path / "stress.md").read_text()
     assert "| deep-1d-u8 |" in text and "| onnx linear |" in text and "**NO**" not in text
-    assert "benchmarks/stress.py --quick --no-gl" in text and "commit" in text
+    assert "benchmarks/stress.py --quick --no-gl" in text and "Commit: " in text
     record = json.loads((tmp_path / "stress.json").read_text())
     assert {r["case"] for r in record["rows"]} >= {"deep-1d-u8", "subnormal-f32"}
