@@ -28,56 +28,17 @@ noise, the photo mirror-tiled) as quad overview and close-up.
 
 from __future__ import annotations
 
-import contextlib
-import os
-import socket
-import subprocess
 import sys
 import tempfile
-import time
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import bench_common as bc  # benchmarks/ is the script's folder, first on sys.path
 import numpy as np
 
+from wavetex.client.api import LocalServer
+
 CLOSE_UP = (0.45, 0.45, 0.55, 0.55)
-
-
-@contextlib.contextmanager
-def serve(data: Path) -> Iterator[str]:
-    """``wavetex serve --data DATA`` on a free loopback port until the block ends: its URL."""
-    import httpx
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = int(s.getsockname()[1])
-    url = f"http://127.0.0.1:{port}"
-    env = {k: v for k, v in os.environ.items() if not k.startswith("WAVETEX_")}
-    cmd = [sys.executable, "-m", "wavetex.encoder", "serve", "--data", str(data)]
-    log = open(data.with_suffix(".log"), "wb")  # noqa: SIM115  (closed below)
-    process = subprocess.Popen(
-        [*cmd, "--host", "127.0.0.1", "--port", str(port)], stdout=log, stderr=log, env=env
-    )
-    try:
-        deadline = time.monotonic() + 60
-        while True:
-            if process.poll() is not None or time.monotonic() > deadline:
-                raise RuntimeError(f"wavetex serve did not start: see {log.name}")
-            with contextlib.suppress(httpx.TransportError):
-                if httpx.get(f"{url}/v1/health", timeout=1).status_code == 200:
-                    break
-            time.sleep(0.1)
-        yield url
-    finally:
-        process.terminate()
-        try:
-            process.wait(15)
-        except subprocess.TimeoutExpired:
-            process.kill()
-            process.wait()
-        log.close()
 
 
 def upload(http: Any, path: Path) -> str:
@@ -215,7 +176,11 @@ def main() -> int:
         dem_shape = tile.shape
     rows: list[dict[str, Any]] = []
     with tempfile.TemporaryDirectory() as tmp:
-        with serve(Path(tmp) / "server") as base, httpx.Client(base_url=base, timeout=120) as http:
+        with (
+            LocalServer(Path(tmp) / "server").start() as server,
+            httpx.Client(base_url=server.url, timeout=120) as http,
+        ):
+            base = server.url
             urls = {
                 key: f"{base}/v1/datasets/{upload(http, Path(str(c.path)))}"
                 for key, c in [("photo", photo_c), *scale]
