@@ -6,7 +6,7 @@ Light on purpose (the encoder is imported on first use), so the server starts fa
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, fields
 from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
@@ -39,15 +39,9 @@ class EncodeRequest:
     def options(self) -> EncodeOptions:
         from wavetex.encoder.encoding import EncodeOptions
 
+        given = asdict(self)  # the fields the two share, by name
         return EncodeOptions(
-            lossless=self.lossless,
-            threshold=self.threshold,
-            target_ratio=self.target_ratio,
-            target_psnr=self.target_psnr,
-            quant=self.quant,
-            base_levels=self.base_levels,
-            max_width=self.max_width,
-            nonfinite=self.nonfinite,
+            **{f.name: given[f.name] for f in fields(EncodeOptions) if f.name in given}
         )
 
     def check(self, max_axis: int, max_samples: int) -> None:

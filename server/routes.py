@@ -19,7 +19,7 @@ from fastapi import APIRouter, Depends, Header, Path, Query, Request, Response
 from fastapi.responses import JSONResponse, StreamingResponse
 from pydantic import BaseModel
 
-from wavetex.encoder.plan import DEFAULT_GAP, level_prefix, quad_box, region_plan
+from wavetex.encoder.plan import DEFAULT_GAP, Plan, level_prefix, quad_box, region_plan
 from wavetex.server.blobs import ServedCache, answer_blob, blob_etag
 from wavetex.server.catalog import TERMINAL, Catalog, new_id
 from wavetex.server.errors import (
@@ -298,21 +298,11 @@ def create_router(deps: Dependencies, settings: Settings) -> APIRouter:
         m = dataset.manifest
         if level > m.levels or (full is not None and full > level):
             raise ParameterError(f"need 0 <= full <= level <= {m.levels}")
-        out: dict[str, Any]
         if region is None:
             if leading is not None or full is not None:
                 raise ParameterError("leading and full need a region")
             prefix = level_prefix(m, level)
-            out = {
-                "level": level,
-                "full_level": level,
-                "bytes": prefix.nbytes,
-                "prefix_bytes": prefix.nbytes,
-                "blobs": {
-                    name: {"size": n, "ranges": [[0, n]] if n else []}
-                    for name, n in prefix.blobs.items()
-                },
-            }
+            plan = Plan(level, level, prefix, prefix.ranges())
         else:
             x0, y0, x1, y1 = _numbers(region, "region", 4)
             if not (x0 <= x1 and y0 <= y1):
@@ -321,7 +311,8 @@ def create_router(deps: Dependencies, settings: Settings) -> APIRouter:
                 raise ParameterError(f"{m.dims}D data takes no leading coordinates")
             points = _numbers(leading, "leading", m.dims - 2) if leading is not None else ()
             box = quad_box(m.dims, (x0, y0, x1, y1), points)
-            out = region_plan(dataset.container, level, box, full, gap).to_json()
+            plan = region_plan(dataset.container, level, box, full, gap)
+        out = plan.to_json()
         out["full_bytes"] = sum(spec.nbytes for spec in m.blobs.values())
         for name, blob in out["blobs"].items():
             blob["etag"] = blob_etag(m.blobs[name].sha256, None)

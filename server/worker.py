@@ -20,6 +20,7 @@ import threading
 import time
 import traceback
 from pathlib import Path
+from typing import Any
 
 from wavetex.encoder.container import MAGIC, Container
 from wavetex.encoder.encoding import encode_dataset
@@ -64,6 +65,14 @@ def _is_container(path: Path) -> bool:
         return f.read(len(MAGIC)) == MAGIC
 
 
+def _verified_manifest(path: Path) -> dict[str, Any]:
+    """The manifest of the container at ``path``, every blob checked against its sha256."""
+    container = Container.open(path)
+    for name in container.manifest.blobs:
+        container.blob_bytes(name)
+    return container.manifest.to_json()
+
+
 def run_job(
     catalog: Catalog,
     store: Store,
@@ -90,12 +99,8 @@ def run_job(
     try:
         if _is_container(upload):  # encoded already: checked and stored as it is
             catalog.report_progress(job_id, 0.5, "verify")
-            check = Container.open(upload)
-            for name in check.manifest.blobs:
-                check.blob_bytes(name)
-            check_limits(check.manifest.shape, *limits)
-            manifest = check.manifest.to_json()
-            del check
+            manifest = _verified_manifest(upload)
+            check_limits(tuple(manifest["shape"]), *limits)
             catalog.commit_dataset(job_id, store, upload, manifest)
             return
         request = EncodeRequest.from_json(catalog.job_params(job_id))
@@ -113,12 +118,8 @@ def run_job(
         del ds
         catalog.report_progress(job_id, 0.95, "store")
         encoded.write(str(tmp))
-        check = Container.open(tmp)  # read back: every blob against its sha256
-        for name in check.manifest.blobs:
-            check.blob_bytes(name)
-        manifest = check.manifest.to_json()
-        del check, encoded
-        catalog.commit_dataset(job_id, store, tmp, manifest)
+        del encoded
+        catalog.commit_dataset(job_id, store, tmp, _verified_manifest(tmp))
     except BaseException as exc:  # the job records every failure; the process exits cleanly
         if not isinstance(exc, WavetexError | MemoryError):
             traceback.print_exc(file=sys.stderr)
