@@ -15,15 +15,18 @@ def _pyproject() -> dict:
     return tomllib.loads((ROOT / "pyproject.toml").read_text())
 
 
-def test_every_part_folder_is_a_mapped_package():
+def test_every_part_folder_holds_its_part_of_the_namespace():
     tool = _pyproject()["tool"]["setuptools"]
     assert sorted(tool["packages"]) == sorted(f"wavetex.{p}" for p in PARTS)
-    assert tool["package-dir"] == {f"wavetex.{p}": p for p in PARTS}
-    for part in PARTS:  # setuptools drops a subpackage it is not told about: none may exist
-        subdirs = [
-            d for d in (ROOT / part).iterdir() if d.is_dir() and (d / "__init__.py").exists()
-        ]
-        assert not subdirs, f"{part}/ has subpackages missing from packages: {subdirs}"
+    # the path of a file is its import name: <part>/wavetex/<part>/...
+    assert tool["package-dir"] == {f"wavetex.{p}": f"{p}/wavetex/{p}" for p in PARTS}
+    for part in PARTS:
+        loose = [f.name for f in (ROOT / part).iterdir() if f.suffix in (".py", ".glsl")]
+        assert not loose, f"{part}/ has modules outside {part}/wavetex/{part}/: {loose}"
+        # setuptools installs a subpackage only when packages names it
+        for init in (ROOT / part / "wavetex" / part).rglob("__init__.py"):
+            name = ".".join(init.parent.relative_to(ROOT / part).parts)
+            assert name in tool["packages"], f"{name} is missing from packages"
 
 
 def test_no_module_imports_a_bare_folder_name():

@@ -17,7 +17,7 @@ import numpy as np
 from wavetex.encoder.errors import InputError
 from wavetex.encoder.readers import Dataset, read_dataset
 
-DEFAULT_SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+DEFAULT_SHARED = Path(__file__).resolve().parents[3] / "shared" / "data"
 WARD = "analytic:ward:24"
 
 

@@ -64,7 +64,7 @@ TIMEOUT = {"quick": 900, "full": 3600}
 
 def checkout() -> Path:
     """The source checkout this package runs from (benchmarks/ beside client/)."""
-    root = Path(__file__).resolve().parents[1]
+    root = Path(__file__).resolve().parents[3]
     if not all((root / "benchmarks" / s).is_file() for s in (*SCRIPTS, "bench_report.py")):
         raise InputError(
             f"wavetex bench runs the benchmark scripts of a source checkout, and {root} has "
