@@ -17,9 +17,13 @@ def _pyproject() -> dict:
 
 def test_every_part_folder_holds_its_part_of_the_namespace():
     tool = _pyproject()["tool"]["setuptools"]
-    assert sorted(tool["packages"]) == sorted(f"wavetex.{p}" for p in PARTS)
-    # the path of a file is its import name: <part>/wavetex/<part>/...
-    assert tool["package-dir"] == {f"wavetex.{p}": f"{p}/wavetex/{p}" for p in PARTS}
+    assert sorted(tool["packages"]) == sorted(["wavetex", *(f"wavetex.{p}" for p in PARTS)])
+    # the path of a file is its import name: <part>/wavetex/<part>/...; the top-level
+    # package (the public API) lives with the encoder, the ground everything stands on
+    assert tool["package-dir"] == {
+        "wavetex": "encoder/wavetex",
+        **{f"wavetex.{p}": f"{p}/wavetex/{p}" for p in PARTS},
+    }
     for part in PARTS:
         loose = [f.name for f in (ROOT / part).iterdir() if f.suffix in (".py", ".glsl")]
         assert not loose, f"{part}/ has modules outside {part}/wavetex/{part}/: {loose}"
