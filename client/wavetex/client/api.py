@@ -1,19 +1,21 @@
 """``wavetex upload`` and ``wavetex ls``: the service's API from the command line.
 
-    wavetex upload FILE [--server URL] [--no-wait] [encode options]
-    wavetex ls [--server URL] [--limit N] [--offset K]
+    wavetex upload INPUT [--server URL] [--no-wait] [encode options]
+    wavetex ls [--server URL] [--limit N] [--offset K] [--json]
 
 The server is ``--server``, else ``$WAVETEX_SERVER``, else ``http://127.0.0.1:8000``; the
 bearer token for writes is ``$WAVETEX_TOKEN`` when set. ``upload`` streams the file (a
 progress bar on a terminal), then follows the job to its end (``--no-wait``: prints the
 job and returns) and prints the dataset URL, which ``wavetex render`` takes as its input.
-The encode options are those of ``wavetex encode`` (query parameters of
-``POST /v1/datasets``).
+The input and the encode options are those of ``wavetex encode`` (one table,
+:mod:`wavetex.encoder.options`, sent as the query parameters of ``POST /v1/datasets``):
+``fits.zip#NAME`` uploads ``fits.zip`` with ``material=NAME``; a ``.wct`` is stored as it is.
+
+:func:`http_client` and :func:`request_json` are the HTTP helpers other commands share.
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import signal
@@ -25,25 +27,13 @@ from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
-from wavetex.encoder.cli import run_command
+from wavetex.encoder.cli import INPUT_HELP, CommandParser, run_command
 from wavetex.encoder.errors import InputError
+from wavetex.encoder.options import add_encode_arguments, check_exclusive, query_params
 
 DEFAULT_SERVER = "http://127.0.0.1:8000"
 CHUNK = 1 << 20
 POLL = 0.2  # seconds between job polls
-ENCODE_OPTIONS = (
-    ("kind", str),
-    ("threshold", float),
-    ("target_ratio", float),
-    ("target_psnr", float),
-    ("quant", str),
-    ("base_levels", str),
-    ("max_width", int),
-    ("nonfinite", float),
-    ("shape", str),
-    ("dtype", str),
-    ("material", str),
-)
 
 
 class LocalServer:
@@ -107,7 +97,8 @@ def server_url(given: str | None) -> str:
     return (given or os.environ.get("WAVETEX_SERVER") or DEFAULT_SERVER).rstrip("/")
 
 
-def _client(base: str) -> Any:
+def http_client(base: str) -> Any:
+    """An ``httpx.Client`` for the server ``base``, with ``$WAVETEX_TOKEN`` as its bearer."""
     try:
         import httpx
     except ImportError:
@@ -135,7 +126,8 @@ def _check(response: Any) -> dict[str, Any]:
     return body
 
 
-def _request(http: Any, method: str, url: str, **kwargs: Any) -> dict[str, Any]:
+def request_json(http: Any, method: str, url: str, **kwargs: Any) -> dict[str, Any]:
+    """Send a request; the JSON object answered, or the server's error as InputError."""
     import httpx
 
     try:
@@ -158,47 +150,55 @@ def wait_for(http: Any, job: dict[str, Any], quiet: bool = False) -> dict[str, A
     with tqdm(total=100, unit="%", desc="encode", disable=quiet or None) as bar:  # None: tty
         while job["state"] not in ("done", "failed"):
             time.sleep(POLL)
-            job = _request(http, "GET", f"/v1/jobs/{job['id']}")
+            job = request_json(http, "GET", f"/v1/jobs/{job['id']}")
             bar.set_postfix_str(job["stage"])
             bar.update(round(100 * job["progress"]) - bar.n)
     return job
 
 
+def upload_input(text: str, material: str | None) -> tuple[Path, str | None]:
+    """The file to send and the material for ``INPUT`` as ``wavetex encode`` reads it
+    (``fits.zip#NAME``: ``fits.zip`` and ``NAME``)."""
+    from wavetex.encoder.readers import split_material
+
+    if text.startswith("analytic:"):
+        raise InputError(f"{text}: an analytic BRDF has no file to upload; encode it here")
+    path, named = split_material(text)
+    if named is not None and material not in (None, named):
+        raise InputError(f"{text}: material {material!r} contradicts the '#{named}' suffix")
+    return Path(path), named or material
+
+
 def upload_main(argv: Sequence[str]) -> int:
-    """``wavetex upload FILE [--server URL] [--no-wait] [encode options]``."""
-    p = argparse.ArgumentParser(prog="wavetex upload", description="Upload and encode a file")
-    p.add_argument("input", type=Path)
+    """``wavetex upload INPUT [--server URL] [--no-wait] [encode options]``."""
+    p = CommandParser(prog="wavetex upload", description="Upload a file and encode it there")
+    p.add_argument("input", help=f"{INPUT_HELP} (not analytic), or a .wct stored as it is")
     p.add_argument("--server", help=f"default $WAVETEX_SERVER or {DEFAULT_SERVER}")
     p.add_argument("--no-wait", action="store_true", help="print the job and return")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
-    p.add_argument("--lossless", action="store_true")
-    p.add_argument("--channels-last", action="store_true")
-    for name, kind in ENCODE_OPTIONS:
-        p.add_argument(f"--{name.replace('_', '-')}", type=kind)
+    add_encode_arguments(p)
     args = p.parse_args(argv)
 
     def body() -> int:
         from tqdm import tqdm
 
-        if not args.input.is_file():
-            raise InputError(f"{args.input}: no such file")
-        params: dict[str, Any] = {"filename": args.input.name}
-        params.update({n: getattr(args, n) for n, _ in ENCODE_OPTIONS if getattr(args, n)})
-        for flag in ("lossless", "channels_last"):
-            if getattr(args, flag):
-                params[flag] = "true"
+        path, args.material = upload_input(args.input, args.material)
+        check_exclusive(vars(args))
+        if not path.is_file():
+            raise InputError(f"{path}: no such file")
+        params = {"filename": path.name, **query_params(args)}
         base = server_url(args.server)
-        size = args.input.stat().st_size
-        with _client(base) as http:
+        size = path.stat().st_size
+        with http_client(base) as http:
             with tqdm(
                 total=size, unit="B", unit_scale=True, desc="upload", disable=args.quiet or None
             ) as bar:
-                job = _request(
+                job = request_json(
                     http,
                     "POST",
                     "/v1/datasets",
                     params=params,
-                    content=_chunks(args.input, bar),
+                    content=_chunks(path, bar),
                     headers={
                         "Content-Length": str(size),
                         "Content-Type": "application/octet-stream",
@@ -216,32 +216,56 @@ def upload_main(argv: Sequence[str]) -> int:
     return run_command(body)
 
 
+def ls_record(base: str, item: dict[str, Any]) -> dict[str, Any]:
+    """One dataset of ``wavetex ls``: its URL, name, kind, shape, channels, bytes, ratio
+    and PSNR (None where the server's answer lacks them)."""
+    m = item.get("manifest") or item  # a list item carries shape and channels itself
+    stats = item.get("stats") or {}
+    return {
+        "url": f"{base}/v1/datasets/{item['id']}",
+        "name": item["name"],
+        "kind": item["kind"],
+        "shape": m.get("shape"),
+        "channels": m.get("channels"),
+        "file_bytes": item["file_bytes"],
+        "ratio": stats.get("ratio"),
+        "psnr": stats.get("psnr"),
+    }
+
+
+def _ls_line(r: dict[str, Any]) -> str:
+    shape = "x".join(str(s) for s in r["shape"] or [])
+    ratio = "?" if r["ratio"] is None else f"{r['ratio']:.2f}"
+    psnr = "exact" if r["psnr"] is None and r["ratio"] is not None else r["psnr"]
+    psnr = psnr if isinstance(psnr, str) else "?" if psnr is None else f"{psnr:.2f} dB"
+    return (
+        f"{r['url']}  {r['name']}  {r['kind']} {shape}x{r['channels'] or '?'}"
+        f"  {r['file_bytes']} bytes  ratio {ratio}  PSNR {psnr}"
+    )
+
+
 def ls_main(argv: Sequence[str]) -> int:
-    """``wavetex ls [--server URL] [--limit N] [--offset K]``: one line per dataset."""
-    p = argparse.ArgumentParser(prog="wavetex ls", description="List a server's datasets")
+    """``wavetex ls [--server URL] [--limit N] [--offset K] [--json]``: one line per dataset."""
+    p = CommandParser(prog="wavetex ls", description="List a server's datasets")
     p.add_argument("--server", help=f"default $WAVETEX_SERVER or {DEFAULT_SERVER}")
-    p.add_argument("--limit", type=int, default=100)
-    p.add_argument("--offset", type=int, default=0)
+    p.add_argument("--limit", type=int, default=100, help="at most N datasets (default 100)")
+    p.add_argument("--offset", type=int, default=0, help="skip the first K (default 0)")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
     args = p.parse_args(argv)
 
     def body() -> int:
         base = server_url(args.server)
-        with _client(base) as http:
-            page = _request(
+        with http_client(base) as http:
+            page = request_json(
                 http, "GET", "/v1/datasets", params={"limit": args.limit, "offset": args.offset}
             )
-        for item in page["items"]:
-            m = item.get("manifest", {})
-            shape = "x".join(str(s) for s in m.get("shape", []))
-            stats = item.get("stats", {})
-            print(
-                f"{base}/v1/datasets/{item['id']}  {item['name']}  {item['kind']} {shape}"
-                f"x{m.get('channels', '?')}  {item['file_bytes']} bytes"
-                f"  ratio {stats.get('ratio', float('nan')):.2f}"
-                f"  PSNR {stats.get('psnr', float('nan')):.2f} dB"
-            )
-        shown = len(page["items"])
-        print(f"{shown} of {page['total']} datasets", file=sys.stderr)
+        records = [ls_record(base, item) for item in page["items"]]
+        if args.json:
+            print(json.dumps({"items": records, "total": page["total"]}, indent=2))
+            return 0
+        for r in records:
+            print(_ls_line(r))
+        print(f"{len(records)} of {page['total']} datasets", file=sys.stderr)
         return 0
 
     return run_command(body)

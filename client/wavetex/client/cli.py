@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import json
 import statistics
 from collections.abc import Sequence
 from pathlib import Path
@@ -44,11 +45,12 @@ import numpy as np
 from numpy.typing import NDArray
 
 from wavetex.client.remote import RemoteContainer
-from wavetex.client.streaming import FULL_REGION, Region, View, quad_level, texel_size
-from wavetex.encoder.cli import _atomic, _check_output, _write_image, run_command
+from wavetex.client.streaming import quad_level, texel_size
+from wavetex.encoder.cli import CommandParser, close_container, open_container, run_command
 from wavetex.encoder.container import Container, Manifest
 from wavetex.encoder.errors import InputError
-from wavetex.encoder.plan import full_bytes
+from wavetex.encoder.output import atomic_write, check_output, write_image
+from wavetex.encoder.plan import FULL_REGION, Region, View, full_bytes
 
 SCENES = ("quad", "terrain", "volume", "brdf")
 MAX_SIZE = 16384
@@ -201,14 +203,40 @@ def png_peak(m: Manifest) -> float:
 
 def open_input(text: str) -> Container:
     """A local ``.wct`` file, or a dataset on a server (``http(s)://.../v1/datasets/ID``)."""
-    if text.startswith(("http://", "https://")):
-        return RemoteContainer.open(text)
-    return Container.open(Path(text))
+    return open_container(text)
+
+
+def render_record(
+    args: argparse.Namespace, frame: Frame, container: Container, full: int
+) -> dict[str, object]:
+    """What ``wavetex render --json`` prints: the summary lines' numbers as one object."""
+    height, width = frame.pixels.shape[:2]
+    record: dict[str, object] = {
+        "output": str(args.output),
+        "scene": args.scene,
+        "width": int(width),
+        "height": int(height),
+        "drawn": frame.what,
+        "ms_per_frame": frame.seconds * 1e3,
+        "samples_per_second": frame.samples_per_second,
+        "bytes_uploaded": frame.uploaded,
+        "full_bytes": full,
+    }
+    if isinstance(container, RemoteContainer):
+        st = container.stats
+        record.update(
+            file_bytes=container.file_bytes,
+            fetched_bytes=st.fetched_bytes,
+            requests=st.requests,
+            wire_bytes=st.wire_bytes,
+            cached_bytes=st.cached_bytes,
+        )
+    return record
 
 
 def render_main(argv: Sequence[str]) -> int:
     """``wavetex render INPUT.wct -o OUT.png [options]`` (module docstring)."""
-    p = argparse.ArgumentParser(prog="wavetex render", description="Render a .wct container")
+    p = CommandParser(prog="wavetex render", description="Render a .wct container")
     p.add_argument("input", help="a .wct file, or a dataset URL http://HOST/v1/datasets/ID")
     p.add_argument("--scene", default="quad", help=f"{' | '.join(SCENES)} (default quad)")
     p.add_argument("-o", "--output", required=True, type=Path, help="output .png")
@@ -227,6 +255,7 @@ def render_main(argv: Sequence[str]) -> int:
     )
     p.add_argument("--slices", type=int, help="volume: view-aligned slices (default 128)")
     p.add_argument("--exposure", type=float, help="brdf: radiance scale (default 1)")
+    p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     args = p.parse_args(argv)
 
     def body() -> int:
@@ -238,23 +267,25 @@ def render_main(argv: Sequence[str]) -> int:
             value = getattr(args, name)
             if value is not None and not 1 <= value <= MAX_SIZE:
                 raise InputError(f"--{name} {value} outside 1..{MAX_SIZE}")
-        _check_output(args.output, (".png",))
+        check_output(args.output, (".png",))
         if args.float is not None:
-            _check_output(args.float, (".npy",))
+            check_output(args.float, (".npy",))
         container = open_input(args.input)
         m = container.manifest
         render = _render_quad if args.scene == "quad" else _render_scene
         try:
             frame = render(container, args)
         finally:
-            if isinstance(container, RemoteContainer):
-                container.close()
-        _atomic(args.output, lambda tmp: _write_image(tmp, frame.pixels))
+            close_container(container)
+        atomic_write(args.output, lambda tmp: write_image(tmp, frame.pixels))
         if args.float is not None and frame.image is not None:
             image = frame.image
-            _atomic(args.float, lambda tmp: np.save(tmp, image))
+            atomic_write(args.float, lambda tmp: np.save(tmp, image))
         height, width = frame.pixels.shape[:2]
         full, rate = full_bytes(m), frame.samples_per_second / 1e6
+        if args.json:
+            print(json.dumps(render_record(args, frame, container, full)))
+            return 0
         print(
             f"{args.output}: {args.scene} {width}x{height} {frame.what}, "
             f"{frame.seconds * 1e3:.2f} ms/frame, {rate:.2f} M samples/s, "

@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from wavetex.client.api import LocalServer, _client, _request, wait_for
+from wavetex.client.api import LocalServer, http_client, request_json, wait_for
 from wavetex.encoder.cli import run_command
 from wavetex.encoder.demo import DEFAULT_SHARED, Sample, samples
 from wavetex.encoder.encoding import EncodeOptions, encode_dataset
@@ -66,12 +66,12 @@ def demo_main(argv: Sequence[str]) -> int:
         with LocalServer(out / "server", out / "server.log").start() as server:
             print(f"wavetex serve on {server.url} (data in {out / 'server'})\n")
             jobs = []
-            with _client(server.url) as http:
+            with http_client(server.url) as http:
                 for sample in samples(shared):
                     path, params = _upload_file(sample, out / "uploads")
                     params["filename"] = path.name
                     with open(path, "rb") as f:
-                        job = _request(http, "POST", "/v1/datasets", params=params, content=f)
+                        job = request_json(http, "POST", "/v1/datasets", params=params, content=f)
                     jobs.append((sample, job, time.perf_counter()))
                 header = f"{'dataset':46} {'shape':>16} {'ratio':>7} {'PSNR dB':>8} {'s':>6}"
                 print(header + "\n" + "-" * len(header))
@@ -80,7 +80,7 @@ def demo_main(argv: Sequence[str]) -> int:
                     job = wait_for(http, job, quiet=True)
                     if job["state"] != "done":
                         raise InputError(f"{sample.label}: encoding failed: {job['error']}")
-                    info = _request(http, "GET", f"/v1/datasets/{job['dataset_id']}")
+                    info = request_json(http, "GET", f"/v1/datasets/{job['dataset_id']}")
                     s, m = info["stats"], info["manifest"]
                     shape = "x".join(map(str, [*m["shape"], m["channels"]]))
                     psnr = "exact" if s["psnr"] is None else f"{s['psnr']:.2f}"

@@ -3,51 +3,127 @@
 Each part of wavetex registers subcommands as entry points in the group
 ``wavetex.commands`` (``name = "module:function"``, the function taking ``argv`` and
 returning an exit status). The dispatcher imports only the one it runs, so the base
-never imports the parts built on it.
+never imports the parts built on it; ``wavetex --help`` describes each command from
+:data:`SUMMARIES` (a command registered elsewhere: the first line of its docstring).
 
-Exit status: 0 success, 2 a user error (one line on stderr, no traceback), 130 interrupted.
+Exit status: 0 success, 2 a user error (one line on stderr, ``wavetex: error: ...``, no
+traceback, for bad flags too), 130 interrupted.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
-import tempfile
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 from importlib.metadata import entry_points
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any, NoReturn
 
-import numpy as np
-
-from wavetex.encoder.container import new_file_mode
 from wavetex.encoder.errors import InputError, WavetexError
+from wavetex.encoder.options import add_encode_arguments, option_values
+
+if TYPE_CHECKING:
+    from wavetex.encoder.container import Container
 
 GROUP = "wavetex.commands"
+SUMMARIES = {  # one line per command for `wavetex --help`, without importing any of them
+    "encode": "encode an image, volume, BRDF or array into a .wct container",
+    "info": "describe a .wct container (a file or a dataset URL)",
+    "decode": "decode a .wct container (a file or a dataset URL) to .npy, .png, .exr, .tif",
+    "render": "draw a container with the GLSL sampler and write the frame as a PNG",
+    "validate": "check that the numpy, ONNX and GLSL decoders agree on a container",
+    "serve": "run the HTTP service: uploads, encode jobs, range reads of blobs",
+    "upload": "upload a file to a server, encode it there and print the dataset URL",
+    "ls": "list a server's datasets",
+    "demo": "the whole path on this machine: encode, serve, stream and render samples",
+    "bench": "run the benchmarks and write their tables",
+}
+
+
+def version() -> str:
+    """The installed package's version (one place: the project metadata)."""
+    import wavetex
+
+    return str(wavetex.__version__)
+
+
+def _one_line_error(parser: argparse.ArgumentParser, message: str) -> NoReturn:
+    name = parser.prog.removeprefix("wavetex").strip()
+    parser.exit(2, f"wavetex: error: {name + ': ' if name else ''}{message}\n")
+
+
+class CommandParser(argparse.ArgumentParser):
+    """An ``ArgumentParser`` whose usage errors are one line, ``wavetex: error: ...``, and
+    status 2 (argparse's own prints the usage first)."""
+
+    def error(self, message: str) -> NoReturn:
+        _one_line_error(self, message)
+
+
+@contextmanager
+def one_line_usage_errors() -> Iterator[None]:
+    """While a command runs, every ``ArgumentParser`` reports usage errors as
+    :class:`CommandParser` does, so commands from any part behave alike."""
+    saved = argparse.ArgumentParser.error
+    argparse.ArgumentParser.error = _one_line_error  # type: ignore[method-assign,assignment]
+    try:
+        yield
+    finally:
+        argparse.ArgumentParser.error = saved  # type: ignore[method-assign]
 
 
 def _commands() -> dict[str, Any]:
     return {ep.name: ep for ep in entry_points(group=GROUP)}
 
 
+def _summary_of(name: str, ep: Any) -> str:
+    if name in SUMMARIES:
+        return SUMMARIES[name]
+    try:  # a command from another distribution: its docstring, loaded only for --help
+        doc = ep.load().__doc__ or ""
+    except Exception:
+        return ""
+    return doc.strip().splitlines()[0] if doc.strip() else ""
+
+
+def usage(commands: dict[str, Any]) -> str:
+    """``wavetex --help``: one line per command."""
+    width = max(map(len, commands), default=0)
+    lines = [f"  {n:<{width}}  {_summary_of(n, commands[n])}".rstrip() for n in sorted(commands)]
+    return (
+        "usage: wavetex [-h] [-V] COMMAND [ARGS...]\n\n"
+        "Streaming wavelet-compressed textures: encode datasets into .wct containers,\n"
+        "serve them over HTTP and render them with the GLSL sampler.\n\n"
+        "commands:\n" + "\n".join(lines) + "\n\n"
+        "options:\n  -h, --help     show this message and exit\n"
+        "  -V, --version  print the version and exit\n\n"
+        "`wavetex COMMAND --help` describes a command's options."
+    )
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``wavetex``: ``wavetex COMMAND [ARGS...]``."""
     args = list(sys.argv[1:] if argv is None else argv)
+    if args and args[0] in ("-V", "--version"):
+        print(f"wavetex {version()}")
+        return 0
     commands = _commands()
     if not args or args[0] in ("-h", "--help"):
-        print("usage: wavetex COMMAND [ARGS...]\n\ncommands:\n  " + "\n  ".join(sorted(commands)))
+        print(usage(commands), file=sys.stdout if args else sys.stderr)
         return 0 if args else 2
     name, rest = args[0], args[1:]
     if name not in commands:
+        what = "option" if name.startswith("-") else "command"
         print(
-            f"wavetex: error: unknown command {name!r} (commands: {', '.join(sorted(commands))})",
+            f"wavetex: error: unknown {what} {name!r} (commands: {', '.join(sorted(commands))})",
             file=sys.stderr,
         )
         return 2
     try:
-        return int(commands[name].load()(rest) or 0)
+        with one_line_usage_errors():
+            return int(commands[name].load()(rest) or 0)
     except BrokenPipeError:  # e.g. `wavetex info --json | head`
         sys.stderr.close()
         return 0
@@ -71,25 +147,35 @@ def run_command(body: Callable[[], int | None]) -> int:
         return 130
 
 
-def _base_levels(text: str) -> int | str:
-    if text == "auto":
-        return text
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected 'auto' or an integer, got {text!r}") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError("base levels must be >= 0")
-    return value
+def is_url(text: str) -> bool:
+    return text.startswith(("http://", "https://"))
 
 
-def _shape(text: str) -> tuple[int, ...]:
-    try:
-        return tuple(int(v) for v in text.lower().replace("x", ",").split(",") if v)
-    except ValueError:
-        raise argparse.ArgumentTypeError(
-            f"expected a shape like 512,512,140, got {text!r}"
-        ) from None
+def open_container(path_or_url: str | Path) -> Container:
+    """A local ``.wct`` file, or a dataset on a server (``http(s)://HOST/v1/datasets/ID``,
+    through :class:`wavetex.client.remote.RemoteContainer`, imported only for a URL; it
+    fetches only the bytes that are read, and the caller closes it with
+    :func:`close_container`)."""
+    text = str(path_or_url)
+    if is_url(text):
+        try:
+            from wavetex.client.remote import RemoteContainer
+        except ImportError as exc:
+            raise InputError(
+                f"{text}: reading a URL needs the remote extra: pip install 'wavetex[remote]'"
+                f" ({exc})"
+            ) from None
+        return RemoteContainer.open(text)
+    from wavetex.encoder.container import Container
+
+    return Container.open(Path(text))
+
+
+def close_container(container: Container) -> None:
+    """Close what :func:`open_container` opened (a remote container's connection)."""
+    close = getattr(container, "close", None)
+    if callable(close):
+        close()
 
 
 def _progress_bar() -> tuple[Callable[[float, str], None], Callable[[], None]]:
@@ -107,73 +193,29 @@ def _progress_bar() -> tuple[Callable[[float, str], None], Callable[[], None]]:
     return update, bar.close
 
 
-def _check_output(path: Path, suffixes: tuple[str, ...]) -> None:
-    if path.suffix.lower() not in suffixes:
-        raise InputError(f"{path}: output must end in one of {', '.join(suffixes)}")
-    if not path.parent.resolve().is_dir():
-        raise InputError(f"{path}: directory {path.parent} does not exist")
+INPUT_HELP = "image, volume, .npy, raw, MERL .binary, BRDF zip[#NAME], or analytic:NAME[:RES]"
 
 
 def encode_main(argv: Sequence[str]) -> int:
     """``wavetex encode INPUT -o OUT.wct [options]``."""
-    p = argparse.ArgumentParser(prog="wavetex encode", description="Encode a dataset into .wct")
-    p.add_argument(
-        "input",
-        help="image, volume, .npy, raw, MERL .binary, BRDF zip[#NAME], or analytic:NAME[:RES]",
-    )
+    p = CommandParser(prog="wavetex encode", description="Encode a dataset into .wct")
+    p.add_argument("input", help=INPUT_HELP)
     p.add_argument("-o", "--output", required=True, type=Path, help="output .wct file")
-    p.add_argument("--kind", choices=["image", "volume", "brdf", "array"])
-    target = p.add_mutually_exclusive_group()
-    target.add_argument("--threshold", type=float, help="drop details below T (data units)")
-    target.add_argument("--target-ratio", type=float, help="source bytes / GPU bytes")
-    target.add_argument("--target-psnr", type=float, help="dB, measured (default 40)")
-    target.add_argument("--lossless", action="store_true", help="drop nothing, f32")
-    p.add_argument(
-        "--quant",
-        choices=["auto", "f32", "f16", "u8"],
-        default="auto",
-        help="coefficients (auto: u8 for integer sources, f16 for float)",
-    )
-    p.add_argument("--base-levels", type=_base_levels, default="auto", metavar="auto|N")
-    p.add_argument("--max-width", type=int, default=16384, help="max texture width (pow2)")
-    p.add_argument("--shape", type=_shape, help="raw input: shape, e.g. 512,512,140")
-    p.add_argument("--dtype", help="raw input: numpy dtype, e.g. uint16 or >i2")
-    p.add_argument("--channels-last", action="store_true", help=".npy: last axis is channels")
-    p.add_argument("--material", help="BRDF zip: material name")
-    p.add_argument(
-        "--nonfinite",
-        type=float,
-        metavar="VALUE",
-        help="replace NaN/Inf with VALUE (default: refuse them)",
-    )
+    add_encode_arguments(p)
     args = p.parse_args(argv)
 
     def body() -> int:
         from wavetex.encoder.encoding import EncodeOptions, encode_dataset
+        from wavetex.encoder.output import check_output
         from wavetex.encoder.readers import read_dataset
 
-        _check_output(args.output, (".wct",))
-        width = args.max_width
+        check_output(args.output, (".wct",))
+        reader, given = option_values(args)
+        width = given["max_width"]
         if width < 1 or width & (width - 1):
             raise InputError(f"--max-width {width} is not a power of two")
-        ds = read_dataset(
-            args.input,
-            kind=args.kind,
-            shape=args.shape,
-            dtype=args.dtype,
-            channels_last=args.channels_last,
-            material=args.material,
-        )
-        options = EncodeOptions(
-            lossless=args.lossless,
-            threshold=args.threshold,
-            target_ratio=args.target_ratio,
-            target_psnr=args.target_psnr,
-            quant=args.quant,
-            base_levels=args.base_levels,
-            max_width=width,
-            nonfinite=args.nonfinite,
-        )
+        ds = read_dataset(args.input, **reader)
+        options = EncodeOptions(**given)
         update, close = _progress_bar()
         try:
             encoded = encode_dataset(ds, options, progress=update)
@@ -231,16 +273,18 @@ def _summary(m: dict[str, Any], path: object) -> str:
 
 
 def info_main(argv: Sequence[str]) -> int:
-    """``wavetex info FILE.wct [--json]``."""
-    p = argparse.ArgumentParser(prog="wavetex info", description="Describe a .wct container")
-    p.add_argument("file", type=Path)
+    """``wavetex info FILE.wct|URL [--json]``."""
+    p = CommandParser(prog="wavetex info", description="Describe a .wct container")
+    p.add_argument("file", help="a .wct file, or a dataset URL http://HOST/v1/datasets/ID")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     args = p.parse_args(argv)
 
     def body() -> int:
-        from wavetex.encoder.container import Container
-
-        m = Container.open(args.file).manifest.to_json()
+        container = open_container(args.file)
+        try:
+            m = container.manifest.to_json()
+        finally:
+            close_container(container)
         print(json.dumps(info_record(m), indent=2) if args.json else _summary(m, args.file))
         return 0
 
@@ -248,84 +292,30 @@ def info_main(argv: Sequence[str]) -> int:
 
 
 def decode_main(argv: Sequence[str]) -> int:
-    """``wavetex decode FILE.wct -o OUT.(npy|png|exr|tif) [--level L]``."""
-    p = argparse.ArgumentParser(prog="wavetex decode", description="Decode a .wct container")
-    p.add_argument("file", type=Path)
-    p.add_argument("-o", "--output", required=True, type=Path)
+    """``wavetex decode FILE.wct|URL -o OUT.(npy|png|exr|tif) [--level L]``."""
+    p = CommandParser(prog="wavetex decode", description="Decode a .wct container")
+    p.add_argument("file", help="a .wct file, or a dataset URL http://HOST/v1/datasets/ID")
+    p.add_argument("-o", "--output", required=True, type=Path, help=".npy, .png, .exr or .tif")
     p.add_argument("--level", type=int, help="level to decode (default: finest)")
     args = p.parse_args(argv)
 
     def body() -> int:
-        from wavetex.encoder.container import Container
-        from wavetex.encoder.decoder import decode
+        import numpy as np
 
-        _check_output(args.output, (".npy", ".png", ".exr", ".tif", ".tiff"))
-        container = Container.open(args.file)
-        m = container.manifest
-        if args.level is not None and not 0 <= args.level <= m.levels:
-            raise InputError(f"--level {args.level} outside 0..{m.levels}")
-        data = decode(container, args.level)
+        from wavetex.encoder.decoder import decode
+        from wavetex.encoder.output import check_output, write_array
+
+        check_output(args.output, (".npy", ".png", ".exr", ".tif", ".tiff"))
+        container = open_container(args.file)
+        try:
+            m = container.manifest
+            if args.level is not None and not 0 <= args.level <= m.levels:
+                raise InputError(f"--level {args.level} outside 0..{m.levels}")
+            data = decode(container, args.level)
+        finally:
+            close_container(container)
         write_array(args.output, data, np.dtype(m.source_dtype))
         print(f"{args.output}: {'x'.join(map(str, data.shape[:-1]))} x{data.shape[-1]}")
         return 0
 
     return run_command(body)
-
-
-def write_array(path: Path, data: np.ndarray, source_dtype: np.dtype) -> None:
-    """Write ``data`` ``(*shape, C)`` float32 atomically: .npy as float32 in the original
-    shape (a trailing channel axis of 1 dropped); images (2D only) through OpenImageIO in the
-    source's integer type (rounded, clipped) or as float32."""
-    suffix = path.suffix.lower()
-    if suffix == ".npy":
-        array = data[..., 0] if data.shape[-1] == 1 else data
-        _atomic(path, lambda tmp: np.save(tmp, array.astype(np.float32)))
-        return
-    if data.ndim != 3:
-        raise InputError(f"{path}: {data.ndim - 1}D data can be decoded to .npy only")
-    if suffix == ".png" and source_dtype not in (np.dtype(np.uint8), np.dtype(np.uint16)):
-        raise InputError(
-            f"{path}: PNG holds 8/16-bit integers; decode {source_dtype} data to .exr, .tif or .npy"
-        )
-    if suffix == ".exr":
-        pixels = data.astype(np.float32)
-    elif np.issubdtype(source_dtype, np.integer) and source_dtype.itemsize <= 2:
-        info = np.iinfo(source_dtype)
-        pixels = np.clip(np.rint(data), info.min, info.max).astype(source_dtype)
-    else:
-        pixels = data.astype(np.float32)
-    _atomic(path, lambda tmp: _write_image(tmp, pixels))
-
-
-def _write_image(path: str, pixels: np.ndarray) -> None:
-    import OpenImageIO as oiio
-
-    kinds = {
-        np.uint8: oiio.UINT8,
-        np.uint16: oiio.UINT16,
-        np.int16: oiio.INT16,
-        np.int8: oiio.INT8,
-        np.float32: oiio.FLOAT,
-    }
-    height, width, channels = pixels.shape
-    out = oiio.ImageOutput.create(path)
-    if out is None:
-        raise InputError(f"{path}: cannot write ({oiio.geterror()})")
-    spec = oiio.ImageSpec(width, height, channels, kinds[pixels.dtype.type])
-    ok = out.open(path, spec) and out.write_image(np.ascontiguousarray(pixels))
-    out.close()
-    if not ok:
-        raise InputError(f"{path}: cannot write ({out.geterror() or oiio.geterror()})")
-
-
-def _atomic(path: Path, write: Callable[[str], None]) -> None:
-    """Write through ``write(tmp)`` to a temporary name beside ``path``, then rename."""
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=path.suffix, dir=path.parent)
-    os.close(fd)
-    os.chmod(tmp, new_file_mode())
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise

@@ -29,9 +29,9 @@ from nibabel.filebasedimages import ImageFileError
 from numpy.typing import NDArray
 
 from wavetex.encoder import brdf
+from wavetex.encoder.container import KINDS
 from wavetex.encoder.errors import InputError
 
-KINDS = ("image", "volume", "brdf", "array")
 VOLUME_SUFFIXES = (".nii", ".nii.gz", ".mgz", ".mgh")
 RAW_SUFFIXES = (".raw", ".bin")
 ALLOWED_DTYPES = frozenset(
@@ -128,6 +128,14 @@ def _dataset(path: str, data: NDArray, kind: str, axes: Sequence[str], **fields:
     return Dataset(data=_native(data, path), kind=kind, axes=tuple(axes), **fields)
 
 
+def split_material(text: str) -> tuple[str, str | None]:
+    """``fits.zip#NAME`` -> ``("fits.zip", "NAME")``; any other input -> ``(text, None)``."""
+    if ".zip#" not in text.lower():
+        return text, None
+    path, _, material = text.rpartition("#")
+    return path, material or None
+
+
 def read_dataset(
     path: str | os.PathLike,
     *,
@@ -154,7 +162,7 @@ def read_dataset(
         raise _error(text, f"unknown kind {kind!r} (expected one of {', '.join(KINDS)})")
     if (shape is None) != (dtype is None):
         raise _error(text, "raw input needs both shape and dtype")
-    zip_path, _, zip_material = text.rpartition("#") if ".zip#" in text.lower() else (text, "", "")
+    zip_path, zip_material = split_material(text)
     if zip_material and material not in (None, zip_material):
         raise _error(text, f"material {material!r} contradicts the '#{zip_material}' suffix")
     is_zip = _suffix(zip_path) == ".zip"

@@ -16,7 +16,7 @@ import mmap
 import threading
 import zlib
 from collections import OrderedDict
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -196,19 +196,37 @@ def _chunks(view: memoryview) -> Iterator[bytes]:
         yield bytes(view[start : start + CHUNK])
 
 
+@dataclass(frozen=True, kw_only=True)
+class BlobRequest:
+    """What a blob read asks for: the level prefix and the request headers that shape the
+    answer (each None when absent)."""
+
+    levels: int | None = None
+    range: str | None = None
+    if_none_match: str | None = None
+    if_range: str | None = None
+    accept_encoding: str | None = None
+
+    @classmethod
+    def from_headers(cls, headers: Mapping[str, str], levels: int | None = None) -> BlobRequest:
+        """From a mapping of lower-case header names (e.g. Starlette's ``Headers``)."""
+        return cls(
+            levels=levels,
+            range=headers.get("range"),
+            if_none_match=headers.get("if-none-match"),
+            if_range=headers.get("if-range"),
+            accept_encoding=headers.get("accept-encoding"),
+        )
+
+
 def answer_blob(
-    served: Served,
-    name: str,
-    levels: int | None = None,
-    range_: str | None = None,
-    if_none_match: str | None = None,
-    if_range: str | None = None,
-    accept_encoding: str | None = None,
-    whole_limit: int = 4 * CHUNK,
+    served: Served, name: str, request: BlobRequest, whole_limit: int = 4 * CHUNK
 ) -> Answer:
-    """The answer to ``GET .../blobs/NAME[?levels=d]`` with these request headers (module
-    docstring); identity bodies up to ``whole_limit`` bytes come whole, larger ones and
-    compressed ones as streams."""
+    """The answer to ``GET .../blobs/NAME[?levels=d]`` for ``request`` (module docstring);
+    identity bodies up to ``whole_limit`` bytes come whole, larger ones and compressed
+    ones as streams."""
+    levels, range_, if_range = request.levels, request.range, request.if_range
+    if_none_match, accept_encoding = request.if_none_match, request.accept_encoding
     spec, size, etag = served.representation(name, levels)
     span = parse_range(range_, size) if range_ and if_range in (None, etag) else None
     coding = None if span is not None else choose_encoding(accept_encoding)

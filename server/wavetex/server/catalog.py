@@ -190,14 +190,23 @@ class Catalog:
         return out
 
     def datasets(self, limit: int, offset: int) -> tuple[list[dict[str, Any]], int]:
-        """One page of datasets, oldest first, and the total count."""
+        """One page of datasets, oldest first, and the total count; each row with its
+        manifest's ``summary`` (shape, channels, source dtype, levels, stats)."""
         with self._connect() as db:
             rows = db.execute(
-                f"SELECT {_DATASET_FIELDS} FROM datasets ORDER BY created, id LIMIT ? OFFSET ?",
+                f"SELECT {_DATASET_FIELDS}, manifest FROM datasets"
+                " ORDER BY created, id LIMIT ? OFFSET ?",
                 (limit, offset),
             ).fetchall()
             total = db.execute("SELECT COUNT(*) FROM datasets").fetchone()[0]
-        return [dict(r) for r in rows], int(total)
+        out = []
+        for r in rows:
+            row = dict(r)
+            m = json.loads(row.pop("manifest"))
+            keys = ("shape", "channels", "source_dtype", "levels", "stats")
+            row["summary"] = {k: m.get(k) for k in keys}
+            out.append(row)
+        return out, int(total)
 
     def delete_dataset(self, dataset_id: str, store: Store) -> None:
         """Remove the dataset; its file goes when no other dataset has the same content."""

@@ -23,6 +23,8 @@ from __future__ import annotations
 
 from typing import Any
 
+from pydantic import BaseModel
+
 from wavetex.encoder.errors import ContainerError, InputError, TargetError, WavetexError
 
 
@@ -77,18 +79,46 @@ class ParameterError(ServiceError, ValueError):
     """A request parameter that is well-formed but not acceptable."""
 
 
-# Most specific first: the first matching class decides.
-STATUS: tuple[tuple[type[Exception], int], ...] = (
-    (NotFound, 404),
-    (Unauthorized, 401),
-    (WritesDisabled, 403),
-    (PayloadTooLarge, 413),
-    (RangeNotSatisfiable, 416),
-    (ParameterError, 422),
-    (InputError, 422),
-    (TargetError, 422),
-    (ContainerError, 500),
+# The one table: most specific first (the first matching class decides), with what the
+# answer means for the API's documentation (error_responses).
+ANSWERS: tuple[tuple[type[Exception], int, str], ...] = (
+    (NotFound, 404, "no such dataset, job or blob"),
+    (Unauthorized, 401, "no or a wrong bearer token"),
+    (WritesDisabled, 403, "writes are disabled (no token, not on loopback)"),
+    (PayloadTooLarge, 413, "the upload exceeds the server's limit"),
+    (RangeNotSatisfiable, 416, "the range lies outside the representation"),
+    (ParameterError, 422, "a bad parameter"),
+    (InputError, 422, "a bad encode option or input"),
+    (TargetError, 422, "an unreachable compression target"),
+    (ContainerError, 500, "a stored container is damaged"),
 )
+STATUS: tuple[tuple[type[Exception], int], ...] = tuple((c, code) for c, code, _ in ANSWERS)
+VALIDATION = "a query or path parameter of the wrong type or out of range"
+
+
+class ErrorDetail(BaseModel):
+    type: str
+    message: str
+
+
+class ErrorBody(BaseModel):
+    """Every error answer: ``{"error": {"type": ..., "message": ...}}``."""
+
+    error: ErrorDetail
+
+
+def error_responses(*codes: int) -> dict[int | str, dict[str, Any]]:
+    """OpenAPI descriptions of the error answers ``codes`` (and of 422 always), from
+    :data:`ANSWERS`."""
+    out: dict[int | str, dict[str, Any]] = {}
+    for code in sorted({*codes, 422}):
+        texts = [text for _, c, text in ANSWERS if c == code]
+        if code == 422:
+            texts.insert(0, VALIDATION)
+        if not texts:
+            raise KeyError(f"no error of the status table answers {code}")
+        out[code] = {"model": ErrorBody, "description": "; ".join(texts)}
+    return out
 
 
 def status_of(exc: BaseException) -> int:
@@ -108,7 +138,7 @@ def error_headers(exc: BaseException) -> dict[str, str]:
 
 
 def install_error_handlers(app: Any) -> None:
-    """Install the handlers of :data:`STATUS`, request validation and routing errors."""
+    """Install the handlers of :data:`ANSWERS`, request validation and routing errors."""
     from fastapi.exceptions import RequestValidationError
     from fastapi.responses import JSONResponse
     from starlette.exceptions import HTTPException as StarletteHTTPException

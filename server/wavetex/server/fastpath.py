@@ -16,7 +16,7 @@ from collections.abc import Awaitable, Callable, MutableMapping
 from typing import Any
 from urllib.parse import parse_qsl
 
-from wavetex.server.blobs import Answer, ServedCache, answer_blob
+from wavetex.server.blobs import Answer, BlobRequest, ServedCache, answer_blob
 
 Scope = MutableMapping[str, Any]
 ASGIApp = Callable[
@@ -24,7 +24,7 @@ ASGIApp = Callable[
 ]
 BLOB_PATH = re.compile(r"/v1/datasets/([0-9a-f]{32})/blobs/([A-Za-z0-9_]{1,64})")
 MEDIA = (b"content-type", b"application/octet-stream")
-WANTED = (b"range", b"if-none-match", b"if-range", b"accept-encoding")  # answer_blob's order
+WANTED = (b"range", b"if-none-match", b"if-range", b"accept-encoding")  # what BlobRequest reads
 
 
 def _answer(scope: Scope, served: ServedCache) -> Answer | None:
@@ -37,12 +37,14 @@ def _answer(scope: Scope, served: ServedCache) -> Answer | None:
             if key != "levels" or not value.isdigit() or levels is not None:
                 return None  # the app validates and answers
             levels = int(value)
-    wanted = dict.fromkeys(WANTED)
-    for key, value in scope["headers"]:
-        if key in wanted:
-            wanted[key] = value.decode("latin-1")
+    headers = {
+        key.decode("latin-1"): value.decode("latin-1")
+        for key, value in scope["headers"]
+        if key in WANTED
+    }
+    request = BlobRequest.from_headers(headers, levels)
     try:
-        answer = answer_blob(served.get(found[1]), found[2], levels, *wanted.values())
+        answer = answer_blob(served.get(found[1]), found[2], request)
     except Exception:  # every error answer comes from the app's handlers
         return None
     return answer if isinstance(answer.body, bytes) else None

@@ -1,18 +1,27 @@
 """The encode options of an upload: the options of ``wavetex encode``, checked before any
 byte is uploaded, stored with the job as JSON and read back by the encoder process.
 
+:data:`EncodeQuery` is the query model of ``POST /v1/datasets``, generated from the one
+table :data:`wavetex.encoder.options.ENCODE_OPTIONS` (names, types, defaults, help, the
+constraints the schema states); :func:`encode_request` is the route's dependency that
+turns it into an :class:`EncodeRequest` (titiler-style: swap it to change the options).
+
 Light on purpose (the encoder is imported on first use), so the server starts fast.
 """
 
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, fields
-from typing import TYPE_CHECKING, Any, Literal
+from typing import TYPE_CHECKING, Annotated, Any, Literal
 
 import numpy as np
+from fastapi import Query
+from pydantic import BaseModel, ConfigDict, Field, create_model, model_validator
 
 from wavetex.encoder.container import KINDS
 from wavetex.encoder.errors import InputError
+from wavetex.encoder.options import ENCODE_OPTIONS, OptionSpec, check_exclusive
+from wavetex.server.errors import ParameterError
 
 if TYPE_CHECKING:
     from wavetex.encoder.encoding import EncodeOptions
@@ -70,6 +79,70 @@ class EncodeRequest:
     def from_json(cls, raw: dict[str, Any]) -> EncodeRequest:
         shape = raw.get("shape")
         return cls(**{**raw, "shape": None if shape is None else tuple(shape)})
+
+
+class _QueryBase(BaseModel):
+    """The rules of the whole query: at most one selection mode (``EXCLUSIVE``)."""
+
+    model_config = ConfigDict(extra="ignore")
+
+    @model_validator(mode="after")
+    def _one_mode(self) -> _QueryBase:
+        try:
+            check_exclusive(self.__dict__)
+        except InputError as exc:
+            raise ValueError(str(exc)) from None
+        return self
+
+
+def _query_field(spec: OptionSpec) -> tuple[Any, Any]:
+    """The (annotation, Field) of one option as a query parameter: its text form where
+    that is not the value's own type (shape, base levels), else the value type."""
+    if spec.choices is not None:
+        kind: Any = Literal[spec.choices]
+    elif spec.parse is not None:
+        kind = str
+    else:
+        kind = spec.type
+    if spec.default is None:
+        kind = kind | None
+    default = spec.to_text(spec.default) if spec.parse and spec.default is not None else None
+    field = Field(
+        default if default is not None else spec.default,
+        description=spec.help,
+        ge=spec.minimum,
+        le=spec.maximum,
+        max_length=spec.max_length,
+        pattern=spec.pattern,
+    )
+    return kind, field
+
+
+EncodeQuery: type[BaseModel] = create_model(  # type: ignore[call-overload]
+    "EncodeQuery",
+    __base__=_QueryBase,
+    __doc__="The options of ``wavetex encode`` as query parameters (names with underscores).",
+    **{spec.name: _query_field(spec) for spec in ENCODE_OPTIONS},
+)
+
+
+def request_from_query(query: BaseModel) -> EncodeRequest:
+    """The :class:`EncodeRequest` of a validated :data:`EncodeQuery`."""
+    values: dict[str, Any] = {}
+    for spec in ENCODE_OPTIONS:
+        value = getattr(query, spec.name)
+        if spec.parse is not None and isinstance(value, str):
+            try:
+                value = spec.from_text(value)
+            except ValueError as exc:
+                raise ParameterError(f"{spec.name}: {exc}") from None
+        values[spec.name] = value
+    return EncodeRequest(**values)
+
+
+def encode_request(query: Annotated[EncodeQuery, Query()]) -> EncodeRequest:  # type: ignore[valid-type]
+    """The route dependency: the upload's encode options from its query."""
+    return request_from_query(query)
 
 
 def check_limits(shape: tuple[int, ...], max_axis: int, max_samples: int) -> None:

@@ -1,0 +1,256 @@
+"""The encode options, spelled once: every front end is generated from :data:`ENCODE_OPTIONS`.
+
+* ``wavetex encode``: flags from :func:`add_encode_arguments` (``--target-ratio 6``);
+* ``wavetex upload``: the same flags, sent as query parameters by :func:`query_params`;
+* ``POST /v1/datasets``: the query model ``wavetex.server.options.EncodeQuery``, a pydantic
+  model generated from the table (``?target_ratio=6``);
+* Python: :class:`~wavetex.encoder.encoding.EncodeOptions` and the keywords of
+  :func:`~wavetex.encoder.readers.read_dataset` (``target_ratio=6``).
+
+A spec's ``name`` is the Python keyword and the query parameter; the flag is the name with
+dashes. ``reader`` options go to :func:`~wavetex.encoder.readers.read_dataset`, the others
+to ``EncodeOptions`` (tests hold both records to this table). The constraints a schema can
+state live here too: ``choices``, ``minimum``/``maximum``, ``max_length`` of the text form,
+and :data:`EXCLUSIVE` (at most one selection mode: lossless excludes the targets).
+
+Light on purpose: no encoder machinery is imported, so the server and the dispatcher
+stay fast to start.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from typing import Any
+
+from wavetex.encoder.errors import InputError
+
+KINDS = ("image", "volume", "brdf", "array")  # as wavetex.encoder.container.KINDS
+QUANTS = ("auto", "f32", "f16", "u8")
+DEFAULT_MAX_WIDTH = 16384  # as wavetex.encoder.tree.DEFAULT_MAX_WIDTH (a test holds them equal)
+MAX_TEXTURE_WIDTH = 1 << 16
+
+__all__ = [
+    "ENCODE_OPTIONS",
+    "EXCLUSIVE",
+    "OptionSpec",
+    "add_encode_arguments",
+    "check_exclusive",
+    "option_values",
+    "parse_base_levels",
+    "parse_shape",
+    "query_params",
+    "spec_named",
+]
+
+
+def parse_base_levels(text: str) -> int | str:
+    """``auto`` or a count of base levels >= 0 (ValueError otherwise)."""
+    if text == "auto":
+        return text
+    try:
+        value = int(text)
+    except ValueError:
+        raise ValueError(f"expected 'auto' or an integer, got {text!r}") from None
+    if value < 0:
+        raise ValueError("base levels must be >= 0")
+    return value
+
+
+def parse_shape(text: str) -> tuple[int, ...]:
+    """``512,512,140`` or ``512x512x140`` -> ``(512, 512, 140)`` (ValueError otherwise)."""
+    try:
+        return tuple(int(v) for v in text.lower().replace("x", ",").split(",") if v)
+    except ValueError:
+        raise ValueError(f"expected a shape like 512,512,140, got {text!r}") from None
+
+
+def format_shape(value: tuple[int, ...]) -> str:
+    return ",".join(map(str, value))
+
+
+@dataclass(frozen=True, kw_only=True)
+class OptionSpec:
+    """One encode option. ``type`` is the value's type (``bool`` options are switches);
+    ``parse``/``format`` convert a text form that is not ``type(text)`` (shape, base
+    levels), ``pattern`` is a regular expression that text form matches."""
+
+    name: str
+    type: type
+    default: Any = None
+    help: str
+    choices: tuple[str, ...] | None = None
+    metavar: str | None = None
+    minimum: int | None = None
+    maximum: int | None = None
+    max_length: int | None = None
+    pattern: str | None = None
+    parse: Callable[[str], Any] | None = None
+    format: Callable[[Any], str] | None = None
+    reader: bool = False  # a read_dataset keyword, not an EncodeOptions field
+
+    @property
+    def flag(self) -> str:
+        return "--" + self.name.replace("_", "-")
+
+    def from_text(self, text: str) -> Any:
+        """The value of the text form (ValueError when it is not one)."""
+        value = self.parse(text) if self.parse else self.type(text)
+        if self.choices is not None and value not in self.choices:
+            raise ValueError(f"{text!r} is not one of {', '.join(self.choices)}")
+        if self.minimum is not None and value < self.minimum:
+            raise ValueError(f"{value} is below {self.minimum}")
+        if self.maximum is not None and value > self.maximum:
+            raise ValueError(f"{value} is above {self.maximum}")
+        return value
+
+    def to_text(self, value: Any) -> str:
+        """The text form of ``value`` (a query parameter)."""
+        if self.type is bool:
+            return "true" if value else "false"
+        return self.format(value) if self.format else str(value)
+
+
+ENCODE_OPTIONS: tuple[OptionSpec, ...] = (
+    OptionSpec(
+        name="kind",
+        type=str,
+        choices=KINDS,
+        help="what the data is (default: from the file's extension)",
+        reader=True,
+    ),
+    OptionSpec(name="threshold", type=float, metavar="T", help="drop details below T (data units)"),
+    OptionSpec(name="target_ratio", type=float, metavar="R", help="source bytes / GPU bytes"),
+    OptionSpec(name="target_psnr", type=float, metavar="DB", help="dB, measured (default 40)"),
+    OptionSpec(name="lossless", type=bool, default=False, help="drop nothing, f32"),
+    OptionSpec(
+        name="quant",
+        type=str,
+        default="auto",
+        choices=QUANTS,
+        help="coefficients (auto: u8 for integer sources, f16 for float)",
+    ),
+    OptionSpec(
+        name="base_levels",
+        type=int,
+        default="auto",
+        metavar="auto|N",
+        help="levels stored whole in the base texture (auto: the fewest bytes)",
+        pattern=r"^(auto|[0-9]{1,2})$",
+        parse=parse_base_levels,
+    ),
+    OptionSpec(
+        name="max_width",
+        type=int,
+        default=DEFAULT_MAX_WIDTH,
+        metavar="W",
+        minimum=1,
+        maximum=MAX_TEXTURE_WIDTH,
+        help="max texture width (a power of two)",
+    ),
+    OptionSpec(
+        name="nonfinite",
+        type=float,
+        metavar="VALUE",
+        help="replace NaN/Inf with VALUE (default: refuse them)",
+    ),
+    OptionSpec(
+        name="shape",
+        type=tuple,
+        metavar="N,N,...",
+        help="raw input: shape in array order, e.g. 512,512,140",
+        max_length=64,
+        parse=parse_shape,
+        format=format_shape,
+        reader=True,
+    ),
+    OptionSpec(
+        name="dtype",
+        type=str,
+        max_length=16,
+        help="raw input: numpy dtype, e.g. uint16 or >i2",
+        reader=True,
+    ),
+    OptionSpec(
+        name="channels_last",
+        type=bool,
+        default=False,
+        help=".npy and raw input: the last axis is channels",
+        reader=True,
+    ),
+    OptionSpec(
+        name="material",
+        type=str,
+        max_length=128,
+        help="BRDF zip: material name (or INPUT.zip#NAME)",
+        reader=True,
+    ),
+)
+
+EXCLUSIVE = ("threshold", "target_ratio", "target_psnr", "lossless")  # at most one of these
+
+
+def spec_named(name: str) -> OptionSpec:
+    return next(s for s in ENCODE_OPTIONS if s.name == name)
+
+
+def check_exclusive(values: Mapping[str, Any]) -> None:
+    """Refuse more than one selection mode among ``values`` (None and False: not given)."""
+    given = [n for n in EXCLUSIVE if values.get(n) not in (None, False)]
+    if len(given) > 1:
+        if "lossless" in given:
+            raise InputError("lossless mode takes no threshold or target")
+        raise InputError("give at most one of threshold, target ratio, target PSNR")
+
+
+def add_encode_arguments(parser: Any) -> None:
+    """Add a flag for each of :data:`ENCODE_OPTIONS` to an ``argparse`` parser (the
+    selection modes mutually exclusive)."""
+    import argparse
+
+    def argtype(spec: OptionSpec) -> Callable[[str], Any]:
+        def convert(text: str) -> Any:
+            try:
+                return spec.from_text(text)
+            except ValueError as exc:
+                raise argparse.ArgumentTypeError(str(exc)) from None
+
+        convert.__name__ = spec.name  # argparse names it in "invalid NAME value"
+        return convert
+
+    group = parser.add_argument_group("encode options")
+    modes = group.add_mutually_exclusive_group()
+    for spec in ENCODE_OPTIONS:
+        into = modes if spec.name in EXCLUSIVE else group
+        if spec.type is bool:
+            into.add_argument(spec.flag, action="store_true", help=spec.help)
+            continue
+        extra: dict[str, Any] = {"metavar": spec.metavar} if spec.metavar else {}
+        if spec.choices and not spec.metavar:
+            extra["choices"] = spec.choices
+            convert: Callable[[str], Any] = str
+        else:
+            convert = argtype(spec)
+        default = f" (default {spec.default})" if spec.default is not None else ""
+        into.add_argument(
+            spec.flag, type=convert, default=spec.default, help=spec.help + default, **extra
+        )
+
+
+def option_values(args: Any) -> tuple[dict[str, Any], dict[str, Any]]:
+    """``(reader keywords, EncodeOptions keywords)`` from parsed flags (any object with an
+    attribute per option, e.g. an ``argparse.Namespace``)."""
+    reader = {s.name: getattr(args, s.name) for s in ENCODE_OPTIONS if s.reader}
+    options = {s.name: getattr(args, s.name) for s in ENCODE_OPTIONS if not s.reader}
+    return reader, options
+
+
+def query_params(args: Any) -> dict[str, str]:
+    """The query parameters of ``POST /v1/datasets`` for the options in ``args`` that
+    differ from their defaults."""
+    out = {}
+    for spec in ENCODE_OPTIONS:
+        value = getattr(args, spec.name)
+        if value is not None and value != spec.default:
+            out[spec.name] = spec.to_text(value)
+    return out
