@@ -28,6 +28,8 @@ COPY encoder /src/encoder
 COPY server /src/server
 COPY client /src/client
 COPY shaders /src/shaders
+# wavetex.check and wavetex.bench (setuptools wants every mapped package folder)
+COPY benchmarks/wavetex /src/benchmarks/wavetex
 # Non-editable installs, one virtual environment per image.
 ARG PIP_CERT=/etc/ssl/certs/ca-certificates.crt
 RUN python3 -m venv /opt/server \

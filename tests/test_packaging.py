@@ -1,4 +1,4 @@
-"""The package layout: every folder is a mapped package, imports use the namespace."""
+"""The package layout: every folder holds mapped packages, imports use the namespace."""
 
 from __future__ import annotations
 
@@ -8,7 +8,15 @@ from importlib.metadata import entry_points
 
 from tests.conftest import ROOT
 
-PARTS = ("encoder", "server", "client", "shaders")
+# top-level folder -> the parts of the wavetex namespace it holds (<folder>/wavetex/<part>/)
+FOLDERS = {
+    "encoder": ("encoder",),
+    "server": ("server",),
+    "client": ("client",),
+    "shaders": ("shaders",),
+    "benchmarks": ("check", "bench"),
+}
+PARTS = tuple(part for parts in FOLDERS.values() for part in parts)
 
 
 def _pyproject() -> dict:
@@ -22,27 +30,29 @@ def test_every_part_folder_holds_its_part_of_the_namespace():
     # package (the public API) lives with the encoder, the ground everything stands on
     assert tool["package-dir"] == {
         "wavetex": "encoder/wavetex",
-        **{f"wavetex.{p}": f"{p}/wavetex/{p}" for p in PARTS},
+        **{f"wavetex.{p}": f"{f}/wavetex/{p}" for f, parts in FOLDERS.items() for p in parts},
     }
-    for part in PARTS:
-        loose = [f.name for f in (ROOT / part).iterdir() if f.suffix in (".py", ".glsl")]
-        assert not loose, f"{part}/ has modules outside {part}/wavetex/{part}/: {loose}"
-        # setuptools installs a subpackage only when packages names it
-        for init in (ROOT / part / "wavetex" / part).rglob("__init__.py"):
-            name = ".".join(init.parent.relative_to(ROOT / part).parts)
-            assert name in tool["packages"], f"{name} is missing from packages"
+    for folder, parts in FOLDERS.items():
+        loose = [f.name for f in (ROOT / folder).iterdir() if f.suffix in (".py", ".glsl")]
+        assert not loose, f"{folder}/ has modules outside {folder}/wavetex/: {loose}"
+        for part in parts:
+            # setuptools installs a subpackage only when packages names it
+            for init in (ROOT / folder / "wavetex" / part).rglob("__init__.py"):
+                name = ".".join(init.parent.relative_to(ROOT / folder).parts)
+                assert name in tool["packages"], f"{name} is missing from packages"
 
 
 def test_no_module_imports_a_bare_folder_name():
-    bare = re.compile(rf"^\s*(from|import)\s+({'|'.join(PARTS)})(\.|\s|$)", re.M)
-    for part in (*PARTS, "tests"):
-        for path in (ROOT / part).rglob("*.py"):
+    names = "|".join((*FOLDERS, *PARTS))
+    bare = re.compile(rf"^\s*(from|import)\s+({names})(\.|\s|$)", re.M)
+    for folder in (*FOLDERS, "tests"):
+        for path in (ROOT / folder).rglob("*.py"):
             assert not bare.search(path.read_text()), f"{path} imports a bare folder name"
 
 
 def test_encoder_commands_are_registered():
     names = {ep.name for ep in entry_points(group="wavetex.commands")}
-    assert {"encode", "info", "decode", "demo"} <= names
+    assert {"encode", "info", "decode", "demo", "validate", "bench"} <= names
 
 
 def test_the_core_does_not_import_the_parts_built_on_it():
@@ -50,3 +60,14 @@ def test_the_core_does_not_import_the_parts_built_on_it():
     for path in (ROOT / "encoder").rglob("*.py"):
         found = above.search(path.read_text())
         assert not found, f"{path} imports wavetex.{found and found[2]}"
+
+
+def test_the_client_only_renders():
+    """Checking and benchmarking stand on the client, never the other way round."""
+    above = re.compile(r"^\s*(from|import)\s+wavetex\.(check|bench)\b", re.M)
+    for folder in ("encoder", "server", "client", "shaders"):
+        for path in (ROOT / folder).rglob("*.py"):
+            found = above.search(path.read_text())
+            assert not found, f"{path} imports wavetex.{found and found[2]}"
+    for name in ("validate", "stress", "bench"):
+        assert not (ROOT / "client" / "wavetex" / "client" / f"{name}.py").exists()

@@ -21,10 +21,10 @@ from numpy.typing import NDArray
 from OpenGL import GL
 from OpenGL.raw.GL.VERSION import GL_1_0
 
-from wavetex.client.streaming import FULL_REGION, Region, View
 from wavetex.client.textures import upload
-from wavetex.encoder.container import Container
-from wavetex.shaders import GLSL_VERSION, Filter, quad_sources
+from wavetex.encoder.container import Container, Filter
+from wavetex.encoder.plan import FULL_REGION, Region, View
+from wavetex.shaders import GLSL_VERSION, quad_sources
 
 AUTO = -1  # the level argument that lets the shader pick the level (wt_auto_level)
 
@@ -84,7 +84,9 @@ def pixel_points(
 
 @contextmanager
 def framebuffer(size: tuple[int, int]) -> Iterator[None]:
-    """An RGBA32F ``(width, height)`` framebuffer, bound with its viewport while in use."""
+    """An RGBA32F ``(width, height)`` framebuffer, bound with its viewport while in use
+    (the one render target of the quad renderer, the sampler benchmark and
+    :func:`wavetex.client.scene_renderer.draw_fullscreen`; read it with :func:`read_pixels`)."""
     width, height = size
     fbo, color = int(GL.glGenFramebuffers(1)), int(GL.glGenRenderbuffers(1))
     try:
@@ -103,6 +105,18 @@ def framebuffer(size: tuple[int, int]) -> Iterator[None]:
         GL.glBindFramebuffer(GL.GL_FRAMEBUFFER, 0)
         GL.glDeleteFramebuffers(1, [fbo])
         GL.glDeleteRenderbuffers(1, [color])
+
+
+def read_pixels(size: tuple[int, int]) -> NDArray[np.float32]:
+    """The bound framebuffer's ``size = (width, height)`` RGBA as ``(height, width, 4)``
+    float32, row 0 = the bottom row."""
+    width, height = size
+    out = np.empty((height, width, 4), np.float32)
+    GL.glPixelStorei(GL.GL_PACK_ALIGNMENT, 1)
+    GL_1_0.glReadPixels(
+        0, 0, width, height, GL.GL_RGBA, GL.GL_FLOAT, ctypes.c_void_p(out.ctypes.data)
+    )
+    return out
 
 
 def timed_draws(vao: int, frames: int) -> list[float]:
@@ -179,15 +193,10 @@ class QuadRenderer:
     ) -> NDArray[np.float32]:
         """Sample level ``level`` (default: the finest) at :func:`pixel_points` of ``size``
         ``(width, height)``: ``(height, width, C)`` float32."""
-        width, height = size
         with framebuffer(size):
             self.use(size, level, leading, region)
             timed_draws(self.vao, 1)
-            out = np.empty((height, width, 4), np.float32)
-            GL.glPixelStorei(GL.GL_PACK_ALIGNMENT, 1)
-            GL_1_0.glReadPixels(
-                0, 0, width, height, GL.GL_RGBA, GL.GL_FLOAT, ctypes.c_void_p(out.ctypes.data)
-            )
+            out = read_pixels(size)
         return out[..., : self.manifest.channels]
 
     def frame_times(

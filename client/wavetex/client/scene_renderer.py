@@ -29,11 +29,10 @@ import numpy as np
 import pyrender
 from numpy.typing import NDArray
 from OpenGL import GL
-from OpenGL.raw.GL.VERSION import GL_1_0
 from pyrender.constants import BufFlags, ProgramFlags, RenderFlags
 from pyrender.shader_program import ShaderProgram
 
-from wavetex.client.quad import link_program
+from wavetex.client.quad import framebuffer, link_program, read_pixels
 from wavetex.client.textures import Textures
 from wavetex.shaders import scale_uniform
 
@@ -236,38 +235,19 @@ def draw_fullscreen(fragment: str, size: tuple[int, int], setup: Any = None) -> 
     quad into an RGBA32F target of ``size = (width, height)``; ``setup(program)`` may set
     uniforms and bind textures first. Returns ``(height, width, 4)`` float32, row 0 = the
     bottom row (pixel ``(x, y)`` has ``gl_FragCoord.xy = (x, y) + 0.5``)."""
-    width, height = size
     vertex = "#version 330 core\n" + scene_glsl("quad_vertex.glsl")
     program = link_program(vertex, fragment)
-    vao, fbo, color = (
-        int(GL.glGenVertexArrays(1)),
-        int(GL.glGenFramebuffers(1)),
-        int(GL.glGenRenderbuffers(1)),
-    )
-    out = np.empty((height, width, 4), np.float32)
+    vao = int(GL.glGenVertexArrays(1))
     try:
-        GL.glBindRenderbuffer(GL.GL_RENDERBUFFER, color)
-        GL.glRenderbufferStorage(GL.GL_RENDERBUFFER, GL.GL_RGBA32F, width, height)
-        GL.glBindFramebuffer(GL.GL_FRAMEBUFFER, fbo)
-        GL.glFramebufferRenderbuffer(
-            GL.GL_FRAMEBUFFER, GL.GL_COLOR_ATTACHMENT0, GL.GL_RENDERBUFFER, color
-        )
-        GL.glViewport(0, 0, width, height)
-        GL.glDisable(GL.GL_BLEND)
-        GL.glDisable(GL.GL_DEPTH_TEST)
-        GL.glUseProgram(program)
-        if setup is not None:
-            setup(program)
-        GL.glBindVertexArray(vao)
-        GL.glDrawArrays(GL.GL_TRIANGLE_STRIP, 0, 4)
-        GL.glPixelStorei(GL.GL_PACK_ALIGNMENT, 1)
-        GL_1_0.glReadPixels(
-            0, 0, width, height, GL.GL_RGBA, GL.GL_FLOAT, ctypes.c_void_p(out.ctypes.data)
-        )
+        with framebuffer(size):
+            GL.glDisable(GL.GL_BLEND)
+            GL.glDisable(GL.GL_DEPTH_TEST)
+            GL.glUseProgram(program)
+            if setup is not None:
+                setup(program)
+            GL.glBindVertexArray(vao)
+            GL.glDrawArrays(GL.GL_TRIANGLE_STRIP, 0, 4)
+            return read_pixels(size)
     finally:
-        GL.glBindFramebuffer(GL.GL_FRAMEBUFFER, 0)
-        GL.glDeleteFramebuffers(1, [fbo])
-        GL.glDeleteRenderbuffers(1, [color])
         GL.glDeleteVertexArrays(1, [vao])
         GL.glDeleteProgram(program)
-    return out

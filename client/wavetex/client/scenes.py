@@ -44,11 +44,11 @@ from wavetex.client.context import HeadlessContext
 from wavetex.client.scene_renderer import Shading, WavetexRenderer, scene_glsl
 from wavetex.client.textures import Textures, upload
 from wavetex.encoder import brdf
-from wavetex.encoder.container import Container, Manifest
+from wavetex.encoder.container import Container, Filter, Manifest
 from wavetex.encoder.readers import read_dataset
-from wavetex.shaders import Filter, sampler_source
+from wavetex.shaders import sampler_source
 
-SCENES = ("terrain", "volume", "brdf")
+SCENES = ("terrain", "volume", "brdf")  # the keys of BUILDERS
 BACKGROUND = (0.06, 0.07, 0.09, 1.0)
 AMBIENT = (0.12, 0.12, 0.14)
 # light direction = towards the light (world), color, intensity (pyrender units)
@@ -115,11 +115,18 @@ TexturesFor = Callable[[int], Textures]  # uploads the blobs' prefix down to a l
 
 
 @dataclass
-class _Built:
+class Built:
+    """A scene ready to draw: the pyrender ``scene``, the meshes the sampler shades,
+    the bytes of their vertex data and the scene's facts for the statistics."""
+
     scene: pyrender.Scene
     shaded: list[tuple[pyrender.Mesh, Shading]]
     mesh_bytes: int
     stats: dict[str, Any] = field(default_factory=dict)
+
+
+# builds a scene of a container with ``textures_for`` from :class:`SceneArgs`
+Builder = Callable[[Container, TexturesFor, SceneArgs], Built]
 
 
 def look_at(eye: Sequence[float], target: Sequence[float], up: Sequence[float]) -> NDArray:
@@ -304,7 +311,7 @@ def terrain_mesh(
             uv.astype(np.float32), faces.astype(np.uint32))  # fmt: skip
 
 
-def _terrain(container: Container, textures_for: TexturesFor, a: SceneArgs) -> _Built:
+def _terrain(container: Container, textures_for: TexturesFor, a: SceneArgs) -> Built:
     m = container.manifest
     if m.dims != 2:
         raise ValueError(f"the terrain scene drapes a 2D image container, not {m.dims}D")
@@ -327,7 +334,7 @@ def _terrain(container: Container, textures_for: TexturesFor, a: SceneArgs) -> _
     shading = Shading(_fragment(m, a.filter, scene_glsl("scene_terrain.glsl")), textures, uniforms)
     size = sum(x.nbytes for x in (positions, normals, uv, faces))
     ny = int(np.count_nonzero(uv[:, 0] == 0))
-    return _Built(scene, [(mesh, shading)], size, {"grid": [ny, len(uv) // ny]})
+    return Built(scene, [(mesh, shading)], size, {"grid": [ny, len(uv) // ny]})
 
 
 # ---- volume ----
@@ -417,7 +424,7 @@ def _volume_probe(box: NDArray, n: int = 9) -> tuple[NDArray, NDArray, NDArray]:
     return (u - 0.5) @ box.T, u, pairs
 
 
-def _volume(container: Container, textures_for: TexturesFor, a: SceneArgs) -> _Built:
+def _volume(container: Container, textures_for: TexturesFor, a: SceneArgs) -> Built:
     m = container.manifest
     if m.dims != 3:
         raise ValueError(f"the volume scene renders a 3D container, not {m.dims}D")
@@ -452,7 +459,7 @@ def _volume(container: Container, textures_for: TexturesFor, a: SceneArgs) -> _B
     fragment = _fragment(m, a.filter, scene_glsl("scene_volume.glsl"))
     shading = Shading(fragment, textures, uniforms, blend="premultiplied")
     stats = {"slices": a.slices, "slice_spacing": spacing, "window": [float(w) for w in window]}
-    return _Built(scene, [(mesh, shading)], positions.nbytes + faces.nbytes, stats)
+    return Built(scene, [(mesh, shading)], positions.nbytes + faces.nbytes, stats)
 
 
 # ---- brdf ----
@@ -476,7 +483,7 @@ def brdf_coords_source(kind_info: dict[str, Any]) -> str:
     return head + scene_glsl("scene_brdf_coords.glsl")
 
 
-def _brdf(container: Container, textures_for: TexturesFor, a: SceneArgs) -> _Built:
+def _brdf(container: Container, textures_for: TexturesFor, a: SceneArgs) -> Built:
     m = container.manifest
     info = m.extra.get("brdf")
     if info is None or len(info["axes"]) != m.dims or m.dims not in (3, 4):
@@ -505,10 +512,10 @@ def _brdf(container: Container, textures_for: TexturesFor, a: SceneArgs) -> _Bui
     parts = (brdf_coords_source(info), scene_glsl("scene_brdf.glsl"))
     shading = Shading(_fragment(m, a.filter, *parts), textures, uniforms, samples_per_fragment=2)
     stats = {"parameterization": info["parameterization"]}
-    return _Built(scene, [(mesh, shading)], positions.nbytes * 2 + faces.nbytes, stats)
+    return Built(scene, [(mesh, shading)], positions.nbytes * 2 + faces.nbytes, stats)
 
 
-_BUILDERS = {"terrain": _terrain, "volume": _volume, "brdf": _brdf}
+BUILDERS: dict[str, Builder] = {"terrain": _terrain, "volume": _volume, "brdf": _brdf}
 
 
 @contextlib.contextmanager
@@ -528,16 +535,32 @@ def _scene_args(args: Any) -> SceneArgs:
     return SceneArgs(**{k: v for k, v in given.items() if v is not None or k == "level"})
 
 
-def render(
-    scene: str, container: Container, args: Any = None
-) -> tuple[NDArray[np.uint8], dict[str, Any]]:
-    """Render ``scene`` (one of :data:`SCENES`) of ``container`` as ``(height, width, 4)``
-    uint8 RGBA (row 0 = top) with statistics: ``first_frame_ms`` (compiles shaders),
-    ``ms_per_frame`` (mean of ``args.frames`` more, readback included), ``fragments``
-    (that ran the sampler, per frame, from GL_SAMPLES_PASSED), ``samples_per_frame`` and
-    ``samples_per_second`` (``wt_sample`` calls; linear filtering walks ``2**n`` texels
-    each), ``bytes_uploaded`` (texture + mesh), ``texture_bytes``, plus per-scene facts.
-    ``args``: see :class:`SceneArgs`. Uses the current GL context, else a headless one."""
+@dataclass
+class Frames:
+    """What :func:`render_frames` drew and measured: the last ``color`` ``(H, W, 4)`` uint8
+    and linear ``depth`` ``(H, W)`` float32 (0: background; row 0 = top), the first
+    frame's seconds (it compiles and uploads) and each later frame's, the level and the
+    texture bytes uploaded, ``fragments`` and ``samples`` per frame (see :func:`render`),
+    the :class:`Built` scene's facts and mesh bytes, and its camera ``(camera, pose)``."""
+
+    color: NDArray[np.uint8]
+    depth: NDArray[np.float32]
+    first_seconds: float
+    seconds: list[float]
+    level: int
+    texture_bytes: int
+    fragments: int
+    samples: int
+    mesh_bytes: int
+    stats: dict[str, Any]
+    camera: tuple[pyrender.Camera, NDArray[np.float64]]
+
+
+def render_frames(scene: str, container: Container, args: Any = None) -> Frames:
+    """The frame loop of :func:`render` in the current GL context: build ``scene`` (one of
+    :data:`SCENES`), draw it once (compiling and uploading), then ``args.frames`` more,
+    each timed on its own (so that a benchmark can take medians), keeping the depth
+    buffer (for the terrain: the sample positions). ``args``: see :class:`SceneArgs`."""
     if scene not in SCENES:
         raise ValueError(f"unknown scene {scene!r} (one of {', '.join(SCENES)})")
     a = _scene_args(args if args is not None else SceneArgs())
@@ -549,46 +572,76 @@ def render(
         uploaded.append(upload(container, max_level=level))
         return uploaded[-1]
 
+    renderer = WavetexRenderer(a.width, a.height)
+    try:
+        built = BUILDERS[scene](container, textures_for, a)
+        for mesh, shading in built.shaded:
+            renderer.shade(mesh, shading)
+        flags = RenderFlags.OFFSCREEN | RenderFlags.RGBA
+        start = time.perf_counter()
+        color, depth = renderer.render(built.scene, flags)
+        first = time.perf_counter() - start
+        fragments, samples = renderer.take_fragments()
+        frames = max(int(a.frames), 0)
+        seconds = []
+        for _ in range(frames):
+            start = time.perf_counter()
+            color, depth = renderer.render(built.scene, flags)
+            seconds.append(time.perf_counter() - start)
+        if frames:
+            fragments, samples = (x // frames for x in renderer.take_fragments())
+        error = GL.glGetError()
+        if error != GL.GL_NO_ERROR:
+            raise RuntimeError(f"OpenGL error {error:#x} rendering {scene}")
+        camera = built.scene.main_camera_node
+        pose = built.scene.get_pose(camera)
+    finally:
+        renderer.delete()
+        for textures in uploaded:
+            textures.delete()
+    return Frames(
+        color=np.ascontiguousarray(color),
+        depth=np.asarray(depth, np.float32),
+        first_seconds=first,
+        seconds=seconds,
+        level=uploaded[0].max_level,
+        texture_bytes=sum(t.nbytes for t in uploaded),
+        fragments=int(fragments),
+        samples=int(samples),
+        mesh_bytes=built.mesh_bytes,
+        stats=built.stats,
+        camera=(camera.camera, pose),
+    )
+
+
+def render(
+    scene: str, container: Container, args: Any = None
+) -> tuple[NDArray[np.uint8], dict[str, Any]]:
+    """Render ``scene`` (one of :data:`SCENES`) of ``container`` as ``(height, width, 4)``
+    uint8 RGBA (row 0 = top) with statistics: ``first_frame_ms`` (compiles shaders),
+    ``ms_per_frame`` (mean of ``args.frames`` more, readback included), ``fragments``
+    (that ran the sampler, per frame, from GL_SAMPLES_PASSED), ``samples_per_frame`` and
+    ``samples_per_second`` (``wt_sample`` calls; linear filtering walks ``2**n`` texels
+    each), ``bytes_uploaded`` (texture + mesh), ``texture_bytes``, plus per-scene facts.
+    ``args``: see :class:`SceneArgs`. Uses the current GL context, else a headless one."""
+    a = _scene_args(args if args is not None else SceneArgs())
     with _context():
-        renderer = WavetexRenderer(a.width, a.height)
-        try:
-            built = _BUILDERS[scene](container, textures_for, a)
-            for mesh, shading in built.shaded:
-                renderer.shade(mesh, shading)
-            flags = RenderFlags.OFFSCREEN | RenderFlags.RGBA
-            start = time.perf_counter()
-            color, _ = renderer.render(built.scene, flags)
-            first = time.perf_counter() - start
-            fragments, samples = renderer.take_fragments()
-            frames = max(int(a.frames), 0)
-            start = time.perf_counter()
-            for _ in range(frames):
-                color, _ = renderer.render(built.scene, flags)
-            seconds = (time.perf_counter() - start) / frames if frames else first
-            if frames:
-                fragments, samples = (x // frames for x in renderer.take_fragments())
-            error = GL.glGetError()
-            if error != GL.GL_NO_ERROR:
-                raise RuntimeError(f"OpenGL error {error:#x} rendering {scene}")
-        finally:
-            renderer.delete()
-            for textures in uploaded:
-                textures.delete()
-    texture_bytes = sum(t.nbytes for t in uploaded)
+        f = render_frames(scene, container, a)
+    seconds = sum(f.seconds) / len(f.seconds) if f.seconds else f.first_seconds
     stats = {
         "scene": scene,
         "width": a.width,
         "height": a.height,
         "filter": a.filter,
-        "level": uploaded[0].max_level,
+        "level": f.level,
         "container_bytes": sum(spec.nbytes for spec in container.manifest.blobs.values()),
-        "first_frame_ms": 1e3 * first,
+        "first_frame_ms": 1e3 * f.first_seconds,
         "ms_per_frame": 1e3 * seconds,
-        "fragments": fragments,
-        "samples_per_frame": samples,
-        "samples_per_second": samples / seconds if seconds > 0 else 0.0,
-        "bytes_uploaded": texture_bytes + built.mesh_bytes,
-        "texture_bytes": texture_bytes,
-        **built.stats,
+        "fragments": f.fragments,
+        "samples_per_frame": f.samples,
+        "samples_per_second": f.samples / seconds if seconds > 0 else 0.0,
+        "bytes_uploaded": f.texture_bytes + f.mesh_bytes,
+        "texture_bytes": f.texture_bytes,
+        **f.stats,
     }
-    return np.ascontiguousarray(color), stats
+    return f.color, stats

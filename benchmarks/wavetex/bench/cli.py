@@ -2,42 +2,41 @@
 
     wavetex bench [--quick] [--data DIR] [--out DIR] [--only SECTION ...]
 
-The measuring lives in the benchmark scripts of a source checkout (``benchmarks/`` beside
-the package folders; an installed wheel has none and is refused in one line). Each
-section runs as its own process, one after the other, so that each is timed alone and a
-crash in one leaves the others standing:
+Each section is a module of this package, run as its own process (``python -m
+wavetex.bench.<module>``), one after the other, so that each is timed alone and a crash in
+one leaves the others standing:
 
 ==========  ======================  ====================================================
-section     script                  what
+section     module                  what
 ==========  ======================  ====================================================
-rd          bench_rd.py             PSNR against bits per texel: wavetex (f32/f16/u8,
+rd          wavetex.bench.rd        PSNR against bits per texel: wavetex (f32/f16/u8,
                                     ratio and threshold) against BC1/BC7/BC4, JPEG 2000,
                                     ZFP, SVD and downsampling
-speed       bench_speed.py          encode seconds and numpy/ONNX/GL samples per second
+speed       wavetex.bench.speed     encode seconds and numpy/ONNX/GL samples per second
                                     against the error, per threshold
-render      bench_render.py         ms per frame of the four scenes: all levels against
+render      wavetex.bench.render    ms per frame of the four scenes: all levels against
                                     the last 3, nearest against linear, early exit on/off
-table1      sampler.py              the paper's Table 1 on this renderer
-stream      bench_stream.py         bytes fetched and resident per view, against the
+table1      wavetex.bench.sampler   the paper's Table 1 on this renderer
+stream      wavetex.bench.stream    bytes fetched and resident per view, against the
                                     dataset and the bytes its samples touch
 ==========  ======================  ====================================================
 
 Output in ``--out`` (quick: a temporary folder unless given; full: benchmarks/results/
-bench): ``<section>.json`` from each script, ``bench.json`` (all of them, the machine and
-each section's wall time and status) and ``bench.md`` (the report), and the plots (PNG).
-A full run without ``--out`` also writes the plots to docs/images/bench/ and the report
-into docs/benchmarks.md (between its generated-part markers; the rest of that file is
-kept; benchmarks/bench_report.py writes both). ``--only`` reruns some sections and keeps
-the others' JSON from ``--out``.
+bench of the source checkout): ``<section>.json`` from each module, ``bench.json`` (all of
+them, the machine and each section's wall time and status) and ``bench.md`` (the report),
+and the plots (PNG). A full run without ``--out`` also writes the plots to
+docs/images/bench/ and the report into docs/benchmarks.md (between its generated-part
+markers; the rest of that file is kept; :mod:`wavetex.bench.report` writes both); those
+defaults, and the default ``--data`` (../shared/data beside the checkout), need a source
+checkout (an installed wheel is refused in one line). ``--only`` reruns some sections
+and keeps the others' JSON from ``--out``.
 Exit status: 0, 1 when a section failed (the report says which), 2 a user error.
 """
 
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import json
-import os
 import shutil
 import subprocess
 import sys
@@ -47,41 +46,42 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from wavetex.bench import probe, report
 from wavetex.encoder.cli import run_command
 from wavetex.encoder.errors import InputError
 
-# (name, script, title)
+# (name, module of wavetex.bench, title)
 SECTIONS = (
-    ("rd", "bench_rd.py", "Rate-distortion"),
-    ("speed", "bench_speed.py", "Time against error"),
-    ("render", "bench_render.py", "Rendering"),
-    ("table1", "sampler.py", "The paper's Table 1"),
-    ("stream", "bench_stream.py", "Streaming"),
+    ("rd", "rd", "Rate-distortion"),
+    ("speed", "speed", "Time against error"),
+    ("render", "render", "Rendering"),
+    ("table1", "sampler", "The paper's Table 1"),
+    ("stream", "stream", "Streaming"),
 )
-SCRIPTS = tuple(s[1] for s in SECTIONS)
 TIMEOUT = {"quick": 900, "full": 3600}
 
 
 def checkout() -> Path:
-    """The source checkout this package runs from (benchmarks/ beside client/)."""
-    root = Path(__file__).resolve().parents[3]
-    if not all((root / "benchmarks" / s).is_file() for s in (*SCRIPTS, "bench_report.py")):
+    """The source checkout this package runs from (benchmarks/wavetex/bench/ in it)."""
+    root = probe.CHECKOUT
+    if not (root / "pyproject.toml").is_file() or not (root / "benchmarks").is_dir():
         raise InputError(
-            f"wavetex bench runs the benchmark scripts of a source checkout, and {root} has "
-            "no benchmarks/: install from a clone (pip install -e .)"
+            f"wavetex bench writes into a source checkout by default, and {root} is none: "
+            "give --data and --out, or install from a clone (pip install -e .)"
         )
     return root
 
 
-def run_section(root: Path, name: str, script: str, out: Path, args: argparse.Namespace,
+def run_section(name: str, module: str, out: Path, args: argparse.Namespace,
                 work: Path) -> dict[str, Any]:  # fmt: skip
-    """Run one section's script: its status, wall time and (on failure) stderr's tail."""
-    cmd = [sys.executable, str(root / "benchmarks" / script), "--out", str(out)]
+    """Run one section's module: its status, wall time and (on failure) stderr's tail."""
+    module = f"wavetex.bench.{module}"
+    cmd = [sys.executable, "-m", module, "--out", str(out)]
     if args.quick:
         cmd.append("--quick")
-    if script != "sampler.py":
+    if module != "wavetex.bench.sampler":
         cmd += ["--data", str(args.data), "--work", str(work)]
-    print(f"wavetex bench: {name} ({script}) ...", file=sys.stderr, flush=True)
+    print(f"wavetex bench: {name} ({module}) ...", file=sys.stderr, flush=True)
     started = time.perf_counter()
     log = out / f"{name}.log"
     with open(log, "w") as f:
@@ -97,7 +97,7 @@ def run_section(root: Path, name: str, script: str, out: Path, args: argparse.Na
     tail = "" if ok else " | ".join(log.read_text(errors="replace").splitlines()[-8:])
     print(f"wavetex bench: {name} {'done' if ok else 'FAILED'} in {seconds:.0f} s",
           file=sys.stderr, flush=True)  # fmt: skip
-    return {"section": name, "script": script, "seconds": seconds, "ok": ok, "error": tail}
+    return {"section": name, "module": module, "seconds": seconds, "ok": ok, "error": tail}
 
 
 def load(out: Path, name: str) -> dict[str, Any] | None:
@@ -114,9 +114,9 @@ def bench_main(argv: Sequence[str]) -> int:
     args = p.parse_args(argv)
 
     def body() -> int:
-        root = checkout()
-        args.data = args.data or root.parent / "shared" / "data"
         docs = args.out is None and not args.quick
+        root = checkout() if docs or args.data is None else probe.CHECKOUT
+        args.data = args.data or root.parent / "shared" / "data"
         out = args.out or (
             Path(tempfile.mkdtemp(prefix="wavetex-bench-"))
             if args.quick
@@ -128,15 +128,14 @@ def bench_main(argv: Sequence[str]) -> int:
             out / "bench.json").exists() else {}  # fmt: skip
         runs = {r["section"]: r for r in previous.get("runs", [])}
         started = time.perf_counter()
-        load_start = " ".join(f"{v:.2f}" for v in os.getloadavg())
+        load_start = probe.load_average()
         work = Path(tempfile.mkdtemp(prefix="wavetex-bench-work-"))
         try:
-            for name, script, _ in SECTIONS:
+            for name, module, _ in SECTIONS:
                 if args.only is None or name in args.only:
-                    runs[name] = run_section(root, name, script, out, args, work)
+                    runs[name] = run_section(name, module, out, args, work)
         finally:
             shutil.rmtree(work, ignore_errors=True)
-        bench_report = report_module(root)
         res = {
             "meta": {
                 "mode": "quick" if args.quick else "full",
@@ -146,19 +145,19 @@ def bench_main(argv: Sequence[str]) -> int:
                 - started
                 + sum(r["seconds"] for n, r in runs.items() if args.only and n not in args.only),
                 "load_start": load_start,
-                "load_end": " ".join(f"{v:.2f}" for v in os.getloadavg()),
+                "load_end": probe.load_average(),
             },
             "runs": [runs[n] for n, _, _ in SECTIONS if n in runs],
             "sections": {n: load(out, n) for n, _, _ in SECTIONS},
         }
-        res["meta"].update(bench_report.machine_meta(res["sections"]))
-        figures = bench_report.plots(res, plots)
+        res["meta"].update(report.machine_meta(res["sections"]))
+        figures = report.plots(res, plots)
         res["plots"] = [str(f.relative_to(plots)) for f in figures]
         (out / "bench.json").write_text(json.dumps(res, indent=1) + "\n")
-        text = bench_report.markdown(res, plots, out)
+        text = report.markdown(res, plots, out)
         (out / "bench.md").write_text(text)
         if docs:
-            bench_report.update_docs(root / "docs" / "benchmarks.md", res, plots)
+            report.update_docs(root / "docs" / "benchmarks.md", res, plots)
         failed = [r["section"] for r in res["runs"] if not r["ok"]]
         print(f"wavetex bench: wrote {out / 'bench.md'}, {out / 'bench.json'} and "
               f"{len(figures)} plots in {plots}" + (f"; FAILED: {', '.join(failed)}" if failed
@@ -166,14 +165,3 @@ def bench_main(argv: Sequence[str]) -> int:
         return 1 if failed else 0
 
     return run_command(body)
-
-
-def report_module(root: Path) -> Any:
-    """benchmarks/bench_report.py of the checkout: the report and the plots."""
-    spec = importlib.util.spec_from_file_location(
-        "wavetex_bench_report", root / "benchmarks" / "bench_report.py"
-    )
-    assert spec and spec.loader
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module

@@ -12,7 +12,7 @@
 3. **Compressed transfer.** The bytes on the wire for every blob of the dataset, whole,
    with ``Accept-Encoding: zstd`` and ``gzip`` against identity.
 
-    .venv/bin/python benchmarks/service.py [--data ../shared/data] [--seconds 10]
+    .venv/bin/python -m wavetex.bench.service [--data ../shared/data] [--seconds 10]
         [--rounds 3] [--connections 16] [--no-upload] [--out benchmarks/results]
 
 Needs nginx and wrk on PATH (``apt-get install nginx-light wrk``). Writes service.md and
@@ -24,7 +24,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import re
 import shutil
 import socket
@@ -41,10 +40,11 @@ from typing import Any
 import httpx
 import numpy as np
 
+from wavetex.bench import probe
+from wavetex.bench.datasets import DEFAULT_DATA
+from wavetex.bench.harness import RESULTS
 from wavetex.client.api import LocalServer
 
-ROOT = Path(__file__).resolve().parents[1]
-DEFAULT_DATA = ROOT.parent / "shared" / "data"
 CHUNK = 64 * 1024
 NGINX_CONF = """
 worker_processes auto;
@@ -272,23 +272,12 @@ def compression(url: str, dataset: dict[str, Any]) -> list[dict[str, Any]]:
     return rows
 
 
-def machine() -> str:
-    cpu = "unknown CPU"
-    for line in Path("/proc/cpuinfo").read_text().splitlines():
-        if line.startswith("model name"):
-            cpu = line.split(":", 1)[1].strip()
-            break
-    mem = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 2**30
-    return f"{cpu}, {os.cpu_count()} cores, {mem:.1f} GiB RAM, Linux {platform.release()}"
-
-
-def versions() -> str:
+def tool_versions() -> str:
+    """nginx's, wrk's, uvicorn's and FastAPI's versions, in one line."""
     nginx = subprocess.run(["nginx", "-v"], capture_output=True, text=True).stderr.strip()
     wrk_v = subprocess.run(["wrk", "-v"], capture_output=True, text=True).stdout.split("\n")[0]
-    import fastapi
-    import uvicorn
-
-    return f"{nginx}; {wrk_v.strip()}; uvicorn {uvicorn.__version__}; fastapi {fastapi.__version__}"
+    packages = probe.versions(("uvicorn", "fastapi"))
+    return f"{nginx}; {wrk_v.strip()}; uvicorn {packages['uvicorn']}; fastapi {packages['fastapi']}"
 
 
 def report(result: dict[str, Any]) -> str:
@@ -363,6 +352,140 @@ def report(result: dict[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def publish_blobs(url: str, dataset_id: str, blobs: dict[str, Any], work: Path) -> Path:
+    """The dataset's blobs, as the server answers them, as plain files for nginx."""
+    files = work / "www"
+    files.mkdir()
+    for name in blobs:
+        (files / name).write_bytes(
+            httpx.get(
+                f"{url}/v1/datasets/{dataset_id}/blobs/{name}",
+                headers={"Accept-Encoding": "identity"},
+            ).content
+        )
+    for path in (work, files, *files.iterdir()):  # nginx's workers run as www-data
+        path.chmod(0o755)
+    return files
+
+
+def start_ceiling(work: Path, blob: Path) -> tuple[subprocess.Popen[bytes], str]:
+    """The ceiling app (``CEILING_APP``) on uvicorn, answering from ``blob``: (process, URL)."""
+    (work / "ceiling.py").write_text(CEILING_APP)
+    port = free_port()
+    process = subprocess.Popen(
+        [sys.executable, "-m", "uvicorn", "ceiling:app", "--app-dir", str(work),
+         "--port", str(port), "--log-level", "warning", "--no-access-log"],
+        env={**os.environ, "BLOB": str(blob)},
+    )  # fmt: skip
+    url = f"http://127.0.0.1:{port}"
+    deadline = time.monotonic() + 20
+    while True:
+        try:
+            httpx.get(url, headers={"Range": "bytes=0-1"}, timeout=1)
+            return process, url
+        except httpx.TransportError:
+            if time.monotonic() > deadline:
+                stop(process)
+                raise RuntimeError("the ceiling app did not start") from None
+            time.sleep(0.1)
+
+
+def check_answers(paths: dict[str, tuple[str, str]]) -> None:
+    """Fill nginx's cache (a miss answers 200), then every server answers the same range."""
+    base, path = paths["nginx cache + wavetex"]
+    assert httpx.get(f"{base}{path}").status_code == 200
+    for name, (base, path) in paths.items():
+        r = httpx.get(f"{base}{path}", headers={"Range": f"bytes={CHUNK}-{2 * CHUNK - 1}"})
+        assert r.status_code == 206 and len(r.content) == CHUNK, (name, r.status_code)
+
+
+def compare_ranges(url: str, args: argparse.Namespace, work: Path) -> dict[str, Any]:
+    """Parts 1 and 3: a dataset uploaded to ``url``, its largest blob read in ranges from
+    every server of ``SERVERS`` for ``args.rounds`` alternating rounds; every blob's bytes
+    on the wire per coding."""
+    source, params, label = dataset_source(args.data, work)
+    done = upload_and_wait(url, source, {**params, "filename": source.name})
+    if done["job"]["state"] != "done":
+        raise RuntimeError(f"encode failed: {done['job']}")
+    dataset_id = done["job"]["dataset_id"]
+    info = httpx.get(f"{url}/v1/datasets/{dataset_id}").json()
+    blobs = info["manifest"]["blobs"]
+    blob = max(blobs, key=lambda n: blobs[n]["nbytes"])
+    size = blobs[blob]["nbytes"]
+    files = publish_blobs(url, dataset_id, blobs, work)
+    processes: list[subprocess.Popen[bytes]] = []
+    try:
+        nginx, nginx_url, proxy_url = start_nginx(work, files, url)
+        processes.append(nginx)
+        ceiling, ceiling_url = start_ceiling(work, files / blob)
+        processes.append(ceiling)
+        blob_path = f"/v1/datasets/{dataset_id}/blobs/{blob}"
+        paths = {
+            "wavetex": (url, blob_path),
+            "nginx": (nginx_url, f"/{blob}"),
+            "ceiling": (ceiling_url, "/"),
+            "nginx cache + wavetex": (proxy_url, blob_path),
+        }
+        check_answers(paths)
+        ranges: dict[str, list[dict[str, Any]]] = {name: [] for name in paths}
+        for _ in range(args.rounds):
+            for name, (base, path) in paths.items():
+                ranges[name].append(wrk(base, path, size, args.seconds, args.connections, work))
+                print(name, ranges[name][-1], flush=True)
+    finally:
+        for process in processes:
+            stop(process)
+    medians = {
+        n: statistics.median(r["requests_per_second"] for r in rs) for n, rs in ranges.items()
+    }
+    return {
+        "dataset": label,
+        "blob": blob,
+        "blob_bytes": size,
+        "servers": SERVERS,
+        "ranges": ranges,
+        "ranges_ratio": medians["wavetex"] / medians["nginx"],
+        "compression": compression(url, info),
+    }
+
+
+def streamed_upload(server: LocalServer, work: Path) -> dict[str, Any]:
+    """Part 2: a 1 GiB raw volume streamed to ``server`` while its RSS is sampled."""
+    volume = work / "volume.raw"
+    with open(volume, "wb") as f:
+        rng = np.random.default_rng(1)
+        base = np.linspace(0, 200, 1024, dtype=np.float32)
+        for z in range(1024):  # a smooth ramp with noise: 1 MiB per slice
+            plane = base[None, :] + base[:, None] * 0.2 + z * 0.05
+            noise = rng.integers(0, 8, (1024, 1024))
+            f.write(np.clip(plane + noise, 0, 255).astype(np.uint8).tobytes())
+    assert server.process is not None
+    sampler = Sampler(server.process.pid)
+    before = rss_mib(server.process.pid)
+    sampler.start()
+    params = {"filename": "volume.raw", "kind": "volume", "shape": "1024,1024,1024",
+              "dtype": "uint8", "target_ratio": 6}  # fmt: skip
+    up = upload_and_wait(server.url, volume, params)
+    sampler.stop()
+    job = up["job"]
+    stats = {}
+    if job["state"] == "done":
+        stats = httpx.get(f"{server.url}/v1/datasets/{job['dataset_id']}").json()["stats"]
+    return {
+        "bytes": volume.stat().st_size,
+        "shape": "1024^3",
+        "rss_before_mib": before,
+        "rss_peak_mib": sampler.peak,
+        "worker_peak_mib": sampler.children_peak,
+        "upload_seconds": up["upload_seconds"],
+        "upload_mib_s": volume.stat().st_size / 2**20 / up["upload_seconds"],
+        "total_seconds": up["total_seconds"],
+        "state": job["state"] if job["state"] == "done" else f"failed: {job['error']}",
+        "ratio": f"{stats.get('ratio', float('nan')):.2f}",
+        "psnr": f"{stats.get('psnr', float('nan')):.2f}",
+    }
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--data", type=Path, default=DEFAULT_DATA)
@@ -370,166 +493,39 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--rounds", type=int, default=3)
     p.add_argument("--connections", type=int, default=16)
     p.add_argument("--no-upload", action="store_true", help="skip the 1 GiB upload")
-    p.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results")
+    p.add_argument("--out", type=Path, default=RESULTS)
     args = p.parse_args(argv)
     for tool in ("nginx", "wrk"):
         if shutil.which(tool) is None:
-            print(f"service.py needs {tool}: apt-get install nginx-light wrk", file=sys.stderr)
+            print(f"wavetex.bench.service needs {tool}: apt-get install nginx-light wrk",
+                  file=sys.stderr)  # fmt: skip
             return 2
     started = time.perf_counter()
-    commit = subprocess.run(
-        ["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True
-    ).stdout.strip()
+    given = argv if argv is not None else sys.argv[1:]
     result: dict[str, Any] = {
-        "machine": machine(),
-        "versions": versions(),
+        "machine": probe.machine(),
+        "versions": tool_versions(),
         "date": datetime.now().strftime("%Y-%m-%d %H:%M"),
-        "commit": commit,
-        "command": " ".join([".venv/bin/python benchmarks/service.py", *(argv or sys.argv[1:])]),
-        "load_start": " ".join(f"{v:.2f}" for v in os.getloadavg()),
+        "commit": probe.commit(),
+        "command": " ".join([".venv/bin/python -m wavetex.bench.service", *given]),
+        "load_start": probe.load_average(),
         "seconds": args.seconds,
         "rounds": args.rounds,
         "connections": args.connections,
     }
     with tempfile.TemporaryDirectory(prefix="wavetex-service-") as tmp:
         work = Path(tmp)
-        server = LocalServer(
-            work / "data",
-            work / "serve.log",
-            max_upload_bytes=str(2 << 30),
-            access_log="false",
-            max_samples=str(1 << 31),
-        ).start()
-        url = server.url
-        nginx = None
-        extra: list[subprocess.Popen[bytes]] = []
+        server = LocalServer(work / "data", work / "serve.log", max_upload_bytes=str(2 << 30),
+                             access_log="false", max_samples=str(1 << 31)).start()  # fmt: skip
         try:
-            source, params, label = dataset_source(args.data, work)
-            done = upload_and_wait(url, source, {**params, "filename": source.name})
-            if done["job"]["state"] != "done":
-                raise RuntimeError(f"encode failed: {done['job']}")
-            dataset_id = done["job"]["dataset_id"]
-            info = httpx.get(f"{url}/v1/datasets/{dataset_id}").json()
-            blobs = info["manifest"]["blobs"]
-            blob = max(blobs, key=lambda n: blobs[n]["nbytes"])
-            size = blobs[blob]["nbytes"]
-            files = work / "www"
-            files.mkdir()
-            for name in blobs:  # the same bytes, as plain files
-                (files / name).write_bytes(
-                    httpx.get(
-                        f"{url}/v1/datasets/{dataset_id}/blobs/{name}",
-                        headers={"Accept-Encoding": "identity"},
-                    ).content
-                )
-            for path in (work, files, *files.iterdir()):  # nginx's workers run as www-data
-                path.chmod(0o755)
-            nginx, nginx_url, proxy_url = start_nginx(work, files, url)
-            (work / "ceiling.py").write_text(CEILING_APP)
-            ceiling_port = free_port()
-            ceiling = subprocess.Popen(
-                [
-                    sys.executable,
-                    "-m",
-                    "uvicorn",
-                    "ceiling:app",
-                    "--app-dir",
-                    str(work),
-                    "--port",
-                    str(ceiling_port),
-                    "--log-level",
-                    "warning",
-                    "--no-access-log",
-                ],
-                env={**os.environ, "BLOB": str(files / blob)},
-            )
-            extra.append(ceiling)
-            result.update(dataset=label, blob=blob, blob_bytes=size, servers=SERVERS)
-            blob_path = f"/v1/datasets/{dataset_id}/blobs/{blob}"
-            paths = {
-                "wavetex": (url, blob_path),
-                "nginx": (nginx_url, f"/{blob}"),
-                "ceiling": (f"http://127.0.0.1:{ceiling_port}", "/"),
-                "nginx cache + wavetex": (proxy_url, blob_path),
-            }
-            deadline = time.monotonic() + 20
-            while True:  # the ceiling app up
-                try:
-                    httpx.get(paths["ceiling"][0], headers={"Range": "bytes=0-1"}, timeout=1)
-                    break
-                except httpx.TransportError:
-                    assert time.monotonic() < deadline, "the ceiling app did not start"
-                    time.sleep(0.1)
-            base, path = paths["nginx cache + wavetex"]  # fill the cache: a miss answers 200
-            assert httpx.get(f"{base}{path}").status_code == 200
-            for name, (base, path) in paths.items():  # answers agree before timing
-                r = httpx.get(f"{base}{path}", headers={"Range": f"bytes={CHUNK}-{2 * CHUNK - 1}"})
-                assert r.status_code == 206 and len(r.content) == CHUNK, (name, r.status_code)
-            ranges: dict[str, list[dict[str, Any]]] = {name: [] for name in paths}
-            for _ in range(args.rounds):
-                for name, (base, path) in paths.items():
-                    ranges[name].append(wrk(base, path, size, args.seconds, args.connections, work))
-                    print(name, ranges[name][-1], flush=True)
-            result["ranges"] = ranges
-            medians = {
-                n: statistics.median(r["requests_per_second"] for r in rs)
-                for n, rs in ranges.items()
-            }
-            result["ranges_ratio"] = medians["wavetex"] / medians["nginx"]
-            result["compression"] = compression(url, info)
-            stop(nginx)
-            nginx = None
-            for process in extra:
-                stop(process)
+            result.update(compare_ranges(server.url, args, work))
             if not args.no_upload:
-                volume = work / "volume.raw"
-                with open(volume, "wb") as f:
-                    rng = np.random.default_rng(1)
-                    base = np.linspace(0, 200, 1024, dtype=np.float32)
-                    for z in range(1024):  # a smooth ramp with noise: 1 MiB per slice
-                        plane = base[None, :] + base[:, None] * 0.2 + z * 0.05
-                        noise = rng.integers(0, 8, (1024, 1024))
-                        f.write(np.clip(plane + noise, 0, 255).astype(np.uint8).tobytes())
-                sampler = Sampler(server.process.pid)
-                before = rss_mib(server.process.pid)
-                sampler.start()
-                up = upload_and_wait(
-                    url,
-                    volume,
-                    {
-                        "filename": "volume.raw",
-                        "kind": "volume",
-                        "shape": "1024,1024,1024",
-                        "dtype": "uint8",
-                        "target_ratio": 6,
-                    },
-                )
-                sampler.stop()
-                job = up["job"]
-                stats = {}
-                if job["state"] == "done":
-                    stats = httpx.get(f"{url}/v1/datasets/{job['dataset_id']}").json()["stats"]
-                result["upload"] = {
-                    "bytes": volume.stat().st_size,
-                    "shape": "1024^3",
-                    "rss_before_mib": before,
-                    "rss_peak_mib": sampler.peak,
-                    "worker_peak_mib": sampler.children_peak,
-                    "upload_seconds": up["upload_seconds"],
-                    "upload_mib_s": volume.stat().st_size / 2**20 / up["upload_seconds"],
-                    "total_seconds": up["total_seconds"],
-                    "state": job["state"] if job["state"] == "done" else f"failed: {job['error']}",
-                    "ratio": f"{stats.get('ratio', float('nan')):.2f}",
-                    "psnr": f"{stats.get('psnr', float('nan')):.2f}",
-                }
+                result["upload"] = streamed_upload(server, work)
                 print(result["upload"], flush=True)
         finally:
-            for process in [nginx, *extra]:
-                if process is not None:
-                    stop(process)
             server.stop()
     result["wall_seconds"] = time.perf_counter() - started
-    result["load_end"] = " ".join(f"{v:.2f}" for v in os.getloadavg())
+    result["load_end"] = probe.load_average()
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "service.json").write_text(json.dumps(result, indent=1))
     (args.out / "service.md").write_text(report(result))

@@ -1,4 +1,5 @@
-"""benchmarks/sampler.py --quick runs and writes a complete, well-formed sampler.json / .md."""
+"""``python -m wavetex.bench.sampler --quick`` runs and writes a complete, well-formed
+sampler.json / .md."""
 
 from __future__ import annotations
 
@@ -12,15 +13,14 @@ import pytest
 
 from wavetex.client.context import HeadlessContext
 
-ROOT = Path(__file__).resolve().parents[2]
-
 
 @pytest.mark.gl
 def test_quick_run(gl: HeadlessContext, tmp_path: Path):  # gl: skipped without EGL
     r = subprocess.run(
         [
             sys.executable,
-            str(ROOT / "benchmarks" / "sampler.py"),
+            "-m",
+            "wavetex.bench.sampler",
             "--quick",
             "--out",
             str(tmp_path),

@@ -14,15 +14,14 @@ import numpy as np
 import pytest
 
 pytest.importorskip("onnxruntime")
-from wavetex.client.stress import (  # noqa: E402
+from wavetex.check.stress import (  # noqa: E402
     CASES,
     Result,
     refused_rows,
     run_case,
 )
-from wavetex.client.validate import check_points  # noqa: E402
+from wavetex.check.validate import check_points  # noqa: E402
 
-ROOT = Path(__file__).resolve().parents[2]
 pytestmark = pytest.mark.stress
 
 
@@ -87,7 +86,8 @@ def test_script_writes_the_table(tmp_path: Path):
     r = subprocess.run(
         [
             sys.executable,
-            str(ROOT / "benchmarks" / "stress.py"),
+            "-m",
+            "wavetex.bench.stress",
             "--quick",
             "--no-gl",
             "--points",
@@ -106,6 +106,6 @@ def test_script_writes_the_table(tmp_path: Path):
     assert r.returncode == 0, r.stderr
     text = (tmp_path / "stress.md").read_text()
     assert "| deep-1d-u8 |" in text and "| onnx linear |" in text and "**NO**" not in text
-    assert "benchmarks/stress.py --quick --no-gl" in text and "Commit: " in text
+    assert "wavetex.bench.stress --quick --no-gl" in text and "Commit: " in text
     record = json.loads((tmp_path / "stress.json").read_text())
     assert {r["case"] for r in record["rows"]} >= {"deep-1d-u8", "subnormal-f32"}

@@ -1,15 +1,15 @@
 """Every dataset in ../shared/data through the three decoders, against the float64 walk.
 
-    .venv/bin/python benchmarks/validate_shared.py [--data DIR] [--out DIR] [--points N]
-                                                    [--render-cap N] [--materials N] [--no-gl]
+    .venv/bin/python -m wavetex.bench.validate_shared [--data DIR] [--out DIR] [--points N]
+        [--render-cap N] [--materials N] [--no-gl]
 
-Each dataset (found as :mod:`benchmarks.shared_data` finds them) is encoded with the
+Each dataset (found as :mod:`wavetex.bench.shared_data` finds them) is encoded with the
 defaults into a temporary .wct, opened from the file, and checked as ``wavetex validate
 --render`` checks it, with both filters at the finest level: the numpy and the ONNX
 decoder at N random points, and a GLSL quad render (headless EGL, at most
 ``render-cap`` pixels a side; 3D and 4D: the slice through 0.5 of the leading axes)
 beside numpy, ONNX and float64 at its pixel centres. Each decoder is held to the
-per-point bound of docs/error_budget.md (:func:`wavetex.client.validate.reference_sample`),
+per-point bound of docs/error_budget.md (:func:`wavetex.check.reference.reference_sample`),
 and each pair of decoders to twice it (both within the bound of the same float64 value).
 Writes OUT/validate_shared.json and .md (default OUT: benchmarks/results): per dataset
 and decoder pair the max abs and rel difference, the bound, the worst difference / per-point
@@ -19,7 +19,6 @@ bound and pass. Exit status 1 when any pair fails or any dataset cannot be check
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import json
 import os
 import sys
@@ -30,8 +29,12 @@ from typing import Any
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-HERE = Path(__file__).resolve().parent
+from wavetex.bench import probe
+from wavetex.bench.datasets import DEFAULT_DATA
+from wavetex.bench.harness import RESULTS
+from wavetex.bench.shared_data import shared_datasets
+from wavetex.bench.stress import CODE
+
 FILTERS = ("nearest", "linear")
 PAIRS = (
     "numpy-float64",
@@ -43,18 +46,9 @@ PAIRS = (
 )
 
 
-def _sibling(name: str) -> Any:
-    """A module of benchmarks/ (a folder of scripts, not a package)."""
-    spec = importlib.util.spec_from_file_location(name, HERE / f"{name}.py")
-    assert spec and spec.loader
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
 def pair_rows(check: Any, where: str) -> list[dict[str, Any]]:
     """One record per decoder pair of ``check``: differences, bound, worst ratio, pass."""
-    from wavetex.client.validate import differences
+    from wavetex.check.validate import differences
 
     ref = check.reference
     values = {**check.values, "float64": ref.values}
@@ -87,7 +81,7 @@ def validate_dataset(
     source: str, tmp: str, points: int, cap: int, gl: bool, seed: int
 ) -> dict[str, Any]:
     """Encode ``source`` with the defaults, write and reopen it, and check every decoder."""
-    from wavetex.client.validate import check_points, check_render
+    from wavetex.check.validate import check_points, check_render
     from wavetex.encoder.container import Container
     from wavetex.encoder.encoding import encode_dataset
     from wavetex.encoder.readers import read_dataset
@@ -184,8 +178,8 @@ def markdown(record: dict[str, Any]) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--data", type=Path, default=ROOT.parent / "shared" / "data")
-    p.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results")
+    p.add_argument("--data", type=Path, default=DEFAULT_DATA)
+    p.add_argument("--out", type=Path, default=RESULTS)
     p.add_argument("--points", type=int, default=4000, help="random points per filter")
     p.add_argument("--render-cap", type=int, default=256, help="largest render side, pixels")
     p.add_argument("--materials", type=int, default=1000, help="BRDF materials to run")
@@ -193,11 +187,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--dataset", action="append", help="run only these labels")
     args = p.parse_args(argv)
 
-    shared, stress = _sibling("shared_data"), _sibling("stress")
     import onnxruntime  # noqa: F401  (the ONNX decoder is required here)
 
-    renderer = None if args.no_gl else stress._gl_renderer()
-    found = shared.datasets(args.data, args.materials)
+    renderer = None if args.no_gl else probe.egl_renderer()
+    found = shared_datasets(args.data, args.materials)
     if not found:
         p.error(f"no datasets under {args.data}")
     results, failed = [], []
@@ -233,12 +226,10 @@ def main(argv: list[str] | None = None) -> int:
     worst = {pair: found_worst[pair] for pair in PAIRS if pair in found_worst}
     given = argv if argv is not None else sys.argv[1:]
     record = {
-        "command": " ".join([".venv/bin/python benchmarks/validate_shared.py", *given]),
-        "machine": stress.machine(),
+        "command": " ".join([".venv/bin/python -m wavetex.bench.validate_shared", *given]),
+        "machine": probe.machine(),
         "date": time.strftime("%Y-%m-%d"),
-        "commit": stress._commit(
-            (*stress.CODE, "benchmarks/validate_shared.py", "benchmarks/shared_data.py")
-        ),
+        "commit": probe.commit(CODE),
         "glsl": f"headless EGL on {renderer}" if renderer else "not run (no EGL context)",
         "points": args.points,
         "render_cap": args.render_cap,

@@ -1,4 +1,5 @@
-"""benchmarks/encode.py --quick runs and writes a complete, well-formed encode.json / .md."""
+"""``python -m wavetex.bench.encode --quick`` runs and writes a complete, well-formed
+encode.json / .md."""
 
 from __future__ import annotations
 
@@ -6,13 +7,10 @@ import json
 import math
 import subprocess
 import sys
-from pathlib import Path
 
 import pytest
 
 from tests.conftest import SHARED_DATA
-
-ROOT = Path(__file__).resolve().parents[1]
 
 
 def _finite(*values: object) -> bool:
@@ -23,7 +21,7 @@ def _finite(*values: object) -> bool:
 def result(tmp_path_factory: pytest.TempPathFactory) -> dict:
     out = tmp_path_factory.mktemp("bench")
     r = subprocess.run(
-        [sys.executable, str(ROOT / "benchmarks" / "encode.py"), "--quick", "--out", str(out)],
+        [sys.executable, "-m", "wavetex.bench.encode", "--quick", "--out", str(out)],
         capture_output=True,
         text=True,
         timeout=300,

@@ -1,11 +1,12 @@
 """Rate-distortion: PSNR against bits per texel, wavetex against what a user would pick instead.
 
-    .venv/bin/python benchmarks/bench_rd.py --out DIR [--quick] [--data DIR] [--work DIR]
+    .venv/bin/python -m wavetex.bench.rd --out DIR [--quick] [--data DIR] [--work DIR]
 
-Every dataset of :func:`bench_common.datasets` (each kind of ../shared/data), one error
-function for every method (``encode.py``'s ``errors``: PSNR = 20 log10(peak / rms), peak =
-the dtype maximum for integer sources, max - min for float ones), bits per texel = 8 *
-stored bytes / spatial texels (all channels together):
+Every dataset of :func:`wavetex.bench.datasets.datasets` (each kind of ../shared/data), one
+error function for every method (the library's, :mod:`wavetex.encoder.metrics`: PSNR = 20
+log10(peak / rms), peak = the dtype maximum for integer sources, max - min for float
+ones), bits per texel = 8 * stored bytes / spatial texels (all channels together); the
+baselines are :mod:`wavetex.bench.baselines`:
 
 - wavetex, at the bits per texel ``BPT[kind]`` (``target_ratio`` = source bits / target)
   in the encoder's default quantization (u8 for integer sources, f16 for float ones) on
@@ -21,9 +22,9 @@ stored bytes / spatial texels (all channels together):
 - BRDFs: a separable rank-k SVD per channel (rows: the first two table axes, columns the
   rest; factors stored as float16), k the largest whose bytes fit each wavetex point;
 - every kind: box-filtered downsampling to the largest grid whose texels fit each wavetex
-  point's bytes, then linear interpolation back up (``encode.py``'s ``downsample`` and
-  ``resize``; texels in the source dtype, float sources as float16, as a GPU would hold
-  them), the paper's baseline.
+  point's bytes, then linear interpolation back up (``downsample`` and ``resize``;
+  texels in the source dtype, float sources as float16, as a GPU would hold them), the
+  paper's baseline.
 
 ``random_access`` marks what a shader can sample per texel (wavetex, BC, downsampling, SVD;
 ZFP fixed-rate per 4^d block); JPEG 2000 and ZFP fixed-accuracy are wire formats only.
@@ -32,16 +33,18 @@ Writes OUT/rd.json.
 
 from __future__ import annotations
 
-import math
-import os
 import sys
 import tempfile
 import time
+from pathlib import Path
 from typing import Any
 
-import bench_common as bc  # benchmarks/ is the script's folder, first on sys.path
 import numpy as np
 from numpy.typing import NDArray
+
+from wavetex.bench import baselines, harness
+from wavetex.bench.datasets import Item, datasets
+from wavetex.encoder.metrics import peak_value
 
 BPT = {  # bits per texel targets
     "photo": (8.0, 4.0, 2.0, 1.0, 0.5),
@@ -58,7 +61,7 @@ def default_quant(a: NDArray) -> str:
     return "u8" if np.issubdtype(a.dtype, np.integer) else "f16"
 
 
-def _row(item: bc.Item, method: str, setting: str, nbytes: int, rec: NDArray, sec: float,
+def _row(item: Item, method: str, setting: str, nbytes: int, rec: NDArray, sec: float,
          random_access: bool, **extra: Any) -> dict[str, Any]:  # fmt: skip
     a = item.data
     return {
@@ -69,22 +72,22 @@ def _row(item: bc.Item, method: str, setting: str, nbytes: int, rec: NDArray, se
         "bytes": int(nbytes),
         "bits_per_texel": 8 * nbytes / item.texels,
         "ratio": a.nbytes / nbytes,
-        **bc.enc().errors(a, rec, bc.enc().peak_of(a)),
+        **harness.errors(a, rec),
         "encode_seconds": sec,
         "random_access": random_access,
         **extra,
     }
 
 
-def wavetex_row(item: bc.Item, quant: str, strategy: str, value: float) -> dict[str, Any] | None:
+def wavetex_row(item: Item, quant: str, strategy: str, value: float) -> dict[str, Any] | None:
     from wavetex.encoder.decoder import decode
     from wavetex.encoder.errors import TargetError
 
     key = "target_ratio" if strategy == "ratio" else "threshold"
     try:
-        encoded, sec = bc.encode_item(item, quant=quant, **{key: value})
+        encoded, sec = harness.encode_item(item, quant=quant, **{key: value})
     except TargetError as exc:
-        bc.log(f"  wavetex {quant} {strategy} {value:g}: {exc}")
+        harness.log(f"  wavetex {quant} {strategy} {value:g}: {exc}")
         return None
     m = encoded.manifest
     rec = decode(encoded.container())
@@ -97,7 +100,7 @@ def wavetex_row(item: bc.Item, quant: str, strategy: str, value: float) -> dict[
     )  # fmt: skip
 
 
-def wavetex_rows(item: bc.Item, full: bool) -> list[dict[str, Any]]:
+def wavetex_rows(item: Item, full: bool) -> list[dict[str, Any]]:
     """The default quantization's ratio sweep; with ``full`` every quantization, both
     strategies (thresholds: those the default's ratio sweep chose)."""
     default = default_quant(item.data)
@@ -113,7 +116,7 @@ def wavetex_rows(item: bc.Item, full: bool) -> list[dict[str, Any]]:
     return rows
 
 
-def budgets(rows: list[dict[str, Any]], item: bc.Item) -> list[int]:
+def budgets(rows: list[dict[str, Any]], item: Item) -> list[int]:
     """The bytes of the default quantization's ratio points: what the baselines get."""
     default = default_quant(item.data)
     return [
@@ -123,17 +126,16 @@ def budgets(rows: list[dict[str, Any]], item: bc.Item) -> list[int]:
     ]
 
 
-def downsample_rows(item: bc.Item, sizes: list[int]) -> list[dict[str, Any]]:
-    e = bc.enc()
+def downsample_rows(item: Item, sizes: list[int]) -> list[dict[str, Any]]:
     a = item.data
     stored = a if np.issubdtype(a.dtype, np.integer) else a.astype(np.float16)
     name = {2: "bilinear", 3: "trilinear", 4: "quadrilinear"}[a.ndim - 1]
     rows = []
     for budget in sizes:
         t = time.perf_counter()
-        small = e.downsample(stored, budget)
+        small = baselines.downsample(stored, budget)
         sec = time.perf_counter() - t
-        rec = e.resize(small, a.shape[:-1], "linear")
+        rec = baselines.resize(small, a.shape[:-1], "linear")
         shape = "x".join(map(str, small.shape[:-1]))
         rows.append(
             _row(
@@ -150,95 +152,48 @@ def downsample_rows(item: bc.Item, sizes: list[int]) -> list[dict[str, Any]]:
     return rows
 
 
-def bc_rows(item: bc.Item) -> list[dict[str, Any]]:
-    e = bc.enc()
+def bc_rows(item: Item) -> list[dict[str, Any]]:
     rows = []
     for fmt in ("bc1", "bc7"):
         t = time.perf_counter()
-        blocks = e.bc_encode(item.data, fmt)
+        blocks = baselines.bc_encode(item.data, fmt)
         sec = time.perf_counter() - t
-        rec = e.bc_decode(blocks, fmt, *item.data.shape[:2])
+        rec = baselines.bc_decode(blocks, fmt, *item.data.shape[:2])
         rows.append(_row(item, fmt.upper(), "etcpak default", len(blocks), rec, sec, True))
     return rows
 
 
-def _pad4(x: NDArray) -> NDArray:
-    """Edge-pad the last two axes to multiples of 4 (BC blocks)."""
-    pad = [(0, 0)] * (x.ndim - 2) + [(0, -n % 4) for n in x.shape[-2:]]
-    return np.pad(x, pad, mode="edge")
-
-
-def bc4_rows(item: bc.Item) -> list[dict[str, Any]]:
+def bc4_rows(item: Item) -> list[dict[str, Any]]:
     """BC4 of the value range scaled to 8 bits; volumes slice by slice along axis 0."""
-    import etcpak
-    import texture2ddecoder
-
     a = item.data[..., 0]
-    lo, hi = float(a.min()), float(a.max())
-    span = hi - lo or 1.0
     t = time.perf_counter()
-    v8 = np.rint((a.astype(np.float64) - lo) / span * 255).astype(np.uint8)
-    slices = v8[None] if a.ndim == 2 else v8
-    padded = _pad4(slices)
-    h, w = padded.shape[-2:]
-    blocks = []
-    for s in padded:
-        rgba = np.zeros((h, w, 4), np.uint8)
-        rgba[..., 0] = s
-        blocks.append(etcpak.compress_bc4(rgba.tobytes(), w, h))
+    blocks = baselines.bc4_encode(a)
     sec = time.perf_counter() - t
-    dec = np.stack(
-        [
-            np.frombuffer(texture2ddecoder.decode_bc4(b, w, h), np.uint8).reshape(h, w, 4)[..., 2]
-            for b in blocks
-        ]  # fmt: skip
-    )[:, : a.shape[-2], : a.shape[-1]]
-    rec = (lo + dec.astype(np.float32) / 255 * span).reshape(a.shape)[..., None]
+    rec = baselines.bc4_decode(blocks)[..., None]
     setting = "etcpak, range scaled to 8 bits" + (", per slice" if a.ndim == 3 else "")
-    return [_row(item, "BC4", setting, sum(map(len, blocks)), rec, sec, True)]
+    return [_row(item, "BC4", setting, blocks.nbytes, rec, sec, True)]
 
 
-def j2k_rows(item: bc.Item) -> list[dict[str, Any]]:
+def j2k_rows(item: Item) -> list[dict[str, Any]]:
     """JPEG 2000 at the kind's bits per texel (``cratios`` over the raw bit depth)."""
-    import glymur
-
     a = item.data
-    offset = 0
-    if a.dtype == np.uint8:
-        pixels, depth = a, 8
-    else:  # 16-bit DEM: OpenJPEG writes unsigned, so offset by the minimum
-        offset = int(a.min())
-        pixels, depth = (a.astype(np.int64) - offset).astype(np.uint16), 16
-    pixels = pixels[..., 0] if pixels.shape[-1] == 1 else pixels
+    pixels, depth, offset = baselines.jpeg2000_pixels(a)
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for bpt in BPT[item.kind]:
             ratio = depth * a.shape[-1] / bpt
-            path = os.path.join(tmp, f"x{bpt}.jp2")
+            path = Path(tmp) / f"x{bpt}.jp2"
             t = time.perf_counter()
-            glymur.Jp2k(path, data=pixels, cratios=[ratio], irreversible=True)
+            nbytes = baselines.jpeg2000_encode(pixels, path, ratio)
             sec = time.perf_counter() - t
-            rec = glymur.Jp2k(path)[:].astype(np.float64) + offset
-            rec = rec.reshape(a.shape)
-            rows.append(
-                _row(
-                    item,
-                    "JPEG 2000",
-                    f"9/7, cratio {ratio:.4g}",
-                    os.path.getsize(path),
-                    rec,
-                    sec,
-                    False,
-                )  # fmt: skip
-            )
+            rec = (baselines.jpeg2000_decode(path).astype(np.float64) + offset).reshape(a.shape)
+            setting = f"9/7, cratio {ratio:.4g}"
+            rows.append(_row(item, "JPEG 2000", setting, nbytes, rec, sec, False))
     return rows
 
 
-def zfp_rows(item: bc.Item) -> list[dict[str, Any]]:
-    import zfpy
-
+def zfp_rows(item: Item) -> list[dict[str, Any]]:
     a = item.data
-    chans = [np.ascontiguousarray(a[..., c], np.float32) for c in range(a.shape[-1])]
     span = float(a.max()) - float(a.min()) or 1.0
     rows = []
     # zfpy aborts the process below about 9 bits per 4^d block (a float's sign and
@@ -248,65 +203,34 @@ def zfp_rows(item: bc.Item) -> list[dict[str, Any]]:
     settings += [("tolerance", span * 2.0**-k) for k in TOLERANCE_EXPONENTS]
     for mode, value in settings:
         t = time.perf_counter()
-        streams = [zfpy.compress_numpy(x, **{mode: value}) for x in chans]
+        streams = baselines.zfp_encode(a, **{mode: value})
         sec = time.perf_counter() - t
-        rec = np.stack([zfpy.decompress_numpy(s) for s in streams], axis=-1)
+        rec = baselines.zfp_decode(streams)
         method = "ZFP fixed-rate" if mode == "rate" else "ZFP fixed-accuracy"
-        unit = "bits/value" if mode == "rate" else ""
-        rows.append(
-            _row(
-                item,
-                method,
-                f"{mode} {value:.4g} {unit}".strip(),
-                sum(map(len, streams)),
-                rec,
-                sec,
-                mode == "rate",
-            )  # fmt: skip
-        )
+        setting = f"{mode} {value:.4g} {'bits/value' if mode == 'rate' else ''}".strip()
+        rows.append(_row(item, method, setting, sum(map(len, streams)), rec, sec, mode == "rate"))
     return rows
 
 
-def svd_rows(item: bc.Item, sizes: list[int]) -> list[dict[str, Any]]:
+def svd_rows(item: Item, sizes: list[int]) -> list[dict[str, Any]]:
     """Rank-k separable approximations at each budget: per channel ``M (rows, cols)`` =
     the table with the first two axes as rows; ``U sqrt(S)`` and ``V sqrt(S)`` in float16."""
     a = item.data
-    rows_n = math.prod(a.shape[:2])
-    cols_n = math.prod(a.shape[2:-1])
     t = time.perf_counter()
-    factors = []
-    for c in range(a.shape[-1]):
-        u, s, vt = np.linalg.svd(a[..., c].reshape(rows_n, cols_n).astype(np.float64), False)
-        factors.append((u * np.sqrt(s), vt.T * np.sqrt(s)))
+    factors = baselines.svd_factors(a)
     svd_sec = time.perf_counter() - t
+    rows_n, cols_n = factors[0][0].shape[0], factors[0][1].shape[0]
     per_rank = (rows_n + cols_n) * 2 * a.shape[-1]
     out = []
     for budget in sizes:
         k = min(max(budget // per_rank, 1), min(rows_n, cols_n))
-        rec = np.stack(
-            [
-                (u[:, :k].astype(np.float16).astype(np.float32)
-                 @ v[:, :k].astype(np.float16).astype(np.float32).T).reshape(a.shape[:-1])
-                for u, v in factors
-            ],
-            axis=-1,
-        )  # fmt: skip
-        out.append(
-            _row(
-                item,
-                "SVD rank-k",
-                f"rank {k} ({rows_n}x{cols_n} per channel, float16)",
-                k * per_rank,
-                rec,
-                svd_sec,
-                True,
-                rank=int(k),
-            )  # fmt: skip
-        )
+        rec = baselines.svd_reconstruct(factors, k, a.shape[:-1])
+        setting = f"rank {k} ({rows_n}x{cols_n} per channel, float16)"
+        out.append(_row(item, "SVD rank-k", setting, k * per_rank, rec, svd_sec, True, rank=int(k)))
     return out
 
 
-def rows_for(item: bc.Item, full: bool) -> list[dict[str, Any]]:
+def rows_for(item: Item, full: bool) -> list[dict[str, Any]]:
     rows = wavetex_rows(item, full)
     sizes = budgets(rows, item)
     rows += downsample_rows(item, sizes)
@@ -324,19 +248,19 @@ def rows_for(item: bc.Item, full: bool) -> list[dict[str, Any]]:
 
 
 def main() -> int:
-    args = bc.arguments(__doc__.splitlines()[0])
-    items = bc.datasets(args.data, args.quick)
+    args = harness.arguments(__doc__.splitlines()[0])
+    items = datasets(args.data, args.quick)
     seen: set[str] = set()
     rows: list[dict[str, Any]] = []
-    datasets = []
+    described = []
     for item in items:
         full = item.kind not in seen  # the first of each kind: the whole grid
         seen.add(item.kind)
         t = time.perf_counter()
         grid = "full grid" if full else "default quant"
-        bc.log(f"rd: {item.name} {item.data.shape} {item.data.dtype} ({grid})")
+        harness.log(f"rd: {item.name} {item.data.shape} {item.data.dtype} ({grid})")
         rows += rows_for(item, full)
-        datasets.append(
+        described.append(
             {
                 "dataset": item.name,
                 "kind": item.kind,
@@ -344,15 +268,15 @@ def main() -> int:
                 "channels": item.data.shape[-1],
                 "dtype": item.data.dtype.name,
                 "source_bytes": item.data.nbytes,
-                "peak": bc.enc().peak_of(item.data),
+                "peak": peak_value(item.data.dtype, item.data),
                 "note": item.note,
                 "full_grid": full,
                 "seconds": time.perf_counter() - t,
             }
         )
     res = {
-        "meta": bc.meta(args.quick, args.data, bpt_targets=BPT),
-        "datasets": datasets,
+        "meta": harness.meta(args.quick, args.data, bpt_targets=BPT),
+        "datasets": described,
         "rows": rows,
         "notes": [
             "The full wavetex grid (f32, f16, u8 x target ratio, threshold) runs on the first "
@@ -366,7 +290,7 @@ def main() -> int:
             "and the DEM only.",
         ],
     }
-    bc.finish(args.out, "rd", res)
+    harness.finish(args.out, "rd", res)
     return 0
 
 

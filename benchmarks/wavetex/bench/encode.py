@@ -1,10 +1,11 @@
 """Encoder benchmark: wavetex against GPU block compression, downsampling, ZFP and pywavelets.
 
-    .venv/bin/python benchmarks/encode.py [--quick] [--data DIR] [--out DIR] [--no-large]
+    .venv/bin/python -m wavetex.bench.encode [--quick] [--data DIR] [--out DIR] [--no-large]
 
 Measured side by side in one run, on the same pixels, with one error function for every
-method (PSNR = 20 log10(peak / rms); peak = dtype maximum for integer sources, max - min for
-float sources; the error of each method is computed here from its decoded array):
+method (the library's, :mod:`wavetex.encoder.metrics`: PSNR = 20 log10(peak / rms); peak =
+dtype maximum for integer sources, max - min for float sources; the error of each method
+is computed here from its decoded array):
 
 - Quality vs baselines, per dataset and setting: GPU bytes, bits per texel, ratio (source
   bytes / GPU bytes), PSNR, max error, encode seconds (one run) and peak memory (RSS added
@@ -23,11 +24,11 @@ float sources; the error of each method is computed here from its decoded array)
   ``sample`` throughput (nearest and linear) on a 14-level 2D RGB tree (a photo beside its
   mirror image, 3456x9216; in quick mode a 512^2 crop, fewer levels).
 
-Downsampling baseline (own numpy code, not OpenImageIO): box/area filter with exact
-fractional overlaps to the largest size whose texels (source dtype) fit the wavetex bytes,
-rounded to the source dtype as a texture would store it, then linear interpolation back up
-with texel-centre alignment and edge clamping (GL_LINEAR). Texel bytes count 3 per RGB
-texel (no padding to RGBA), which favours the baseline.
+Downsampling baseline (:mod:`wavetex.bench.baselines`, own numpy code, not OpenImageIO):
+box/area filter with exact fractional overlaps to the largest size whose texels (source
+dtype) fit the wavetex bytes, rounded to the source dtype as a texture would store it, then
+linear interpolation back up with texel-centre alignment and edge clamping (GL_LINEAR).
+Texel bytes count 3 per RGB texel (no padding to RGBA), which favours the baseline.
 
 ``--quick`` uses crops (a 512^2 photo, 64^3 volumes) and small synthetic data, writes to a
 temporary folder unless ``--out``, and finishes in seconds; the targets that name a size are
@@ -38,201 +39,42 @@ Writes OUT/encode.json and OUT/encode.md (default OUT: benchmarks/results).
 from __future__ import annotations
 
 import argparse
-import gc
-import importlib.metadata
 import json
 import math
-import os
-import platform
 import resource
 import statistics
 import subprocess
 import sys
 import tempfile
 import time
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-import etcpak
 import numpy as np
-import pywt
-import texture2ddecoder
-import zfpy
 from numpy.typing import NDArray
 
-from wavetex.encoder.container import nodes_through
+from wavetex.bench import probe
+from wavetex.bench.baselines import (
+    bc_decode,
+    bc_encode,
+    downsample,
+    pywt_reconstruct,
+    pywt_threshold,
+    resize,
+    zfp_decode,
+    zfp_encode,
+    zfp_rate,
+)
+from wavetex.bench.datasets import DEFAULT_DATA, fit, smooth_noise
+from wavetex.bench.harness import RESULTS, STARTED, errors, log, measure, proc_status
 from wavetex.encoder.decoder import TreeReader, decode, sample
 from wavetex.encoder.encoding import Encoded, EncodeOptions, encode
 from wavetex.encoder.readers import read_dataset
 
-ROOT = Path(__file__).resolve().parents[1]
-DEFAULT_DATA = ROOT.parent / "shared" / "data"
 REPEATS = 3
 MIB = 1 << 20
 PHOTO_RATIOS = (3.0, 6.0, 12.0, 18.0)
 VOLUME_RATIO = 23.0
-STARTED = time.perf_counter()
-
-
-def log(msg: str) -> None:
-    print(f"[{time.perf_counter() - STARTED:7.1f} s] {msg}", file=sys.stderr, flush=True)
-
-
-# --- measuring --------------------------------------------------------------------------------
-
-
-def peak_of(data: NDArray) -> float:
-    """PSNR peak: the dtype maximum for integers, max - min for floats."""
-    if np.issubdtype(data.dtype, np.integer):
-        return float(np.iinfo(data.dtype).max)
-    return float(np.max(data) - np.min(data)) or 1.0
-
-
-def errors(src: NDArray, rec: NDArray, peak: float, chunk: int = 1 << 22) -> dict[str, Any]:
-    """rms, psnr (None: exact) and max_abs_error of ``rec`` against ``src``, in float64."""
-    s, r = src.reshape(-1), rec.reshape(-1)
-    sq = worst = 0.0
-    for i in range(0, s.size, chunk):
-        d = r[i : i + chunk].astype(np.float64) - s[i : i + chunk]
-        sq += float(d @ d)
-        worst = max(worst, float(np.abs(d).max(initial=0.0)))
-    rms = math.sqrt(sq / max(s.size, 1))
-    psnr = None if rms == 0 else 20 * math.log10(peak / rms)
-    return {"rms": rms, "psnr": psnr, "max_abs_error": worst}
-
-
-def _proc_status() -> dict[str, int]:
-    try:
-        with open("/proc/self/status") as f:
-            return {
-                k: int(v.split()[0]) * 1024
-                for k, v in (ln.split(":", 1) for ln in f)
-                if k in ("VmRSS", "VmHWM")
-            }
-    except OSError:
-        return {}
-
-
-def _reset_peak() -> bool:
-    try:
-        with open("/proc/self/clear_refs", "w") as f:
-            f.write("5")  # resets VmHWM to the current RSS (Linux)
-        return True
-    except OSError:
-        return False
-
-
-def measure(fn: Callable[[], Any], repeats: int = 1) -> tuple[Any, float, dict[str, int | None]]:
-    """Run ``fn`` ``repeats`` times: (last result, median seconds, memory), memory = RSS before,
-    the peak RSS during the runs (VmHWM, reset first) and the peak minus RSS before."""
-    times: list[float] = []
-    peak, before, result = 0, None, None
-    for _ in range(repeats):
-        result = None
-        gc.collect()
-        ok = _reset_peak()
-        before = _proc_status().get("VmRSS") if before is None else before
-        t = time.perf_counter()
-        result = fn()
-        times.append(time.perf_counter() - t)
-        peak = max(peak, (_proc_status().get("VmHWM") or 0) if ok else 0)
-    mem = {
-        "rss_before": before,
-        "peak": peak or None,
-        "extra": peak - (before or 0) if peak else None,
-    }
-    return result, statistics.median(times), mem
-
-
-# --- resampling (own numpy: area filter down, linear up) -------------------------------------
-
-
-def taps_linear(
-    n_in: int, n_out: int, smoothstep: bool = False
-) -> tuple[NDArray[np.int64], NDArray[np.float32]]:
-    """Two taps per output texel, texel centres aligned, edges clamped (GL_LINEAR); with
-    ``smoothstep`` the weights are f^2 (3 - 2f) instead of f (for the synthetic data)."""
-    x = np.clip((np.arange(n_out) + 0.5) * (n_in / n_out) - 0.5, 0, n_in - 1)
-    lo = np.floor(x).astype(np.int64)
-    f = (x - lo).astype(np.float32)
-    f = f * f * (3 - 2 * f) if smoothstep else f
-    return np.stack([lo, np.minimum(lo + 1, n_in - 1)], 1), np.stack([1 - f, f], 1)
-
-
-def taps_area(n_in: int, n_out: int) -> tuple[NDArray[np.int64], NDArray[np.float32]]:
-    s = n_in / n_out
-    a = np.arange(n_out) * s
-    j = np.floor(a).astype(np.int64)[:, None] + np.arange(math.ceil(s) + 1)[None, :]
-    w = np.clip(np.minimum(j + 1, a[:, None] + s) - np.maximum(j, a[:, None]), 0, None) / s
-    return np.minimum(j, n_in - 1), w.astype(np.float32)
-
-
-def resample_axis(a: NDArray, axis: int, taps: tuple[NDArray, NDArray]) -> NDArray[np.float32]:
-    idx, w = taps
-    shape = [1] * a.ndim
-    shape[axis] = -1
-    out = np.take(a, idx[:, 0], axis=axis) * w[:, 0].reshape(shape)
-    for k in range(1, idx.shape[1]):
-        out += np.take(a, idx[:, k], axis=axis) * w[:, k].reshape(shape)
-    return out
-
-
-def resize(a: NDArray, shape: tuple[int, ...], kind: str) -> NDArray[np.float32]:
-    """``a`` (*spatial, C) to spatial ``shape``, separably: ``kind`` "area", "linear" or
-    "smoothstep"."""
-    out = np.asarray(a, np.float32)
-    for axis, (n, m) in enumerate(zip(a.shape, shape, strict=False)):
-        if n != m:
-            taps = taps_area(n, m) if kind == "area" else taps_linear(n, m, kind == "smoothstep")
-            out = resample_axis(out, axis, taps)
-    return out
-
-
-def to_dtype(values: NDArray, dtype: np.dtype) -> NDArray:
-    if np.issubdtype(dtype, np.integer):
-        info = np.iinfo(dtype)
-        return np.clip(np.rint(values), info.min, info.max).astype(dtype)
-    return values.astype(dtype)
-
-
-# --- data -------------------------------------------------------------------------------------
-
-
-def smooth_noise(shape: tuple[int, ...], channels: int, seed: int = 0) -> NDArray[np.uint8]:
-    """uint8 smooth noise: octaves of random grids (amplitude ~ size^-0.75) summed at 1/8 of
-    ``shape``, then upsampled in slabs (so the float field is never full size); smoothstep
-    interpolation throughout, so that the data is not the linear baseline's own output."""
-    rng = np.random.default_rng(seed)
-    coarse = tuple(max(2, s // 8) for s in shape)
-    field = np.zeros((*coarse, channels), np.float32)
-    g = 2
-    while g <= max(coarse):
-        grid = rng.standard_normal((*(min(g, c) + 1 for c in coarse), channels))
-        field += resize(grid.astype(np.float32), coarse, "smoothstep") * np.float32(g**-0.75)
-        g *= 2
-    field -= field.min()
-    field *= np.float32(255 / max(float(field.max()), 1e-6))
-    out = np.empty((*shape, channels), np.uint8)
-    rows = taps_linear(coarse[0], shape[0], smoothstep=True)
-    step = max(1, (1 << 24) // (math.prod(shape[1:]) * channels))
-    for r in range(0, shape[0], step):
-        slab = resample_axis(field, 0, (rows[0][r : r + step], rows[1][r : r + step]))
-        out[r : r + step] = to_dtype(
-            resize(slab, slab.shape[:1] + shape[1:], "smoothstep"), out.dtype
-        )
-    return out
-
-
-def fit(a: NDArray, shape: tuple[int, ...]) -> NDArray:
-    """Centre-crop ``a`` to ``shape`` where larger, mirror-tile (symmetric pad) where smaller."""
-    crop = tuple(
-        slice((n - min(n, s)) // 2, (n - min(n, s)) // 2 + min(n, s))
-        for n, s in zip(a.shape, shape, strict=False)
-    )
-    a = a[crop]
-    pad = [(0, s - n) for n, s in zip(a.shape, shape, strict=False)] + [(0, 0)]
-    return np.ascontiguousarray(np.pad(a, pad, mode="symmetric") if any(p[1] for p in pad) else a)
 
 
 def datasets(data: Path | None, quick: bool) -> tuple[list, list]:
@@ -269,72 +111,11 @@ def datasets(data: Path | None, quick: bool) -> tuple[list, list]:
 # --- methods ----------------------------------------------------------------------------------
 
 
-def bc_encode(img: NDArray[np.uint8], fmt: str) -> bytes:
-    """BC1/BC7 blocks by etcpak, from RGBA with alpha 255."""
-    h, w = img.shape[:2]
-    rgba = np.concatenate([img, np.full((h, w, 1), 255, np.uint8)], axis=-1)
-    return getattr(etcpak, f"compress_{fmt}")(rgba.tobytes(), w, h)
-
-
-def bc_decode(blocks: bytes, fmt: str, h: int, w: int) -> NDArray[np.uint8]:
-    """texture2ddecoder gives BGRA: reordered to RGB."""
-    bgra = np.frombuffer(getattr(texture2ddecoder, f"decode_{fmt}")(blocks, w, h), np.uint8)
-    return bgra.reshape(h, w, 4)[..., 2::-1]
-
-
-def downsample(a: NDArray, budget: int) -> NDArray:
-    """Area filter to the largest shape whose texels (source dtype) fit ``budget`` bytes,
-    rounded to the source dtype as the texture stores it."""
-    shape = a.shape[:-1]
-    s = (budget / (a.shape[-1] * a.dtype.itemsize * math.prod(shape))) ** (1 / len(shape))
-    return to_dtype(resize(a, tuple(max(1, math.floor(n * s)) for n in shape), "area"), a.dtype)
-
-
-def zfp_rate(x: NDArray[np.float32], itemsize: int, budget: int) -> tuple[float, float]:
-    """(rate, nominal): the nominal fixed rate 8 * itemsize / 23 bits per voxel (itemsize of
-    the source dtype), lowered until the stream zfpy produces fits ``budget`` bytes."""
-    nominal = rate = 8 * itemsize / VOLUME_RATIO
-    for _ in range(8):
-        size = len(zfpy.compress_numpy(x, rate=rate))
-        if size <= budget:
-            break
-        rate *= budget / size * 0.999
-    return rate, nominal
-
-
 def kept_values(enc: Encoded) -> int:
     """Coefficient values the tree stores (node coefficients per texture + base values)."""
     m = enc.manifest
-    nodes = sum(nodes_through(m, levels) * comps for _, _, comps, levels in m.coeff_textures)
+    nodes = sum(m.nodes_through(t.levels) * t.components for t in m.coeff_textures)
     return int(nodes + enc.blobs["base"].size)
-
-
-def pywt_threshold(data: NDArray, levels: int, keep: int) -> tuple[Any, int]:
-    """``pywt.wavedecn(float32, "haar")`` and hard thresholding keeping the ``keep`` largest
-    magnitudes: (coefficients, level used)."""
-    x = data.astype(np.float32)
-    axes = tuple(range(data.ndim - 1))
-    level = min(levels, pywt.dwtn_max_level(data.shape[:-1], "haar"))
-    coeffs = pywt.wavedecn(x, "haar", level=level, axes=axes)
-    del x
-    arrays = [coeffs[0], *(d for lv in coeffs[1:] for d in lv.values())]
-    total = sum(a.size for a in arrays)
-    mags, pos = np.empty(total, np.float32), 0
-    for a in arrays:
-        np.abs(a, out=mags[pos : pos + a.size].reshape(a.shape))
-        pos += a.size
-    cut = max(total - keep, 0)
-    mags.partition(cut)
-    threshold = float(mags[cut])
-    del mags
-    for a in arrays:
-        a[np.abs(a) < threshold] = 0
-    return coeffs, level
-
-
-def pywt_reconstruct(coeffs: Any, shape: tuple[int, ...]) -> NDArray:
-    out = pywt.waverecn(coeffs, "haar", axes=tuple(range(len(shape) - 1)))
-    return out[tuple(slice(0, n) for n in shape)]
 
 
 # --- sections ---------------------------------------------------------------------------------
@@ -366,7 +147,7 @@ def _row(
         "gpu_bytes": nbytes,
         "bits_per_texel": 8 * nbytes / texels,
         "ratio": a.nbytes / nbytes,
-        **errors(a, rec, peak_of(a)),
+        **errors(a, rec),
         "encode_seconds": seconds,
         "peak_extra_mib": None if mem["extra"] is None else mem["extra"] / MIB,
         **extra,
@@ -421,9 +202,10 @@ def _volume_rows(name: str, a: NDArray, syn: bool) -> list[dict]:
     rows = [wt, _wavetex_row(name, a, VOLUME_RATIO, "f16", syn)]
     budget = wt["gpu_bytes"]
     x = a[..., 0].astype(np.float32)
-    rate, nominal = zfp_rate(x, a.dtype.itemsize, budget)
-    z, sec, mem = measure(lambda: zfpy.compress_numpy(x, rate=rate))
-    rec = zfpy.decompress_numpy(z)[..., None]
+    nominal = 8 * a.dtype.itemsize / VOLUME_RATIO  # bits per voxel of the source dtype
+    rate = zfp_rate(x, nominal, budget)
+    (z,), sec, mem = measure(lambda: zfp_encode(x[..., None], rate=rate))
+    rec = zfp_decode([z])
     setting = f"fixed rate {rate:.4f} bits/voxel (nominal {nominal:.4f})"
     rows.append(_row(name, a, "ZFP", setting, VOLUME_RATIO, len(z), rec, sec, mem, syn))
     small, sec, mem = measure(lambda: downsample(a, budget))
@@ -483,7 +265,7 @@ def child(spec: dict) -> dict:
     except MemoryError:
         out["wavetex"] = {
             "error": f"MemoryError at the address-space cap of {spec['mem_cap'] / 2**30:.1f} GiB",
-            "peak": _proc_status().get("VmHWM"),
+            "peak": proc_status().get("VmHWM"),
         }
     levels = levels or max(math.ceil(math.log2(n)) for n in a.shape[:-1])
     try:
@@ -492,7 +274,7 @@ def child(spec: dict) -> dict:
     except MemoryError:
         out["pywt"] = {
             "error": f"MemoryError at the address-space cap of {spec['mem_cap'] / 2**30:.1f} GiB",
-            "peak": _proc_status().get("VmHWM"),
+            "peak": proc_status().get("VmHWM"),
         }
     return out
 
@@ -548,7 +330,7 @@ def speed(data: Path | None, quick: bool, large: bool) -> list[dict]:
         log(f"speed: {name} {spec['shape']} (subprocess, {repeats} run(s))")
         try:
             r = subprocess.run(
-                [sys.executable, __file__, "--child", json.dumps(spec)],
+                [sys.executable, "-m", "wavetex.bench.encode", "--child", json.dumps(spec)],
                 capture_output=True,
                 text=True,
                 timeout=120 if quick else 1500,
@@ -858,30 +640,6 @@ def markdown(res: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-def machine() -> str:
-    cpu = platform.processor() or platform.machine()
-    try:
-        with open("/proc/cpuinfo") as f:
-            cpu = next(ln.split(":", 1)[1].strip() for ln in f if ln.startswith("model name"))
-    except (OSError, StopIteration):
-        pass
-    ram = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 2**30
-    return (
-        f"{cpu}, {os.cpu_count()} cores, {ram:.1f} GiB RAM, {platform.system()} "
-        f"{platform.release()}, Python {platform.python_version()}"
-    )
-
-
-def versions() -> dict[str, str]:
-    out = {}
-    for pkg in ("numpy", "PyWavelets", "zfpy", "etcpak", "texture2ddecoder", "OpenImageIO"):
-        try:
-            out[pkg] = importlib.metadata.version(pkg)
-        except importlib.metadata.PackageNotFoundError:
-            out[pkg] = "?"
-    return out
-
-
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--quick", action="store_true", help="crops and small synthetic data")
@@ -893,24 +651,12 @@ def main() -> int:
     if args.child:
         print(json.dumps(child(json.loads(args.child))))
         return 0
-    out = args.out or (
-        Path(tempfile.mkdtemp(prefix="wavetex-bench-"))
-        if args.quick
-        else ROOT / "benchmarks" / "results"
-    )
+    out = args.out or (Path(tempfile.mkdtemp(prefix="wavetex-bench-")) if args.quick else RESULTS)
     data = args.data if (args.data / "aerial").is_dir() or (args.data / "volume").is_dir() else None
     if data is None:
         log(f"{args.data} not found: synthetic data only")
-    try:
-        commit = (
-            subprocess.run(
-                ["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True, timeout=10
-            ).stdout.strip()
-            or "unknown"
-        )
-    except (OSError, subprocess.TimeoutExpired):
-        commit = "unknown"
-    load_start = " ".join(f"{v:.2f}" for v in os.getloadavg())
+    commit = probe.commit()
+    load_start = probe.load_average()
     images, volumes = datasets(data, args.quick)
     res: dict[str, Any] = {"quality": quality(images, volumes)}
     del images, volumes
@@ -919,17 +665,17 @@ def main() -> int:
     flags = " ".join(f for f, on in (("--quick", args.quick), ("--no-large", args.no_large)) if on)
     res["meta"] = {
         "mode": "quick" if args.quick else "full",
-        "machine": machine(),
-        "versions": versions(),
+        "machine": probe.machine(),
+        "versions": probe.versions(),
         "commit": commit,
         "date": time.strftime("%Y-%m-%d %H:%M"),
         "data": str(data) if data else f"{args.data} absent: synthetic data only",
         "data_present": data is not None,
         "repeats": REPEATS,
         "load_start": load_start,
-        "load_end": " ".join(f"{v:.2f}" for v in os.getloadavg()),
+        "load_end": probe.load_average(),
         "wall_seconds": time.perf_counter() - STARTED,
-        "command": f".venv/bin/python benchmarks/encode.py {flags}".strip(),
+        "command": f".venv/bin/python -m wavetex.bench.encode {flags}".strip(),
         "notes": [
             "PSNR: one function for every method, from its decoded array (float, unrounded for "
             "wavetex and the resampling baselines' upsampled output); peak 255 for uint8, dtype "

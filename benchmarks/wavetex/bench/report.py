@@ -1,8 +1,8 @@
 """The report of ``wavetex bench``: Markdown tables and matplotlib plots from the sections'
-JSON (``client/bench.py`` loads this file from the checkout and calls :func:`plots`,
-:func:`markdown` and :func:`update_docs`).
+JSON (:mod:`wavetex.bench.cli` calls :func:`plots`, :func:`markdown` and
+:func:`update_docs`).
 
-    .venv/bin/python benchmarks/bench_report.py OUT [--plots DIR] [--docs PAGE]
+    .venv/bin/python -m wavetex.bench.report OUT [--plots DIR] [--docs PAGE]
 
 redoes them from OUT/bench.json without measuring again.
 
@@ -507,7 +507,7 @@ def table1_markdown(t1: dict, plots_dir: Path, md_dir: Path) -> list[str]:
     sizes = sorted({c["size"] for c in cells})
     rows = list(dict.fromkeys(c["row"] for c in cells))
     by = {(c["size"], c["row"], c["filter"]): c for c in cells}
-    lines = ["## The paper's Table 1 on this renderer (benchmarks/sampler.py)", ""]
+    lines = ["## The paper's Table 1 on this renderer (wavetex.bench.sampler)", ""]
     lines += [f"- Renderer: {meta['renderer']} ({meta['gl_version']}); median of "
               f"{meta['frames']} frames; cells: wt_sample million samples/s, the paper's "
               "GeForce 6800 in brackets, and plain fetches per sample on this renderer.",
@@ -574,8 +574,8 @@ def markdown(res: dict, plots_dir: Path, md_dir: Path, level: int = 1) -> str:
         "",
     ]
     lines += _table(
-        ["section", "script", "wall s", "status"],
-        ([r["section"], r["script"], f"{r['seconds']:.0f}",
+        ["section", "module", "wall s", "status"],
+        ([r["section"], r.get("module", r.get("script")), f"{r['seconds']:.0f}",
           "ok" if r["ok"] else f"FAILED: {r['error'][-300:]}"] for r in res["runs"]),
     )  # fmt: skip
     for name, fn in SECTION_MARKDOWN.items():

@@ -1,6 +1,6 @@
 """Time against error: encode seconds and decode samples per second, per threshold.
 
-    .venv/bin/python benchmarks/bench_speed.py --out DIR [--quick] [--data DIR] [--work DIR]
+    .venv/bin/python -m wavetex.bench.speed --out DIR [--quick] [--data DIR] [--work DIR]
 
 For each case and each ``threshold`` (``--threshold``: the selection a user sets by hand):
 the encode (``encode()``, median of ``repeats`` runs; it includes the encoder's own error
@@ -32,8 +32,11 @@ import sys
 import time
 from typing import Any
 
-import bench_common as bc  # benchmarks/ is the script's folder, first on sys.path
 import numpy as np
+
+from wavetex.bench import datasets as ds
+from wavetex.bench import harness, probe
+from wavetex.encoder.metrics import peak_value
 
 VIEW = (1024, 1024)  # nearest; linear (2**n walks per sample): LINEAR_VIEW
 LINEAR_VIEW = (512, 512)
@@ -46,25 +49,25 @@ def cases(data: Any, quick: bool) -> list[tuple[Any, list[float], int, str | Non
     container)."""
     out = []
 
-    def relative(item: bc.Item, exponents: tuple[int, ...]) -> list[float]:
-        peak = bc.enc().peak_of(item.data)
+    def relative(item: ds.Item, exponents: tuple[int, ...]) -> list[float]:
+        peak = peak_value(item.data.dtype, item.data)
         return [float(f"{peak * 2.0**-k:.3g}") for k in exponents]
 
     if data:
-        photo = bc.photos(data, quick)[:1]
-        volume = [v for v in bc.volumes(data, quick) if "brainmask" in v.name][:1]
+        photo = ds.photos(data, quick)[:1]
+        volume = [v for v in ds.volumes(data, quick) if "brainmask" in v.name][:1]
     else:
-        photo, volume = [bc.synthetic((256,) * 2 if quick else (2048,) * 2, 3)], []
-    brdf = bc.brdfs(data, quick)[:1]
+        photo, volume = [ds.synthetic((256,) * 2 if quick else (2048,) * 2, 3)], []
+    brdf = ds.brdfs(data, quick)[:1]
     integer, floating = ((5, 3, 1), (8, 5, 2)) if quick else ((5, 4, 3, 2, 1), (8, 6, 5, 4, 2))
     for item in photo + volume:
         out.append((item, relative(item, integer), 1 if quick else 3, None))
     for item in brdf:
         out.append((item, relative(item, floating), 1 if quick else 3, None))
-    s3 = bc.SCALE_QUICK_3D if quick else bc.SCALE_3D
+    s3 = ds.SCALE_QUICK_3D if quick else ds.SCALE_3D
     thresholds = [4.0, 64.0] if quick else [4.0, 16.0, 64.0]
-    out.append((lambda: bc.synthetic(s3, 1, seed=1), thresholds, 1, None))
-    for scale in bc.scales(data, quick):
+    out.append((lambda: ds.synthetic(s3, 1, seed=1), thresholds, 1, None))
+    for scale in ds.scales(data, quick):
         more = 16.0 if scale.threshold < 16.0 else 4 * scale.threshold
         out.append((scale.make, [scale.threshold, more], 1, scale.key))
     return out
@@ -77,18 +80,18 @@ def view_points(m: Any, size: tuple[int, int]) -> tuple[np.ndarray, tuple[float,
     return quad.pixel_points(m.dims, size, leading).reshape(-1, m.dims), leading
 
 
-def measure(item: bc.Item, threshold: float, repeats: int, work: Any, quick: bool,
+def measure(item: ds.Item, threshold: float, repeats: int, work: Any, quick: bool,
             key: str | None) -> dict:  # fmt: skip
     import wavetex.client.quad as quad
     from wavetex.encoder.decoder import TreeReader, sample
     from wavetex.encoder.onnx_decoder import OnnxDecoder
 
-    encoded, encode_sec, runs = bc.median_seconds(
-        lambda: bc.encode_item(item, threshold=threshold)[0], repeats
+    encoded, encode_sec, runs = harness.median_seconds(
+        lambda: harness.encode_item(item, threshold=threshold)[0], repeats
     )
     m = encoded.manifest
-    if key:  # reused by bench_render / bench_stream
-        container = bc.cached(work, key, lambda e=encoded: e)
+    if key:  # reused by the render and stream sections
+        container = harness.cached(work, key, lambda e=encoded: e)
     else:
         container = encoded.container()
     del encoded
@@ -99,7 +102,7 @@ def measure(item: bc.Item, threshold: float, repeats: int, work: Any, quick: boo
         "kind": item.kind,
         "shape": list(item.data.shape[:-1]),
         "threshold": threshold,
-        "peak": bc.enc().peak_of(item.data),
+        "peak": peak_value(item.data.dtype, item.data),
         "encode_seconds": encode_sec,
         "encode_runs": runs,
         "psnr": s["psnr"],
@@ -126,13 +129,15 @@ def measure(item: bc.Item, threshold: float, repeats: int, work: Any, quick: boo
     values = {}
     for filter in FILTERS:
         points, size = views[filter][0], sizes[filter]
-        got, sec, _ = bc.median_seconds(
+        got, sec, _ = harness.median_seconds(
             lambda f=filter, p=points: sample(reader, p, filter=f), runs
         )
         values[filter] = got
         row[f"numpy_{filter}_per_s"] = len(points) / sec
         onnx.sample(points[:1024], filter=filter)  # builds the session
-        _, sec, _ = bc.median_seconds(lambda f=filter, p=points: onnx.sample(p, filter=f), runs)
+        _, sec, _ = harness.median_seconds(
+            lambda f=filter, p=points: onnx.sample(p, filter=f), runs
+        )
         row[f"onnx_{filter}_per_s"] = len(points) / sec
         with quad.QuadRenderer(container, filter) as renderer:
             frame = renderer.render(size, None, leading)
@@ -142,7 +147,7 @@ def measure(item: bc.Item, threshold: float, repeats: int, work: Any, quick: boo
             frames = 2 if quick else GL_FRAMES
             times = renderer.frame_times(size, frames + 1, None, leading)[1:]
         row[f"gl_{filter}_per_s"] = len(points) / float(np.median(times))
-    bc.log(
+    harness.log(
         f"  t={threshold:g}: {encode_sec:.2f} s encode, PSNR {s['psnr']}, ratio {s['ratio']:.1f}; "
         + ", ".join(f"{k[:-6]} {v / 1e6:.2f}" for k, v in row.items() if k.endswith("_per_s"))
         + " M/s"
@@ -151,16 +156,16 @@ def measure(item: bc.Item, threshold: float, repeats: int, work: Any, quick: boo
 
 
 def main() -> int:
-    args = bc.arguments(__doc__.splitlines()[0])
+    args = harness.arguments(__doc__.splitlines()[0])
     from wavetex.client.context import HeadlessContext
 
     context = HeadlessContext()
     try:
-        renderer = bc.gl_renderer()
+        renderer = probe.gl_renderer()
         rows = []
         for item, thresholds, repeats, key in cases(args.data, args.quick):
             item = item() if callable(item) else item
-            bc.log(f"speed: {item.name} {item.data.shape} thresholds {thresholds}")
+            harness.log(f"speed: {item.name} {item.data.shape} thresholds {thresholds}")
             for i, t in enumerate(thresholds):
                 rows.append(
                     measure(item, t, repeats, args.work, args.quick, key if i == 0 else None)
@@ -170,7 +175,7 @@ def main() -> int:
     finally:
         context.close()
     res = {
-        "meta": bc.meta(args.quick, args.data, gl_renderer=renderer, view=VIEW),
+        "meta": harness.meta(args.quick, args.data, gl_renderer=renderer, view=VIEW),
         "rows": rows,
         "notes": [
             "Encode: median of 3 runs for the photo, the volume and the BRDF, one run for the "
@@ -180,7 +185,7 @@ def main() -> int:
             "second = pixels / frame time.",
         ],
     }
-    bc.finish(args.out, "speed", res)
+    harness.finish(args.out, "speed", res)
     return 0
 
 

@@ -1,7 +1,7 @@
 """Sampler benchmark in the layout of the paper's Table 1: ``wt_sample`` throughput against
 plain texture fetches, measured side by side on the same renderer.
 
-    .venv/bin/python benchmarks/sampler.py [--quick] [--frames N] [--out DIR]
+    .venv/bin/python -m wavetex.bench.sampler [--quick] [--frames N] [--out DIR]
 
 Datasets: synthetic RGB u8 images of 1024^2 and 2048^2 texels (smooth color waves plus
 detail: fine noise over a disc and sharp stripes), encoded at ``target_ratio`` 6 (u8
@@ -30,8 +30,6 @@ from __future__ import annotations
 import argparse
 import datetime
 import json
-import os
-import platform
 import statistics
 import sys
 import tempfile
@@ -42,12 +40,13 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from wavetex.bench import probe
+from wavetex.bench.harness import RESULTS
 from wavetex.client.context import HeadlessContext
 from wavetex.encoder.container import Container
 from wavetex.encoder.encoding import EncodeOptions, encode
 from wavetex.shaders import quad_vertex_source
 
-ROOT = Path(__file__).resolve().parents[1]
 FILTERS = ("nearest", "linear")
 PLAIN_FRAMES = 4  # plain frames per wt_sample frame
 ROWS = (("all levels", 0), ("last 4", 4), ("last 3", 3))  # evaluated levels (0: all)
@@ -186,17 +185,6 @@ def cells(quad: Any, sizes: tuple[int, ...], frames: int) -> list[dict[str, Any]
     return out
 
 
-def machine() -> str:
-    cpu = platform.processor() or platform.machine()
-    try:
-        with open("/proc/cpuinfo") as f:
-            cpu = next(ln.split(":", 1)[1].strip() for ln in f if ln.startswith("model name"))
-    except (OSError, StopIteration):
-        pass
-    system = f"{platform.system()} {platform.release()}, Python {platform.python_version()}"
-    return f"{cpu}, {os.cpu_count()} cores, {system}"
-
-
 def markdown(res: dict[str, Any]) -> str:
     meta = res["meta"]
     sizes = sorted({c["size"] for c in res["cells"]})
@@ -256,7 +244,7 @@ def main() -> int:
     args = p.parse_args()
     sizes = (64, 128) if args.quick else (1024, 2048)
     frames = args.frames or (2 if args.quick else 5)
-    out = args.out or (Path(tempfile.mkdtemp()) if args.quick else ROOT / "benchmarks" / "results")
+    out = args.out or (Path(tempfile.mkdtemp()) if args.quick else RESULTS)
     context = HeadlessContext()  # before OpenGL loads
     try:
         from OpenGL import GL
@@ -266,7 +254,7 @@ def main() -> int:
         meta = {
             "mode": "quick" if args.quick else "full",
             "frames": frames,
-            "machine": machine(),
+            "machine": probe.machine(),
             "renderer": GL.glGetString(GL.GL_RENDERER).decode(),
             "gl_version": GL.glGetString(GL.GL_VERSION).decode(),
             "date": datetime.date.today().isoformat(),

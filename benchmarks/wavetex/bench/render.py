@@ -1,10 +1,10 @@
 """Rendering: milliseconds per frame of the four scenes at 640x480, variant against variant.
 
-    .venv/bin/python benchmarks/bench_render.py --out DIR [--quick] [--data DIR] [--work DIR]
+    .venv/bin/python -m wavetex.bench.render --out DIR [--quick] [--data DIR] [--work DIR]
 
 Scenes: ``quad`` (the quad renderer, :class:`wavetex.client.quad.QuadRenderer`: the whole
 photo at the level its view shows, and a close-up of the region 0.45..0.55 at the finest
-level), ``terrain`` (the photo draped on the SRTM tile N36W117, as benchmarks/renders.py),
+level), ``terrain`` (the photo draped on the SRTM tile N36W117, as wavetex.bench.renders),
 ``volume`` (brainmask.mgz, 128 slices) and ``brdf`` (the neural MERL fit of
 gold-metallic-paint, 60 dB), each through :mod:`wavetex.client.scenes`' builders and
 renderer, at the level the scene picks. Every scene in every combination of:
@@ -16,7 +16,7 @@ renderer, at the level the scene picks. Every scene in every combination of:
 - early exit: on (the walk stops at a node without children) against off
   (``WT_NO_EARLY_EXIT``: it goes on through the zero group, adding zeros).
 
-Plus, for scale, the 16384^2 containers of bench_speed.py (smooth noise, and the photo
+Plus, for scale, the 16384^2 containers of the speed section (smooth noise, and the photo
 mirror-tiled; the encoder's own base levels) as quad overview and close-up. ms per frame =
 the median of ``FRAMES`` frames after the first (which compiles and uploads; reported as
 ``first_ms``), each to glFinish (scenes: pyrender's render, readback included). Encodes
@@ -26,29 +26,54 @@ table, 32 slices, 1 frame. Writes OUT/render.json.
 
 from __future__ import annotations
 
+import contextlib
+import functools
 import statistics
 import sys
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-import bench_common as bc  # benchmarks/ is the script's folder, first on sys.path
 import numpy as np
+
+from wavetex.bench import datasets as ds
+from wavetex.bench import harness, probe
 
 FRAMES = 5
 CLOSE_UP = (0.45, 0.45, 0.55, 0.55)
 FILTERS = ("nearest", "linear")
 
 
+@contextlib.contextmanager
+def early_exit(enabled: bool) -> Iterator[None]:
+    """Compile the sampler with (``True``) or without the walk's early exit
+    (``WT_NO_EARLY_EXIT``) in the quad renderer and the scenes created meanwhile."""
+    import wavetex.client.quad as quad
+    import wavetex.client.scenes as scenes
+    import wavetex.shaders as shaders
+
+    if enabled:
+        yield
+        return
+    saved = quad.quad_sources, scenes.sampler_source
+    quad.quad_sources = functools.partial(shaders.quad_sources, early_exit=False)
+    scenes.sampler_source = functools.partial(shaders.sampler_source, early_exit=False)
+    try:
+        yield
+    finally:
+        quad.quad_sources, scenes.sampler_source = saved
+
+
 def inputs(data: Path | None, quick: bool, tmp: Path) -> dict[str, Any]:
     """(item, encode options) per scene, and the DEM path for the terrain."""
     if data:
-        photo = bc.photos(data, True)[0] if quick else bc.whole_photo(data)
-        volume = next(v for v in bc.volumes(data, quick) if "brainmask" in v.name)
+        photo = ds.photos(data, True)[0] if quick else ds.whole_photo(data)
+        volume = next(v for v in ds.volumes(data, quick) if "brainmask" in v.name)
         dem = data / "dem" / "N36W117.hgt"
     else:
-        photo = bc.synthetic((256,) * 2 if quick else (2048,) * 2, 3)
-        volume, dem = bc.synthetic((32,) * 3 if quick else (256,) * 3, 1, seed=1), None
-    brdf = bc.brdfs(data, quick)[0]
+        photo = ds.synthetic((256,) * 2 if quick else (2048,) * 2, 3)
+        volume, dem = ds.synthetic((32,) * 3 if quick else (256,) * 3, 1, seed=1), None
+    brdf = ds.brdfs(data, quick)[0]
     dem_path = None
     if dem is not None and dem.exists():
         from wavetex.encoder.readers import read_dataset
@@ -64,13 +89,13 @@ def inputs(data: Path | None, quick: bool, tmp: Path) -> dict[str, Any]:
     }
 
 
-def container(work: Path, item: bc.Item, key: str, base: int | None, options: dict) -> Any:
+def container(work: Path, item: ds.Item, key: str, base: int | None, options: dict) -> Any:
     """``item`` encoded with ``base_levels = base`` (None: h - 3, at least 1), cached:
     (container, base levels, h)."""
     levels = max(int(np.ceil(np.log2(n))) for n in item.data.shape[:-1])
     b = max(levels - 3, 1) if base is None else base
-    c = bc.cached(
-        work, f"render-{key}-b{b}", lambda: bc.encode_item(item, base_levels=b, **options)[0]
+    c = harness.cached(
+        work, f"render-{key}-b{b}", lambda: harness.encode_item(item, base_levels=b, **options)[0]
     )
     return c, b, levels
 
@@ -85,7 +110,7 @@ def quad_rows(c: Any, name: str, size: tuple[int, int], frames: int, extra: dict
         level = quad_level(m, size, region)
         for filter in FILTERS:
             for exit_ in (True, False):
-                with bc.early_exit(exit_), quad.QuadRenderer(c, filter, max_level=level) as r:
+                with early_exit(exit_), quad.QuadRenderer(c, filter, max_level=level) as r:
                     times = r.frame_times(size, frames + 1, level, (), region)
                 rows.append(
                     {
@@ -105,19 +130,23 @@ def quad_rows(c: Any, name: str, size: tuple[int, int], frames: int, extra: dict
                         **extra,
                     }
                 )
-                bc.log(f"  quad {view} {filter} exit={exit_}: {rows[-1]['ms_per_frame']:.1f} ms")
+                harness.log(
+                    f"  quad {view} {filter} exit={exit_}: {rows[-1]['ms_per_frame']:.1f} ms"
+                )
     return rows
 
 
 def scene_rows(scene: str, c: Any, name: str, args: Any, frames: int, extra: dict) -> list[dict]:
     from dataclasses import replace
 
+    from wavetex.client.scenes import render_frames
+
     m = c.manifest
     rows = []
     for filter in FILTERS:
         for exit_ in (True, False):
-            with bc.early_exit(exit_):
-                f = bc.scene_frames(scene, c, replace(args, filter=filter), frames)
+            with early_exit(exit_):
+                f = render_frames(scene, c, replace(args, filter=filter, frames=frames))
             rows.append(
                 {
                     "scene": scene,
@@ -137,12 +166,12 @@ def scene_rows(scene: str, c: Any, name: str, args: Any, frames: int, extra: dic
                     **extra,
                 }
             )
-            bc.log(f"  {scene} {filter} exit={exit_}: {rows[-1]['ms_per_frame']:.0f} ms")
+            harness.log(f"  {scene} {filter} exit={exit_}: {rows[-1]['ms_per_frame']:.0f} ms")
     return rows
 
 
 def main() -> int:
-    args = bc.arguments(__doc__.splitlines()[0])
+    args = harness.arguments(__doc__.splitlines()[0])
     from wavetex.client.context import HeadlessContext
 
     size = (160, 120) if args.quick else (640, 480)
@@ -151,7 +180,7 @@ def main() -> int:
     try:
         from wavetex.client.scenes import SceneArgs
 
-        renderer = bc.gl_renderer()
+        renderer = probe.gl_renderer()
         ins = inputs(args.data, args.quick, args.work)
         slices = 32 if args.quick else 128
         base = SceneArgs(width=size[0], height=size[1], dem=ins["dem"], slices=slices)
@@ -167,14 +196,14 @@ def main() -> int:
                     "psnr": c.manifest.stats.get("psnr"),
                     "gpu_bytes": c.manifest.stats.get("gpu_bytes"),
                 }
-                bc.log(f"render: {scene} {item.name} b={b_used} ({evaluation})")
+                harness.log(f"render: {scene} {item.name} b={b_used} ({evaluation})")
                 if scene == "quad":
                     rows += quad_rows(c, item.name, size, frames, extra)
                 else:
                     rows += scene_rows(scene, c, item.name, base, frames, extra)
-        for name, scale in bc.scale_containers(args.work, args.data, args.quick):
+        for name, scale in harness.scale_containers(args.work, args.data, args.quick):
             m = scale.manifest
-            bc.log(f"render: quad {name} (scale, b={m.base_levels})")
+            harness.log(f"render: quad {name} (scale, b={m.base_levels})")
             extra = {
                 "evaluation": f"encoder's choice (b={m.base_levels})",
                 "psnr": m.stats.get("psnr"),
@@ -186,7 +215,7 @@ def main() -> int:
     finally:
         context.close()
     res = {
-        "meta": bc.meta(args.quick, args.data, gl_renderer=renderer, size=size, frames=frames),
+        "meta": harness.meta(args.quick, args.data, gl_renderer=renderer, size=size, frames=frames),
         "rows": rows,
         "notes": [
             f"ms per frame: median of {frames} frames after the first, each finished with "
@@ -195,7 +224,7 @@ def main() -> int:
             "levels' = base_levels 0: it walks from the root.",
         ],
     }
-    bc.finish(args.out, "render", res)
+    harness.finish(args.out, "render", res)
     return 0
 
 

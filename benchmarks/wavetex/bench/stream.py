@@ -1,7 +1,7 @@
 """Streaming: the bytes a view fetches and keeps, against the dataset and against the bytes
 its samples touch.
 
-    .venv/bin/python benchmarks/bench_stream.py --out DIR [--quick] [--data DIR] [--work DIR]
+    .venv/bin/python -m wavetex.bench.stream --out DIR [--quick] [--data DIR] [--work DIR]
 
 A real loopback ``wavetex serve`` (a child process on a free 127.0.0.1 port) holds the
 containers (uploaded as .wct, stored as they are); each view is rendered from its URL
@@ -16,38 +16,40 @@ its frame is compared with the same view of the local file. Per view:
 - ``touched_bytes``: what the frame's samples read, from the reference walk at its
   pixel-centre sample positions (linear filter: the 4 taps each): the base texels, each
   visited node's texels in the coefficient textures, the child words of the steps taken
-  (:func:`bench_common.touched_bytes`). Terrain positions come from the depth buffer;
+  (:func:`touched_bytes`). Terrain positions come from the depth buffer;
 - against ``full_bytes`` (every blob), the .wct file and the source array.
 
 Views at 640x480, linear: the photo (default encode) draped on the terrain (the scene's
 camera), the photo as quad overview, a close-up (region 0.45..0.55), and the close-up
-after the overview (the cache warm); the 16384^2 scale containers of bench_speed.py (smooth
+after the overview (the cache warm); the 16384^2 scale containers of the speed section (smooth
 noise, the photo mirror-tiled) as quad overview and close-up.
 ``--quick``: 160x120, a photo crop, 512^2. Writes OUT/stream.json.
 """
 
 from __future__ import annotations
 
+import math
 import sys
 import tempfile
 from pathlib import Path
 from typing import Any
 
-import bench_common as bc  # benchmarks/ is the script's folder, first on sys.path
 import numpy as np
+from numpy.typing import NDArray
 
-from wavetex.client.api import LocalServer
+from wavetex.bench import datasets as ds
+from wavetex.bench import harness, probe
+from wavetex.client.api import LocalServer, wait_for
 
 CLOSE_UP = (0.45, 0.45, 0.55, 0.55)
 
 
 def upload(http: Any, path: Path) -> str:
     """Upload ``path`` (.wct, stored as it is): the dataset id."""
-    from wavetex.client.api import _request, wait_for
-
     with open(path, "rb") as f:
-        job = _request(http, "POST", "/v1/datasets", params={"filename": path.name}, content=f)
-    job = wait_for(http, job, quiet=True)
+        r = http.post("/v1/datasets", params={"filename": path.name}, content=f)
+    r.raise_for_status()
+    job = wait_for(http, r.json(), quiet=True)
     if job["state"] != "done":
         raise RuntimeError(f"{path}: upload failed: {job.get('error')}")
     return str(job["dataset_id"])
@@ -105,7 +107,7 @@ def quad_views(name: str, local: Any, url: str, size: tuple[int, int], rows: lis
             with quad.QuadRenderer(local, "linear", max_level=level) as r:
                 want = r.render(size, level, (), region)
             points = quad.pixel_points(m.dims, size, (), region).reshape(-1, m.dims)
-            touched = bc.touched_bytes(local, points, level, "linear")
+            touched = touched_bytes(local, points, level, "linear")
             plan = remote.stats.plans[-1]["bytes"] if remote.stats.plans else None
             rows.append(
                 _row(name, view, local, remote, level, gpu, touched,
@@ -115,15 +117,18 @@ def quad_views(name: str, local: Any, url: str, size: tuple[int, int], rows: lis
 
 
 def terrain_view(name: str, local: Any, url: str, args: Any, dem_shape: tuple, rows: list) -> None:
+    from dataclasses import replace
+
     from wavetex.client.remote import RemoteContainer
+    from wavetex.client.scenes import render_frames
 
     with tempfile.TemporaryDirectory() as cache:
         remote = RemoteContainer.open(url, cache=Path(cache))
         try:
-            got = bc.scene_frames("terrain", remote, args, 0)
-            want = bc.scene_frames("terrain", local, args, 0)
-            uv = bc.terrain_uv(want, dem_shape)
-            touched = bc.touched_bytes(local, uv, want.level, "linear")
+            got = render_frames("terrain", remote, replace(args, frames=0))
+            want = render_frames("terrain", local, replace(args, frames=0))
+            uv = terrain_uv(want, dem_shape)
+            touched = touched_bytes(local, uv, want.level, "linear")
             rows.append(
                 _row(
                     name,
@@ -142,8 +147,88 @@ def terrain_view(name: str, local: Any, url: str, args: Any, dem_shape: tuple, r
             remote.close()
 
 
+def terrain_uv(frames: Any, dem_shape: tuple[int, int]) -> NDArray[np.float64]:
+    """The texture coordinates ``(k, 2)`` (array order: image row, column) at the pixel
+    centres the terrain covers, from the depth buffer: each pixel unprojected to the mesh,
+    whose ``uv`` is affine in world x, y (:func:`wavetex.client.scenes.terrain_mesh`)."""
+    camera, pose = frames.camera
+    height, width = frames.depth.shape
+    ys, xs = np.nonzero(frames.depth > 0)
+    z = frames.depth[ys, xs].astype(np.float64)
+    t = math.tan(camera.yfov / 2)
+    aspect = camera.aspectRatio or width / height
+    ndc_x = (xs + 0.5) / width * 2 - 1
+    ndc_y = 1 - (ys + 0.5) / height * 2  # row 0 = top
+    view = np.stack([ndc_x * t * aspect * z, ndc_y * t * z, -z, np.ones_like(z)], axis=0)
+    world = (pose @ view)[:3].T
+    rows, cols = dem_shape
+    long = max(rows, cols)
+    sx, sy = cols / long, rows / long
+    u = (world[:, 0] / sx + 1) / 2
+    v = (1 - world[:, 1] / sy) / 2
+    return np.clip(np.stack([v, u], axis=1), 0.0, 1.0)
+
+
+def touched_bytes(
+    container: Any, points: NDArray, level: int, filter: str = "linear"
+) -> dict[str, int]:
+    """Bytes of each blob that the reference walk reads for samples at ``points`` ``(m, n)``
+    (normalized, array order) at ``level``: the base texels it starts from, every node it
+    visits (each coefficient texture holding that node level: one texel), and the child
+    words of the steps it takes; the walk stops at the zero group (the early exit), as
+    ``wt_texel`` and :func:`wavetex.encoder.decoder.sample` do. ``linear``: the ``2**n``
+    taps of each point."""
+    from wavetex.encoder.decoder import TreeReader
+    from wavetex.encoder.haar import child_offsets
+    from wavetex.encoder.tree import WORD_BITS
+
+    m = container.manifest
+    r = TreeReader(container)
+    size = np.array(m.level_shape(level), np.int64)
+    t = np.asarray(points, np.float64) * (np.array(m.shape, np.float64) / (1 << (m.levels - level)))
+    if filter == "linear":
+        lo = np.floor(t - 0.5).astype(np.int64)
+        texels = np.concatenate([np.clip(lo + c, 0, size - 1) for c in child_offsets(m.dims)])
+    else:
+        texels = np.clip(np.floor(t).astype(np.int64), 0, size - 1)
+    texels = np.unique(texels, axis=0)
+    base = m.blobs["base"]
+    texel_bytes = base.components * np.dtype(base.dtype).itemsize
+    out = {name: 0 for name in m.blobs}
+    b = m.base_levels
+    if level <= b:
+        out["base"] = len(texels) * texel_bytes
+        return out
+    shift = level - b
+    base_pos = texels >> shift
+    out["base"] = len(np.unique(base_pos, axis=0)) * texel_bytes
+    z = 1 << m.dims
+    node = z + np.ravel_multi_index(tuple(base_pos.T), m.level_shape(b)).astype(np.int64)
+    weights = (1 << (m.dims - 1 - np.arange(m.dims))).astype(np.int64)
+    pointer = r.pointer
+    visited: list[tuple[int, NDArray]] = []  # (node level - b, unique nodes)
+    stepped: list[NDArray] = []
+    for i in range(shift):
+        visited.append((i, np.unique(node)))
+        if i + 1 == shift:
+            break
+        q = ((texels >> (shift - 1 - i)) & 1) @ weights
+        stepped.append(np.unique(node))
+        child = pointer[node]
+        keep = child != 0
+        node, texels = child[keep] + q[keep], texels[keep]
+        if node.size == 0:
+            break
+    for t in m.coeff_textures:
+        per = t.components * np.dtype(m.blobs[t.blob].dtype).itemsize
+        out[t.blob] = per * sum(len(nodes) for i, nodes in visited if i < t.levels)
+    words = np.unique(np.concatenate(stepped) // WORD_BITS) if stepped else np.zeros(0)
+    out["children"] = 8 * len(words)
+    return out
+
+
 def _log(r: dict[str, Any]) -> None:
-    bc.log(
+    harness.log(
         f"  {r['dataset']} {r['view']}: level {r['level']}/{r['levels']}, fetched "
         f"{r['fetched_bytes'] / 1e6:.2f} MB (wire {r['wire_bytes'] / 1e6:.2f}) of "
         f"{r['full_bytes'] / 1e6:.2f}, GPU {r['gpu_bytes'] / 1e6:.2f}, touched "
@@ -152,19 +237,19 @@ def _log(r: dict[str, Any]) -> None:
 
 
 def main() -> int:
-    args = bc.arguments(__doc__.splitlines()[0])
+    args = harness.arguments(__doc__.splitlines()[0])
     import httpx
 
     from wavetex.client.context import HeadlessContext
 
     size = (160, 120) if args.quick else (640, 480)
     if args.data:
-        photo = bc.photos(args.data, True)[0] if args.quick else bc.whole_photo(args.data)
+        photo = ds.photos(args.data, True)[0] if args.quick else ds.whole_photo(args.data)
     else:
-        photo = bc.synthetic((256,) * 2 if args.quick else (2048,) * 2, 3)
-    photo_c = bc.cached(args.work, f"stream-photo-{'quick' if args.quick else 'full'}",
-                        lambda: bc.encode_item(photo)[0])  # fmt: skip
-    scale = bc.scale_containers(args.work, args.data, args.quick)
+        photo = ds.synthetic((256,) * 2 if args.quick else (2048,) * 2, 3)
+    photo_c = harness.cached(args.work, f"stream-photo-{'quick' if args.quick else 'full'}",
+                        lambda: harness.encode_item(photo)[0])  # fmt: skip
+    scale = harness.scale_containers(args.work, args.data, args.quick)
     dem_path, dem_shape = None, None
     if args.data and (args.data / "dem" / "N36W117.hgt").exists():
         from wavetex.encoder.readers import read_dataset
@@ -187,7 +272,7 @@ def main() -> int:
             }
             context = HeadlessContext()
             try:
-                renderer = bc.gl_renderer()
+                renderer = probe.gl_renderer()
                 if dem_shape is None:
                     from wavetex.client.scenes import load_dem
 
@@ -195,16 +280,16 @@ def main() -> int:
                 from wavetex.client.scenes import SceneArgs
 
                 scene_args = SceneArgs(width=size[0], height=size[1], dem=dem_path)
-                bc.log(f"stream: {photo.name}")
+                harness.log(f"stream: {photo.name}")
                 terrain_view(photo.name, photo_c, urls["photo"], scene_args, dem_shape, rows)
                 quad_views(photo.name, photo_c, urls["photo"], size, rows)
                 for name, c in scale:
-                    bc.log(f"stream: {name}")
+                    harness.log(f"stream: {name}")
                     quad_views(name, c, urls[name], size, rows)
             finally:
                 context.close()
     res = {
-        "meta": bc.meta(args.quick, args.data, gl_renderer=renderer, size=size),
+        "meta": harness.meta(args.quick, args.data, gl_renderer=renderer, size=size),
         "rows": rows,
         "notes": [
             "fetched = bytes stored in the client's cache for the view (an empty cache, except "
@@ -214,7 +299,7 @@ def main() -> int:
             "4 taps per pixel), exact to the texel: a lower bound for any paging scheme.",
         ],
     }
-    bc.finish(args.out, "stream", res)
+    harness.finish(args.out, "stream", res)
     return 0
 
 

@@ -14,13 +14,8 @@ import numpy as np
 import pytest
 
 from tests.encoder.strategies import make_data
-from wavetex.client.validate import (
-    a_priori_bound,
-    check_points,
-    check_render,
-    reference_sample,
-    validate_main,
-)
+from wavetex.check.reference import a_priori_bound, reference_sample
+from wavetex.check.validate import check_points, check_render, validate_main
 from wavetex.encoder.container import Container
 from wavetex.encoder.decoder import sample
 from wavetex.encoder.encoding import EncodeOptions, encode
@@ -247,11 +242,19 @@ def test_validate_render(egl: None, wct: Path, capsys: pytest.CaptureFixture[str
 
 @pytest.mark.data
 def test_validate_shared_script(shared_data: Path, tmp_path: Path):
-    """benchmarks/validate_shared.py on one real dataset writes its table and passes."""
+    """wavetex.bench.validate_shared on one real dataset writes its table and passes."""
     import json
 
-    script = Path(__file__).resolve().parents[2] / "benchmarks" / "validate_shared.py"
-    cmd = [sys.executable, str(script), "--no-gl", "--points", "300", "--out", str(tmp_path)]
+    cmd = [
+        sys.executable,
+        "-m",
+        "wavetex.bench.validate_shared",
+        "--no-gl",
+        "--points",
+        "300",
+        "--out",
+        str(tmp_path),
+    ]
     cmd += ["--data", str(shared_data), "--dataset", "dem/N37W118.hgt"]
     env = {k: v for k, v in os.environ.items() if not k.startswith("PYTEST")}
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=300, env=env)

@@ -4,12 +4,12 @@ Each :class:`Case` builds data meant to break float32 decoding (HDR ranges, subn
 the f16 limit, near-constant data, large offsets, deep trees, high frequencies,
 quantization extremes, error growth across levels), encodes it and checks, at random
 points (and, for sparse trees, points inside the detail), every decoder against
-:func:`wavetex.client.validate.reference_sample`'s per-point bound. The ``encode`` row
+:func:`wavetex.check.reference.reference_sample`'s per-point bound. The ``encode`` row
 holds the float64 walk against the source to the encoder's budget (docs/error_budget.md);
 ``rint`` rows check lossless integer sources round back exactly.
 
-``CASES`` has a ``ci`` size (seconds in all) and a ``full`` size (``benchmarks/stress.py``,
-minutes: 1D 2**20, 2D 16384**2).
+``CASES`` has a ``ci`` size (seconds in all) and a ``full`` size (``python -m
+wavetex.bench.stress``, minutes: 1D 2**20, 2D 16384**2).
 """
 
 from __future__ import annotations
@@ -21,21 +21,13 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from wavetex.client.validate import (
-    SAFETY,
-    U32,
-    Check,
-    Filter,
-    Float64Walk,
-    a_priori_bound,
-    check_points,
-    check_render,
-    reference_sample,
-)
+from wavetex.check.reference import SAFETY, U32, Float64Walk, a_priori_bound, reference_sample
+from wavetex.check.validate import Check, check_points, check_render
 from wavetex.encoder.container import Container
 from wavetex.encoder.encoding import EncodeOptions, encode
 from wavetex.encoder.errors import InputError, NonFiniteError
 from wavetex.encoder.haar import MAX_ABS
+from wavetex.shaders import Filter
 
 Make = Callable[[np.random.Generator, bool], NDArray]
 U16 = 2.0**-11  # float16 unit roundoff
@@ -92,151 +84,177 @@ def _size(full: bool, ci: int, big: int) -> int:
     return big if full else ci
 
 
+_LOSSLESS = EncodeOptions(lossless=True, base_levels=0)
+
+
+def _kept(quant: str, base: int = 0, color: str = "none") -> EncodeOptions:
+    return EncodeOptions(threshold=0.0, quant=quant, base_levels=base, color=color)
+
+
+def _hdr(r: np.random.Generator, full: bool) -> NDArray:
+    s = _size(full, 64, 1024)
+    return (10.0 ** r.uniform(-8, 8, (s, s, 1))).astype(np.float32)
+
+
+def _subnormal(r: np.random.Generator, full: bool) -> NDArray:
+    s = _size(full, 64, 512)
+    return (r.random((s, s, 1)) * 1e-39).astype(np.float32)
+
+
+def _f16_limit(r: np.random.Generator, full: bool) -> NDArray:
+    s = _size(full, 64, 512)
+    return (65504.0 + r.uniform(-3e4, 3e4, (s, s, 2))).astype(np.float32)
+
+
+def _tiny(r: np.random.Generator, full: bool) -> NDArray:
+    s = _size(full, 64, 512)
+    return (r.random((s, s, 1)) * 1e-30).astype(np.float32)
+
+
+def _f32_limit(r: np.random.Generator, full: bool) -> NDArray:
+    """U(-1, 1) * 2**123, both ends of the limit included."""
+    s = _size(full, 16, 256)
+    data = (r.uniform(-1, 1, (s, s, 1)) * MAX_ABS).astype(np.float32)
+    data[0, 0], data[-1, -1] = MAX_ABS, -MAX_ABS
+    return data
+
+
+def _f32_limit_4d(r: np.random.Generator, full: bool) -> NDArray:
+    """+-2**123 with random signs, G opposite to R and B: opponent chroma at 4/3 of the
+    limit, details as large as the data at every level, in 4D (16 terms per level)."""
+    s = _size(full, 8, 16)
+    sign = np.where(r.random((s,) * 4) < 0.5, -1.0, 1.0)
+    return (MAX_ABS * np.stack([sign, -sign, sign], -1)).astype(np.float32)
+
+
+def _near_constant(r: np.random.Generator, full: bool) -> NDArray:
+    s = _size(full, 64, 1024)
+    return (1.0 + 1e-6 * r.standard_normal((s, s, 1))).astype(np.float32)
+
+
+def _offset(r: np.random.Generator, full: bool) -> NDArray:
+    s = _size(full, 64, 1024)
+    return (1e6 + r.random((s, s, 1))).astype(np.float32)
+
+
+def _deep_1d(r: np.random.Generator, full: bool) -> NDArray:
+    return r.standard_normal((1 << _size(full, 16, 20), 1)).astype(np.float32)
+
+
+def _sparse_2d(s: int) -> NDArray:
+    """Piecewise constant u8 (zero details) with a noise and a checkerboard patch."""
+    data = np.full((s, s, 1), 64, np.uint8)
+    data[: s // 2, s // 2 :] = 192
+    a, w = s // 3, 64
+    rng = np.random.default_rng(s)
+    data[a : a + w, a : a + w, 0] = rng.integers(0, 256, (w, w), dtype=np.uint8)
+    i, j = _grid((w, w))
+    data[-w - 1 : -1, 5 : 5 + w, 0] = 255 * ((i + j) & 1)
+    return data
+
+
+def _deep_2d(r: np.random.Generator, full: bool) -> NDArray:
+    return _sparse_2d(_size(full, 512, 16384))
+
+
+def _deep_hot(shape: tuple[int, ...]) -> tuple[NDArray, NDArray]:
+    s, a, w = shape[0], shape[0] // 3, 64
+    lo = np.array([[a, a], [s - w - 1, 5]]) / s
+    return lo, lo + w / s
+
+
+def _checker(r: np.random.Generator, full: bool) -> NDArray:
+    s = _size(full, 128, 2048)
+    i, j = _grid((s, s))
+    return (1000.0 * (1 - 2 * ((i + j) & 1)))[..., None].astype(np.float32)
+
+
+def _noise_3d(r: np.random.Generator, full: bool) -> NDArray:
+    s = _size(full, 24, 128)
+    return r.uniform(-1e3, 1e3, (s, s, s, 1)).astype(np.float32)
+
+
+def _noise_4d(r: np.random.Generator, full: bool) -> NDArray:
+    s = _size(full, 8, 24)
+    return r.uniform(-1, 1, (s, s, s, s, 3)).astype(np.float32)
+
+
+def _spike(r: np.random.Generator, full: bool) -> NDArray:
+    s = _size(full, 64, 512)
+    data = 1e-3 * r.standard_normal((s, s, 1))
+    data[s // 2, s // 3] = 1e3
+    return data.astype(np.float32)
+
+
+def _growth_4d(r: np.random.Generator, full: bool) -> NDArray:
+    s = _size(full, 16, 32)
+    return (1e3 + 1e2 * _walsh((s,) * 4))[..., None].astype(np.float32)
+
+
+def _growth_1d(r: np.random.Generator, full: bool) -> NDArray:
+    return (1e3 * _walsh((1 << _size(full, 14, 20),)))[:, None].astype(np.float32)
+
+
+def _rgb(r: np.random.Generator, full: bool) -> NDArray:
+    s = _size(full, 48, 512)
+    i, j = _grid((s, s))
+    base = np.stack([np.sin(i / 5 + c) * np.cos(j / 7) for c in range(3)], -1)
+    return (base * 100 + r.random((s, s, 3))).astype(np.float32)
+
+
+def _rgba_u8(r: np.random.Generator, full: bool) -> NDArray:
+    s = _size(full, 48, 512)
+    return r.integers(0, 256, (s, s, 4), dtype=np.uint8)
+
+
+def _u8_src(r: np.random.Generator, full: bool) -> NDArray:
+    s = _size(full, 128, 4096)
+    return r.integers(0, 256, (s, s, 1), dtype=np.uint8)
+
+
+def _u16_src(r: np.random.Generator, full: bool) -> NDArray:
+    s = _size(full, 64, 2048)
+    return r.integers(0, 65536, (s, s, 1), dtype=np.uint16)
+
+
+def _u16_3d(r: np.random.Generator, full: bool) -> NDArray:
+    s = _size(full, 24, 128)
+    return r.integers(0, 65536, (s, s, s, 1), dtype=np.uint16)
+
+
+# The data makers above take (rng, full): full size or CI size (see _size).
 def _cases() -> list[Case]:
-    f32 = EncodeOptions(lossless=True, base_levels=0)
-
-    def keep(quant: str, base: int = 0, color: str = "none") -> EncodeOptions:
-        return EncodeOptions(threshold=0.0, quant=quant, base_levels=base, color=color)
-
-    def hdr(r: np.random.Generator, full: bool) -> NDArray:
-        s = _size(full, 64, 1024)
-        return (10.0 ** r.uniform(-8, 8, (s, s, 1))).astype(np.float32)
-
-    def subnormal(r: np.random.Generator, full: bool) -> NDArray:
-        s = _size(full, 64, 512)
-        return (r.random((s, s, 1)) * 1e-39).astype(np.float32)
-
-    def f16_limit(r: np.random.Generator, full: bool) -> NDArray:
-        s = _size(full, 64, 512)
-        return (65504.0 + r.uniform(-3e4, 3e4, (s, s, 2))).astype(np.float32)
-
-    def tiny(r: np.random.Generator, full: bool) -> NDArray:
-        s = _size(full, 64, 512)
-        return (r.random((s, s, 1)) * 1e-30).astype(np.float32)
-
-    def f32_limit(r: np.random.Generator, full: bool) -> NDArray:
-        """U(-1, 1) * 2**123, both ends of the limit included."""
-        s = _size(full, 16, 256)
-        data = (r.uniform(-1, 1, (s, s, 1)) * MAX_ABS).astype(np.float32)
-        data[0, 0], data[-1, -1] = MAX_ABS, -MAX_ABS
-        return data
-
-    def f32_limit_4d(r: np.random.Generator, full: bool) -> NDArray:
-        """+-2**123 with random signs, G opposite to R and B: opponent chroma at 4/3 of the
-        limit, details as large as the data at every level, in 4D (16 terms per level)."""
-        s = _size(full, 8, 16)
-        sign = np.where(r.random((s,) * 4) < 0.5, -1.0, 1.0)
-        return (MAX_ABS * np.stack([sign, -sign, sign], -1)).astype(np.float32)
-
-    def near_constant(r: np.random.Generator, full: bool) -> NDArray:
-        s = _size(full, 64, 1024)
-        return (1.0 + 1e-6 * r.standard_normal((s, s, 1))).astype(np.float32)
-
-    def offset(r: np.random.Generator, full: bool) -> NDArray:
-        s = _size(full, 64, 1024)
-        return (1e6 + r.random((s, s, 1))).astype(np.float32)
-
-    def deep_1d(r: np.random.Generator, full: bool) -> NDArray:
-        return r.standard_normal((1 << _size(full, 16, 20), 1)).astype(np.float32)
-
-    def sparse_2d(s: int) -> NDArray:
-        """Piecewise constant u8 (zero details) with a noise and a checkerboard patch."""
-        data = np.full((s, s, 1), 64, np.uint8)
-        data[: s // 2, s // 2 :] = 192
-        a, w = s // 3, 64
-        rng = np.random.default_rng(s)
-        data[a : a + w, a : a + w, 0] = rng.integers(0, 256, (w, w), dtype=np.uint8)
-        i, j = _grid((w, w))
-        data[-w - 1 : -1, 5 : 5 + w, 0] = 255 * ((i + j) & 1)
-        return data
-
-    def deep_2d(r: np.random.Generator, full: bool) -> NDArray:
-        return sparse_2d(_size(full, 512, 16384))
-
-    def deep_hot(shape: tuple[int, ...]) -> tuple[NDArray, NDArray]:
-        s, a, w = shape[0], shape[0] // 3, 64
-        lo = np.array([[a, a], [s - w - 1, 5]]) / s
-        return lo, lo + w / s
-
-    def checker(r: np.random.Generator, full: bool) -> NDArray:
-        s = _size(full, 128, 2048)
-        i, j = _grid((s, s))
-        return (1000.0 * (1 - 2 * ((i + j) & 1)))[..., None].astype(np.float32)
-
-    def noise_3d(r: np.random.Generator, full: bool) -> NDArray:
-        s = _size(full, 24, 128)
-        return r.uniform(-1e3, 1e3, (s, s, s, 1)).astype(np.float32)
-
-    def noise_4d(r: np.random.Generator, full: bool) -> NDArray:
-        s = _size(full, 8, 24)
-        return r.uniform(-1, 1, (s, s, s, s, 3)).astype(np.float32)
-
-    def spike(r: np.random.Generator, full: bool) -> NDArray:
-        s = _size(full, 64, 512)
-        data = 1e-3 * r.standard_normal((s, s, 1))
-        data[s // 2, s // 3] = 1e3
-        return data.astype(np.float32)
-
-    def growth_4d(r: np.random.Generator, full: bool) -> NDArray:
-        s = _size(full, 16, 32)
-        return (1e3 + 1e2 * _walsh((s,) * 4))[..., None].astype(np.float32)
-
-    def growth_1d(r: np.random.Generator, full: bool) -> NDArray:
-        return (1e3 * _walsh((1 << _size(full, 14, 20),)))[:, None].astype(np.float32)
-
-    def rgb(r: np.random.Generator, full: bool) -> NDArray:
-        s = _size(full, 48, 512)
-        i, j = _grid((s, s))
-        base = np.stack([np.sin(i / 5 + c) * np.cos(j / 7) for c in range(3)], -1)
-        return (base * 100 + r.random((s, s, 3))).astype(np.float32)
-
-    def rgba_u8(r: np.random.Generator, full: bool) -> NDArray:
-        s = _size(full, 48, 512)
-        return r.integers(0, 256, (s, s, 4), dtype=np.uint8)
-
-    def u8_src(r: np.random.Generator, full: bool) -> NDArray:
-        s = _size(full, 128, 4096)
-        return r.integers(0, 256, (s, s, 1), dtype=np.uint8)
-
-    def u16_src(r: np.random.Generator, full: bool) -> NDArray:
-        s = _size(full, 64, 2048)
-        return r.integers(0, 65536, (s, s, 1), dtype=np.uint16)
-
-    def u16_3d(r: np.random.Generator, full: bool) -> NDArray:
-        s = _size(full, 24, 128)
-        return r.integers(0, 65536, (s, s, s, 1), dtype=np.uint16)
-
     return [
-        Case("hdr-1e-8..1e8-f32", hdr, f32, "10**U(-8, 8), lossless"),
-        Case("hdr-1e-8..1e8-f16", hdr, keep("f16")),
-        Case("subnormal-f32", subnormal, f32, "U(0, 1e-39): float32 subnormals"),
-        Case("subnormal-f16", subnormal, keep("f16")),
-        Case("tiny-1e-30-f32", tiny, f32, "U(0, 1e-30): normal floats, d**2 underflows"),
-        Case("f32-limit-f32", f32_limit, f32, "U(-1, 1) 2**123: the largest data accepted"),
-        Case("f32-limit-4d-opponent-u8", f32_limit_4d, keep("u8", 0, "opponent"), "+-2**123"),
-        Case("f32-limit-4d-f16", f32_limit_4d, keep("f16"), "+-2**123, 4D RGB"),
-        Case("f16-limit-f16", f16_limit, keep("f16", 1), "65504 +- 3e4, 2 channels"),
-        Case("near-constant-f32", near_constant, f32, "1 + 1e-6 N(0, 1)"),
-        Case("near-constant-f16", near_constant, keep("f16")),
-        Case("near-constant-u8", near_constant, keep("u8")),
-        Case("offset-1e6-f32", offset, f32, "1e6 + U(0, 1): float32 cancellation"),
-        Case("deep-1d-f32", deep_1d, f32, "N(0, 1), 2**16 (full 2**20)"),
-        Case("deep-1d-u8", deep_1d, keep("u8")),
-        Case("deep-2d-f16", deep_2d, keep("f16"), "sparse u8 512**2 (full 16384**2)", deep_hot),
-        Case("checkerboard-f32", checker, f32, "+-1000, finest level only"),
-        Case("checkerboard-u8", checker, keep("u8", 2)),
-        Case("noise-3d-f32", noise_3d, f32, "U(-1e3, 1e3)"),
-        Case("noise-4d-rgb-f16", noise_4d, keep("f16", 1, "opponent"), "opponent colors"),
-        Case("spike-u8", spike, keep("u8"), "1e-3 noise, one 1e3 spike: u8 step"),
-        Case("spike-f16", spike, keep("f16"), "f16 subnormal slots"),
-        Case("growth-4d-f32", growth_4d, f32, "Walsh sum: a full detail at every level"),
-        Case("growth-4d-u8", growth_4d, keep("u8")),
-        Case("growth-1d-f32", growth_1d, f32, "Walsh sum, 2**14 (full 2**20)"),
-        Case("rgb-opponent-f16", rgb, keep("f16", 2, "opponent")),
-        Case("rgba-u8-opponent", rgba_u8, keep("u8", 1, "opponent")),
-        Case("u8-source-f32", u8_src, f32, "lossless u8 source", exact_rint=True),
-        Case("u16-source-f32", u16_src, f32, "lossless u16 source", exact_rint=True),
-        Case("u16-3d-source-f32", u16_3d, f32, "lossless u16 3D source", exact_rint=True),
+        Case("hdr-1e-8..1e8-f32", _hdr, _LOSSLESS, "10**U(-8, 8), lossless"),
+        Case("hdr-1e-8..1e8-f16", _hdr, _kept("f16")),
+        Case("subnormal-f32", _subnormal, _LOSSLESS, "U(0, 1e-39): float32 subnormals"),
+        Case("subnormal-f16", _subnormal, _kept("f16")),
+        Case("tiny-1e-30-f32", _tiny, _LOSSLESS, "U(0, 1e-30): normal floats, d**2 underflows"),
+        Case("f32-limit-f32", _f32_limit, _LOSSLESS, "U(-1, 1) 2**123: the largest data accepted"),
+        Case("f32-limit-4d-opponent-u8", _f32_limit_4d, _kept("u8", 0, "opponent"), "+-2**123"),
+        Case("f32-limit-4d-f16", _f32_limit_4d, _kept("f16"), "+-2**123, 4D RGB"),
+        Case("f16-limit-f16", _f16_limit, _kept("f16", 1), "65504 +- 3e4, 2 channels"),
+        Case("near-constant-f32", _near_constant, _LOSSLESS, "1 + 1e-6 N(0, 1)"),
+        Case("near-constant-f16", _near_constant, _kept("f16")),
+        Case("near-constant-u8", _near_constant, _kept("u8")),
+        Case("offset-1e6-f32", _offset, _LOSSLESS, "1e6 + U(0, 1): float32 cancellation"),
+        Case("deep-1d-f32", _deep_1d, _LOSSLESS, "N(0, 1), 2**16 (full 2**20)"),
+        Case("deep-1d-u8", _deep_1d, _kept("u8")),
+        Case("deep-2d-f16", _deep_2d, _kept("f16"), "sparse u8 512**2 (full 16384**2)", _deep_hot),
+        Case("checkerboard-f32", _checker, _LOSSLESS, "+-1000, finest level only"),
+        Case("checkerboard-u8", _checker, _kept("u8", 2)),
+        Case("noise-3d-f32", _noise_3d, _LOSSLESS, "U(-1e3, 1e3)"),
+        Case("noise-4d-rgb-f16", _noise_4d, _kept("f16", 1, "opponent"), "opponent colors"),
+        Case("spike-u8", _spike, _kept("u8"), "1e-3 noise, one 1e3 spike: u8 step"),
+        Case("spike-f16", _spike, _kept("f16"), "f16 subnormal slots"),
+        Case("growth-4d-f32", _growth_4d, _LOSSLESS, "Walsh sum: a full detail at every level"),
+        Case("growth-4d-u8", _growth_4d, _kept("u8")),
+        Case("growth-1d-f32", _growth_1d, _LOSSLESS, "Walsh sum, 2**14 (full 2**20)"),
+        Case("rgb-opponent-f16", _rgb, _kept("f16", 2, "opponent")),
+        Case("rgba-u8-opponent", _rgba_u8, _kept("u8", 1, "opponent")),
+        Case("u8-source-f32", _u8_src, _LOSSLESS, "lossless u8 source", exact_rint=True),
+        Case("u16-source-f32", _u16_src, _LOSSLESS, "lossless u16 source", exact_rint=True),
+        Case("u16-3d-source-f32", _u16_3d, _LOSSLESS, "lossless u16 3D source", exact_rint=True),
     ]
 
 
@@ -255,7 +273,6 @@ def encode_bound(walk: Float64Walk, texels: NDArray[np.int64], peak: float) -> N
     shift = h - b
     p = texels >> shift
     node = z + np.ravel_multi_index(tuple(p.T), m.level_shape(b))
-    first_group = m.level_nodes[1][0] if len(m.level_nodes) > 1 else 0
     for lv in range(shift):
         d = np.abs(walk.coefficients(node, lv))
         scale = walk.scales[lv].reshape(m.channels, z - 1)
@@ -268,11 +285,7 @@ def encode_bound(walk: Float64Walk, texels: NDArray[np.int64], peak: float) -> N
         if lv + 1 < shift:
             bits = (texels >> (shift - 1 - lv)) & 1
             q = (bits << np.arange(m.dims - 1, -1, -1)).sum(axis=1)
-            mask, rank = walk.words[node >> 5].T
-            bit = node & 31
-            has = (mask >> bit) & 1
-            below = np.bitwise_count(mask & ((1 << bit) - 1))
-            node = has * (first_group + z * (rank + below)) + q
+            node = walk.child(node, q)
     return out
 
 

@@ -1,23 +1,20 @@
 """Numerical stress suite: every decoder against float64 and the documented error budget.
 
-    .venv/bin/python benchmarks/stress.py [--quick] [--points N] [--no-gl] [--out DIR]
+    .venv/bin/python -m wavetex.bench.stress [--quick] [--points N] [--no-gl] [--out DIR]
 
-Runs every case of :mod:`wavetex.client.stress` at its full size (1D 2**20, 2D 16384**2;
+Runs every case of :mod:`wavetex.check.stress` at its full size (1D 2**20, 2D 16384**2;
 minutes), or with ``--quick`` at the CI size (seconds), through the numpy decoder, the ONNX
 decoder and, where an EGL context exists, the GLSL sampler (a quad render), and writes
-OUT/stress.md and OUT/stress.json (default OUT: benchmarks/results): per case and decoder
-the worst error against the float64 walk, the a-priori bound of docs/error_budget.md, the
-worst ratio to the per-point bound, and whether it passed, with the machine, date, commit
-and command. Exit status 1 when any row fails.
+OUT/stress.md and OUT/stress.json (default OUT: benchmarks/results of the checkout): per
+case and decoder the worst error against the float64 walk, the a-priori bound of
+docs/error_budget.md, the worst ratio to the per-point bound, and whether it passed, with
+the machine, date, commit and command. Exit status 1 when any row fails.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
-import subprocess
 import sys
 import time
 from dataclasses import asdict
@@ -25,43 +22,11 @@ from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
+from wavetex.bench import probe
+from wavetex.bench.harness import RESULTS
 
-
-def _gl_renderer() -> str | None:
-    """The GL renderer of a headless EGL context, or None where there is none."""
-    try:
-        import wavetex.client  # noqa: F401  (EGL before any OpenGL import)
-        from wavetex.client.context import HeadlessContext
-
-        with HeadlessContext():
-            from OpenGL import GL
-
-            return GL.glGetString(GL.GL_RENDERER).decode()
-    except Exception:  # no EGL here: the GLSL rows are left out
-        return None
-
-
-CODE = ("encoder", "client", "shaders", "benchmarks/stress.py")  # what a run depends on
-
-
-def _commit(paths: tuple[str, ...] = CODE) -> str:
-    """HEAD, and the files under ``paths`` that differ from it (the run used those)."""
-
-    def git(*args: str) -> str:
-        r = subprocess.run(["git", *args], cwd=ROOT, capture_output=True, text=True)
-        return r.stdout
-
-    head = git("rev-parse", "--short", "HEAD").strip() or "unknown"
-    dirty = [line[3:] for line in git("status", "--porcelain", "--", *paths).splitlines()]
-    return head + (f" + uncommitted changes to {', '.join(dirty)}" if dirty else "")
-
-
-def machine() -> str:
-    return (
-        f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
-        f"{platform.system()} {platform.release()}, Python {platform.python_version()}"
-    )
+# what a run depends on: the files whose uncommitted changes its commit names
+CODE = ("encoder", "client", "shaders", "benchmarks/wavetex/check", "benchmarks/wavetex/bench")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -69,18 +34,18 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--quick", action="store_true", help="CI sizes (seconds)")
     p.add_argument("--points", type=int, help="points per case (default 20000, quick 2000)")
     p.add_argument("--no-gl", action="store_true", help="leave the GLSL sampler out")
-    p.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results")
+    p.add_argument("--out", type=Path, default=RESULTS)
     p.add_argument("--case", action="append", help="run only these cases")
     args = p.parse_args(argv)
 
     import onnx
     import onnxruntime
 
-    from wavetex.client.stress import CASES, refused_rows, run_case, table
+    from wavetex.check.stress import CASES, refused_rows, run_case, table
 
     full = not args.quick
     points = args.points or (2000 if args.quick else 20000)
-    renderer = None if args.no_gl else _gl_renderer()
+    renderer = None if args.no_gl else probe.egl_renderer()
     gl = renderer is not None
     unknown = sorted(set(args.case or ()) - set(CASES))
     if unknown:
@@ -101,14 +66,14 @@ def main(argv: list[str] | None = None) -> int:
     extra = refused_rows()
     failed += [r.case for r in extra if not r.passed]
     elapsed = time.perf_counter() - started
-    command = "benchmarks/stress.py" + "".join(
+    command = "-m wavetex.bench.stress" + "".join(
         f" {a}" if " " not in a else f" '{a}'" for a in (argv if argv is not None else sys.argv[1:])
     )
     meta = {
         "command": f".venv/bin/python {command}",
-        "machine": machine(),
+        "machine": probe.machine(),
         "date": time.strftime("%Y-%m-%d"),
-        "commit": _commit(),
+        "commit": probe.commit(CODE),
         "sizes": "CI" if args.quick else "full",
         "points": points,
         "seconds": round(elapsed, 1),
@@ -134,7 +99,7 @@ all; numpy {np.__version__}, onnx {onnx.__version__}, onnxruntime {onnxruntime._
 *worst error*: max |decoder - float64 walk| over points and channels (the `encode` row:
 float64 walk - source). *bound*: the a-priori bound of `docs/error_budget.md` for the case
 (levels, dimensions, max |partial sum|, max |coefficient| met). *worst err / point bound*:
-the largest ratio to the per-point bound (`wavetex.client.validate.reference_sample`);
+the largest ratio to the per-point bound (`wavetex.check.reference.reference_sample`);
 *pass*: that ratio <= 1 and the worst error <= the bound. `rint` rows: lossless integer
 sources decode back exactly after rounding. The last rows: inputs the encoder refuses.
 

@@ -1,7 +1,7 @@
 """Run ``wavetex encode``, ``info --json`` and ``decode`` on every dataset in ../shared/data.
 
-    .venv/bin/python benchmarks/shared_data.py [--data DIR] [--out DIR] [--materials N]
-                                                [-- ENCODE OPTIONS...]
+    .venv/bin/python -m wavetex.bench.shared_data [--data DIR] [--out DIR] [--materials N]
+        [-- ENCODE OPTIONS...]
 
 Each dataset goes through the real command in a subprocess, as a user runs it. Writes
 ``benchmarks/results/shared_data.json`` and ``.md`` (ratio, PSNR, max error, encode and
@@ -13,7 +13,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import subprocess
 import sys
 import tempfile
@@ -21,10 +20,12 @@ import time
 import zipfile
 from pathlib import Path, PurePosixPath
 
-ROOT = Path(__file__).resolve().parents[1]
+from wavetex.bench import probe
+from wavetex.bench.datasets import DEFAULT_DATA
+from wavetex.bench.harness import RESULTS
 
 
-def datasets(data: Path, materials: int) -> list[tuple[str, str, str]]:
+def shared_datasets(data: Path, materials: int) -> list[tuple[str, str, str]]:
     """(label, input argument, decode suffix) for every dataset in ``data``."""
     out = []
     for folder, suffix in [
@@ -53,15 +54,15 @@ def run(args: list[str]) -> tuple[subprocess.CompletedProcess[str], float]:
 
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--data", type=Path, default=ROOT.parent / "shared" / "data")
-    p.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results")
+    p.add_argument("--data", type=Path, default=DEFAULT_DATA)
+    p.add_argument("--out", type=Path, default=RESULTS)
     p.add_argument("--materials", type=int, default=1000, help="BRDF materials to run")
     p.add_argument("--name", default="shared_data")
     p.add_argument("encode_options", nargs="*", help="extra options for wavetex encode")
     args = p.parse_args()
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
-        for label, source, suffix in datasets(args.data, args.materials):
+        for label, source, suffix in shared_datasets(args.data, args.materials):
             wct = os.path.join(tmp, "x.wct")
             enc, enc_s = run(["encode", source, "-o", wct, *args.encode_options])
             if enc.returncode:
@@ -84,10 +85,7 @@ def main() -> int:
                 f"{record['encode_seconds']:.2f} s",
                 flush=True,
             )
-    machine = (
-        f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
-        f"{platform.system()} {platform.release()}, Python {platform.python_version()}"
-    )
+    machine = probe.machine()
     args.out.mkdir(parents=True, exist_ok=True)
     result = {
         "machine": machine,
@@ -100,7 +98,7 @@ def main() -> int:
         f"# wavetex on ../shared/data: `wavetex encode {' '.join(args.encode_options)}`",
         "",
         f"Machine: {machine}. Date: {result['date']}. Regenerate: "
-        f"`.venv/bin/python benchmarks/shared_data.py {' '.join(args.encode_options)}`.",
+        f"`.venv/bin/python -m wavetex.bench.shared_data {' '.join(args.encode_options)}`.",
         "",
         "| dataset | shape x C | dtype | base | ratio | bits/texel | PSNR dB | max abs err "
         "| encode s | decode s (wall) |",

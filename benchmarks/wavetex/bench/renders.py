@@ -1,6 +1,6 @@
 """Regenerate the example renders in docs/images from the real data in ../shared/data.
 
-    .venv/bin/python benchmarks/renders.py [--data DIR] [--out DIR] [--size 640x480]
+    .venv/bin/python -m wavetex.bench.renders [--data DIR] [--out DIR] [--size 640x480]
 
 Encodes the containers it needs into a temporary folder (default options: target PSNR
 40 dB), renders each scene of :mod:`wavetex.client.scenes` and writes ``<name>.png`` and
@@ -26,12 +26,14 @@ from typing import Any
 import numpy as np
 import OpenImageIO as oiio
 
+from wavetex.bench import probe
+from wavetex.bench.datasets import DEFAULT_DATA
 from wavetex.client.context import HeadlessContext
 from wavetex.encoder.container import Container
 from wavetex.encoder.encoding import EncodeOptions, encode
 from wavetex.encoder.readers import read_dataset
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = probe.CHECKOUT
 
 
 def encode_file(source: str, out: Path, **options: Any) -> tuple[Container, float]:
@@ -67,7 +69,7 @@ def write_png(path: Path, image: np.ndarray) -> None:
 
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--data", type=Path, default=ROOT.parent / "shared" / "data")
+    p.add_argument("--data", type=Path, default=DEFAULT_DATA)
     p.add_argument("--out", type=Path, default=ROOT / "docs" / "images")
     p.add_argument("--size", default="640x480")
     p.add_argument("--only", nargs="*", help="names of the renders to make (default: all)")

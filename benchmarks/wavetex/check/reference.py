@@ -1,0 +1,172 @@
+"""The float64 reference walk and its float32 error bound (docs/error_budget.md).
+
+:func:`reference_sample` evaluates the walk of ``docs/format.md`` in float64 over a
+container's blobs (written here from the document, independent of the numpy, ONNX and
+GLSL decoders it checks) and, per point and per channel (:attr:`Reference.bound`), the
+bound of float32 decoding accumulated along the point's own walk: with ``u = 2**-24``
+(float32 unit roundoff), ``Z = 2**n``,
+
+    |err| <= 1.01 * (u * sum_levels [(Z-1) * (|v_l| + sum_j |d_j|) + q * sum_j |d_j|]
+             + ops * 2**-126)
+
+``v_l`` the partial sum before node level ``l``, ``d_j`` its dequantized coefficients,
+``q`` = 1 for u8 (the dequantization product rounds), ``ops`` the float32 operations (an
+absolute term for subnormals, flushed or not); then through linear weights and the color
+inverse as in the budget. :func:`a_priori_bound` is the same with the maxima.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from itertools import product
+
+import numpy as np
+from numpy.typing import NDArray
+
+from wavetex.encoder.container import Container, Manifest
+from wavetex.encoder.tree import WORD_BITS
+from wavetex.shaders import Filter
+
+U32 = 2.0**-24  # float32 unit roundoff (eps32 / 2)
+TINY = 2.0**-126  # smallest normal float32: what one flushed subnormal can lose
+SAFETY = 1.01  # first-order bound: the neglected O(u^2) terms
+OPPONENT_INVERSE = np.array([[1, 1, 0.5], [1, 0, -1], [1, -1, 0.5]], np.float64)
+
+
+@dataclass(frozen=True)
+class Reference:
+    """A float64 walk: ``values`` and the per-point float32 error ``bound``, both ``(m, C)``;
+    ``partial`` and ``coeff``: the largest |partial sum| and |coefficient| it met."""
+
+    values: NDArray[np.float64]
+    bound: NDArray[np.float64]
+    partial: float
+    coeff: float
+
+
+class Float64Walk:
+    """The walk of format.md in float64 over a container's blobs (dequantized exactly)."""
+
+    def __init__(self, container: Container) -> None:
+        self.c, self.m = container, container.manifest
+        m = self.m
+        self.scales = np.asarray(m.scales, np.float64).reshape(len(m.level_nodes), m.coefficients)
+        self.textures = [
+            (container.blob(t.blob).reshape(-1, t.components), t.first, t.components, t.levels)
+            for t in m.coeff_textures
+        ]
+        self.words = container.blob("children").reshape(-1, 2).astype(np.int64)
+        self.base = [container.base_level(lv).astype(np.float64) for lv in range(m.base_levels + 1)]
+        z = 1 << m.dims
+        q = np.arange(z)[:, None] & np.arange(1, z)[None, :]
+        self.signs = 1.0 - 2.0 * (np.bitwise_count(q) & 1)  # (Z, Z-1)
+
+    def child(self, node: NDArray[np.int64], q: NDArray[np.int64]) -> NDArray[np.int64]:
+        """Child ``q`` of each ``node``: ``first_group + Z * (rank + bits below)`` where the
+        node's bit in its child word is set (``WORD_BITS`` nodes a word), else the zero
+        group's ``q``."""
+        mask, rank = self.words[node // WORD_BITS].T
+        bit = node % WORD_BITS
+        has = (mask >> bit) & 1
+        below = np.bitwise_count(mask & ((1 << bit) - 1))
+        return has * (self.m.first_group + self.m.zero_nodes * (rank + below)) + q
+
+    def coefficients(self, node: NDArray[np.int64], lv: int) -> NDArray[np.float64]:
+        """``(M, C, Z-1)`` float64 coefficients of ``node`` at node level ``b + lv``."""
+        m = self.m
+        out = np.zeros((node.size, m.coefficients), np.float64)
+        for stored, first, comps, levels in self.textures:
+            if lv < levels:
+                out[:, first : first + comps] = stored[node].astype(np.float64)
+        out *= self.scales[lv]
+        return out.reshape(node.size, m.channels, (1 << m.dims) - 1)
+
+    def texels(self, t: NDArray[np.int64], level: int) -> tuple[NDArray, NDArray, float, float]:
+        """Values, bound, max |partial sum| and |coefficient| at texels ``(M, n)``."""
+        m = self.m
+        b, dims, z = m.base_levels, m.dims, 1 << m.dims
+        if level <= b:
+            v = self.base[level][tuple(t.T)]
+            return v, np.zeros_like(v), float(np.abs(v).max(initial=0)), 0.0
+        shift = level - b
+        p = t >> shift
+        value = self.base[b][tuple(p.T)]
+        node = z + np.ravel_multi_index(tuple(p.T), m.level_shape(b))
+        cond = np.zeros_like(value)
+        partial, coeff = float(np.abs(value).max(initial=0)), 0.0
+        rounds = 1.0 if m.quant == "u8" else 0.0
+        for lv in range(shift):
+            bits = (t >> (shift - 1 - lv)) & 1
+            q = (bits << np.arange(dims - 1, -1, -1)).sum(axis=1)
+            d = self.coefficients(node, lv)
+            total = np.abs(d).sum(axis=2)
+            cond += (z - 1) * (np.abs(value) + total) + rounds * total
+            value = value + (d * self.signs[q][:, None, :]).sum(axis=2)
+            partial = max(partial, float(np.abs(value).max(initial=0)))
+            coeff = max(coeff, float(np.abs(d).max(initial=0)))
+            if lv + 1 < shift:
+                node = self.child(node, q)
+        ops = shift * 2 * z + 4
+        return value, SAFETY * (U32 * cond + ops * TINY), partial, coeff
+
+
+def reference_sample(
+    container: Container | Float64Walk,
+    points: NDArray[np.floating],
+    level: int | None = None,
+    filter: Filter = "nearest",
+) -> Reference:
+    """The float64 walk at normalized ``points`` ``(m, n)`` with its float32 error bound."""
+    walk = container if isinstance(container, Float64Walk) else Float64Walk(container)
+    m = walk.m
+    level = m.levels if level is None else level
+    pts = np.asarray(points, np.float64).reshape(-1, m.dims)
+    size = np.array(m.level_shape(level), np.int64)
+    t = pts * (np.array(m.shape, np.float64) / 2.0 ** (m.levels - level))
+    if filter == "nearest":
+        texels = np.clip(np.floor(t).astype(np.int64), 0, size - 1)
+        values, bound, partial, coeff = walk.texels(texels, level)
+    else:
+        t = t - 0.5
+        lo = np.floor(t)
+        frac = t - lo
+        values = np.zeros((pts.shape[0], m.channels))
+        bound, mags, weighted = np.zeros_like(values), np.zeros_like(values), np.zeros_like(values)
+        partial = coeff = 0.0
+        for corner in product((0, 1), repeat=m.dims):
+            c = np.array(corner)
+            tap = np.clip(lo.astype(np.int64) + c, 0, size - 1)
+            w = np.prod(np.where(c == 1, frac, 1 - frac), axis=1)[:, None]
+            v, bd, pa, co = walk.texels(tap, level)
+            values += w * v
+            bound += w * bd
+            mags += np.abs(v)
+            weighted += w * np.abs(v)
+            partial, coeff = max(partial, pa), max(coeff, co)
+        z = 1 << m.dims
+        # blend: Z roundings of the weighted sum; weights off by <= 3n u each (absolute)
+        bound += SAFETY * U32 * (z * weighted + 3 * m.dims * mags)
+    if m.color_transform == "opponent":
+        inv = np.abs(OPPONENT_INVERSE)
+        rgb = values[:, :3] @ OPPONENT_INVERSE.T
+        extra = SAFETY * 2 * U32 * (np.abs(values[:, :3]) @ inv.T)
+        bound = bound.copy()
+        bound[:, :3] = bound[:, :3] @ inv.T + extra
+        values = values.copy()
+        values[:, :3] = rgb
+    return Reference(values, bound, partial, coeff)
+
+
+def a_priori_bound(
+    m: Manifest, level: int, partial: float, coeff: float, filter: Filter = "nearest"
+) -> float:
+    """The budget's closed form: ``1.01 * u * s * (Z-1) * (V + (Z-1+q) * D)`` (times the
+    filter and color factors) plus the subnormal term; ``V = partial``, ``D = coeff``."""
+    z, s = 1 << m.dims, max(level - m.base_levels, 0)
+    q = 1 if m.quant == "u8" else 0
+    walk = SAFETY * (U32 * s * (z - 1) * (partial + (z - 1 + q) * coeff) + (s * 2 * z + 4) * TINY)
+    if filter == "linear":
+        walk += SAFETY * U32 * (z + 3 * m.dims * z) * partial
+    if m.color_transform == "opponent":
+        walk = 2.5 * walk + SAFETY * 2 * U32 * 2.5 * partial
+    return walk
