@@ -126,8 +126,8 @@ def test_cases_cover_the_format():
     assert any(m.base_levels == 0 for m in ms) and any(0 < m.base_levels < m.levels for m in ms)
     assert any(m.base_levels == m.levels for m in ms)  # no tree at all
     cut = manifests["2d-u8-b1-chroma-cut"]  # chroma textures stop before the finest level
-    assert 0 < cut.coeff_textures[1][3] < len(cut.level_nodes)
-    assert manifests["2d-u8-b3-chroma-dropped"].coeff_textures[1][3] == 0  # never read
+    assert 0 < cut.coeff_textures[1].levels < len(cut.level_nodes)
+    assert manifests["2d-u8-b3-chroma-dropped"].coeff_textures[1].levels == 0  # never read
     for name, m in manifests.items():
         if "sparse" in name:  # inner nodes without children: walks that stop early
             assert (TreeReader(_container(name)[0]).pointer[1 << m.dims :] == 0).any(), name
@@ -192,7 +192,8 @@ def test_glsl_es_300(quad: ModuleType, name: str):
 def test_automatic_level_from_derivatives_is_the_planned_level(quad, size):
     """wt_auto_level(uv) in the shader picks the level streaming.quad_level plans for the view
     (at most one texel per pixel), so mipmapping needs no level from the application."""
-    from wavetex.client.streaming import FULL_REGION, quad_level
+    from wavetex.client.streaming import quad_level
+    from wavetex.encoder.plan import FULL_REGION
 
     data = make_data((37, 53), 3, "uint8", "smooth", 5)
     container = encode(data, EncodeOptions(target_psnr=45, base_levels=2)).container()

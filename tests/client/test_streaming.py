@@ -11,12 +11,13 @@ from types import ModuleType
 import numpy as np
 import pytest
 
-from wavetex.client.streaming import Region, quad_level, texel_size
+from wavetex.client.streaming import quad_level, texel_size
 from wavetex.encoder.container import Container, Manifest, base_texture_size
 from wavetex.encoder.decoder import TreeReader, _walk_to
 from wavetex.encoder.encoding import EncodeOptions, encode
 from wavetex.encoder.plan import (
     Box,
+    Region,
     full_bytes,
     level_prefix,
     merge_ranges,
@@ -24,6 +25,7 @@ from wavetex.encoder.plan import (
     region_nodes,
     region_plan,
 )
+from wavetex.encoder.tree import WORD_BITS
 
 CASES = {  # shape, channels, options
     "2d-u8-b2": ((48, 64), 3, EncodeOptions(threshold=0.02, quant="u8", base_levels=2)),
@@ -91,13 +93,13 @@ def _expected(m: Manifest, level: int) -> int:
     )
     walked = max(level - b, 0)
     total = base
-    for name, _, comps, levels in m.coeff_textures:
-        if min(levels, walked):
-            nodes = m.level_nodes[min(levels, walked) - 1][1]
-            texel = comps * np.dtype(m.blobs[name].dtype).itemsize
+    for t in m.coeff_textures:
+        if min(t.levels, walked):
+            nodes = m.level_nodes[min(t.levels, walked) - 1][1]
+            texel = t.components * np.dtype(m.blobs[t.blob].dtype).itemsize
             total += -(-nodes // m.texture_width) * m.texture_width * texel
     if walked > 1:
-        words = -(-m.level_nodes[walked - 2][1] // 32)
+        words = -(-m.level_nodes[walked - 2][1] // WORD_BITS)
         cw = m.blobs["children"].width
         total += -(-words // cw) * cw * 8
     return total
@@ -126,7 +128,7 @@ def test_prefix_bytes(name: str):
 
 def test_prefix_of_a_chroma_cut_texture_stops_at_its_levels():
     m = _m("2d-u8-b1-chroma-cut")
-    name, _, _, levels = m.coeff_textures[1]
+    name, levels = m.coeff_textures[1].blob, m.coeff_textures[1].levels
     assert 0 < levels < len(m.level_nodes)
     ends = [level_prefix(m, m.base_levels + lv).blobs[name] for lv in range(len(m.level_nodes))]
     full = m.blobs[name].nbytes
@@ -213,7 +215,7 @@ def test_region_plans_lie_in_the_prefix_and_the_whole_box_is_the_prefix(name: st
             if blob == "base" or not size:
                 assert ranges == ([(0, size)] if size else [])
                 continue
-            own = [lv for b, _, _, lv in m.coeff_textures if b == blob]
+            own = [t.levels for t in m.coeff_textures if t.blob == blob]
             levels = walked - 1 if blob == "children" else min(walked, *own)
             last = m.blobs[blob].level_ranges[levels - 1]
             assert len(ranges) == 1 and ranges[0][0] == 0

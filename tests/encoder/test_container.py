@@ -15,6 +15,7 @@ from wavetex.encoder.container import ALIGN, FORMAT_VERSION, HEADER, Container, 
 from wavetex.encoder.decoder import TreeReader, decode
 from wavetex.encoder.encoding import EncodeOptions, encode
 from wavetex.encoder.errors import ContainerError, UnsupportedVersion
+from wavetex.encoder.tree import WORD_BITS
 
 
 @pytest.fixture(scope="module")
@@ -45,14 +46,14 @@ def test_layout_follows_the_contract(wct_bytes):
     assert (reader.pointer[:z] == 0).all()  # the zero group has no children
     assert (reader.coeffs[:z] == 0).all()
     # levels b..d are a byte prefix of each node texture
-    for name, _, comps, levels in m.coeff_textures:
-        spec = m.blobs[name]
-        assert len(spec.level_ranges) == levels
-        assert spec.level_ranges[0][0] == z * comps * np.dtype(spec.dtype).itemsize
+    for t in m.coeff_textures:
+        spec = m.blobs[t.blob]
+        assert len(spec.level_ranges) == t.levels
+        assert spec.level_ranges[0][0] == z * t.components * np.dtype(spec.dtype).itemsize
         for (_, end), (start, _) in zip(spec.level_ranges, spec.level_ranges[1:], strict=False):
             assert end == start
     assert m.blobs["children"].gl_internal_format == "RG32UI"
-    assert m.coeff_textures[0][2] == 3  # opponent luma: 3 details in an RGB texture
+    assert m.coeff_textures[0].components == 3  # opponent luma: 3 details in an RGB texture
     assert m.blobs["coeffs0"].gl_internal_format == "RGB8I"
     assert m.color_transform == "opponent"
 
@@ -70,7 +71,7 @@ def test_children_follow_their_parents_in_order(wct_bytes):
         assert (np.diff(stored) == z).all()
         if stored.size:
             assert stored[0] == nstart and stored[-1] + z == nend
-    words = c.blob("children").reshape(-1, 2)[: -(-m.inner_node_count // 32)]
+    words = c.blob("children").reshape(-1, 2)[: -(-m.inner_node_count // WORD_BITS)]
     popcounts = [bin(int(w)).count("1") for w in words[:, 0]]
     assert list(words[:, 1]) == list(np.cumsum([0, *popcounts[:-1]]))
 

@@ -8,8 +8,10 @@ from functools import cache
 import numpy as np
 import pytest
 
+from wavetex.encoder.color import OPPONENT_INVERSE
 from wavetex.encoder.container import Manifest
 from wavetex.encoder.encoding import EncodeOptions, encode
+from wavetex.encoder.tree import WORD_BITS
 from wavetex.shaders import (
     define_block,
     defines,
@@ -64,8 +66,15 @@ def test_defines_describe_the_manifest():
     assert 1 << int(d["WT_TEXTURE_WIDTH_LOG2"]) == m.texture_width
     assert 1 << int(d["WT_CHILDREN_WIDTH_LOG2"]) == m.blobs["children"].width
     assert int(d["WT_FIRST_GROUP"]) == 4 + 2 * 2 == m.level_nodes[1][0]  # Z + roots of S[1]
+    assert int(d["WT_FIRST_GROUP"]) == m.first_group
+    assert (d["WT_WORD_BITS"], d["WT_WORD_SHIFT"]) == (str(WORD_BITS), "5")
+    inverse = [float(v) for v in d["WT_OPPONENT_INVERSE"].removeprefix("mat3(")[:-1].split(",")]
+    assert np.array_equal(np.reshape(inverse, (3, 3)).T, OPPONENT_INVERSE)  # columns
     assert d["WT_COEFF_TEXTURES"] == str(len(m.coeff_textures))
-    calls = [f"WT_COEFF({t}, {f}, {c}, {lv})" for t, (_, f, c, lv) in enumerate(m.coeff_textures)]
+    calls = [
+        f"WT_COEFF({i}, {t.first}, {t.components}, {t.levels})"
+        for i, t in enumerate(m.coeff_textures)
+    ]
     assert d["WT_COEFF_CALLS"] == " ".join(calls)
     assert d["WT_BASE_CASES"] == "WT_BASE_CASE(0) WT_BASE_CASE(1)"
     assert (d["WT_OPPONENT"], d["WT_LINEAR"]) == ("1", "1")
@@ -83,7 +92,7 @@ def test_shapes_in_texture_order():
 
 def test_only_textures_with_levels_are_read():
     m = _chroma_dropped()
-    assert [t[3] for t in m.coeff_textures] == [3, 0, 0]
+    assert [t.levels for t in m.coeff_textures] == [3, 0, 0]
     assert defines(m)["WT_COEFF_CALLS"] == "WT_COEFF(0, 0, 3, 3)"
     assert defines(m)["WT_COEFF_TEXTURES"] == "3"  # all are bound, two never sampled
 
@@ -123,8 +132,9 @@ def test_scale_uniform_layout():
     m = _manifest((37, 53), 3, threshold=0.01, quant="u8", base_levels=1, color="opponent")
     scales = np.asarray(m.scales, np.float32)
     rows = scale_uniform(m).reshape(len(m.level_nodes), len(m.coeff_textures), 4)
-    for t, (_, first, comps, _) in enumerate(m.coeff_textures):
-        assert np.array_equal(rows[:, t, :comps], scales[:, first : first + comps])
-        assert not rows[:, t, comps:].any()
+    for i, t in enumerate(m.coeff_textures):
+        comps = t.components
+        assert np.array_equal(rows[:, i, :comps], scales[:, t.first : t.first + comps])
+        assert not rows[:, i, comps:].any()
     tree_less = _manifest((37, 53), 1, lossless=True, base_levels=6)
     assert scale_uniform(tree_less).shape == (0, 4)

@@ -34,10 +34,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from wavetex.client.streaming import FULL_REGION, View
+import numpy as np
+from numpy.typing import NDArray
+
 from wavetex.encoder.container import BlobSpec, Container, parse_manifest
 from wavetex.encoder.errors import ContainerError, InputError
-from wavetex.encoder.plan import Ranges, level_prefix, merge_ranges
+from wavetex.encoder.plan import FULL_REGION, Ranges, View, level_prefix, merge_ranges
 
 FETCH_WORKERS = 8
 TIMEOUT = 60.0
@@ -150,7 +152,8 @@ class FetchStats:
 
 
 class RemoteContainer(Container):
-    """A container served by ``wavetex serve`` at ``url`` (``.../v1/datasets/ID``)."""
+    """A container served by ``wavetex serve`` at ``url`` (``.../v1/datasets/ID``); a
+    :class:`~wavetex.encoder.container.BlobSource` whose bytes arrive in ``require``."""
 
     def __init__(self, url: str, raw: dict[str, Any], http: Any, cache: Path) -> None:
         manifest = parse_manifest(raw["manifest"], url)
@@ -183,12 +186,12 @@ class RemoteContainer(Container):
             raise KeyError(name)
         return self.blobs[name].view()
 
-    def base_level(self, level: int) -> Any:
+    def base_level(self, level: int) -> NDArray[np.float32]:
         """As :meth:`Container.base_level`, fetching the base textures first if needed."""
         self.require(min(level, self.manifest.base_levels))
         return super().base_level(level)
 
-    def require(self, level: int, view: Any = None) -> None:
+    def require(self, level: int, view: View | None = None) -> None:
         """Fetch what rendering ``level`` of ``view`` (a :class:`View`; None: everything
         up to the level) needs and the cache lacks (module docstring)."""
         m = self.manifest
@@ -196,7 +199,6 @@ class RemoteContainer(Container):
             prefix = level_prefix(m, level)
             need, whole = prefix.ranges(), set(prefix.ranges())
         else:
-            assert isinstance(view, View)
             x0, y0, x1, y1 = view.region
             params: dict[str, Any] = {"level": level, "region": f"{x0},{y0},{x1},{y1}"}
             if view.leading:

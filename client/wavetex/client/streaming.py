@@ -1,5 +1,5 @@
-"""What a view shows: the finest level of a quad view, and the box of array coordinates it
-covers (the bytes each needs: :mod:`wavetex.encoder.plan`).
+"""What a view shows: the finest level of a quad view (the view itself, its box of array
+coordinates and the bytes each needs: :mod:`wavetex.encoder.plan`).
 
 **Level of a quad view.** A ``(width, height)`` view of the region ``(x0, y0, x1, y1)``
 (normalized, texture order: x = the last array axis, y = the one before) spans
@@ -17,21 +17,13 @@ in, ``r <= 1``, shows the finest level.) Leading axes of 3D/4D slices do not cou
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 from wavetex.encoder.container import Manifest
+from wavetex.encoder.plan import FULL_REGION, Region
 
-Region = tuple[float, float, float, float]
-FULL_REGION: Region = (0.0, 0.0, 1.0, 1.0)
-
-
-@dataclass(frozen=True)
-class View:
-    """What a quad frame shows: ``region`` ``(x0, y0, x1, y1)`` (normalized, texture order)
-    of the slice at ``leading`` (3D/4D: the leading array axes, default 0.5 each)."""
-
-    region: Region = FULL_REGION
-    leading: tuple[float, ...] = ()
+# TODO(issue 11): remove once validate/bench/stress move (the stream benchmark imports
+# View and FULL_REGION from here; their home is wavetex.encoder.plan)
+from wavetex.encoder.plan import View as View
 
 
 def texels_per_pixel(m: Manifest, size: tuple[int, int], region: Region = FULL_REGION) -> float:

@@ -16,14 +16,16 @@ from __future__ import annotations
 
 import ctypes
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 from OpenGL import GL
-from OpenGL.raw.GL.VERSION import GL_1_0, GL_1_2
+from OpenGL.raw.GL.VERSION import (  # type: ignore[attr-defined]  # not in PyOpenGL's stubs
+    GL_1_0,
+    GL_1_2,
+)
 
-from wavetex.encoder.container import Container, Manifest, base_texture_size
-from wavetex.encoder.plan import full_bytes, level_prefix
+from wavetex.encoder.container import BlobSource, Manifest, base_texture_size
+from wavetex.encoder.plan import View, full_bytes, level_prefix
 from wavetex.shaders import scale_uniform
 
 _TYPES = {"<f4": GL.GL_FLOAT, "<f2": GL.GL_HALF_FLOAT, "|i1": GL.GL_BYTE, "<u4": GL.GL_UNSIGNED_INT}
@@ -91,32 +93,36 @@ class Textures:
             ("wt_coeffs", b + 1, len(self.coeffs)),
         ):
             units = np.arange(first, first + count, dtype=np.int32)
-            GL.glUniform1iv(GL.glGetUniformLocation(program, name), count, units)
+            location = GL.glGetUniformLocation(program, name)
+            GL.glUniform1iv(location, count, units)  # type: ignore[arg-type]  # stubs: no ndarray
         scales = scale_uniform(self.manifest)
         if scales.size:
-            GL.glUniform4fv(GL.glGetUniformLocation(program, "wt_scales"), len(scales), scales)
+            location = GL.glGetUniformLocation(program, "wt_scales")
+            GL.glUniform4fv(location, len(scales), scales)  # type: ignore[arg-type]  # stubs: no ndarray
 
     def delete(self) -> None:
         names = [*self.base, self.children, *self.coeffs]
         GL.glDeleteTextures(len(names), names)
 
 
-def _node_texture(container: Container, name: str, nbytes: int | None = None) -> int:
+def _node_texture(container: BlobSource, name: str, nbytes: int | None = None) -> int:
     """Blob ``name`` whole, or its first ``nbytes`` (whole rows; 0: no texture)."""
     s = container.manifest.blobs[name]
     nbytes = s.nbytes if nbytes is None else nbytes
     if nbytes == 0:
         return 0
-    size = (s.width, nbytes // (s.nbytes // s.height), 1)
+    size = (s.width, nbytes // s.row_bytes, 1)
     data = container.blob_bytes(name)[:nbytes]
     return _texture(GL.GL_TEXTURE_2D, s.gl_internal_format, s.dtype, s.components, size, data)
 
 
-def upload(container: Container, max_level: int | None = None, view: Any = None) -> Textures:
+def upload(
+    container: BlobSource, max_level: int | None = None, view: View | None = None
+) -> Textures:
     """Create the textures of ``container`` in the current context: every blob whole
     (``max_level=None``), or the prefix that renders levels ``0..max_level``. A streamed
     container first fetches what they need (of ``view`` only, when given:
-    :meth:`~wavetex.encoder.container.Container.require`)."""
+    :meth:`~wavetex.encoder.container.BlobSource.require`)."""
     m = container.manifest
     container.require(m.levels if max_level is None else max_level, view)
     if max_level is None:
@@ -140,5 +146,5 @@ def upload(container: Container, max_level: int | None = None, view: Any = None)
         for level, (start, end) in enumerate(spec.level_ranges)
     )
     children = _node_texture(container, "children", need.get("children"))
-    coeffs = tuple(_node_texture(container, name, need.get(name)) for name, *_ in m.coeff_textures)
+    coeffs = tuple(_node_texture(container, t.blob, need.get(t.blob)) for t in m.coeff_textures)
     return Textures(m, base, children, coeffs, max_level, nbytes)

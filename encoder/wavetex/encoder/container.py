@@ -31,6 +31,13 @@ levels ``0..b`` coarsest first, each a texture of its own:
 Reading checks the magic, version, manifest hash, every size and offset, and each blob's
 sha256 before its first use; anything off raises :class:`ContainerError`.
 ``write_container`` and :meth:`Container.open` are an inverse pair.
+
+This module is the typed form of the format's facts: the vocabularies (:data:`Kind`,
+:data:`Quant`, :data:`ColorTransform`, :data:`Filter`), the manifest and its records
+(:class:`Manifest`, :class:`BlobSpec`, :class:`CoeffTexture`) and what every readable
+container offers (:class:`BlobSource`). The node layout is :mod:`wavetex.encoder.tree`,
+the opponent colors :mod:`wavetex.encoder.color`, the byte ranges of levels and views
+:mod:`wavetex.encoder.plan`.
 """
 
 from __future__ import annotations
@@ -41,24 +48,33 @@ import mmap
 import os
 import struct
 import tempfile
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any, Literal, Protocol, cast, get_args
 
 import numpy as np
 from numpy.typing import NDArray
 
+from wavetex.encoder import tree
 from wavetex.encoder.errors import ContainerError, UnsupportedVersion
 from wavetex.encoder.haar import MAX_CHANNELS, MAX_DIMS, level_count, level_shape
+
+if TYPE_CHECKING:
+    from wavetex.encoder.plan import View
 
 MAGIC = b"WAVETEX\0"
 FORMAT_VERSION = 2
 HEADER = struct.Struct("<8sIIQQ32s")
 ALIGN = 4096
-KINDS = ("image", "volume", "brdf", "array")
-QUANTS = ("f32", "f16", "u8")
-COLOR_TRANSFORMS = ("none", "opponent")
+Kind = Literal["image", "volume", "brdf", "array"]
+Quant = Literal["f32", "f16", "u8"]  # docs/format.md, "Quantization"
+ColorTransform = Literal["none", "opponent"]  # docs/format.md, "Color"
+Filter = Literal["nearest", "linear"]  # how a decoder samples (docs/format.md, coordinates)
+KINDS: tuple[Kind, ...] = get_args(Kind)
+QUANTS: tuple[Quant, ...] = get_args(Quant)
+COLOR_TRANSFORMS: tuple[ColorTransform, ...] = get_args(ColorTransform)
+FILTERS: tuple[Filter, ...] = get_args(Filter)
 # numpy dtype, GL internal format per component count
 _GL_FORMATS = {
     "<f4": ("R32F", "RG32F", "RGB32F", "RGBA32F"),
@@ -66,7 +82,7 @@ _GL_FORMATS = {
     "|i1": ("R8I", "RG8I", "RGB8I", "RGBA8I"),
     "<u4": ("R32UI", "RG32UI", "RGB32UI", "RGBA32UI"),
 }
-QUANT_DTYPE = {"f32": "<f4", "f16": "<f2", "u8": "|i1"}
+QUANT_DTYPE: dict[str, str] = {"f32": "<f4", "f16": "<f2", "u8": "|i1"}  # Quant -> stored
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -84,6 +100,38 @@ class BlobSpec:
     gl_internal_format: str = ""
     level_ranges: tuple[tuple[int, int], ...] = ()  # byte [start, end) per level
 
+    @property
+    def row_bytes(self) -> int:
+        """Bytes of one texture row (``width`` texels; a node blob's upload unit)."""
+        return self.nbytes // self.height
+
+
+@dataclass(frozen=True, kw_only=True)
+class CoeffTexture:
+    """One coefficient texture: blob ``blob`` holds coefficients ``first .. first +
+    components - 1`` of the nodes of node levels ``b .. b + levels - 1`` (zero beyond).
+
+    In the manifest's JSON it is the list ``[blob, first, components, levels]``
+    (:meth:`to_json` and :meth:`from_json` are an inverse pair)."""
+
+    blob: str
+    first: int
+    components: int
+    levels: int
+
+    def to_json(self) -> list[str | int]:
+        return [self.blob, self.first, self.components, self.levels]
+
+    @classmethod
+    def from_json(cls, raw: Any) -> CoeffTexture:
+        """From ``[blob, first, components, levels]``; TypeError/ValueError if malformed."""
+        blob, first, components, levels = raw
+        return cls(blob=str(blob), first=int(first), components=int(components), levels=int(levels))
+
+    # TODO(issue 11): remove once validate/bench/stress move (they unpack it as a 4-tuple)
+    def __iter__(self) -> Iterator[Any]:
+        return iter((self.blob, self.first, self.components, self.levels))
+
 
 @dataclass(frozen=True, kw_only=True)
 class Manifest:
@@ -93,14 +141,12 @@ class Manifest:
     levels      : h, the finest level (level L has ``ceil(shape / 2**(h-L))`` texels)
     base_levels : b; the tree holds node levels b..h-1, ``level_nodes`` one [start, end) each
     scales      : (h-b, K) dequantization scales, value = float32(stored) * scale
-    coeff_textures : (blob, first coefficient, components, node levels) per coefficient
-                  texture: it holds coefficients first .. first+components-1 of the nodes
-                  of node levels b .. b+levels-1 (zero beyond)
+    coeff_textures : one :class:`CoeffTexture` per coefficient texture
     color_transform : "none", or "opponent": channels 0-2 are Y, C1, C2 of an RGB(A)
-                  source, decoders return R = Y + C1 + C2/2, G = Y - C2, B = Y - C1 + C2/2
+                  source, decoders return RGB(A) (:mod:`wavetex.encoder.color`)
     """
 
-    kind: str
+    kind: Kind
     name: str
     shape: tuple[int, ...]
     channels: int
@@ -109,14 +155,14 @@ class Manifest:
     source_dtype: str
     levels: int
     base_levels: int
-    quant: str
+    quant: Quant
     texture_width: int
     node_count: int
     inner_node_count: int
     level_nodes: tuple[tuple[int, int], ...]
     scales: tuple[tuple[float, ...], ...]
-    coeff_textures: tuple[tuple[str, int, int, int], ...]
-    color_transform: str
+    coeff_textures: tuple[CoeffTexture, ...]
+    color_transform: ColorTransform
     blobs: dict[str, BlobSpec]
     selection: dict[str, Any] = field(default_factory=dict)
     stats: dict[str, Any] = field(default_factory=dict)
@@ -132,6 +178,21 @@ class Manifest:
         """K: detail coefficients per node, (2**n - 1) * C."""
         return ((1 << self.dims) - 1) * self.channels
 
+    @property
+    def zero_nodes(self) -> int:
+        """Z = 2**n: the rows of the zero group, and the nodes of a group."""
+        return 1 << self.dims
+
+    @property
+    def first_group(self) -> int:
+        """Row of the first stored group (Z + R; 0 without node level b+1): the first
+        child of inner node ``i`` is ``first_group + Z * rank(i)`` (docs/format.md)."""
+        return tree.first_group(self.level_nodes)
+
+    def nodes_through(self, levels: int) -> int:
+        """Rows of node levels b .. b+levels-1, with the zero group."""
+        return tree.nodes_through(self.level_nodes, self.dims, levels)
+
     def level_shape(self, level: int) -> tuple[int, ...]:
         return level_shape(self.shape, self.levels, level)
 
@@ -140,6 +201,7 @@ class Manifest:
 
     def to_json(self) -> dict[str, Any]:
         out = asdict(self)
+        out["coeff_textures"] = [t.to_json() for t in self.coeff_textures]
         out["format"] = "wavetex"
         return out
 
@@ -199,7 +261,8 @@ def parse_manifest(raw: Any, path: object = "<container>") -> Manifest:
             for name, spec in raw["blobs"].items()
         }
         m = Manifest(
-            kind=str(raw["kind"]),
+            # the words are checked against KINDS, QUANTS, ... by check_manifest below
+            kind=cast(Kind, str(raw["kind"])),
             name=str(raw["name"]),
             shape=tuple(_as_int(s, "shape", path, 1) for s in raw["shape"]),
             channels=_as_int(raw["channels"], "channels", path, 1),
@@ -208,16 +271,14 @@ def parse_manifest(raw: Any, path: object = "<container>") -> Manifest:
             source_dtype=str(raw["source_dtype"]),
             levels=_as_int(raw["levels"], "levels", path),
             base_levels=_as_int(raw["base_levels"], "base_levels", path),
-            quant=str(raw["quant"]),
+            quant=cast(Quant, str(raw["quant"])),
             texture_width=_as_int(raw["texture_width"], "texture_width", path, 1),
             node_count=_as_int(raw["node_count"], "node_count", path, 1),
             inner_node_count=_as_int(raw["inner_node_count"], "inner_node_count", path, 1),
             level_nodes=tuple((int(a), int(b)) for a, b in raw["level_nodes"]),
             scales=tuple(tuple(float(v) for v in row) for row in raw["scales"]),
-            coeff_textures=tuple(
-                (str(b), int(f), int(c), int(lv)) for b, f, c, lv in raw["coeff_textures"]
-            ),
-            color_transform=str(raw["color_transform"]),
+            coeff_textures=tuple(CoeffTexture.from_json(t) for t in raw["coeff_textures"]),
+            color_transform=cast(ColorTransform, str(raw["color_transform"])),
             blobs=blobs,
             selection=dict(raw.get("selection", {})),
             stats=dict(raw.get("stats", {})),
@@ -242,7 +303,7 @@ def check_manifest(m: Manifest, path: object = "<container>") -> None:
         raise _fail(path, "axes / channel_names do not match shape / channels")
     if m.levels != level_count(m.shape) or not 0 <= m.base_levels <= m.levels:
         raise _fail(path, f"levels {m.levels} / base_levels {m.base_levels} do not fit {m.shape}")
-    z = 1 << dims
+    z = m.zero_nodes
     expected_start = z
     if len(m.level_nodes) != m.levels - m.base_levels:
         raise _fail(path, "level_nodes does not list one range per node level")
@@ -267,15 +328,19 @@ def check_manifest(m: Manifest, path: object = "<container>") -> None:
     if len(m.scales) != len(m.level_nodes) or any(len(r) != m.coefficients for r in m.scales):
         raise _fail(path, "scales must be one row of K values per node level")
     covered = 0
-    for blob, first, comps, levels in m.coeff_textures:
-        if first != covered or not 1 <= comps <= 4 or not 0 <= levels <= len(m.level_nodes):
-            raise _fail(path, f"coefficient texture {blob!r} is invalid")
-        rows = -(-nodes_through(m, levels) // w)
-        _check_node_blob(m, blob, QUANT_DTYPE[m.quant], comps, w, rows, path)
-        covered += comps
+    for t in m.coeff_textures:
+        if (
+            t.first != covered
+            or not 1 <= t.components <= 4
+            or not 0 <= t.levels <= len(m.level_nodes)
+        ):
+            raise _fail(path, f"coefficient texture {t.blob!r} is invalid")
+        rows = -(-m.nodes_through(t.levels) // w)
+        _check_node_blob(m, t.blob, QUANT_DTYPE[m.quant], t.components, w, rows, path)
+        covered += t.components
     if covered != m.coefficients:
         raise _fail(path, "coefficient textures do not cover the K coefficients")
-    words = -(-m.inner_node_count // 32)
+    words = tree.word_count(m.inner_node_count)
     cw = m.blobs["children"].width if "children" in m.blobs else 0
     if cw < 1 or cw & (cw - 1):
         raise _fail(path, "children blob missing or of bad width")
@@ -302,9 +367,10 @@ def _roots(m: Manifest) -> int:
     return int(np.prod(m.level_shape(m.base_levels)))
 
 
+# TODO(issue 11): remove once validate/bench/stress move (the encode benchmark calls it)
 def nodes_through(m: Manifest, levels: int) -> int:
-    """Rows of node levels b .. b+levels-1, with the zero group."""
-    return m.level_nodes[levels - 1][1] if levels > 0 else 1 << m.dims
+    """:meth:`Manifest.nodes_through`."""
+    return m.nodes_through(levels)
 
 
 def _check_node_blob(
@@ -324,8 +390,37 @@ def _check_node_blob(
         raise _fail(path, f"blob {name} does not match the node layout")
 
 
+class BlobSource(Protocol):
+    """What the decoders and the renderer read: a manifest, its blobs, and ``require``.
+
+    :class:`Container` (a file or buffer, every byte present) and the render client's
+    ``RemoteContainer`` (bytes fetched as views need them) implement it."""
+
+    @property
+    def manifest(self) -> Manifest: ...
+
+    @property
+    def path(self) -> object: ...
+
+    def require(self, level: int, view: View | None = None) -> None:
+        """Make the bytes that render ``level`` (of ``view`` only, when given) readable."""
+
+    def blob_bytes(self, name: str) -> memoryview:
+        """The raw bytes of blob ``name``."""
+        ...
+
+    def blob(self, name: str) -> NDArray[Any]:
+        """Blob ``name`` as an array (see :meth:`Container.blob`)."""
+        ...
+
+    def base_level(self, level: int) -> NDArray[np.float32]:
+        """Base pyramid level ``level`` as ``(*S[level], C)`` float32."""
+        ...
+
+
 class Container:
-    """A readable container: a manifest plus its blobs (from a file or from memory).
+    """A readable container: a manifest plus its blobs (from a file or from memory); a
+    :class:`BlobSource`.
 
     Blobs are checked against the manifest's sha256 on first access.
     """
@@ -385,7 +480,7 @@ class Container:
                 raise _fail(path, "corrupt container (bytes between blobs)")
         return cls(manifest, buffer, path)
 
-    def require(self, level: int, view: Any = None) -> None:
+    def require(self, level: int, view: View | None = None) -> None:
         """Make the bytes that render ``level`` (of ``view``: a region, where the container
         knows one) readable. Every byte of a file or buffer already is; a container that
         streams its bytes (the render client's remote container) fetches them here."""
@@ -482,7 +577,7 @@ def finalize_manifest(manifest: Manifest, blobs: dict[str, NDArray]) -> tuple[Ma
                     **asdict(specs[name]),
                     "offset": offset,
                     "nbytes": int(buf.size),
-                    "sha256": hashlib.sha256(buf).hexdigest(),
+                    "sha256": hashlib.sha256(buf.data).hexdigest(),
                 }
             )
             offset = _align(offset + buf.size)
@@ -505,7 +600,7 @@ def serialize_container(manifest: Manifest, blobs: dict[str, NDArray]) -> list[b
     for name, array in blobs.items():
         spec = manifest.blobs[name]
         chunks.append(b"\0" * (spec.offset - pos))
-        chunks.append(memoryview(np.ascontiguousarray(array).view(np.uint8)).cast("B"))
+        chunks.append(np.ascontiguousarray(array).view(np.uint8).data.cast("B"))
         pos = spec.offset + spec.nbytes
     return chunks
 

@@ -19,30 +19,23 @@ from __future__ import annotations
 
 from collections.abc import Iterator
 from functools import cached_property
-from typing import Literal
 
 import numpy as np
 from numpy.typing import NDArray
 
-from wavetex.encoder.container import (
-    QUANT_DTYPE,
-    Container,
-    ContainerError,
-    Manifest,
-    nodes_through,
-)
+from wavetex.encoder.color import from_opponent
+from wavetex.encoder.container import QUANT_DTYPE, BlobSource, ContainerError, Filter, Manifest
 from wavetex.encoder.haar import child_offsets, child_positions, inverse_level, sign_matrix
 from wavetex.encoder.quantization import dequantize
+from wavetex.encoder.tree import WORD_BITS, word_count
 from wavetex.encoder.walk import walk_texels
-
-Filter = Literal["nearest", "linear"]
 
 
 class TreeReader:
     """Node arrays of a container, dequantized once: ``coeffs`` (N, K) float32 and the
     first-child row of each inner node, ``pointer`` (N_inner,) int64 (0: no children)."""
 
-    def __init__(self, container: Container) -> None:
+    def __init__(self, container: BlobSource) -> None:
         self.container = container
         self.m = container.manifest
 
@@ -50,11 +43,10 @@ class TreeReader:
     def coeffs(self) -> NDArray[np.float32]:
         m = self.m
         stored = np.zeros((m.node_count, m.coefficients), QUANT_DTYPE[m.quant])
-        for name, first, comps, levels in m.coeff_textures:
-            rows = nodes_through(m, levels)
-            stored[:rows, first : first + comps] = self.container.blob(name).reshape(-1, comps)[
-                :rows
-            ]
+        for t in m.coeff_textures:
+            rows = m.nodes_through(t.levels)
+            texels = self.container.blob(t.blob).reshape(-1, t.components)
+            stored[:rows, t.first : t.first + t.components] = texels[:rows]
         return dequantize(stored, m.scale_array(), m.level_nodes)
 
     @cached_property
@@ -63,11 +55,11 @@ class TreeReader:
         must own exactly the next level's groups. Anything else is a corrupt file, refused
         rather than read out of bounds."""
         m = self.m
-        z = 1 << m.dims
-        words = self.container.blob("children").reshape(-1, 2)[: -(-m.inner_node_count // 32)]
+        z = m.zero_nodes
+        words = self.container.blob("children").reshape(-1, 2)[: word_count(m.inner_node_count)]
         bits = np.unpackbits(words[:, 0].astype("<u4").view(np.uint8), bitorder="little")
         has = bits[: m.inner_node_count].astype(bool)
-        counts = bits.reshape(-1, 32).sum(axis=1, dtype=np.int64)
+        counts = bits.reshape(-1, WORD_BITS).sum(axis=1, dtype=np.int64)
         ranks = np.concatenate([[0], np.cumsum(counts)[:-1]])
         ok = np.array_equal(words[:, 1], ranks) and not bits[m.inner_node_count :].any()
         ok = ok and not has[:z].any()
@@ -77,9 +69,8 @@ class TreeReader:
             ok = ok and z * int(has[start:end].sum()) == nend - nstart
         if not ok:
             raise ContainerError(f"{self.container.path}: corrupt children texture")
-        first_group = m.level_nodes[1][0] if len(m.level_nodes) > 1 else 0
         rank = np.cumsum(has, dtype=np.int64) - has
-        return np.where(has, first_group + z * rank, 0)
+        return np.where(has, m.first_group + z * rank, 0)
 
     @cached_property
     def base(self) -> list[NDArray[np.float32]]:
@@ -88,14 +79,10 @@ class TreeReader:
 
 def to_output_color(m: Manifest, values: NDArray[np.float32]) -> NDArray[np.float32]:
     """Undo the container's color transform on ``(..., C)`` values (in place when possible)."""
-    if m.color_transform == "opponent":  # R = Y + C1 + C2/2, G = Y - C2, B = Y - C1 + C2/2
-        inverse = np.array([[1, 1, 0.5], [1, 0, -1], [1, -1, 0.5]], np.float32)
-        flat = values.reshape(-1, values.shape[-1])  # one 2D product, not one per row
-        flat[:, :3] = flat[:, :3] @ inverse.T
-    return values
+    return from_opponent(values) if m.color_transform == "opponent" else values
 
 
-def _reader(source: Container | TreeReader) -> TreeReader:
+def _reader(source: BlobSource | TreeReader) -> TreeReader:
     return source if isinstance(source, TreeReader) else TreeReader(source)
 
 
@@ -103,7 +90,7 @@ def _walk_to(r: TreeReader, level: int) -> tuple[NDArray[np.float32], NDArray[np
     """Dense averages of ``level`` (b <= level < h) and the flat position of each node of
     node level ``level`` (-1 for a padding child), following the child ranks down."""
     m = r.m
-    z = 1 << m.dims
+    z = m.zero_nodes
     averages = r.base[m.base_levels]
     positions = np.arange(averages[..., 0].size, dtype=np.int64)
     for i in range(level - m.base_levels):
@@ -124,7 +111,7 @@ def _walk_to(r: TreeReader, level: int) -> tuple[NDArray[np.float32], NDArray[np
 
 
 def iter_bands(
-    source: Container | TreeReader, level: int | None = None
+    source: BlobSource | TreeReader, level: int | None = None
 ) -> Iterator[tuple[int, NDArray[np.float32]]]:
     """The dataset at ``level`` in bands of axis-0 rows: ``(first row, (rows, ..., C))``.
 
@@ -162,7 +149,7 @@ def iter_bands(
         yield 2 * lo, to_output_color(m, out)
 
 
-def decode(source: Container | TreeReader, level: int | None = None) -> NDArray[np.float32]:
+def decode(source: BlobSource | TreeReader, level: int | None = None) -> NDArray[np.float32]:
     """The dataset at ``level`` (default: finest) as ``(*S[level], C)`` float32.
 
     Stopping at level ``L`` gives the box-filtered level ``L`` (edge-replicated per level,
@@ -210,7 +197,7 @@ def _texel_values(
 
 
 def sample(
-    source: Container | TreeReader,
+    source: BlobSource | TreeReader,
     points: NDArray[np.floating],
     level: int | None = None,
     filter: Filter = "nearest",

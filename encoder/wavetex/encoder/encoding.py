@@ -21,11 +21,15 @@ import numpy as np
 from numpy.typing import NDArray
 
 from wavetex.encoder import quantization
+from wavetex.encoder.color import OPPONENT_WEIGHTS, to_opponent
 from wavetex.encoder.container import (
     QUANT_DTYPE,
+    QUANTS,
     BlobSpec,
+    CoeffTexture,
     Container,
     Manifest,
+    Quant,
     base_texture_size,
     container_from_blobs,
     finalize_manifest,
@@ -37,15 +41,14 @@ from wavetex.encoder.decoder import iter_bands
 from wavetex.encoder.errors import InputError, NonFiniteError, TargetError
 from wavetex.encoder.haar import MAX_CHANNELS, check_range, check_shape
 from wavetex.encoder.metrics import measure_error, peak_value
-from wavetex.encoder.quantization import Quant
+from wavetex.encoder.packing import Tree, pack_tree
 from wavetex.encoder.selection import Pyramid, Selector, build_pyramid, measure_norms
 from wavetex.encoder.tree import (
     DEFAULT_MAX_WIDTH,
     Layout,
-    Tree,
     children_words,
-    pack_tree,
     plan_layout,
+    word_range,
 )
 
 Progress = Callable[[float, str], None]
@@ -147,22 +150,7 @@ def _prepare(data: NDArray, options: EncodeOptions) -> tuple[NDArray, dict[str, 
     return (data.astype(np.uint8) if data.dtype == np.bool_ else data), notes
 
 
-# Squared RGB error of a unit error in Y, C1, C2 (the columns of the inverse transform
-# are orthogonal, so these weights make the predicted RGB error exact)
-OPPONENT_WEIGHTS = (3.0, 2.0, 1.5, 1.0)
 CHROMA_CUTS = (0, 1, 2, 3)  # how many finest levels may drop chroma detail
-
-
-OPPONENT = np.array([[1 / 3, 1 / 3, 1 / 3], [0.5, 0, -0.5], [1 / 3, -2 / 3, 1 / 3]], np.float32)
-
-
-def to_opponent(values: NDArray[np.float32]) -> NDArray[np.float32]:
-    """RGB(A) -> opponent colors in place: Y = (R + G + B)/3, C1 = (R - B)/2,
-    C2 = (R - 2G + B)/3 (alpha untouched). Inverse: R = Y + C1 + C2/2, G = Y - C2,
-    B = Y - C1 + C2/2, whose columns (1,1,1), (1,0,-1), (1/2,-1,1/2) are orthogonal."""
-    flat = values.reshape(-1, values.shape[-1])  # one 2D product, not one per row
-    flat[:, :3] = flat[:, :3] @ OPPONENT.T
-    return values
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -327,7 +315,7 @@ def encode(
         quant = "u8" if np.issubdtype(data.dtype, np.integer) or data.dtype == np.bool_ else "f16"
     if mode == "lossless":
         quant = "f32"
-    if quant not in quantization.QUANT_DTYPES:
+    if quant not in QUANTS:
         raise InputError(f"unknown quantization {quant!r}: use f32, f16 or u8")
     report = progress or (lambda fraction, stage: None)
     source, notes = _prepare(data, options)
@@ -508,7 +496,7 @@ def _assemble(
     blobs["children"] = words.reshape(-1, cw, 2)
     inner_levels = layout.level_nodes[:-1]
     specs["children"] = _spec(
-        **node_blob_spec(blobs["children"], [(a // 32, -(-b // 32)) for a, b in inner_levels])
+        **node_blob_spec(blobs["children"], [word_range(r) for r in inner_levels])
     )
 
     coeff_textures = []
@@ -519,7 +507,8 @@ def _assemble(
         name = f"coeffs{t}"
         blobs[name] = tex.reshape(-1, w, comps)
         specs[name] = _spec(**node_blob_spec(blobs[name], layout.level_nodes[:levels]))
-        coeff_textures.append((name, first, comps, levels))
+        texture = CoeffTexture(blob=name, first=first, components=comps, levels=levels)
+        coeff_textures.append(texture)
 
     manifest = Manifest(
         kind=meta.kind,

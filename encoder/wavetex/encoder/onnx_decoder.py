@@ -25,15 +25,16 @@ from __future__ import annotations
 import importlib.util
 from itertools import product
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
-from wavetex.encoder.container import Container, Manifest
+from wavetex.encoder.color import OPPONENT_INVERSE
+from wavetex.encoder.container import FILTERS, BlobSource, Filter, Manifest
 from wavetex.encoder.errors import InputError
+from wavetex.encoder.tree import WORD_BITS, WORD_SHIFT
 
-Filter = Literal["nearest", "linear"]
 OPSET = 18
 CHUNK = 1 << 18  # points per run: bounded temporaries
 _NP_TO_ONNX = {"float32": 1, "uint8": 2, "int8": 3, "int64": 7, "float16": 10, "float64": 11}
@@ -44,7 +45,7 @@ def _require() -> tuple[Any, Any]:
     if importlib.util.find_spec("onnx") is None or importlib.util.find_spec("onnxruntime") is None:
         raise InputError("the ONNX decoder needs onnx and onnxruntime: pip install 'wavetex[onnx]'")
     import onnx
-    import onnxruntime
+    import onnxruntime  # type: ignore[import-untyped]  # no stubs or py.typed
 
     return onnx, onnxruntime
 
@@ -150,7 +151,7 @@ def build_model(m: Manifest, level: int, filter: Filter = "nearest", source: str
         value = g.op("ReduceSum", g.op("Mul", value, weights), g.i64([0]), keepdims=0)
     if m.color_transform == "opponent":
         inverse = np.eye(chans, dtype=np.float32)
-        inverse[:3, :3] = np.array([[1, 1, 0.5], [1, 0, -1], [1, -1, 0.5]])
+        inverse[:3, :3] = OPPONENT_INVERSE
         value = g.op("MatMul", value, g.const(inverse.T, "float32"))
     g.nodes.append(h.make_node("Identity", [value], ["values"]))
     output = h.make_tensor_value_info("values", 1, ["m", chans])
@@ -174,11 +175,11 @@ def _walk(g: _Builder, m: Manifest, level: int, texels: str, inputs: list[Any]) 
     scales = m.scale_array()
     signs = g.const(_signs(dims, chans), "float32")
     place = g.u64([dims - 1 - i for i in range(dims)])  # axis 0: the high bit of q
-    textures = [(name, first, comps, lv) for name, first, comps, lv in m.coeff_textures]
-    for name, _, comps, lv in textures:
-        if lv > 0:
-            dtype = np.dtype(m.blobs[name].dtype).name
-            inputs.append(h.make_tensor_value_info(name, _NP_TO_ONNX[dtype], ["rows", comps]))
+    textures = m.coeff_textures
+    for tex in textures:
+        if tex.levels > 0:
+            dtype = _NP_TO_ONNX[np.dtype(m.blobs[tex.blob].dtype).name]
+            inputs.append(h.make_tensor_value_info(tex.blob, dtype, ["rows", tex.components]))
     if shift > 1:
         inputs.append(h.make_tensor_value_info("children", _UINT32, ["words", 2]))
     count = g.op("Shape", node)
@@ -193,14 +194,13 @@ def _walk(g: _Builder, m: Manifest, level: int, texels: str, inputs: list[Any]) 
             keepdims=0,
         )
         parts = []
-        for name, first, comps, levels in textures:
-            if lv < levels:
-                stored = g.op("Cast", g.op("Gather", name, node, axis=0), to=1)
-                parts.append(
-                    g.op("Mul", stored, g.const(scales[lv, first : first + comps], "float32"))
-                )
+        for tex in textures:
+            if lv < tex.levels:
+                stored = g.op("Cast", g.op("Gather", tex.blob, node, axis=0), to=1)
+                scale = scales[lv, tex.first : tex.first + tex.components]
+                parts.append(g.op("Mul", stored, g.const(scale, "float32")))
             else:  # this texture stops above the level: zeros (format.md, "Textures")
-                shape = g.op("Concat", count, g.i64([comps]), axis=0)
+                shape = g.op("Concat", count, g.i64([tex.components]), axis=0)
                 parts.append(
                     g.op("ConstantOfShape", shape, value=h.make_tensor("zero", 1, [1], [0.0]))
                 )
@@ -215,34 +215,33 @@ def _walk(g: _Builder, m: Manifest, level: int, texels: str, inputs: list[Any]) 
 
 def _child(g: _Builder, m: Manifest, node: str, q: str) -> str:
     """The node of child ``q``: first_group + Z * rank(node) + q, or the zero group's q."""
-    z = 1 << m.dims
-    first_group = m.level_nodes[1][0]
+    z = m.zero_nodes
     nu = g.op("Cast", node, to=_UINT32)
     word = g.op(
         "Gather",
         "children",
-        g.op("Cast", g.op("BitShift", nu, g.u32(5), direction="RIGHT"), to=7),
+        g.op("Cast", g.op("BitShift", nu, g.u32(WORD_SHIFT), direction="RIGHT"), to=7),
         axis=0,
     )
     mask = g.op("Gather", word, g.i64(0), axis=1)
     rank = g.op("Gather", word, g.i64(1), axis=1)
-    bit = g.op("BitwiseAnd", nu, g.u32(31))
+    bit = g.op("BitwiseAnd", nu, g.u32(WORD_BITS - 1))
     has = g.op("BitwiseAnd", g.op("BitShift", mask, bit, direction="RIGHT"), g.u32(1))
     below = g.op("Sub", g.op("BitShift", g.u32(1), bit, direction="LEFT"), g.u32(1))
     rank = g.op("Add", rank, g.popcount(g.op("BitwiseAnd", mask, below)))
-    first = g.op("Add", g.op("Mul", g.op("Cast", rank, to=7), g.i64(z)), g.i64(first_group))
+    first = g.op("Add", g.op("Mul", g.op("Cast", rank, to=7), g.i64(z)), g.i64(m.first_group))
     return g.op("Add", g.op("Mul", first, g.op("Cast", has, to=7)), q)
 
 
 class OnnxDecoder:
     """Sample a container with onnxruntime on the CPU: ``sample(points, level, filter)``."""
 
-    def __init__(self, container: Container, threads: int | None = None) -> None:
+    def __init__(self, container: BlobSource, threads: int | None = None) -> None:
         self.onnx, self.ort = _require()
         self.container = container
         self.manifest = container.manifest
         self.threads = threads
-        self._sessions: dict[tuple[int, str, str], Any] = {}
+        self._sessions: dict[tuple[int, Filter, str], Any] = {}
 
     def model(
         self, level: int | None = None, filter: Filter = "nearest", source: str = "points"
@@ -278,26 +277,26 @@ class OnnxDecoder:
             )
         }
         if level > m.base_levels:
-            for name, _, comps, levels in m.coeff_textures:
-                if levels > 0:
-                    feeds[name] = c.blob(name).reshape(-1, comps)
+            for tex in m.coeff_textures:
+                if tex.levels > 0:
+                    feeds[tex.blob] = c.blob(tex.blob).reshape(-1, tex.components)
             if level - m.base_levels > 1:
                 feeds["children"] = c.blob("children").reshape(-1, 2)
         return feeds
 
-    def _session(self, level: int, filter: str, source: str) -> Any:
+    def _session(self, level: int, filter: Filter, source: str) -> Any:
         key = (level, filter, source)
         if key not in self._sessions:
             options = self.ort.SessionOptions()
             if self.threads:
                 options.intra_op_num_threads = self.threads
-            model = build_model(self.manifest, level, filter, source)  # type: ignore[arg-type]
+            model = build_model(self.manifest, level, filter, source)
             self._sessions[key] = self.ort.InferenceSession(
                 model.SerializeToString(), options, providers=["CPUExecutionProvider"]
             )
         return self._sessions[key]
 
-    def _run(self, level: int, filter: str, source: str, coords: NDArray) -> NDArray[np.float32]:
+    def _run(self, level: int, filter: Filter, source: str, coords: NDArray) -> NDArray[np.float32]:
         session = self._session(level, filter, source)
         feeds = self._feeds(level)
         wanted = {i.name for i in session.get_inputs()}
@@ -312,7 +311,7 @@ class OnnxDecoder:
         self, points: NDArray[np.floating], level: int | None = None, filter: Filter = "nearest"
     ) -> NDArray[np.float32]:
         """Values at normalized ``points`` ``(m, n)`` (array axis order): ``(m, C)`` float32."""
-        if filter not in ("nearest", "linear"):
+        if filter not in FILTERS:
             raise ValueError(f"unknown filter {filter!r}")
         pts = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, self.manifest.dims)
         return self._run(self._level(level), filter, "points", pts)

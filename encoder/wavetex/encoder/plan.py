@@ -1,5 +1,9 @@
 """What a view needs from a container: level prefixes and region plans (docs/format.md).
 
+This module holds the range arithmetic of the format: which bytes of each blob a level
+(:func:`level_prefix`) or a :class:`View` of a region (:func:`region_plan`) reads, in whole
+texture rows, child words and runs of node rows.
+
 **Prefix of a level.** Rendering any level ``<= L`` (base levels ``b``) reads:
 
 - ``base``: the pyramid levels ``0 .. min(L, b)`` (each a whole texture, coarsest first,
@@ -35,19 +39,31 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from wavetex.encoder.container import Container, Manifest
+from wavetex.encoder.container import BlobSource, Manifest
 from wavetex.encoder.haar import child_positions
+from wavetex.encoder.tree import WORD_BITS, WORD_BYTES
 
 Box = Sequence[tuple[float, float]]  # (lo, hi) per array axis, normalized to [0, 1]
 Ranges = list[tuple[int, int]]  # [start, end) byte ranges within one blob, sorted, disjoint
+Region = tuple[float, float, float, float]  # (x0, y0, x1, y1), normalized, texture order
+FULL_REGION: Region = (0.0, 0.0, 1.0, 1.0)
 DEFAULT_GAP = 4096
-WORD_BYTES = 8  # one (mask, rank) RG32UI child word per 32 nodes
+
+
+@dataclass(frozen=True)
+class View:
+    """What a quad frame shows: ``region`` ``(x0, y0, x1, y1)`` (normalized, texture order:
+    x = the last array axis) of the slice at ``leading`` (3D/4D: the leading array axes,
+    default 0.5 each). :func:`quad_box` is its box of array coordinates."""
+
+    region: Region = FULL_REGION
+    leading: tuple[float, ...] = ()
 
 
 def _rows_bytes(m: Manifest, blob: str, end: int) -> int:
     """``end`` bytes of a node blob rounded up to whole texture rows (capped at the blob)."""
     spec = m.blobs[blob]
-    row = spec.nbytes // spec.height
+    row = spec.row_bytes
     return min(-(-end // row) * row, spec.nbytes)
 
 
@@ -73,8 +89,7 @@ class Prefix:
 
     def rows(self, m: Manifest, blob: str) -> int:
         """Texture rows of node blob ``blob`` in the prefix."""
-        spec = m.blobs[blob]
-        return self.blobs[blob] // (spec.nbytes // spec.height)
+        return self.blobs[blob] // m.blobs[blob].row_bytes
 
     def ranges(self) -> dict[str, Ranges]:
         """The prefix as one range per needed blob."""
@@ -97,9 +112,9 @@ def level_prefix(m: Manifest, level: int) -> Prefix:
     blobs["children"] = _rows_bytes(
         m, "children", _ranges_end(m.blobs["children"].level_ranges, steps)
     )
-    for name, _, _, levels in m.coeff_textures:
-        end = _ranges_end(m.blobs[name].level_ranges, min(levels, walked))
-        blobs[name] = _rows_bytes(m, name, end)
+    for t in m.coeff_textures:
+        end = _ranges_end(m.blobs[t.blob].level_ranges, min(t.levels, walked))
+        blobs[t.blob] = _rows_bytes(m, t.blob, end)
     return Prefix(level, base, blobs)
 
 
@@ -139,9 +154,9 @@ def _texel_box(m: Manifest, box: Box) -> tuple[NDArray[np.int64], NDArray[np.int
     """Finest-level texels ``[lo, hi)`` per array axis covered by ``box``."""
     if len(box) != m.dims:
         raise ValueError(f"a box of {len(box)} axes for {m.dims}D data")
-    for lo, hi in box:
-        if not 0.0 <= lo <= hi <= 1.0:
-            raise ValueError(f"box axis ({lo}, {hi}) is not 0 <= lo <= hi <= 1")
+    for start, end in box:
+        if not 0.0 <= start <= end <= 1.0:
+            raise ValueError(f"box axis ({start}, {end}) is not 0 <= lo <= hi <= 1")
     shape = np.asarray(m.shape, np.float64)
     lo = np.floor(np.array([a for a, _ in box]) * shape).astype(np.int64)
     hi = np.ceil(np.array([b for _, b in box]) * shape).astype(np.int64)
@@ -161,11 +176,13 @@ def _box_at(
     return np.clip(lo_v >> up, 0, size), np.clip(-(-hi_v // (1 << up)), 0, size)
 
 
-def _popcount32(x: NDArray[np.uint64]) -> NDArray[np.int64]:
-    x = x - ((x >> 1) & 0x55555555)
-    x = (x & 0x33333333) + ((x >> 2) & 0x33333333)
-    x = (x + (x >> 4)) & 0x0F0F0F0F
-    return ((x * 0x01010101) & 0xFFFFFFFF) >> 24
+def _popcount32(x: NDArray[np.uint64]) -> NDArray[np.uint64]:
+    """Set bits of each value below 2**32 (the SWAR bit trick, in uint64)."""
+    u = np.uint64
+    x = x - ((x >> u(1)) & u(0x55555555))
+    x = (x & u(0x33333333)) + ((x >> u(2)) & u(0x33333333))
+    x = (x + (x >> u(4))) & u(0x0F0F0F0F)
+    return ((x * u(0x01010101)) & u(0xFFFFFFFF)) >> u(24)
 
 
 def region_nodes(
@@ -174,7 +191,7 @@ def region_nodes(
     """Sorted node indices under ``box`` (module docstring) for each node level
     ``b .. level-1``; ``words``: the child words ``(count, 2)`` (mask, rank)."""
     check_level(m, level)
-    b, z = m.base_levels, 1 << m.dims
+    b, z = m.base_levels, m.zero_nodes
     if level <= b:
         return []
     texels = _texel_box(m, box)
@@ -183,15 +200,14 @@ def region_nodes(
     shape = m.level_shape(b)
     positions = np.ravel_multi_index(tuple(g.reshape(-1) for g in grids), shape).astype(np.int64)
     nodes = m.level_nodes[0][0] + positions
-    first_group = m.level_nodes[1][0] if len(m.level_nodes) > 1 else 0
     out = [nodes]
     for lv in range(b, level - 1):
-        word = words[nodes >> 5].astype(np.uint64)
-        bit = (nodes & 31).astype(np.uint64)
+        word = words[nodes // WORD_BITS].astype(np.uint64)
+        bit = (nodes % WORD_BITS).astype(np.uint64)
         has = ((word[:, 0] >> bit) & 1).astype(bool)
         below = word[:, 0] & ((np.uint64(1) << bit) - np.uint64(1))
         rank = word[:, 1].astype(np.int64) + _popcount32(below).astype(np.int64)
-        first = first_group + z * rank[has]
+        first = m.first_group + z * rank[has]
         children = child_positions(positions[has], m.level_shape(lv), m.level_shape(lv + 1))
         c_lo, c_hi = _box_at(m, texels, lv + 1, level)
         coords = np.unravel_index(np.maximum(children, 0), m.level_shape(lv + 1))
@@ -244,7 +260,7 @@ def merge_ranges(ranges: Sequence[tuple[int, int]], gap: int = 0) -> Ranges:
 
 
 def region_plan(
-    container: Container,
+    container: BlobSource,
     level: int,
     box: Box,
     full_level: int | None = None,
@@ -264,20 +280,19 @@ def region_plan(
     steps = max(level - m.base_levels - 1, 0)
     stepped = np.concatenate(per_level[max(walked, 0) : steps] or [np.zeros(0, np.int64)])
     ranges: dict[str, Ranges] = {"base": [(0, prefix.blobs["base"])]}
-    word_runs = _runs(np.unique(stepped >> 5)) * WORD_BYTES
+    word_runs = _runs(np.unique(stepped // WORD_BITS)) * WORD_BYTES
     ranges["children"] = _clip(whole.blobs["children"], word_runs, prefix.blobs["children"], gap)
-    z = 1 << m.dims
     walked_all = max(level - m.base_levels, 0)
-    for name, _, comps, levels in m.coeff_textures:
-        size = prefix.blobs[name]
+    for t in m.coeff_textures:
+        size = prefix.blobs[t.blob]
         if size == 0:
-            ranges[name] = []
+            ranges[t.blob] = []
             continue
-        node_bytes = comps * np.dtype(m.blobs[name].dtype).itemsize
-        end = _ranges_end(m.blobs[name].level_ranges, min(levels, walked_all))
+        node_bytes = t.components * np.dtype(m.blobs[t.blob].dtype).itemsize
+        end = _ranges_end(m.blobs[t.blob].level_ranges, min(t.levels, walked_all))
         mine = nodes[nodes < end // node_bytes]  # the levels this texture holds
-        runs = np.concatenate([[[0, z]], _runs(mine)]) * node_bytes
-        ranges[name] = _clip(whole.blobs[name], runs, size, gap)
+        runs = np.concatenate([[[0, m.zero_nodes]], _runs(mine)]) * node_bytes
+        ranges[t.blob] = _clip(whole.blobs[t.blob], runs, size, gap)
     return Plan(level, full, prefix, ranges)
 
 

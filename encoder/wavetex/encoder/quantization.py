@@ -17,13 +17,10 @@ Zero stays exactly zero in every mode, so the zero nodes and pruned subtrees sta
 
 from __future__ import annotations
 
-from typing import Literal
-
 import numpy as np
 from numpy.typing import NDArray
 
-Quant = Literal["f32", "f16", "u8"]
-QUANT_DTYPES: dict[str, type[np.generic]] = {"f32": np.float32, "f16": np.float16, "u8": np.int8}
+from wavetex.encoder.container import QUANT_DTYPE, Quant
 
 
 def level_scales(
@@ -57,7 +54,7 @@ def quantize(
     scales = level_scales(coeffs, level_nodes, quant)
     if quant == "f32":
         return coeffs.astype(np.float32, copy=False), scales
-    stored = np.zeros(coeffs.shape, QUANT_DTYPES[quant])
+    stored = np.zeros(coeffs.shape, QUANT_DTYPE[quant])
     for i, (start, end) in enumerate(level_nodes):
         for lo in range(start, end, 1 << 16):  # in blocks, so temporaries stay small
             hi = min(lo + (1 << 16), end)

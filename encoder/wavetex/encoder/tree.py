@@ -1,4 +1,4 @@
-"""Packing a cut of the pyramid into the breadth-first node arrays of the format.
+"""The node layout of the format: node rows, child words, and their ranges.
 
 Node rows (one row per node, the same row in every coefficient texture)::
 
@@ -11,12 +11,16 @@ Children are found by rank, not stored as pointers: ``has_children[i]`` marks th
 nodes (levels < h-1) with a stored group, and because groups follow their parents in
 order across all levels, the first child of node ``i`` is::
 
-    Z + R + Z * (number of nodes j < i with has_children[j])
+    first_group + Z * (number of nodes j < i with has_children[j]),   first_group = Z + R
 
-or the zero group (row 0) when ``has_children[i]`` is false. Within a level, children
-follow their parents, so each level is in Z-order of its stored nodes, and levels b..d
-are a prefix of every array. ``pack_tree`` writes this layout;
-:mod:`wavetex.encoder.decoder` reads it back without any of this module's state.
+or the zero group (row 0) when ``has_children[i]`` is false (:func:`first_group`). The
+bits are packed in child words of ``WORD_BITS`` nodes (:func:`children_words`)::
+
+    word w = (mask, rank):  mask bit b = node WORD_BITS*w + b,  rank = set bits before word w
+
+Within a level, children follow their parents, so each level is in Z-order of its stored
+nodes, and levels b..d are a prefix of every array. :mod:`wavetex.encoder.packing` writes
+this layout from the encoder's cut; the decoders read it back without any of its state.
 """
 
 from __future__ import annotations
@@ -28,11 +32,33 @@ import numpy as np
 from numpy.typing import NDArray
 
 from wavetex.encoder.errors import TargetError
-from wavetex.encoder.haar import child_positions
-from wavetex.encoder.selection import Pyramid, Selector
 
 DEFAULT_MAX_WIDTH = 16384
-WORD_BITS = 32
+WORD_BITS = 32  # nodes per child word
+WORD_SHIFT = WORD_BITS.bit_length() - 1  # log2(WORD_BITS): node >> WORD_SHIFT is its word
+WORD_BYTES = 8  # one (mask, rank) RG32UI texel
+NodeRange = tuple[int, int]  # [start, end) node rows
+
+
+def word_count(nodes: int) -> int:
+    """Child words holding the bits of ``nodes`` inner nodes."""
+    return -(-nodes // WORD_BITS)
+
+
+def word_range(nodes: NodeRange) -> NodeRange:
+    """The child words ``[start, end)`` that hold the bits of node rows ``nodes``."""
+    start, end = nodes
+    return start // WORD_BITS, word_count(end)
+
+
+def first_group(level_nodes: tuple[NodeRange, ...]) -> int:
+    """Row of the first stored group, Z + R: the start of node level b+1 (0 without one)."""
+    return level_nodes[1][0] if len(level_nodes) > 1 else 0
+
+
+def nodes_through(level_nodes: tuple[NodeRange, ...], dims: int, levels: int) -> int:
+    """Rows of node levels b .. b+levels-1, with the zero group: a prefix of every array."""
+    return level_nodes[levels - 1][1] if levels > 0 else 1 << dims
 
 
 def texture_width(texels: int, max_width: int) -> int:
@@ -70,11 +96,11 @@ class Layout:
 
     @property
     def children_words(self) -> int:
-        return -(-self.inner_node_count // WORD_BITS)
+        return word_count(self.inner_node_count)
 
     def nodes_through(self, levels: int) -> int:
         """Rows of node levels b .. b+levels-1 (with the zero group): a prefix."""
-        return self.level_nodes[levels - 1][1] if levels > 0 else self.zero_nodes
+        return nodes_through(self.level_nodes, self.dims, levels)
 
     def rows(self, nodes: int) -> int:
         return -(-nodes // self.width)
@@ -97,62 +123,13 @@ def plan_layout(dims: int, roots: int, groups: list[int], max_width: int) -> Lay
         dims=dims,
         level_nodes=tuple(level_nodes),
         width=texture_width(starts[-1], max_width),
-        children_width=texture_width(-(-inner // WORD_BITS), max_width),
+        children_width=texture_width(word_count(inner), max_width),
     )
 
 
-@dataclass(frozen=True, kw_only=True)
-class Tree:
-    """Packed, unquantized node arrays.
-
-    coeffs       : (node_count, K) float32, coefficient k = c * (2**n - 1) + (j - 1)
-    has_children : (inner_node_count,) bool
-    """
-
-    layout: Layout
-    coeffs: NDArray[np.float32]
-    has_children: NDArray[np.bool_]
-
-
-def pack_tree(
-    pyr: Pyramid, selector: Selector, base_levels: int, threshold: float, max_width: int
-) -> Tree:
-    """Lay out the groups selected by ``threshold`` below base level ``base_levels``."""
-    dims, h = pyr.dims, pyr.levels
-    z = 1 << dims
-    k_count = ((1 << dims) - 1) * pyr.channels
-    t = np.float32(threshold)
-
-    coeff_parts = [np.zeros((z, k_count), np.float32)]
-    child_parts = [np.zeros(z, bool)]
-    groups: list[int] = []
-    pos = np.arange(math.prod(pyr.level_shape(base_levels)), dtype=np.int64)
-    for level in range(base_levels, h):
-        valid = pos >= 0
-        flat = np.where(valid, pos, 0)
-        c = pyr.details[level].reshape(-1, k_count)[flat]
-        c[~valid] = 0
-        coeff_parts.append(c)
-        if level == h - 1:
-            break
-        g = selector.key[level].reshape(-1)[flat]
-        stored = valid & (g >= t) & (g > 0)
-        groups.append(int(stored.sum()))
-        child_parts.append(stored)
-        shape = pyr.level_shape(level)
-        pos = child_positions(pos[stored], shape, pyr.level_shape(level + 1)).reshape(-1)
-
-    roots = math.prod(pyr.level_shape(base_levels)) if base_levels < h else 0
-    layout = plan_layout(dims, roots, groups, max_width)
-    coeffs = np.concatenate(coeff_parts)
-    has_children = np.concatenate(child_parts)[: layout.inner_node_count]
-    assert coeffs.shape[0] == layout.node_count
-    return Tree(layout=layout, coeffs=coeffs, has_children=has_children)
-
-
 def children_words(has_children: NDArray[np.bool_], words: int) -> NDArray[np.uint32]:
-    """``(words, 2)`` uint32: per 32 nodes, the child mask (bit b = node 32w+b) and the
-    rank (how many nodes before 32w have children)."""
+    """``(words, 2)`` uint32: per ``WORD_BITS`` nodes, the child mask (bit b = node
+    ``WORD_BITS * w + b``) and the rank (how many nodes before word ``w`` have children)."""
     bits = np.zeros(words * WORD_BITS, bool)
     bits[: has_children.size] = has_children
     mask = np.packbits(bits.reshape(words, WORD_BITS), axis=1, bitorder="little")

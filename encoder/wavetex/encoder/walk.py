@@ -5,6 +5,8 @@ and stops early where a walk enters the zero group."""
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 from numpy.typing import NDArray
 
@@ -13,7 +15,9 @@ from wavetex.encoder.haar import sign_matrix
 try:
     import numba
 except ImportError:  # the fast path is optional
-    numba = None
+    _numba_found = False
+else:
+    _numba_found = True
 
 
 def _walk(texels, base, roots_shape, coeffs, pointer, signs, shift, out):  # noqa: ANN001
@@ -42,7 +46,9 @@ def _walk(texels, base, roots_shape, coeffs, pointer, signs, shift, out):  # noq
                 node += q
 
 
-_compiled = numba.njit(parallel=True, cache=True, nogil=True)(_walk) if numba else None
+_compiled: Any = (
+    numba.njit(parallel=True, cache=True, nogil=True)(_walk) if _numba_found else None
+)  # a numba dispatcher
 
 
 def walk_texels(

@@ -11,19 +11,25 @@ valid extent. Uniforms to set (all prefixed ``wt_``):
 - ``wt_coeffs[t]``: blob ``coeff_textures[t]``, ``sampler2D`` (f32, f16) or ``isampler2D``
   (u8); ``wt_children``: the ``children`` blob, ``usampler2D`` (RG32UI). All texelFetch'ed.
 - ``wt_scales``: ``vec4[node levels * textures]`` from :func:`scale_uniform` (f16, u8).
+
+The facts of the format come from the encoder's format layer, not from this text: the
+child word size (``WT_WORD_BITS``, :data:`wavetex.encoder.tree.WORD_BITS`), the first
+group (:attr:`~wavetex.encoder.container.Manifest.first_group`) and the opponent inverse
+(``WT_OPPONENT_INVERSE``, :data:`wavetex.encoder.color.OPPONENT_INVERSE`); the walk
+itself is written here independently of the numpy and ONNX decoders.
 """
 
 from __future__ import annotations
 
 from importlib.resources import files
-from typing import Literal
 
 import numpy as np
 from numpy.typing import NDArray
 
-from wavetex.encoder.container import Manifest
+from wavetex.encoder.color import OPPONENT_INVERSE
+from wavetex.encoder.container import FILTERS, QUANTS, Filter, Manifest
+from wavetex.encoder.tree import WORD_BITS, WORD_SHIFT
 
-Filter = Literal["nearest", "linear"]
 GLSL_VERSION = "330 core"
 
 
@@ -41,13 +47,13 @@ def defines(
     ``max_level``: the finest level uploaded, the bound of ``wt_level`` (default: all);
     ``early_exit=False`` adds ``WT_NO_EARLY_EXIT``: the walk goes on through the zero group
     (same values, more fetches; for benchmarks)."""
-    if filter not in ("nearest", "linear"):
+    if filter not in FILTERS:
         raise ValueError(f"unknown filter {filter!r}")
     shape = (*reversed(m.shape), *(1,) * (4 - m.dims))
     calls = " ".join(
-        f"WT_COEFF({t}, {first}, {comps}, {levels})"
-        for t, (_, first, comps, levels) in enumerate(m.coeff_textures)
-        if levels > 0
+        f"WT_COEFF({i}, {t.first}, {t.components}, {t.levels})"
+        for i, t in enumerate(m.coeff_textures)
+        if t.levels > 0
     )
     return {
         "WT_DIMS": str(m.dims),
@@ -57,17 +63,26 @@ def defines(
         "WT_BASE_LEVELS": str(m.base_levels),
         "WT_NODE_LEVELS": str(len(m.level_nodes)),
         "WT_SHAPE": f"ivec4({', '.join(map(str, shape))})",
-        **{f"WT_QUANT_{q.upper()}": str(int(m.quant == q)) for q in ("f32", "f16", "u8")},
+        **{f"WT_QUANT_{q.upper()}": str(int(m.quant == q)) for q in QUANTS},
         "WT_TEXTURE_WIDTH_LOG2": str(m.texture_width.bit_length() - 1),
         "WT_CHILDREN_WIDTH_LOG2": str(m.blobs["children"].width.bit_length() - 1),
-        "WT_FIRST_GROUP": str(m.level_nodes[1][0] if len(m.level_nodes) > 1 else 0),
+        "WT_FIRST_GROUP": str(m.first_group),
+        "WT_WORD_BITS": str(WORD_BITS),
+        "WT_WORD_SHIFT": str(WORD_SHIFT),
         "WT_COEFF_TEXTURES": str(len(m.coeff_textures)),
         "WT_COEFF_CALLS": calls,
         "WT_BASE_CASES": " ".join(f"WT_BASE_CASE({i})" for i in range(m.base_levels + 1)),
         "WT_OPPONENT": str(int(m.color_transform == "opponent")),
+        "WT_OPPONENT_INVERSE": _mat3(OPPONENT_INVERSE),
         "WT_LINEAR": str(int(filter == "linear")),
         **({} if early_exit else {"WT_NO_EARLY_EXIT": "1"}),
     }
+
+
+def _mat3(matrix: NDArray[np.float32]) -> str:
+    """GLSL ``mat3`` of a ``(3, 3)`` matrix: ``WT_OPPONENT_INVERSE * v`` is ``matrix @ v``
+    (GLSL's constructor takes columns)."""
+    return f"mat3({', '.join(repr(float(v)) for v in matrix.T.reshape(-1))})"
 
 
 def define_block(
@@ -115,6 +130,6 @@ def scale_uniform(m: Manifest) -> NDArray[np.float32]:
     # not m.scale_array(): it cannot reshape the empty scales of a tree-less container
     scales = np.asarray(m.scales, np.float32).reshape(len(m.level_nodes), m.coefficients)
     out = np.zeros((len(m.level_nodes), len(m.coeff_textures), 4), np.float32)
-    for t, (_, first, comps, _) in enumerate(m.coeff_textures):
-        out[:, t, :comps] = scales[:, first : first + comps]
+    for i, t in enumerate(m.coeff_textures):
+        out[:, i, : t.components] = scales[:, t.first : t.first + t.components]
     return out.reshape(-1, 4)

@@ -15,7 +15,9 @@
 // (uv.x = the last array axis), normalized so that [0, 1] spans the valid extent. The C
 // channels come back in .x, .y, ...; components past C are what GL fills in (0, 0, 1).
 // wavetex.shaders.sampler_source() puts the #version line and the WT_ defines of one
-// container before this text. Every global name starts with wt_ (macros: WT_).
+// container before this text, the facts of the format among them (WT_WORD_BITS nodes per
+// child word, WT_WORD_SHIFT its log2, WT_FIRST_GROUP, WT_OPPONENT_INVERSE). Every global
+// name starts with wt_ (macros: WT_).
 
 #ifdef GL_ES
 precision highp float;
@@ -129,14 +131,14 @@ vec4 wt_details(int node, int l, int q) {
 }
 
 #if WT_NODE_LEVELS > 1
-uniform usampler2D wt_children;  // RG32UI per 32 nodes: (child mask, set bits before)
+uniform usampler2D wt_children;  // RG32UI per WT_WORD_BITS nodes: (child mask, set bits before)
 
 // Row of child q of an inner node; q itself (in the zero group) when it has none.
 int wt_child(int node, int q) {
-    int w = node >> 5;
+    int w = node >> WT_WORD_SHIFT;
     ivec2 at = ivec2(w & ((1 << WT_CHILDREN_WIDTH_LOG2) - 1), w >> WT_CHILDREN_WIDTH_LOG2);
     uvec2 word = texelFetch(wt_children, at, 0).xy;
-    uint bit = uint(node & 31);
+    uint bit = uint(node & (WT_WORD_BITS - 1));
     if (((word.x >> bit) & 1u) == 0u) return q;
     int rank = int(word.y) + wt_popcount(word.x & ((1u << bit) - 1u));
     return WT_FIRST_GROUP + WT_Z * rank + q;
@@ -190,8 +192,7 @@ vec4 wt_sample_lod(WT_VEC uv, int level) {
     vec4 value = wt_texel(clamp(ivec4(floor(t)), ivec4(0), size - 1), level);
 #endif
 #if WT_OPPONENT
-    value.xyz = vec3(value.x + value.y + 0.5 * value.z, value.x - value.z,
-                     value.x - value.y + 0.5 * value.z);
+    value.xyz = WT_OPPONENT_INVERSE * value.xyz;
 #endif
     return value;
 }
