@@ -1,5 +1,5 @@
 """The real datasets of ../shared/data through the command, one of each kind (skipped when
-the folder is absent; benchmarks/shared_data.py runs all of them)."""
+the folder is absent; wavetex.bench.shared_data runs all of them)."""
 
 from __future__ import annotations
 

@@ -103,7 +103,7 @@ def test_whole_blobs_are_compressed_where_accepted(client: httpx.Client, photo: 
         assert r.headers["vary"] == "Accept-Encoding"
         assert r.headers["etag"].endswith(f'+{coding}"') and sha in r.headers["etag"]
         want = client.get(url, params=params).content
-        assert raw == want  # (the size gain: benchmarks/service.py)
+        assert raw == want  # (the size gain: wavetex.bench.service)
         again = client.get(
             url,
             params=params,
