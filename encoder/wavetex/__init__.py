@@ -27,6 +27,8 @@ into textures, stored in one ``.wct`` container::
 ``sample(source, points, level=None, filter="nearest")``
     Values at ``points`` ``(m, n)`` (normalized to [0, 1] per axis, array axis order),
     ``(m, C)`` float32, as the GLSL sampler computes them.
+``__version__``
+    The installed version (the project's metadata, its one place).
 
 Importing ``wavetex`` is cheap: the encoder, the decoder and even the version (from the
 project's metadata) load on first use.
@@ -124,7 +126,9 @@ def decode(source: Any, level: int | None = None) -> NDArray[np.float32]:
     """The dataset at ``level`` (default: the finest) as ``(*shape, C)`` float32."""
     from wavetex.encoder.decoder import decode as decode_container
 
-    return decode_container(_container(source), level)
+    container = _container(source)
+    container.require(container.manifest.levels)  # a URL: fetch (the decoder checks it all)
+    return decode_container(container, level)
 
 
 def sample(
@@ -142,4 +146,5 @@ def sample(
     array = np.asarray(points, np.float64)
     if array.ndim != 2 or array.shape[1] != container.manifest.dims:
         raise InputError(f"points of shape {array.shape}: expected (m, {container.manifest.dims})")
+    container.require(container.manifest.levels)
     return sample_container(container, array, level, filter)  # type: ignore[arg-type]

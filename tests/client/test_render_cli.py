@@ -122,6 +122,24 @@ def test_quad_output_equals_reference(
     assert sorted(p.name for p in tmp_path.iterdir()) == ["out.npy", "out.png"]
 
 
+@pytest.mark.gl
+def test_render_json_is_the_summary_as_one_object(
+    quad: ModuleType, files: SimpleNamespace, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+):
+    import json
+
+    png = tmp_path / "out.png"
+    rc, out, err = _run(capsys, files.image, "-o", png, "--width", "16", "--json", "--frames", "1")
+    assert rc == 0, err
+    record = json.loads(out)
+    m = Container.open(files.image).manifest
+    assert (record["width"], record["height"], record["scene"]) == (16, 12, "quad")
+    assert record["drawn"] == f"level 4/{m.levels} nearest"
+    assert record["bytes_uploaded"] == level_prefix(m, 4).nbytes
+    assert record["full_bytes"] == full_bytes(m) and record["ms_per_frame"] > 0
+    assert record["output"] == str(png) and png.is_file()
+
+
 def test_png_mapping():
     image = np.array([[[-1.0, 0.0, 127.4], [127.6, 255.0, 300.0]]], np.float32)
     assert to_png_pixels(image, 255.0).tolist() == [[[0, 0, 127], [128, 255, 255]]]

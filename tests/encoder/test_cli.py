@@ -133,3 +133,76 @@ def test_user_errors_are_one_line_and_leave_no_file(tmp_path, png, args, message
     assert len(lines) == 1 and "Traceback" not in r.stderr
     assert message in lines[0]
     assert sorted(p.name for p in tmp_path.iterdir()) == before
+
+
+def test_version():
+    from importlib.metadata import version
+
+    for flag in ("--version", "-V"):
+        r = wavetex(flag, cwd=Path.cwd())
+        assert r.returncode == 0, r.stderr
+        assert r.stdout.strip() == f"wavetex {version('wavetex')}"
+
+
+def test_help_has_one_line_per_command():
+    from importlib.metadata import entry_points
+
+    r = wavetex("--help", cwd=Path.cwd())
+    assert r.returncode == 0
+    names = {ep.name for ep in entry_points(group="wavetex.commands")}
+    lines = {
+        line.split()[0]: line
+        for line in r.stdout.splitlines()
+        if line.startswith("  ") and line.split()
+    }
+    for name in names:
+        assert name in lines, name
+        assert len(lines[name].split()) > 2, f"{name} has no description: {lines[name]!r}"
+    bare = wavetex(cwd=Path.cwd())  # no command: the same text on stderr, status 2
+    assert bare.returncode == 2 and bare.stderr.strip() == r.stdout.strip()
+
+
+def test_the_dispatcher_imports_only_the_command_it_runs():
+    """``wavetex --help`` imports no part built on the encoder, nor numpy."""
+    probe = (
+        "import sys\nfrom wavetex.encoder.cli import main\n"
+        "main(['--help'])\n"
+        "print(sorted(m for m in sys.modules if m.startswith(('wavetex.client', "
+        "'wavetex.server', 'wavetex.check', 'wavetex.bench', 'numpy'))))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, check=True)
+    assert out.stdout.strip().splitlines()[-1] == "[]", out.stdout
+
+
+def _commands() -> list[str]:
+    from importlib.metadata import entry_points
+
+    return sorted(ep.name for ep in entry_points(group="wavetex.commands"))
+
+
+@pytest.mark.parametrize("command", _commands())
+def test_usage_errors_are_one_line_for_every_command(tmp_path, command):
+    r = wavetex(command, "--no-such-flag", cwd=tmp_path)
+    assert r.returncode == 2, (r.stdout, r.stderr)
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1, r.stderr
+    assert lines[0].startswith(f"wavetex: error: {command}: "), lines[0]
+    assert "--no-such-flag" in lines[0] or "required" in lines[0], lines[0]
+
+
+def test_usage_error_of_a_mode_conflict(tmp_path, png):
+    r = wavetex("encode", png[0], "-o", "x.wct", "--lossless", "--target-ratio", "3", cwd=tmp_path)
+    assert r.returncode == 2
+    assert r.stderr.strip() == (
+        "wavetex: error: encode: argument --target-ratio: not allowed with argument --lossless"
+    ), r.stderr
+
+
+def test_encode_help_lists_every_option_with_help():
+    from wavetex.encoder.options import ENCODE_OPTIONS
+
+    r = wavetex("encode", "--help", cwd=Path.cwd())
+    assert r.returncode == 0
+    for spec in ENCODE_OPTIONS:
+        assert spec.flag in r.stdout
+        assert spec.help.split()[0] in r.stdout

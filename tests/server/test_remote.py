@@ -217,3 +217,74 @@ def test_upload_and_ls_commands(
     assert "HTTP 422" in capsys.readouterr().err
     assert upload_main([str(path), "--quiet", "--server", "http://127.0.0.1:9"]) == 2
     assert "cannot reach" in capsys.readouterr().err
+
+
+def test_info_and_decode_read_a_dataset_url(
+    server: Server,
+    client: httpx.Client,
+    photo: str,
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+    capsys: pytest.CaptureFixture[str],
+):
+    import json
+
+    from wavetex.encoder.cli import decode_main, info_main
+    from wavetex.encoder.decoder import decode
+
+    monkeypatch.setenv("WAVETEX_CACHE_DIR", str(tmp_path / "cache"))
+    url = f"{server.url}/v1/datasets/{photo}"
+    local = _stored(server, client, photo)
+    assert info_main([url, "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["node_count"] == local.manifest.node_count
+    out = tmp_path / "photo.npy"
+    assert decode_main([url, "-o", str(out), "--level", "5"]) == 0
+    np.testing.assert_array_equal(np.load(out), decode(local, 5))
+
+
+def test_upload_takes_the_encode_input_syntax(
+    server: Server,
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+    capsys: pytest.CaptureFixture[str],
+):
+    from tests.encoder.test_readers import dense_weights, write_nbrdf_zip
+
+    path = write_nbrdf_zip(
+        tmp_path / "toy_nbrdf.zip", {"a": dense_weights(1), "b": dense_weights(2)}
+    )
+    monkeypatch.setenv("WAVETEX_SERVER", server.url)
+    assert upload_main([f"{path}#b", "--quiet", "--target-ratio", "50"]) == 0
+    info = httpx.get(capsys.readouterr().out.strip()).json()
+    assert info["manifest"]["extra"]["material"] == "b"  # not the first material, "a"
+    assert upload_main([f"{path}#b", "--material", "a", "--quiet"]) == 2
+    assert "contradicts" in capsys.readouterr().err
+    assert upload_main(["analytic:ward", "--quiet"]) == 2
+    assert "no file to upload" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exit:  # a usage error, as argparse reports it
+        upload_main([str(path), "--lossless", "--target-ratio", "3"])
+    assert exit.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("wavetex: error: upload: ") and "\n" not in err
+
+
+def test_ls_shows_shape_and_stats_and_prints_json(
+    server: Server,
+    client: httpx.Client,
+    photo: str,
+    monkeypatch: pytest.MonkeyPatch,
+    capsys: pytest.CaptureFixture[str],
+):
+    import json
+
+    monkeypatch.setenv("WAVETEX_SERVER", server.url)
+    stats = client.get(f"/v1/datasets/{photo}").json()["stats"]
+    assert ls_main(["--limit", "1000", "--json"]) == 0
+    page = json.loads(capsys.readouterr().out)
+    record = next(r for r in page["items"] if r["url"].endswith(photo))
+    assert record["shape"] == [96, 128] and record["channels"] == 3
+    assert record["ratio"] == pytest.approx(stats["ratio"]) and record["psnr"] == stats["psnr"]
+    assert page["total"] >= len(page["items"]) >= 1
+    assert ls_main(["--limit", "1000"]) == 0
+    line = next(x for x in capsys.readouterr().out.splitlines() if x.split()[0].endswith(photo))
+    assert "image 96x128x3" in line and "nan" not in line and "x?" not in line

@@ -154,7 +154,7 @@ def is_url(text: str) -> bool:
 def open_container(path_or_url: str | Path) -> Container:
     """A local ``.wct`` file, or a dataset on a server (``http(s)://HOST/v1/datasets/ID``,
     through :class:`wavetex.client.remote.RemoteContainer`, imported only for a URL; it
-    fetches only the bytes that are read, and the caller closes it with
+    fetches what ``require(level)`` asks for, and the caller closes it with
     :func:`close_container`)."""
     text = str(path_or_url)
     if is_url(text):
@@ -311,6 +311,7 @@ def decode_main(argv: Sequence[str]) -> int:
             m = container.manifest
             if args.level is not None and not 0 <= args.level <= m.levels:
                 raise InputError(f"--level {args.level} outside 0..{m.levels}")
+            container.require(m.levels)  # a URL: fetch all (the decoder checks every child word)
             data = decode(container, args.level)
         finally:
             close_container(container)
