@@ -158,7 +158,8 @@ def bc4_decode(bc4: BC4) -> NDArray[np.float32]:
             for b in bc4.blocks
         ]
     )[:, : bc4.shape[-2], : bc4.shape[-1]]
-    return (bc4.lo + dec.astype(np.float32) / 255 * bc4.span).reshape(bc4.shape)
+    values = bc4.lo + dec.astype(np.float32) / 255 * bc4.span
+    return values.astype(np.float32).reshape(bc4.shape)
 
 
 # --- ZFP --------------------------------------------------------------------------------------

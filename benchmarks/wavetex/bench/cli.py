@@ -136,7 +136,7 @@ def bench_main(argv: Sequence[str]) -> int:
                     runs[name] = run_section(name, module, out, args, work)
         finally:
             shutil.rmtree(work, ignore_errors=True)
-        res = {
+        res: dict[str, Any] = {
             "meta": {
                 "mode": "quick" if args.quick else "full",
                 "date": time.strftime("%Y-%m-%d %H:%M"),

@@ -39,6 +39,7 @@ Writes OUT/encode.json and OUT/encode.md (default OUT: benchmarks/results).
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import math
 import resource
@@ -67,7 +68,8 @@ from wavetex.bench.baselines import (
 )
 from wavetex.bench.datasets import DEFAULT_DATA, fit, smooth_noise
 from wavetex.bench.harness import RESULTS, STARTED, errors, log, measure, proc_status
-from wavetex.encoder.decoder import TreeReader, decode, sample
+from wavetex.encoder.container import Quant
+from wavetex.encoder.decoder import Filter, TreeReader, decode, sample
 from wavetex.encoder.encoding import Encoded, EncodeOptions, encode
 from wavetex.encoder.readers import read_dataset
 
@@ -154,7 +156,7 @@ def _row(
     }
 
 
-def _wavetex_row(name: str, a: NDArray, ratio: float, quant: str, synthetic: bool) -> dict:
+def _wavetex_row(name: str, a: NDArray, ratio: float, quant: Quant, synthetic: bool) -> dict:
     enc, sec, mem = measure(lambda: encode(a, EncodeOptions(target_ratio=ratio, quant=quant)))
     s = enc.manifest.stats
     row = _row(
@@ -183,15 +185,15 @@ def _image_rows(name: str, a: NDArray, syn: bool) -> list[dict]:
     rows = []
     for ratio in PHOTO_RATIOS:
         wt = _wavetex_row(name, a, ratio, "u8", syn)
-        small, sec, mem = measure(lambda wt=wt: downsample(a, wt["gpu_bytes"]))
+        small, sec, mem = measure(functools.partial(downsample, a, wt["gpu_bytes"]))
         rec = resize(small, a.shape[:-1], "linear")
         setting = f"area down to {small.shape[0]}x{small.shape[1]}, linear up"
         rows += [wt, _row(name, a, "bilinear", setting, ratio, small.nbytes, rec, sec, mem, syn)]
     for fmt, ratio in (("bc7", 3.0), ("bc1", 6.0)):
-        blocks, sec, mem = measure(lambda fmt=fmt: bc_encode(a, fmt))
-        rec = bc_decode(blocks, fmt, *a.shape[:2])
+        blocks, sec, mem = measure(functools.partial(bc_encode, a, fmt))
+        bc = bc_decode(blocks, fmt, *a.shape[:2])
         rows.append(
-            _row(name, a, fmt.upper(), "etcpak default", ratio, len(blocks), rec, sec, mem, syn)
+            _row(name, a, fmt.upper(), "etcpak default", ratio, len(blocks), bc, sec, mem, syn)
         )
     return rows
 
@@ -290,7 +292,9 @@ def _mem_available() -> int | None:
 def speed(data: Path | None, quick: bool, large: bool) -> list[dict]:
     photo = sorted((data / "aerial").glob("*.JPG"))[0] if data else None
     n = 512 if quick else 4096
-    cases = [("smooth noise 2D RGB", {"source": "smooth", "shape": [n, n], "channels": 3}, 3)]
+    cases: list[tuple[str, dict[str, Any], int]] = [
+        ("smooth noise 2D RGB", {"source": "smooth", "shape": [n, n], "channels": 3}, 3)
+    ]
     if photo:
         shape = [512, 512] if quick else [3456, 4608]
         cases.append(
@@ -335,7 +339,7 @@ def speed(data: Path | None, quick: bool, large: bool) -> list[dict]:
                 text=True,
                 timeout=120 if quick else 1500,
             )
-            res = (
+            res: dict[str, Any] = (
                 json.loads(r.stdout.strip().splitlines()[-1])
                 if r.returncode == 0
                 else {"error": f"exit {r.returncode}: {r.stderr.strip()[-500:]}"}
@@ -414,9 +418,10 @@ def decoder(data: Path | None, quick: bool) -> list[dict]:
     check = rng.integers(0, a.shape[:2], size=(1000, 2))
     got = sample(reader, (check + 0.5) / a.shape[:2])
     rows[0]["sample_matches_decode"] = bool(np.allclose(got, rec[tuple(check.T)], atol=1e-3))
-    for filt, count in (("nearest", points), ("linear", points // 4)):
+    views: tuple[tuple[Filter, int], ...] = (("nearest", points), ("linear", points // 4))
+    for filt, count in views:
         pts = rng.random((count, 2))
-        _, sec, _ = measure(lambda pts=pts, filt=filt: sample(reader, pts, filter=filt), REPEATS)
+        _, sec, _ = measure(functools.partial(sample, reader, pts, filter=filt), REPEATS)
         rows.append(
             {
                 **info,

@@ -6,6 +6,7 @@ and writing ``<name>.json`` with the machine, versions, commit and load averages
 from __future__ import annotations
 
 import argparse
+import functools
 import gc
 import json
 import os
@@ -177,7 +178,10 @@ def cached(work: Path, key: str, make: Callable[[], Any]) -> Any:
 
 def scale_containers(work: Path, data: Path | None, quick: bool) -> list[tuple[str, Any]]:
     """(name, container) of each scale dataset: from the cache, or encoded now."""
+
+    def encoded(scale: Any) -> Any:
+        return encode_item(scale.make(), threshold=scale.threshold)[0]
+
     return [
-        (s.name, cached(work, s.key, lambda s=s: encode_item(s.make(), threshold=s.threshold)[0]))
-        for s in scales(data, quick)
+        (s.name, cached(work, s.key, functools.partial(encoded, s))) for s in scales(data, quick)
     ]

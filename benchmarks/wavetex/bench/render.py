@@ -38,10 +38,11 @@ import numpy as np
 
 from wavetex.bench import datasets as ds
 from wavetex.bench import harness, probe
+from wavetex.shaders import Filter
 
 FRAMES = 5
 CLOSE_UP = (0.45, 0.45, 0.55, 0.55)
-FILTERS = ("nearest", "linear")
+FILTERS: tuple[Filter, ...] = ("nearest", "linear")
 
 
 @contextlib.contextmanager

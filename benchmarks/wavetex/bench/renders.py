@@ -40,7 +40,12 @@ def encode_file(source: str, out: Path, **options: Any) -> tuple[Container, floa
     """Encode ``source`` (a read_dataset argument) to ``out``: the container, seconds."""
     started = time.perf_counter()
     d = read_dataset(source)
-    meta = {"kind": d.kind, "name": d.name, "axes": d.axes, "channel_names": d.channel_names}
+    meta: dict[str, Any] = {
+        "kind": d.kind,
+        "name": d.name,
+        "axes": d.axes,
+        "channel_names": d.channel_names,
+    }
     encode(d.data, EncodeOptions(**options), **meta, extra=d.extra).write(str(out))
     return Container.open(out), time.perf_counter() - started
 

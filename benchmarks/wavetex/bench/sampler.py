@@ -35,7 +35,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 from numpy.typing import NDArray
@@ -45,9 +45,9 @@ from wavetex.bench.harness import RESULTS
 from wavetex.client.context import HeadlessContext
 from wavetex.encoder.container import Container
 from wavetex.encoder.encoding import EncodeOptions, encode
-from wavetex.shaders import quad_vertex_source
+from wavetex.shaders import Filter, quad_vertex_source
 
-FILTERS = ("nearest", "linear")
+FILTERS: tuple[Filter, ...] = ("nearest", "linear")
 PLAIN_FRAMES = 4  # plain frames per wt_sample frame
 ROWS = (("all levels", 0), ("last 4", 4), ("last 3", 3))  # evaluated levels (0: all)
 # The paper's Table 1: millions of texels per second by dataset size.
@@ -88,7 +88,7 @@ def synthetic(n: int, seed: int = 0) -> NDArray[np.uint8]:
     return np.clip(np.rint(image * 255), 0, 255).astype(np.uint8)
 
 
-def rates(quad: Any, container: Container, filter: str, frames: int) -> tuple[float, float]:
+def rates(quad: Any, container: Container, filter: Filter, frames: int) -> tuple[float, float]:
     """Samples per second of ``wt_sample`` and of the plain fetch, ``n x n`` (the dataset's
     size): rounds of one ``wt_sample`` frame then ``PLAIN_FRAMES`` plain frames in one
     framebuffer (both see the same machine load), the first round a warm-up; medians."""
@@ -124,7 +124,15 @@ class Plain:
         texels = np.random.default_rng(1).integers(0, 256, (n, n, 4), np.uint8)
         GL.glPixelStorei(GL.GL_UNPACK_ALIGNMENT, 1)
         GL.glTexImage2D(
-            GL.GL_TEXTURE_2D, 0, GL.GL_RGBA8, n, n, 0, GL.GL_RGBA, GL.GL_UNSIGNED_BYTE, texels
+            GL.GL_TEXTURE_2D,
+            0,
+            GL.GL_RGBA8,
+            n,
+            n,
+            0,
+            GL.GL_RGBA,
+            GL.GL_UNSIGNED_BYTE,
+            cast(Any, texels),
         )
         self.vao = int(GL.glGenVertexArrays(1))
 

@@ -200,19 +200,27 @@ def stop(process: subprocess.Popen[bytes]) -> None:
             process.wait()
 
 
+def _found(pattern: str, text: str, flags: int = 0) -> re.Match[str]:
+    """The match of ``pattern`` in wrk's output; RuntimeError (with the output) if none."""
+    found = re.search(pattern, text, flags)
+    if found is None:
+        raise RuntimeError(f"wrk's output has no {pattern!r}:\n{text}")
+    return found
+
+
 def wrk(url: str, path: str, size: int, seconds: float, connections: int, work: Path) -> dict:
     script = work / "range.lua"
     script.write_text(WRK_SCRIPT.format(size=size, chunk=CHUNK, path=path))
     cmd = ["wrk", "-t2", f"-c{connections}", f"-d{round(seconds)}s", "--latency", "-s", str(script)]
     out = subprocess.run([*cmd, url], capture_output=True, text=True, check=True).stdout
-    rps = float(re.search(r"Requests/sec:\s+([\d.]+)", out)[1])
-    transfer = re.search(r"Transfer/sec:\s+([\d.]+)([KMG]B)", out)
+    rps = float(_found(r"Requests/sec:\s+([\d.]+)", out)[1])
+    transfer = _found(r"Transfer/sec:\s+([\d.]+)([KMG]B)", out)
     scale = {"KB": 1 / 1024, "MB": 1.0, "GB": 1024.0}[transfer[2]]
     non2xx = re.search(r"Non-2xx or 3xx responses:\s+(\d+)", out)
     errors = re.search(r"Socket errors:.*", out)
 
     def latency(q: str) -> float:
-        found = re.search(rf"^\s+{q}%\s+([\d.]+)(us|ms|s)", out, re.M)
+        found = _found(rf"^\s+{q}%\s+([\d.]+)(us|ms|s)", out, re.M)
         value, unit = float(found[1]), found[2]
         return value * {"us": 1e-3, "ms": 1.0, "s": 1e3}[unit]
 

@@ -27,6 +27,7 @@ Writes OUT/speed.json.
 
 from __future__ import annotations
 
+import functools
 import gc
 import sys
 import time
@@ -37,17 +38,18 @@ import numpy as np
 from wavetex.bench import datasets as ds
 from wavetex.bench import harness, probe
 from wavetex.encoder.metrics import peak_value
+from wavetex.shaders import Filter
 
 VIEW = (1024, 1024)  # nearest; linear (2**n walks per sample): LINEAR_VIEW
 LINEAR_VIEW = (512, 512)
 GL_FRAMES = 5
-FILTERS = ("nearest", "linear")
+FILTERS: tuple[Filter, ...] = ("nearest", "linear")
 
 
 def cases(data: Any, quick: bool) -> list[tuple[Any, list[float], int, str | None]]:
     """(item or its maker, thresholds, encode repeats, cache key of the first threshold's
     container)."""
-    out = []
+    out: list[tuple[Any, list[float], int, str | None]] = []
 
     def relative(item: ds.Item, exponents: tuple[int, ...]) -> list[float]:
         peak = peak_value(item.data.dtype, item.data)
@@ -86,12 +88,13 @@ def measure(item: ds.Item, threshold: float, repeats: int, work: Any, quick: boo
     from wavetex.encoder.decoder import TreeReader, sample
     from wavetex.encoder.onnx_decoder import OnnxDecoder
 
-    encoded, encode_sec, runs = harness.median_seconds(
-        lambda: harness.encode_item(item, threshold=threshold)[0], repeats
-    )
+    def encode() -> Any:
+        return harness.encode_item(item, threshold=threshold)[0]
+
+    encoded, encode_sec, encode_runs = harness.median_seconds(encode, repeats)
     m = encoded.manifest
     if key:  # reused by the render and stream sections
-        container = harness.cached(work, key, lambda e=encoded: e)
+        container = harness.cached(work, key, functools.partial(lambda e: e, encoded))
     else:
         container = encoded.container()
     del encoded
@@ -104,7 +107,7 @@ def measure(item: ds.Item, threshold: float, repeats: int, work: Any, quick: boo
         "threshold": threshold,
         "peak": peak_value(item.data.dtype, item.data),
         "encode_seconds": encode_sec,
-        "encode_runs": runs,
+        "encode_runs": encode_runs,
         "psnr": s["psnr"],
         "rms": s["rms"],
         "ratio": s["ratio"],
@@ -130,13 +133,13 @@ def measure(item: ds.Item, threshold: float, repeats: int, work: Any, quick: boo
     for filter in FILTERS:
         points, size = views[filter][0], sizes[filter]
         got, sec, _ = harness.median_seconds(
-            lambda f=filter, p=points: sample(reader, p, filter=f), runs
+            functools.partial(sample, reader, points, filter=filter), runs
         )
         values[filter] = got
         row[f"numpy_{filter}_per_s"] = len(points) / sec
         onnx.sample(points[:1024], filter=filter)  # builds the session
         _, sec, _ = harness.median_seconds(
-            lambda f=filter, p=points: onnx.sample(p, filter=f), runs
+            functools.partial(onnx.sample, points, filter=filter), runs
         )
         row[f"onnx_{filter}_per_s"] = len(points) / sec
         with quad.QuadRenderer(container, filter) as renderer:

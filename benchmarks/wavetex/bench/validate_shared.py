@@ -34,8 +34,9 @@ from wavetex.bench.datasets import DEFAULT_DATA
 from wavetex.bench.harness import RESULTS
 from wavetex.bench.shared_data import shared_datasets
 from wavetex.bench.stress import CODE
+from wavetex.shaders import Filter
 
-FILTERS = ("nearest", "linear")
+FILTERS: tuple[Filter, ...] = ("nearest", "linear")
 PAIRS = (
     "numpy-float64",
     "onnx-float64",

@@ -17,13 +17,14 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from typing import Literal
 
 import numpy as np
 from numpy.typing import NDArray
 
 from wavetex.check.reference import SAFETY, U32, Float64Walk, a_priori_bound, reference_sample
 from wavetex.check.validate import Check, check_points, check_render
-from wavetex.encoder.container import Container
+from wavetex.encoder.container import Container, Quant
 from wavetex.encoder.encoding import EncodeOptions, encode
 from wavetex.encoder.errors import InputError, NonFiniteError
 from wavetex.encoder.haar import MAX_ABS
@@ -87,7 +88,9 @@ def _size(full: bool, ci: int, big: int) -> int:
 _LOSSLESS = EncodeOptions(lossless=True, base_levels=0)
 
 
-def _kept(quant: str, base: int = 0, color: str = "none") -> EncodeOptions:
+def _kept(
+    quant: Quant, base: int = 0, color: Literal["none", "opponent"] = "none"
+) -> EncodeOptions:
     return EncodeOptions(threshold=0.0, quant=quant, base_levels=base, color=color)
 
 

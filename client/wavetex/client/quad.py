@@ -19,7 +19,7 @@ from types import TracebackType
 import numpy as np
 from numpy.typing import NDArray
 from OpenGL import GL
-from OpenGL.raw.GL.VERSION import GL_1_0
+from OpenGL.raw.GL.VERSION import GL_1_0  # type: ignore[attr-defined]  # PyOpenGL's stubs lack it
 
 from wavetex.client.textures import upload
 from wavetex.encoder.container import Container, Filter

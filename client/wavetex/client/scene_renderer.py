@@ -23,7 +23,7 @@ import ctypes
 import os
 from dataclasses import dataclass, field
 from importlib.resources import files
-from typing import Any, Literal
+from typing import Any, Literal, cast
 
 import numpy as np
 import pyrender
@@ -72,8 +72,11 @@ class Shading:
     samples_per_fragment: int = 1
 
 
-class _Program(ShaderProgram):  # type: ignore[misc]
+class _Program(ShaderProgram):
     """pyrender's mesh.vert (pyrender's ``defines``) with a wavetex fragment shader."""
+
+    _program_id: int | None
+    _vao_id: int | None
 
     def __init__(self, shading: Shading, defines: dict[str, int]) -> None:
         super().__init__(_VERTEX, _FRAGMENT, None, defines)
@@ -88,7 +91,7 @@ class _Program(ShaderProgram):  # type: ignore[misc]
         # PyOpenGL's compileProgram validates with every sampler on unit 0, which fails for
         # the sampler's mixed sampler types: link without that validation
         self._program_id = link_program(self._load(_VERTEX), self._load(_FRAGMENT))
-        self._vao_id = GL.glGenVertexArrays(1)
+        self._vao_id = int(GL.glGenVertexArrays(1))
 
     def _remove_from_context(self) -> None:
         if self._program_id is not None:
@@ -127,15 +130,15 @@ def bind_textures(textures: Textures, program: int, first_unit: int) -> None:
     ):
         location = GL.glGetUniformLocation(program, name)
         if location >= 0 and count:
-            GL.glUniform1iv(location, count, np.arange(first, first + count, dtype=np.int32))
+            GL.glUniform1iv(location, count, list(range(first, first + count)))
     scales = scale_uniform(m)
     location = GL.glGetUniformLocation(program, "wt_scales")
     if scales.size and location >= 0:
-        GL.glUniform4fv(location, len(scales), scales)
+        GL.glUniform4fv(location, len(scales), cast(Any, scales))  # (k, 4) float32
     GL.glActiveTexture(GL.GL_TEXTURE0)
 
 
-class WavetexRenderer(pyrender.Renderer):  # type: ignore[misc]
+class WavetexRenderer(pyrender.Renderer):
     """A ``pyrender.Renderer`` (in the current context) that draws the meshes given to
     :meth:`shade` with their :class:`Shading`. Render with ``RenderFlags.OFFSCREEN``."""
 
@@ -189,6 +192,7 @@ class WavetexRenderer(pyrender.Renderer):  # type: ignore[misc]
         program.set_uniform("M", pose)
         primitive._bind()
         units = int(GL.glGetIntegerv(GL.GL_MAX_COMBINED_TEXTURE_IMAGE_UNITS))
+        assert program._program_id is not None  # in the context: _get_primitive_program
         bind_textures(
             shading.textures, program._program_id, units - texture_units(shading.textures)
         )

@@ -41,7 +41,7 @@ from OpenGL import EGL, GL
 from pyrender.constants import MAX_N_LIGHTS, RenderFlags
 
 from wavetex.client.context import HeadlessContext
-from wavetex.client.scene_renderer import Shading, WavetexRenderer, scene_glsl
+from wavetex.client.scene_renderer import Shading, Uniform, WavetexRenderer, scene_glsl
 from wavetex.client.textures import Textures, upload
 from wavetex.encoder import brdf
 from wavetex.encoder.container import Container, Filter, Manifest
@@ -330,7 +330,7 @@ def _terrain(container: Container, textures_for: TexturesFor, a: SceneArgs) -> B
     _light(scene, *TERRAIN_LIGHT)
     mesh = _mesh(positions=positions, normals=normals, texcoord_0=uv, indices=faces)
     scene.add(mesh)
-    uniforms = {"wt_level": level, "wt_value_scale": _value_scale(m)}
+    uniforms: dict[str, Uniform] = {"wt_level": level, "wt_value_scale": _value_scale(m)}
     shading = Shading(_fragment(m, a.filter, scene_glsl("scene_terrain.glsl")), textures, uniforms)
     size = sum(x.nbytes for x in (positions, normals, uv, faces))
     ny = int(np.count_nonzero(uv[:, 0] == 0))
@@ -447,7 +447,7 @@ def _volume(container: Container, textures_for: TexturesFor, a: SceneArgs) -> Bu
         corners = np.abs(box).sum(axis=1) / 2
         scene.add(_floor(-float(corners[2]) - 0.02))
     window = a.window or auto_window(container)
-    uniforms = {
+    uniforms: dict[str, Uniform] = {
         "wt_level": level,
         "wt_world_to_tex": world_to_texture(box),
         "wt_window": np.asarray(window, float),
@@ -504,7 +504,7 @@ def _brdf(container: Container, textures_for: TexturesFor, a: SceneArgs) -> Buil
         scene.add(_floor(-1.0))
     level = _level(m, a.level)  # table coordinates follow directions, not the screen
     textures = textures_for(level)
-    uniforms = {
+    uniforms: dict[str, Uniform] = {
         "wt_level": level,
         "wt_pole": np.array([0.0, 0.0, 1.0]),
         "wt_exposure": float(a.exposure),
