@@ -67,7 +67,15 @@ from wavetex.bench.baselines import (
     zfp_rate,
 )
 from wavetex.bench.datasets import DEFAULT_DATA, fit, smooth_noise
-from wavetex.bench.harness import RESULTS, STARTED, errors, log, measure, proc_status
+from wavetex.bench.harness import (
+    RESULTS,
+    STARTED,
+    errors,
+    log,
+    measure,
+    proc_status,
+    write_results,
+)
 from wavetex.encoder.container import Quant
 from wavetex.encoder.decoder import Filter, TreeReader, decode, sample
 from wavetex.encoder.encoding import Encoded, EncodeOptions, encode
@@ -289,7 +297,10 @@ def _mem_available() -> int | None:
         return None
 
 
-def speed(data: Path | None, quick: bool, large: bool) -> list[dict]:
+def _speed_cases(
+    data: Path | None, quick: bool, large: bool
+) -> list[tuple[str, dict[str, Any], int]]:
+    """(name, input spec, runs) of each speed case."""
     photo = sorted((data / "aerial").glob("*.JPG"))[0] if data else None
     n = 512 if quick else 4096
     cases: list[tuple[str, dict[str, Any], int]] = [
@@ -319,6 +330,12 @@ def speed(data: Path | None, quick: bool, large: bool) -> list[dict]:
                     1,
                 )
             )
+    return cases
+
+
+def speed(data: Path | None, quick: bool, large: bool) -> list[dict]:
+    """Each case of :func:`_speed_cases` in its own process (:func:`child`): two rows each."""
+    cases = _speed_cases(data, quick, large)
     rows = []
     for name, spec, repeats in cases:
         cap = _mem_available()
@@ -453,38 +470,40 @@ def _gaps(rows: list, ratio: float, other: str, quant: str = "u8") -> list[tuple
 
 def targets(res: dict, quick: bool) -> list[dict]:
     """One entry per target: text, measured, margin (in ``unit``), status, and its line."""
-    out = []
+    out: list[dict] = []
+    _quality_targets(out, res["quality"], quick)
+    _speed_targets(out, res["speed"], quick)
+    _decoder_targets(out, res["decoder"], quick)
+    return out
 
-    def add(text: str, measured: str, margin: float | None, unit: str, na: str | None) -> None:
-        if na:
-            status = f"n/a ({na})"
-        elif margin is None:
-            status = "reported"
-        elif margin == -math.inf:
-            status = "MISSED (did not finish)"
-        else:
-            status = f"{'met' if margin >= 0 else 'MISSED'} by {abs(margin):.3g} {unit}"
-        line = f"target: {text} measured: {measured} {status}"
-        out.append(
-            {
-                "target": text,
-                "measured": measured,
-                "margin": margin,
-                "unit": unit,
-                "status": status,
-                "line": line,
-            }
-        )
 
-    def listed(g: list[tuple[str, float]]) -> str:
-        return ", ".join(f"{d.split('/')[-1]} {v:+.2f} dB" for d, v in g)
+def _add(out: list[dict], text: str, measured: str, margin: float | None, unit: str,
+         na: str | None) -> None:  # fmt: skip
+    """Append the target ``text``: met or missed by ``margin``, n/a, or only reported."""
+    if na:
+        status = f"n/a ({na})"
+    elif margin is None:
+        status = "reported"
+    elif margin == -math.inf:
+        status = "MISSED (did not finish)"
+    else:
+        status = f"{'met' if margin >= 0 else 'MISSED'} by {abs(margin):.3g} {unit}"
+    line = f"target: {text} measured: {measured} {status}"
+    out.append({"target": text, "measured": measured, "margin": margin, "unit": unit,
+                "status": status, "line": line})  # fmt: skip
 
-    q = res["quality"]
+
+def _listed(g: list[tuple[str, float]]) -> str:
+    return ", ".join(f"{d.split('/')[-1]} {v:+.2f} dB" for d, v in g)
+
+
+def _quality_targets(out: list[dict], q: list[dict], quick: bool) -> None:
     crop = "quick mode: crops" if quick else None
     if g := _gaps(q, 6.0, "BC1"):
-        add(
+        _add(
+            out,
             "PSNR above BC1 at 4 bits/texel (ratio 6) on every photo",
-            listed(g),
+            _listed(g),
             min(v for _, v in g),
             "dB",
             crop,
@@ -492,37 +511,43 @@ def targets(res: dict, quick: bool) -> list[dict]:
     for ratio in (12.0, 18.0):
         if g := _gaps(q, ratio, "bilinear"):
             mean, low = statistics.mean(v for _, v in g), min(v for _, v in g)
-            add(
+            _add(
+                out,
                 f"ratio {ratio:g}: mean >= +3 dB over bilinear at the same bytes, never below",
-                f"mean {mean:+.2f} dB, min {low:+.2f} dB ({listed(g)})",
+                f"mean {mean:+.2f} dB, min {low:+.2f} dB ({_listed(g)})",
                 min(mean - 3, low),
                 "dB",
                 crop,
             )
     if g := _gaps(q, VOLUME_RATIO, "ZFP"):
-        add(
+        _add(
+            out,
             "every volume at ratio 23: >= +4 dB over ZFP fixed-rate at the same bytes",
-            listed(g),
+            _listed(g),
             min(v for _, v in g) - 4,
             "dB",
             crop,
         )
     if g := _gaps(q, 3.0, "BC7"):
-        add(
+        _add(
+            out,
             "gap to BC7 at 8 bits/texel (ratio 3)",
-            f"{listed(g)}; mean {statistics.mean(v for _, v in g):+.2f} dB",
+            f"{_listed(g)}; mean {statistics.mean(v for _, v in g):+.2f} dB",
             None,
             "dB",
             crop,
         )
+
+
+def _speed_targets(out: list[dict], sp: list[dict], quick: bool) -> None:
     quick_na = "quick mode: small sizes" if quick else None
-    sp = res["speed"]
     for r in sp[0::2]:
         size = "x".join(map(str, r["shape"]))
         na = quick_na or (None if r["shape"] in ([16384] * 2, [512] * 3) else "not a target size")
         limit = 30.0 if len(r["shape"]) == 2 else 10.0
         done = r["seconds"] is not None
-        add(
+        _add(
+            out,
             f"{r['case']} {size} encodes in <= {limit:g} s",
             f"{r['seconds']:.2f} s" if done else f"failed: {r['error']}",
             limit - r["seconds"] if done else -math.inf,
@@ -530,7 +555,8 @@ def targets(res: dict, quick: bool) -> list[dict]:
             na,
         )
         if len(r["shape"]) == 2 and r["peak_over_float32"] is not None:
-            add(
+            _add(
+                out,
                 f"{r['case']} {size} peak RSS <= 3x the float32 input",
                 f"{r['peak_over_float32']:.2f}x ({r['peak_mib']:.0f} MiB"
                 f"{'' if done else ', at the failure'})",
@@ -544,7 +570,8 @@ def targets(res: dict, quick: bool) -> list[dict]:
         if a["seconds"] is not None and b["seconds"] is not None
     ]
     if pairs:
-        add(
+        _add(
+            out,
             "encode faster than pywt haar + thresholding on the same input, every case",
             ", ".join(
                 f"{a['case']} {'x'.join(map(str, a['shape']))}: {a['seconds']:.2f} vs "
@@ -555,8 +582,12 @@ def targets(res: dict, quick: bool) -> list[dict]:
             "% (pywt time / wavetex time - 1)",
             quick_na,
         )
-    dec = res["decoder"]
-    add(
+
+
+def _decoder_targets(out: list[dict], dec: list[dict], quick: bool) -> None:
+    quick_na = "quick mode: small sizes" if quick else None
+    _add(
+        out,
         "whole-image decode at least as fast as pywt.waverecn",
         f"{dec[0]['seconds']:.3f} vs {dec[1]['seconds']:.3f} s",
         100 * (dec[1]["seconds"] / dec[0]["seconds"] - 1),
@@ -564,7 +595,8 @@ def targets(res: dict, quick: bool) -> list[dict]:
         quick_na,
     )
     levels = dec[0]["levels"]
-    add(
+    _add(
+        out,
         "sample() >= 10M samples/s on a 14-level 2D RGB tree (nearest)",
         f"{dec[2]['samples_per_s'] / 1e6:.2f} M/s on {levels} levels (base "
         f"{dec[0]['base_levels']})",
@@ -572,7 +604,6 @@ def targets(res: dict, quick: bool) -> list[dict]:
         "M samples/s",
         quick_na or (None if levels == 14 else f"{levels}-level tree"),
     )
-    return out
 
 
 def _fmt(v: Any, spec: str = ".2f") -> str:
@@ -701,10 +732,8 @@ def main() -> int:
         ],
     }
     res["targets"] = targets(res, args.quick)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "encode.json").write_text(json.dumps(res, indent=1))
     text = markdown(res)
-    (out / "encode.md").write_text(text)
+    write_results(out, "encode", res, text)
     print(text)
     print(f"wrote {out / 'encode.json'} and {out / 'encode.md'}")
     return 0

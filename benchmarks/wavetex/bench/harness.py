@@ -70,6 +70,13 @@ def finish(out: Path, name: str, res: dict[str, Any]) -> None:
     log(f"wrote {out / name}.json")
 
 
+def write_results(out: Path, name: str, record: dict[str, Any], text: str) -> None:
+    """Write ``out/<name>.json`` (``record``) and ``out/<name>.md`` (``text``, the table)."""
+    out.mkdir(parents=True, exist_ok=True)
+    (out / f"{name}.json").write_text(json.dumps(record, indent=1, default=_json_default) + "\n")
+    (out / f"{name}.md").write_text(text)
+
+
 def _json_default(value: Any) -> Any:
     if isinstance(value, np.generic):
         return value.item()

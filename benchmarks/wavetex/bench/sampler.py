@@ -29,7 +29,6 @@ from __future__ import annotations
 
 import argparse
 import datetime
-import json
 import statistics
 import sys
 import tempfile
@@ -41,7 +40,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from wavetex.bench import probe
-from wavetex.bench.harness import RESULTS
+from wavetex.bench.harness import RESULTS, write_results
 from wavetex.client.context import HeadlessContext
 from wavetex.encoder.container import Container
 from wavetex.encoder.encoding import EncodeOptions, encode
@@ -271,10 +270,8 @@ def main() -> int:
         res = {"meta": meta, "cells": cells(quad, sizes, frames)}
     finally:
         context.close()
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "sampler.json").write_text(json.dumps(res, indent=2) + "\n")
     text = markdown(res)
-    (out / "sampler.md").write_text(text)
+    write_results(out, "sampler", res, text)
     print(text)
     log(f"wrote {out / 'sampler.md'} and sampler.json")
     return 0

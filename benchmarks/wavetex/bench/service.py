@@ -22,7 +22,6 @@ service.json.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import re
 import shutil
@@ -42,7 +41,7 @@ import numpy as np
 
 from wavetex.bench import probe
 from wavetex.bench.datasets import DEFAULT_DATA
-from wavetex.bench.harness import RESULTS
+from wavetex.bench.harness import RESULTS, write_results
 from wavetex.client.api import LocalServer
 
 CHUNK = 64 * 1024
@@ -534,9 +533,7 @@ def main(argv: list[str] | None = None) -> int:
             server.stop()
     result["wall_seconds"] = time.perf_counter() - started
     result["load_end"] = probe.load_average()
-    args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "service.json").write_text(json.dumps(result, indent=1))
-    (args.out / "service.md").write_text(report(result))
+    write_results(args.out, "service", result, report(result))
     print(report(result))
     return 0
 

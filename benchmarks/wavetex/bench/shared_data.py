@@ -22,7 +22,7 @@ from pathlib import Path, PurePosixPath
 
 from wavetex.bench import probe
 from wavetex.bench.datasets import DEFAULT_DATA
-from wavetex.bench.harness import RESULTS
+from wavetex.bench.harness import RESULTS, write_results
 
 
 def shared_datasets(data: Path, materials: int) -> list[tuple[str, str, str]]:
@@ -86,14 +86,12 @@ def main() -> int:
                 flush=True,
             )
     machine = probe.machine()
-    args.out.mkdir(parents=True, exist_ok=True)
     result = {
         "machine": machine,
         "date": time.strftime("%Y-%m-%d"),
         "encode_options": args.encode_options or ["(defaults)"],
         "rows": rows,
     }
-    (args.out / f"{args.name}.json").write_text(json.dumps(result, indent=1))
     lines = [
         f"# wavetex on ../shared/data: `wavetex encode {' '.join(args.encode_options)}`",
         "",
@@ -115,7 +113,7 @@ def main() -> int:
             f"| {psnr} | {r['max_abs_error']:.4g} | {r['encode_seconds']:.2f} "
             f"| {r['decode_wall_s']:.2f}{'' if r['decode_ok'] else ' FAILED'} |"
         )
-    (args.out / f"{args.name}.md").write_text("\n".join(lines) + "\n")
+    write_results(args.out, args.name, result, "\n".join(lines) + "\n")
     failed = [r["dataset"] for r in rows if "error" in r or not r.get("decode_ok")]
     print(f"{len(rows)} datasets, {len(failed)} failed {failed}")
     return 1 if failed else 0

@@ -19,7 +19,6 @@ bound and pass. Exit status 1 when any pair fails or any dataset cannot be check
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import tempfile
@@ -31,7 +30,7 @@ import numpy as np
 
 from wavetex.bench import probe
 from wavetex.bench.datasets import DEFAULT_DATA
-from wavetex.bench.harness import RESULTS
+from wavetex.bench.harness import RESULTS, write_results
 from wavetex.bench.shared_data import shared_datasets
 from wavetex.bench.stress import CODE
 from wavetex.shaders import Filter
@@ -240,9 +239,7 @@ def main(argv: list[str] | None = None) -> int:
         "worst": worst,
         "datasets": results,
     }
-    args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "validate_shared.json").write_text(json.dumps(record, indent=1) + "\n")
-    (args.out / "validate_shared.md").write_text(markdown(record))
+    write_results(args.out, "validate_shared", record, markdown(record))
     print(
         f"{len(results)} datasets, {len(failed)} failed {failed}; "
         f"worst diff/bound {', '.join(f'{k} {v[0]:.3g}' for k, v in worst.items())}; "
