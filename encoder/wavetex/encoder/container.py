@@ -48,7 +48,7 @@ import mmap
 import os
 import struct
 import tempfile
-from collections.abc import Iterator, Sequence
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal, Protocol, cast, get_args
@@ -127,10 +127,6 @@ class CoeffTexture:
         """From ``[blob, first, components, levels]``; TypeError/ValueError if malformed."""
         blob, first, components, levels = raw
         return cls(blob=str(blob), first=int(first), components=int(components), levels=int(levels))
-
-    # TODO(issue 11): remove once validate/bench/stress move (they unpack it as a 4-tuple)
-    def __iter__(self) -> Iterator[Any]:
-        return iter((self.blob, self.first, self.components, self.levels))
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -365,12 +361,6 @@ def check_manifest(m: Manifest, path: object = "<container>") -> None:
 
 def _roots(m: Manifest) -> int:
     return int(np.prod(m.level_shape(m.base_levels)))
-
-
-# TODO(issue 11): remove once validate/bench/stress move (the encode benchmark calls it)
-def nodes_through(m: Manifest, levels: int) -> int:
-    """:meth:`Manifest.nodes_through`."""
-    return m.nodes_through(levels)
 
 
 def _check_node_blob(

@@ -30,6 +30,9 @@ from wavetex.encoder.quantization import dequantize
 from wavetex.encoder.tree import WORD_BITS, word_count
 from wavetex.encoder.walk import walk_texels
 
+# TODO(issue 11): wavetex.bench.encode still imports Filter from here (its home is
+# wavetex.encoder.container); point it there once validate/bench/stress move.
+
 
 class TreeReader:
     """Node arrays of a container, dequantized once: ``coeffs`` (N, K) float32 and the

@@ -45,7 +45,7 @@ def _require() -> tuple[Any, Any]:
     if importlib.util.find_spec("onnx") is None or importlib.util.find_spec("onnxruntime") is None:
         raise InputError("the ONNX decoder needs onnx and onnxruntime: pip install 'wavetex[onnx]'")
     import onnx
-    import onnxruntime  # type: ignore[import-untyped]  # no stubs or py.typed
+    import onnxruntime
 
     return onnx, onnxruntime
 

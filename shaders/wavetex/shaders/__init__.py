@@ -30,6 +30,9 @@ from wavetex.encoder.color import OPPONENT_INVERSE
 from wavetex.encoder.container import FILTERS, QUANTS, Filter, Manifest
 from wavetex.encoder.tree import WORD_BITS, WORD_SHIFT
 
+# TODO(issue 11): wavetex.bench and wavetex.check still import Filter from here (its home
+# is wavetex.encoder.container); point them there once validate/bench/stress move.
+
 GLSL_VERSION = "330 core"
 
 
