@@ -39,7 +39,14 @@ from numpy.typing import NDArray
 
 from wavetex.encoder.container import BlobSpec, Container, parse_manifest
 from wavetex.encoder.errors import ContainerError, InputError
-from wavetex.encoder.plan import FULL_REGION, Ranges, View, level_prefix, merge_ranges
+from wavetex.encoder.plan import (
+    FULL_REGION,
+    Ranges,
+    View,
+    level_prefix,
+    merge_ranges,
+    subtract_ranges,
+)
 
 FETCH_WORKERS = 8
 TIMEOUT = 60.0
@@ -51,23 +58,6 @@ def cache_dir() -> Path:
         return Path(path)
     base = os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache"
     return Path(base) / "wavetex"
-
-
-def subtract(need: Ranges, have: Ranges) -> Ranges:
-    """The parts of ``need`` not covered by ``have`` (both sorted and disjoint)."""
-    out: Ranges = []
-    for start, end in need:
-        for h0, h1 in have:
-            if h1 <= start or h0 >= end:
-                continue
-            if h0 > start:
-                out.append((start, h0))
-            start = max(start, h1)
-            if start >= end:
-                break
-        if start < end:
-            out.append((start, end))
-    return out
 
 
 class BlobCache:
@@ -214,7 +204,7 @@ class RemoteContainer(Container):
         for name, ranges in need.items():
             cache = self.blobs[name]
             have = cache.have()
-            missing = subtract(ranges, have)
+            missing = subtract_ranges(ranges, have)
             self.stats.cached_bytes += sum(e - s for s, e in ranges) - sum(
                 e - s for s, e in missing
             )

@@ -259,6 +259,23 @@ def merge_ranges(ranges: Sequence[tuple[int, int]], gap: int = 0) -> Ranges:
     return out
 
 
+def subtract_ranges(need: Ranges, have: Ranges) -> Ranges:
+    """The parts of ``need`` not covered by ``have`` (both sorted and disjoint)."""
+    out: Ranges = []
+    for start, end in need:
+        for h0, h1 in have:
+            if h1 <= start or h0 >= end:
+                continue
+            if h0 > start:
+                out.append((start, h0))
+            start = max(start, h1)
+            if start >= end:
+                break
+        if start < end:
+            out.append((start, end))
+    return out
+
+
 def region_plan(
     container: BlobSource,
     level: int,
