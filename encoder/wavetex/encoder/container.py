@@ -18,8 +18,8 @@ A blob's bytes are exactly what glTexImage2D/3D consumes: sized internal format,
 ``width`` texels, no row padding, row 0 first. Coefficient blobs (``coeffsI``) hold node
 ``i`` at texel ``(i mod width, i div width)``, for the nodes of their first ``levels``
 node levels (a prefix; later nodes have zero coefficients there). ``children`` (RG32UI)
-holds, per 32 nodes, the child mask and the rank (see :mod:`wavetex.encoder.tree`) at
-texel ``(w mod width, w div width)``. Per-level byte ranges are in the manifest, and
+holds, per ``WORD_BITS`` = 32 nodes, the child mask and the rank (see
+:mod:`wavetex.encoder.tree`) at texel ``(w mod width, w div width)``. Per-level byte ranges are in the manifest, and
 levels ``b..d`` are a byte prefix of every node blob. The ``base`` blob holds the pyramid
 levels ``0..b`` coarsest first, each a texture of its own:
 

@@ -77,7 +77,7 @@ class Layout:
     """Node counts and texture sizes of a tree, known before it is packed."""
 
     dims: int
-    level_nodes: tuple[tuple[int, int], ...]  # [start, end) per node level b..h-1
+    level_nodes: tuple[NodeRange, ...]  # [start, end) per node level b..h-1
     width: int  # of the coefficient textures
     children_width: int  # of the children texture
 
