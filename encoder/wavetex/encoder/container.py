@@ -19,9 +19,9 @@ A blob's bytes are exactly what glTexImage2D/3D consumes: sized internal format,
 ``i`` at texel ``(i mod width, i div width)``, for the nodes of their first ``levels``
 node levels (a prefix; later nodes have zero coefficients there). ``children`` (RG32UI)
 holds, per ``WORD_BITS`` = 32 nodes, the child mask and the rank (see
-:mod:`wavetex.encoder.tree`) at texel ``(w mod width, w div width)``. Per-level byte ranges are in the manifest, and
-levels ``b..d`` are a byte prefix of every node blob. The ``base`` blob holds the pyramid
-levels ``0..b`` coarsest first, each a texture of its own:
+:mod:`wavetex.encoder.tree`) at texel ``(w mod width, w div width)``. Per-level byte
+ranges are in the manifest, and levels ``b..d`` are a byte prefix of every node blob. The
+``base`` blob holds the pyramid levels ``0..b`` coarsest first, each a texture of its own:
 
     dims 1: width S0, height 1          dims 2: width S1, height S0
     dims 3: width S2, height S1, depth S0
