@@ -44,7 +44,7 @@ if TYPE_CHECKING:
     import numpy as np
     from numpy.typing import ArrayLike, NDArray
 
-    from wavetex.encoder.container import Container
+    from wavetex.encoder.container import Container, Kind
     from wavetex.encoder.encoding import Encoded
 
 __all__ = ["__version__", "decode", "encode", "open", "sample"]
@@ -95,7 +95,7 @@ def encode(
     else:
         if set(reader) - {"kind"}:
             raise InputError(f"{', '.join(sorted(set(reader) - {'kind'}))}: for files only")
-        kind = reader.get("kind") or "array"
+        kind: Kind = reader.get("kind") or "array"
         encoded = encode_array(np.asarray(source), encode_options, kind=kind, name=kind)
     if output is not None:
         encoded.write(os.fspath(output))

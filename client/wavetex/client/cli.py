@@ -47,7 +47,7 @@ from numpy.typing import NDArray
 from wavetex.client.remote import RemoteContainer
 from wavetex.client.streaming import quad_level, texel_size
 from wavetex.encoder.cli import CommandParser, close_container, open_container, run_command
-from wavetex.encoder.container import Container, Manifest
+from wavetex.encoder.container import Container, Filter, Manifest
 from wavetex.encoder.errors import InputError
 from wavetex.encoder.output import atomic_write, check_output, write_image
 from wavetex.encoder.plan import FULL_REGION, Region, View, full_bytes
@@ -145,7 +145,7 @@ def _render_quad(container: Container, args: argparse.Namespace) -> Frame:
         from wavetex.client.quad import QuadRenderer  # loads OpenGL: after the context
 
         view = View(region, leading)
-        filter = args.filter or "nearest"
+        filter: Filter = args.filter or "nearest"
         with QuadRenderer(container, filter, max_level=level, view=view) as renderer:
             image = renderer.render(size, level, leading, region)
             seconds = renderer.frame_times(size, args.frames, level, leading, region)

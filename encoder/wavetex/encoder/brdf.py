@@ -22,7 +22,7 @@ coincide with the samples and GL linear filtering interpolates between them; per
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from typing import Any
+from typing import Any, TypedDict
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -36,9 +36,27 @@ DIRECTIONS = (
     "theta/phi are the polar/azimuthal angles of h and d"
 )
 HORIZON = 1e-6  # cos(theta) at or below this counts as below the horizon (value 0)
-WARD = {"alpha_x": 0.08, "alpha_y": 0.32, "rho_d": (0.1, 0.08, 0.05), "rho_s": (0.2, 0.2, 0.2)}
+RGB = tuple[float, float, float]
+
+
+class WardParameters(TypedDict):
+    alpha_x: float
+    alpha_y: float
+    rho_d: RGB
+    rho_s: RGB
+
+
+class BlinnParameters(TypedDict):
+    exponent: float
+    rho_d: RGB
+    rho_s: RGB
+
+
+WARD: WardParameters = {
+    "alpha_x": 0.08, "alpha_y": 0.32, "rho_d": (0.1, 0.08, 0.05), "rho_s": (0.2, 0.2, 0.2)
+}  # fmt: skip
 NEURAL_CHUNK = 1 << 15  # rows per evaluation step; keeps the hidden activations in cache
-BLINN = {"exponent": 64.0, "rho_d": (0.05, 0.1, 0.3), "rho_s": (0.5, 0.5, 0.5)}
+BLINN: BlinnParameters = {"exponent": 64.0, "rho_d": (0.05, 0.1, 0.3), "rho_s": (0.5, 0.5, 0.5)}
 
 
 def _rot_z(v: NDArray, angle: NDArray) -> NDArray:
@@ -76,13 +94,13 @@ def dirs_to_half_diff(wi: ArrayLike, wo: ArrayLike) -> tuple[NDArray, NDArray, N
     Inputs are normalised first; theta in [0, pi], phi in (-pi, pi] (``arctan2``); h is
     undefined for wi = -wo.
     """
-    wi, wo = (np.asarray(v, float) for v in (wi, wo))
-    wi, wo = (v / np.linalg.norm(v, axis=-1, keepdims=True) for v in (wi, wo))
-    h = wi + wo
+    vi, vo = (np.asarray(v, np.float64) for v in (wi, wo))
+    vi, vo = (v / np.linalg.norm(v, axis=-1, keepdims=True) for v in (vi, vo))
+    h = vi + vo
     h = h / np.linalg.norm(h, axis=-1, keepdims=True)
     theta_h = np.arccos(np.clip(h[..., 2], -1.0, 1.0))
     phi_h = np.arctan2(h[..., 1], h[..., 0])
-    d = _rot_y(_rot_z(wi, -phi_h), -theta_h)
+    d = _rot_y(_rot_z(vi, -phi_h), -theta_h)
     theta_d = np.arccos(np.clip(d[..., 2], -1.0, 1.0))
     phi_d = np.arctan2(d[..., 1], d[..., 0])
     return theta_h, phi_h, theta_d, phi_d

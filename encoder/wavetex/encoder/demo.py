@@ -10,6 +10,7 @@ from __future__ import annotations
 import gzip
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -101,4 +102,4 @@ def samples(shared: Path | None) -> Iterator[Sample]:
     ]:
         path = shared / rel
         if path.exists():
-            yield Sample(f"{label} (shared/data/{rel})", role, lambda p=path: read_dataset(p), path)
+            yield Sample(f"{label} (shared/data/{rel})", role, partial(read_dataset, path), path)

@@ -14,7 +14,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
@@ -27,7 +27,9 @@ from wavetex.encoder.container import (
     QUANTS,
     BlobSpec,
     CoeffTexture,
+    ColorTransform,
     Container,
+    Kind,
     Manifest,
     Quant,
     base_texture_size,
@@ -68,7 +70,7 @@ class EncodeOptions:
     target_psnr: float | None = None
     quant: Quant | Literal["auto"] = "auto"  # auto: u8 for integer sources, f16 for float
     base_levels: int | Literal["auto"] = "auto"
-    color: Literal["auto", "none", "opponent"] = "auto"  # auto: opponent for 3-4 channels, lossy
+    color: ColorTransform | Literal["auto"] = "auto"  # auto: opponent for 3-4 channels, lossy
     max_width: int = DEFAULT_MAX_WIDTH
     nonfinite: float | None = None  # None: refuse NaN/Inf; a number: replace them with it
 
@@ -107,7 +109,7 @@ class Encoded:
 
 @dataclass(frozen=True, kw_only=True)
 class _Meta:
-    kind: str = "array"
+    kind: Kind = "array"
     name: str = "array"
     axes: tuple[str, ...] = ()
     channel_names: tuple[str, ...] = ()
@@ -295,20 +297,24 @@ def texture_plan(
     ]
 
 
-def encode(
-    data: NDArray,
-    options: EncodeOptions | None = None,
-    *,
-    kind: str = "array",
-    name: str = "array",
-    axes: tuple[str, ...] | None = None,
-    channel_names: tuple[str, ...] | None = None,
-    extra: dict[str, Any] | None = None,
-    progress: Progress | None = None,
-) -> Encoded:
-    """Encode ``data`` ``(*shape, C)`` (any numeric dtype; channels last, C in 1..4)."""
-    started = time.perf_counter()
-    options = options or EncodeOptions()
+@dataclass(frozen=True, kw_only=True)
+class _Resolved:
+    """What the options mean for this data: the selection mode and its target, the
+    quantization and color transform, the validated source ``(*shape, C)`` in its dtype,
+    and the peak its PSNR is measured against."""
+
+    mode: str
+    value: float
+    quant: Quant
+    color: ColorTransform
+    source: NDArray
+    source_dtype: np.dtype
+    peak: float
+    notes: dict[str, Any]
+
+
+def _resolve(data: NDArray, options: EncodeOptions) -> _Resolved:
+    """Step 1: resolve the "auto" options against ``data`` and validate it."""
     mode, value = options.mode()
     quant = options.quant
     if quant == "auto":
@@ -317,10 +323,8 @@ def encode(
         quant = "f32"
     if quant not in QUANTS:
         raise InputError(f"unknown quantization {quant!r}: use f32, f16 or u8")
-    report = progress or (lambda fraction, stage: None)
     source, notes = _prepare(data, options)
-    shape, channels = source.shape[:-1], source.shape[-1]
-    dims = len(shape)
+    channels = source.shape[-1]
     color = options.color
     if color == "auto":
         color = "opponent" if channels >= 3 and mode != "lossless" else "none"
@@ -330,74 +334,101 @@ def encode(
         )
     source_dtype = np.dtype(np.uint8) if data.dtype == np.bool_ else data.dtype
     peak = peak_value(source_dtype, data if np.issubdtype(source_dtype, np.integer) else source)
+    return _Resolved(
+        mode=mode,
+        value=value,
+        quant=quant,
+        color=color,
+        source=source,
+        source_dtype=source_dtype,
+        peak=peak,
+        notes=notes,
+    )
 
+
+def _transform(r: _Resolved, report: Progress) -> tuple[Pyramid, dict[int, Selector]]:
+    """Step 2: the wavelet pyramid and, per chroma cut, the selector that ranks its groups."""
     report(0.0, "transform")
 
     def convert(band: NDArray) -> NDArray[np.float32]:
         band = band.astype(np.float32)
-        return to_opponent(band) if color == "opponent" else band
+        return to_opponent(band) if r.color == "opponent" else band
 
-    pyr = build_pyramid(source, convert, lambda f: report(0.35 * f, "transform"))
-    weights = OPPONENT_WEIGHTS[:channels] if color == "opponent" else (1.0,) * channels
-    norms = measure_norms(pyr, weights, (1, 2) if color == "opponent" else ())
-    cuts = CHROMA_CUTS if color == "opponent" else (0,)
-    selectors = {cut: Selector(norms, dims, cut) for cut in cuts if cut <= pyr.levels}
-    del norms
+    pyr = build_pyramid(r.source, convert, lambda f: report(0.35 * f, "transform"))
+    channels = r.source.shape[-1]
+    weights = OPPONENT_WEIGHTS[:channels] if r.color == "opponent" else (1.0,) * channels
+    norms = measure_norms(pyr, weights, (1, 2) if r.color == "opponent" else ())
+    cuts = CHROMA_CUTS if r.color == "opponent" else (0,)
+    selectors = {cut: Selector(norms, pyr.dims, cut) for cut in cuts if cut <= pyr.levels}
     report(0.4, "select")
-    opts = EncodeOptions(**{**options.__dict__, "quant": quant})
-    planner = _Planner(pyr, selectors, opts, color, source.size * source_dtype.itemsize)
-    if options.base_levels == "auto":
-        bases = [b for b in range(pyr.levels + 1) if _base_fits(pyr, b, options.max_width)]
-    else:
-        b = int(options.base_levels)
-        if not 0 <= b <= pyr.levels:
-            raise InputError(f"base levels {b} outside 0..{pyr.levels} for shape {shape}")
-        if not _base_fits(pyr, b, options.max_width):
-            raise InputError(f"base level {b} of shape {shape} exceeds the texture size limit")
-        bases = [b]
+    return pyr, selectors
 
-    samples = source.size
-    target_sq = (peak / 10 ** (value / 20)) ** 2 * samples if mode == "psnr" else 0.0
-    allowed = target_sq
-    meta = _Meta(
-        kind=kind,
-        name=name,
-        axes=tuple(axes) if axes else tuple(f"a{i}" for i in range(dims)),
-        channel_names=tuple(channel_names)
-        if channel_names
-        else tuple(f"c{i}" for i in range(channels)),
-        extra={**(extra or {}), **notes},
+
+def _candidate_bases(pyr: Pyramid, options: EncodeOptions) -> list[int]:
+    """The base level counts the search may choose from (all that fit, or the one given)."""
+    if options.base_levels == "auto":
+        return [b for b in range(pyr.levels + 1) if _base_fits(pyr, b, options.max_width)]
+    b = int(options.base_levels)
+    if not 0 <= b <= pyr.levels:
+        raise InputError(f"base levels {b} outside 0..{pyr.levels} for shape {pyr.shape}")
+    if not _base_fits(pyr, b, options.max_width):
+        raise InputError(f"base level {b} of shape {pyr.shape} exceeds the texture size limit")
+    return [b]
+
+
+def _pack(
+    pyr: Pyramid,
+    selector: Selector,
+    plan: _Plan,
+    r: _Resolved,
+    meta: _Meta,
+    max_width: int,
+) -> tuple[Manifest, dict[str, NDArray]]:
+    """Step 4: pack the plan's tree, quantize it and lay its blobs out as textures."""
+    tree = pack_tree(pyr, selector, plan.base_levels, plan.threshold, max_width)
+    return _assemble(
+        pyr,
+        tree,
+        plan,
+        r.quant,
+        r.color,
+        meta=meta,
+        source_dtype=r.source_dtype,
+        # threshold null: no group below the base is stored
+        selection={
+            "mode": r.mode,
+            "target": r.value,
+            "chroma_cut": plan.chroma_cut,
+            "threshold": plan.threshold if math.isfinite(plan.threshold) else None,
+        },
     )
+
+
+def _search(
+    r: _Resolved,
+    planner: _Planner,
+    bases: list[int],
+    meta: _Meta,
+    max_width: int,
+    report: Progress,
+) -> tuple[_Plan, Manifest, dict[str, NDArray], dict[str, Any]]:
+    """Steps 3 to 5: choose a plan, pack it and measure it by decoding; for a PSNR target,
+    again with less dropped while quantization pushed the measured PSNR below it."""
+    pyr, selectors = planner.pyr, planner.selectors
+    samples = r.source.size
+    target_sq = (r.peak / 10 ** (r.value / 20)) ** 2 * samples if r.mode == "psnr" else 0.0
+    allowed = target_sq
     for attempt in range(8):
-        plan = _choose(planner, mode, value, allowed, bases)
+        plan = _choose(planner, r.mode, r.value, allowed, bases)
         report(0.5, "pack")
-        tree = pack_tree(
-            pyr, selectors[plan.chroma_cut], plan.base_levels, plan.threshold, options.max_width
-        )
-        manifest, blobs = _assemble(
-            pyr,
-            tree,
-            plan,
-            quant,
-            color,
-            meta=meta,
-            source_dtype=source_dtype,
-            # threshold null: no group below the base is stored
-            selection={
-                "mode": mode,
-                "target": value,
-                "chroma_cut": plan.chroma_cut,
-                "threshold": plan.threshold if math.isfinite(plan.threshold) else None,
-            },
-        )
-        del tree
+        manifest, blobs = _pack(pyr, selectors[plan.chroma_cut], plan, r, meta, max_width)
         report(0.7, "measure")
-        if mode != "psnr":  # no second attempt: free the transform before decoding
+        if r.mode != "psnr":  # no second attempt: free the transform before decoding
             pyr.details.clear()
             pyr.averages.clear()
             selectors.clear()
-        stats = measure_error(source, iter_bands(container_from_blobs(manifest, blobs)), peak)
-        if mode != "psnr" or stats["psnr"] is None or stats["psnr"] >= value:
+        stats = measure_error(r.source, iter_bands(container_from_blobs(manifest, blobs)), r.peak)
+        if r.mode != "psnr" or stats["psnr"] is None or stats["psnr"] >= r.value:
             break
         # Quantization added error on top of what was dropped: drop less, by measurement;
         # when nothing is dropped any more, only a deeper (float32) base can help.
@@ -409,21 +440,68 @@ def encode(
             allowed = max((target_sq - quant_sq) * 0.97, 0.0) if attempt < 4 else 0.0
         if not bases:
             break
-    if mode == "psnr" and stats["psnr"] is not None and stats["psnr"] < value:
+    if r.mode == "psnr" and stats["psnr"] is not None and stats["psnr"] < r.value:
         raise TargetError(
-            f"PSNR {value:g} dB is not reachable with --quant {quant} "
+            f"PSNR {r.value:g} dB is not reachable with --quant {r.quant} "
             f"(best {stats['psnr']:.2f} dB): use f16 or f32, or more base levels"
         )
+    return plan, manifest, blobs, stats
+
+
+def _size_stats(
+    blobs: dict[str, NDArray], plan: _Plan, source: NDArray, source_bytes: int
+) -> dict[str, Any]:
+    """The statistics of the result's size, beside the measured errors."""
     gpu = sum(int(a.nbytes) for a in blobs.values())
-    stats.update(
-        gpu_bytes=gpu,
-        source_bytes=planner.source_bytes,
-        ratio=planner.source_bytes / gpu,
-        bits_per_texel=8 * gpu / math.prod(shape),
-        predicted_rms=math.sqrt(plan.dropped / samples),  # the cut alone, before quantization
-        encode_seconds=time.perf_counter() - started,
+    return {
+        "gpu_bytes": gpu,
+        "source_bytes": source_bytes,
+        "ratio": source_bytes / gpu,
+        "bits_per_texel": 8 * gpu / math.prod(source.shape[:-1]),
+        # the cut alone, before quantization
+        "predicted_rms": math.sqrt(plan.dropped / source.size),
+    }
+
+
+def encode(
+    data: NDArray,
+    options: EncodeOptions | None = None,
+    *,
+    kind: Kind = "array",
+    name: str = "array",
+    axes: tuple[str, ...] | None = None,
+    channel_names: tuple[str, ...] | None = None,
+    extra: dict[str, Any] | None = None,
+    progress: Progress | None = None,
+) -> Encoded:
+    """Encode ``data`` ``(*shape, C)`` (any numeric dtype; channels last, C in 1..4).
+
+    The steps: resolve the options against the data (:func:`_resolve`), transform
+    (:func:`_transform`), search for the plan that meets the target (:func:`_search`:
+    choose, pack and quantize (:func:`_pack`), measure by decoding), then the size
+    statistics."""
+    started = time.perf_counter()
+    options = options or EncodeOptions()
+    report = progress or (lambda fraction, stage: None)
+    r = _resolve(data, options)
+    dims, channels = r.source.ndim - 1, r.source.shape[-1]
+    pyr, selectors = _transform(r, report)
+    source_bytes = r.source.size * r.source_dtype.itemsize
+    planner = _Planner(pyr, selectors, replace(options, quant=r.quant), r.color, source_bytes)
+    bases = _candidate_bases(pyr, options)
+    meta = _Meta(
+        kind=kind,
+        name=name,
+        axes=tuple(axes) if axes else tuple(f"a{i}" for i in range(dims)),
+        channel_names=tuple(channel_names)
+        if channel_names
+        else tuple(f"c{i}" for i in range(channels)),
+        extra={**(extra or {}), **r.notes},
     )
-    manifest, _ = finalize_manifest(Manifest(**{**manifest.__dict__, "stats": stats}), blobs)
+    plan, manifest, blobs, stats = _search(r, planner, bases, meta, options.max_width, report)
+    stats.update(_size_stats(blobs, plan, r.source, source_bytes))
+    stats["encode_seconds"] = time.perf_counter() - started
+    manifest, _ = finalize_manifest(replace(manifest, stats=stats), blobs)
     report(1.0, "done")
     return Encoded(manifest, blobs)
 
@@ -459,7 +537,7 @@ def _assemble(
     tree: Tree,
     plan: _Plan,
     quant: Quant,
-    color: str,
+    color: ColorTransform,
     *,
     meta: _Meta,
     source_dtype: np.dtype,

@@ -16,7 +16,7 @@ import operator
 import os
 import zipfile
 import zlib
-from collections.abc import Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
 from typing import Any
@@ -29,7 +29,7 @@ from nibabel.filebasedimages import ImageFileError
 from numpy.typing import NDArray
 
 from wavetex.encoder import brdf
-from wavetex.encoder.container import KINDS
+from wavetex.encoder.container import KINDS, Kind
 from wavetex.encoder.errors import InputError
 
 VOLUME_SUFFIXES = (".nii", ".nii.gz", ".mgz", ".mgh")
@@ -45,7 +45,9 @@ MERL_DIMS = (90, 90, 180)
 MERL_SCALE = np.array([1.0 / 1500, 1.15 / 1500, 1.66 / 1500])
 NBRDF_ACTIVATIONS = ["relu", "relu", "linear"]
 # name -> (BRDF function, grid description from RES, default RES, largest RES, parameters)
-ANALYTIC = {
+ANALYTIC: dict[
+    str, tuple[brdf.BrdfFunction, Callable[[int], dict], int, int, Mapping[str, object]]
+] = {
     "ward": (brdf.ward_brdf, brdf.anisotropic_info, 32, 64, brdf.WARD),
     "blinn": (brdf.blinn_brdf, lambda r: brdf.isotropic_info(r, r, 2 * r), 90, 256, brdf.BLINN),
 }
@@ -63,7 +65,7 @@ class Dataset:
     """
 
     data: NDArray
-    kind: str
+    kind: Kind
     name: str
     axes: tuple[str, ...]
     channel_names: tuple[str, ...]
@@ -86,7 +88,7 @@ def _stem(path: str) -> str:
 
 def _image_suffixes() -> frozenset[str]:
     """File extensions OpenImageIO has a reader for (without its pseudo-formats)."""
-    suffixes = set()
+    suffixes: set[str] = set()
     for entry in oiio.get_string_attribute("extension_list").split(";"):
         fmt, _, exts = entry.partition(":")
         if fmt not in ("null", "term"):
@@ -125,6 +127,8 @@ def _dataset(path: str, data: NDArray, kind: str, axes: Sequence[str], **fields:
         raise _error(path, f"{data.shape[-1]} channels; 1 to 4 are supported")
     if len(axes) != data.ndim - 1:
         raise _error(path, f"kind {kind!r} needs {len(axes)} spatial axes, got shape {data.shape}")
+    if kind not in KINDS:
+        raise _error(path, f"unknown kind {kind!r} (expected one of {', '.join(KINDS)})")
     return Dataset(data=_native(data, path), kind=kind, axes=tuple(axes), **fields)
 
 
@@ -173,7 +177,7 @@ def read_dataset(
         raise _error(text, "channels_last only applies to .npy and raw files")
 
     if raw:
-        if shape is None:
+        if shape is None or dtype is None:
             raise _error(text, "raw files need shape and dtype")
         return _read_raw(text, kind, shape, dtype, channels_last)
     if suffix == ".npy":
@@ -228,7 +232,7 @@ def _read_image(path: str) -> Dataset:
 def _read_volume(path: str) -> Dataset:
     """NIfTI / MGH through nibabel; scl_slope/scl_inter applied (then float32) when non-trivial."""
     try:
-        img = nibabel.load(path)
+        img: Any = nibabel.load(path)  # nibabel types it as the base of all its images
         data = np.asanyarray(img.dataobj)
     except (ImageFileError, OSError, ValueError, EOFError, zlib.error) as err:
         raise _error(path, f"cannot read volume ({err})") from err
@@ -241,7 +245,7 @@ def _read_volume(path: str) -> Dataset:
     extra = {
         "source": Path(path).name,
         "spacing": [float(z) for z in img.header.get_zooms()[:3]],
-        "affine": np.asarray(img.affine, dtype=float).tolist(),
+        "affine": np.asarray(img.affine, dtype=np.float64).tolist(),
     }
     return _dataset(
         path, data[..., None], "volume", ("x", "y", "z"), name=_stem(path),
