@@ -231,3 +231,21 @@ def test_brdf_coords_port(scenes: ModuleType, rng: np.random.Generator, table: s
     diff[..., periodic] -= np.round(diff[..., periodic])  # [0, 1) wraps
     assert np.abs(diff[keep]).max() < COORD_TOLERANCE
     assert (got[..., n:] == 0).all()
+
+
+def test_frame_loop_is_the_render(scenes: ModuleType, tmp_path: Path) -> None:
+    """render_frames (the loop the benchmarks time) draws what render returns, times each
+    frame on its own, and keeps the depth of what the terrain covers."""
+    args = scenes.SceneArgs(width=SIZE[0], height=SIZE[1], dem=bump_dem(tmp_path / "d.npy"),
+                            grid=33, frames=2)  # fmt: skip
+    frames = scenes.render_frames("terrain", image_container(), args)
+    image, stats = scenes.render("terrain", image_container(), args)
+    assert np.array_equal(frames.color, image)
+    assert len(frames.seconds) == 2 and min(frames.seconds) > 0
+    assert frames.level == stats["level"] and frames.texture_bytes == stats["texture_bytes"]
+    assert frames.depth.shape == (SIZE[1], SIZE[0]) and frames.depth.dtype == np.float32
+    covered = frames.depth > 0
+    assert 0 < covered.mean() < 1  # the hill and the background
+    assert set(scenes.BUILDERS) == set(scenes.SCENES)
+    with pytest.raises(ValueError, match="unknown scene"):
+        scenes.render_frames("teapot", image_container(), args)
