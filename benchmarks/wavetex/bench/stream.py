@@ -32,7 +32,7 @@ import math
 import sys
 import tempfile
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -40,6 +40,9 @@ from numpy.typing import NDArray
 from wavetex.bench import datasets as ds
 from wavetex.bench import harness, probe
 from wavetex.client.api import LocalServer, wait_for
+
+if TYPE_CHECKING:  # the scenes load OpenGL: imported once a context exists
+    from wavetex.client.scenes import Frames
 
 CLOSE_UP = (0.45, 0.45, 0.55, 0.55)
 
@@ -147,7 +150,7 @@ def terrain_view(name: str, local: Any, url: str, args: Any, dem_shape: tuple, r
             remote.close()
 
 
-def terrain_uv(frames: Any, dem_shape: tuple[int, int]) -> NDArray[np.float64]:
+def terrain_uv(frames: Frames, dem_shape: tuple[int, int]) -> NDArray[np.float64]:
     """The texture coordinates ``(k, 2)`` (array order: image row, column) at the pixel
     centres the terrain covers, from the depth buffer: each pixel unprojected to the mesh,
     whose ``uv`` is affine in world x, y (:func:`wavetex.client.scenes.terrain_mesh`)."""
