@@ -62,7 +62,10 @@ def test_the_query_model_states_the_constraints(query):
 
 
 def test_openapi_documents_each_option_and_error_from_the_tables(tmp_path):
+    import wavetex
+
     schema = create_app(Settings(data_dir=tmp_path)).openapi()
+    assert schema["info"]["version"] == wavetex.__version__
     upload = schema["paths"]["/v1/datasets"]["post"]
     params = {p["name"]: p for p in upload["parameters"] if p["in"] == "query"}
     for spec in ENCODE_OPTIONS:

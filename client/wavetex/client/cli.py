@@ -241,13 +241,20 @@ def render_main(argv: Sequence[str]) -> int:
     p.add_argument("--scene", default="quad", help=f"{' | '.join(SCENES)} (default quad)")
     p.add_argument("-o", "--output", required=True, type=Path, help="output .png")
     p.add_argument("--float", type=Path, metavar="OUT.npy", help="also the float32 readback")
-    p.add_argument("--width", type=int)
-    p.add_argument("--height", type=int)
+    p.add_argument("--width", type=int, help="frame width in pixels (default: one texel per pixel)")
+    p.add_argument("--height", type=int, help="frame height (one given: texels stay square)")
     p.add_argument("--filter", choices=["nearest", "linear"], help="default: quad nearest")
-    p.add_argument("--level", default="auto", metavar="auto|N")
+    p.add_argument(
+        "--level", default="auto", metavar="auto|N", help="level to render (auto: what shows)"
+    )
     p.add_argument("--region", metavar="x0,y0,x1,y1", help="quad: normalized, texture order")
     p.add_argument("--leading", metavar="u0[,u1]", help="quad: 3D/4D slice coordinates")
-    p.add_argument("--camera", help="camera of the 3D scenes (see wavetex.client.scenes)")
+    p.add_argument(
+        "--camera",
+        metavar="EX,EY,EZ[,TX,TY,TZ]",
+        help="3D scenes: the eye position, and the target (default the origin); the object"
+        " fits in about [-1, 1]^3, z up",
+    )
     p.add_argument("--frames", type=int, default=3, help="timed frames (median)")
     p.add_argument(
         "--dem",

@@ -15,7 +15,6 @@
 
 from __future__ import annotations
 
-import argparse
 import os
 import shutil
 import time
@@ -26,7 +25,7 @@ from typing import Any
 import numpy as np
 
 from wavetex.client.api import LocalServer, http_client, request_json, wait_for
-from wavetex.encoder.cli import run_command
+from wavetex.encoder.cli import CommandParser, run_command
 from wavetex.encoder.demo import DEFAULT_SHARED, Sample, samples
 from wavetex.encoder.encoding import EncodeOptions, encode_dataset
 from wavetex.encoder.errors import InputError
@@ -48,7 +47,11 @@ def _upload_file(sample: Sample, folder: Path) -> tuple[Path, dict[str, Any]]:
 
 
 def demo_main(argv: Sequence[str]) -> int:
-    p = argparse.ArgumentParser(prog="wavetex demo", description=__doc__.splitlines()[0])
+    p = CommandParser(
+        prog="wavetex demo",
+        description="The whole path on this machine: serve, upload and encode the samples,"
+        " then render them from the server (frames and server data in --out).",
+    )
     p.add_argument("--out", type=Path, default=Path("out/demo"), help="frames, server data")
     p.add_argument("--data", type=Path, default=DEFAULT_SHARED, help="shared data folder")
     p.add_argument("--quick", action="store_true", help="built-in samples, small frames")

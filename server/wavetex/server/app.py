@@ -44,7 +44,10 @@ def create_app(settings: Settings | None = None, *, store: Store | None = None) 
         finally:
             await runner.stop()
 
-    app = FastAPI(title="wavetex", version="1", lifespan=lifespan)
+    import wavetex
+
+    # the API's version is its path prefix (/v1); the document's is the package's
+    app = FastAPI(title="wavetex", version=wavetex.__version__, lifespan=lifespan)
     app.state.settings = settings
     app.state.served = served
     install_error_handlers(app)

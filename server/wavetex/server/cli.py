@@ -7,12 +7,11 @@ command: 0, 2 on a user error (one line on stderr), 130 interrupted.
 
 from __future__ import annotations
 
-import argparse
 import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from wavetex.encoder.cli import run_command
+from wavetex.encoder.cli import CommandParser, run_command
 from wavetex.encoder.errors import InputError
 
 
@@ -27,7 +26,7 @@ def write_policy(host: str, has_token: bool, loopback: bool) -> str:
 
 def serve_main(argv: Sequence[str]) -> int:
     """``wavetex serve [--data DIR] [--host 127.0.0.1] [--port 8000]``."""
-    p = argparse.ArgumentParser(prog="wavetex serve", description="Serve .wct textures over HTTP")
+    p = CommandParser(prog="wavetex serve", description="Serve .wct textures over HTTP")
     p.add_argument("--data", type=Path, help="data directory (default $WAVETEX_DATA_DIR)")
     p.add_argument("--host", help="address to bind (default $WAVETEX_HOST or 127.0.0.1)")
     p.add_argument("--port", type=int, help="port (default $WAVETEX_PORT or 8000)")
