@@ -27,7 +27,7 @@ from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
-from wavetex.encoder.cli import INPUT_HELP, CommandParser, run_command
+from wavetex.encoder.cli import CommandParser, run_command
 from wavetex.encoder.errors import InputError
 from wavetex.encoder.options import add_encode_arguments, check_exclusive, query_params
 
@@ -172,7 +172,11 @@ def upload_input(text: str, material: str | None) -> tuple[Path, str | None]:
 def upload_main(argv: Sequence[str]) -> int:
     """``wavetex upload INPUT [--server URL] [--no-wait] [encode options]``."""
     p = CommandParser(prog="wavetex upload", description="Upload a file and encode it there")
-    p.add_argument("input", help=f"{INPUT_HELP} (not analytic), or a .wct stored as it is")
+    p.add_argument(
+        "input",
+        help="a file as wavetex encode reads it (image, volume, .npy, raw, MERL .binary, BRDF"
+        " zip[#NAME]), or a .wct, stored as it is",
+    )
     p.add_argument("--server", help=f"default $WAVETEX_SERVER or {DEFAULT_SERVER}")
     p.add_argument("--no-wait", action="store_true", help="print the job and return")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
