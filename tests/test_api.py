@@ -102,3 +102,9 @@ def test_sample_checks_its_points(tmp_path: Path):
         wavetex.sample(encoded, [0.5, 0.5])
     with pytest.raises(InputError, match="unknown filter"):
         wavetex.sample(encoded, [[0.5, 0.5]], filter="cubic")
+
+
+def test_a_2d_array_gets_a_hint():
+    with pytest.raises(InputError, match=r"pass data\[\.\.\., None\]"):
+        wavetex.encode(np.zeros((16, 24), np.float32))
+    assert wavetex.encode(np.zeros((16, 24, 1), np.float32)).manifest.channels == 1

@@ -11,7 +11,8 @@ into textures, stored in one ``.wct`` container::
     values = wavetex.sample(container, [[0.5, 0.5]])  # (m, C) float32 at normalized points
 
 ``encode(source, output=None, **options)``
-    ``source``: an array ``(*shape, C)`` (channels last, C in 1..4) or anything
+    ``source``: an array ``(*shape, C)`` (channels last, C in 1..4: a grayscale image
+    is ``(H, W, 1)``; ``kind="image"`` for a photo's color handling) or anything
     ``wavetex encode`` reads (a path, ``fits.zip#NAME``, ``analytic:NAME``). ``options``:
     those of ``wavetex encode`` with underscores (:mod:`wavetex.encoder.options`: e.g.
     ``target_psnr``, ``target_ratio``, ``threshold``, ``lossless``, ``quant``, and the
@@ -23,7 +24,9 @@ into textures, stored in one ``.wct`` container::
     remote one that fetches only the bytes read (needs the ``remote`` extra).
 ``decode(source, level=None)``
     The dataset at ``level`` (default: the finest), ``(*shape, C)`` float32; ``source``
-    is a container, an :class:`Encoded`, a path or a URL.
+    is a container, an :class:`Encoded`, a path or a URL. Levels count up from the
+    coarsest: level 0 is one texel per axis, ``manifest.levels`` the full resolution
+    (the reverse of mipmap numbering).
 ``sample(source, points, level=None, filter="nearest")``
     Values at ``points`` ``(m, n)`` (normalized to [0, 1] per axis, array axis order),
     ``(m, C)`` float32, as the GLSL sampler computes them.

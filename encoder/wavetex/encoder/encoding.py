@@ -123,7 +123,10 @@ def _prepare(data: NDArray, options: EncodeOptions) -> tuple[NDArray, dict[str, 
         raise InputError(f"array of shape {data.shape}: expected (*spatial, channels)")
     check_shape(data.shape[:-1])
     if not 1 <= data.shape[-1] <= MAX_CHANNELS:
-        raise InputError(f"{data.shape[-1]} channels: wavetex takes 1 to {MAX_CHANNELS}")
+        hint = (
+            " (one channel of shape S is (*S, 1): pass data[..., None])" if data.ndim == 2 else ""
+        )
+        raise InputError(f"{data.shape[-1]} channels: wavetex takes 1 to {MAX_CHANNELS}{hint}")
     if not (np.issubdtype(data.dtype, np.number) or data.dtype == np.bool_):
         raise InputError(f"unsupported dtype {data.dtype}")
     if np.issubdtype(data.dtype, np.complexfloating):
