@@ -92,15 +92,6 @@ FACTS: dict[str, tuple[re.Pattern[str], frozenset[str]]] = {
 # TODO(issue 11): files this change was not allowed to touch (being moved at the same
 # time); remove each entry once its file takes the fact from its home.
 LEFTOVERS: dict[str, frozenset[str]] = {
-    "benchmarks/wavetex/bench/encode.py": frozenset({"Filter import"}),
-    "benchmarks/wavetex/bench/render.py": frozenset({"Filter import", "vocabularies"}),
-    "benchmarks/wavetex/bench/report.py": frozenset({"vocabularies"}),
-    "benchmarks/wavetex/bench/sampler.py": frozenset({"Filter import", "vocabularies"}),
-    "benchmarks/wavetex/bench/speed.py": frozenset({"Filter import", "vocabularies"}),
-    "benchmarks/wavetex/bench/validate_shared.py": frozenset({"Filter import", "vocabularies"}),
-    "benchmarks/wavetex/check/reference.py": frozenset({"Filter import", "opponent colors"}),
-    "benchmarks/wavetex/check/stress.py": frozenset({"Filter import", "vocabularies"}),
-    "benchmarks/wavetex/check/validate.py": frozenset({"Filter import"}),
     "encoder/wavetex/__init__.py": frozenset({"vocabularies"}),
     "encoder/wavetex/encoder/options.py": frozenset({"vocabularies"}),
     "server/wavetex/server/options.py": frozenset({"vocabularies"}),

@@ -76,8 +76,8 @@ from wavetex.bench.harness import (
     proc_status,
     write_results,
 )
-from wavetex.encoder.container import Quant
-from wavetex.encoder.decoder import Filter, TreeReader, decode, sample
+from wavetex.encoder.container import Filter, Quant
+from wavetex.encoder.decoder import TreeReader, decode, sample
 from wavetex.encoder.encoding import Encoded, EncodeOptions, encode
 from wavetex.encoder.readers import read_dataset
 

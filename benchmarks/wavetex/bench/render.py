@@ -38,11 +38,10 @@ import numpy as np
 
 from wavetex.bench import datasets as ds
 from wavetex.bench import harness, probe
-from wavetex.shaders import Filter
+from wavetex.encoder.container import FILTERS
 
 FRAMES = 5
 CLOSE_UP = (0.45, 0.45, 0.55, 0.55)
-FILTERS: tuple[Filter, ...] = ("nearest", "linear")
 
 
 @contextlib.contextmanager

@@ -23,6 +23,8 @@ from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
+from wavetex.encoder.container import FILTERS
+
 BEGIN = "<!-- wavetex bench: generated part, begin -->"
 END = "<!-- wavetex bench: generated part, end -->"
 KIND_TITLES = {
@@ -228,7 +230,7 @@ def plot_speed(speed: dict, folder: Path) -> list[Path]:
         psnr = [r["psnr"] for r in rows]
         short = case.split("/")[-1]
         axes[0].plot(psnr, [r["encode_seconds"] for r in rows], marker=markers[i % 8], label=short)
-        for j, filter in enumerate(("nearest", "linear")):
+        for j, filter in enumerate(FILTERS):
             for dec, color in colors.items():
                 axes[1 + j].plot(psnr, [r[f"{dec}_{filter}_per_s"] / 1e6 for r in rows],
                                  color=color, marker=markers[i % 8], linewidth=1,
@@ -236,7 +238,7 @@ def plot_speed(speed: dict, folder: Path) -> list[Path]:
     axes[0].set(yscale="log", xlabel="PSNR (dB)", ylabel="encode seconds",
                 title="encode time per threshold")  # fmt: skip
     axes[0].legend(fontsize=7)
-    for j, filter in enumerate(("nearest", "linear")):
+    for j, filter in enumerate(FILTERS):
         ax = axes[1 + j]
         ax.set(yscale="log", xlabel="PSNR (dB)", ylabel="million samples / s",
                title=f"decode, {filter} (color: decoder, marker: dataset)")  # fmt: skip
@@ -301,7 +303,7 @@ def plot_table1(table1: dict, folder: Path) -> list[Path]:
     sizes = sorted({c["size"] for c in cells})
     rows = list(dict.fromkeys(c["row"] for c in cells))
     fig, axes = plt.subplots(1, 2, figsize=(11, 3.6))
-    for ax, filter in zip(axes, ("nearest", "linear"), strict=True):
+    for ax, filter in zip(axes, FILTERS, strict=True):
         bars = [(f"ours {n}^2", n, False) for n in sizes] + [
             (f"paper {n}^2", n, True) for n in sizes
         ]
@@ -454,7 +456,7 @@ def speed_markdown(speed: dict, plots_dir: Path, md_dir: Path) -> list[str]:
          "GL = numpy (max diff)"],
         ([_case(r), f"{r['threshold']:g}",
           f"{r['bits_per_texel']:.3f}", _f(r["psnr"]), f"{r['encode_seconds']:.2f}",
-          *(f"{r[f'{d}_{f}_per_s'] / 1e6:.2f}" for f in ("nearest", "linear")
+          *(f"{r[f'{d}_{f}_per_s'] / 1e6:.2f}" for f in FILTERS
             for d in ("numpy", "onnx", "gl")), f"{r['gl_max_diff']:.2g}"]
          for r in speed["rows"]),
     )  # fmt: skip
@@ -513,12 +515,12 @@ def table1_markdown(t1: dict, plots_dir: Path, md_dir: Path) -> list[str]:
               "GeForce 6800 in brackets, and plain fetches per sample on this renderer.",
               ""]  # fmt: skip
     lines += [_img(plots_dir / "table1.png", md_dir, "table 1"), ""]
-    head = ["levels"] + [f"{n}^2 {f}" for n in sizes for f in ("nearest", "linear")]
+    head = ["levels"] + [f"{n}^2 {f}" for n in sizes for f in FILTERS]
     body = []
     for row in rows:
         cells_ = []
         for n in sizes:
-            for f in ("nearest", "linear"):
+            for f in FILTERS:
                 c = by.get((n, row, f))
                 if c is None:
                     cells_.append("-")

@@ -42,11 +42,10 @@ from numpy.typing import NDArray
 from wavetex.bench import probe
 from wavetex.bench.harness import RESULTS, write_results
 from wavetex.client.context import HeadlessContext
-from wavetex.encoder.container import Container
+from wavetex.encoder.container import FILTERS, Container, Filter
 from wavetex.encoder.encoding import EncodeOptions, encode
-from wavetex.shaders import Filter, quad_vertex_source
+from wavetex.shaders import quad_vertex_source
 
-FILTERS: tuple[Filter, ...] = ("nearest", "linear")
 PLAIN_FRAMES = 4  # plain frames per wt_sample frame
 ROWS = (("all levels", 0), ("last 4", 4), ("last 3", 3))  # evaluated levels (0: all)
 # The paper's Table 1: millions of texels per second by dataset size.

@@ -37,13 +37,12 @@ import numpy as np
 
 from wavetex.bench import datasets as ds
 from wavetex.bench import harness, probe
+from wavetex.encoder.container import FILTERS
 from wavetex.encoder.metrics import peak_value
-from wavetex.shaders import Filter
 
 VIEW = (1024, 1024)  # nearest; linear (2**n walks per sample): LINEAR_VIEW
 LINEAR_VIEW = (512, 512)
 GL_FRAMES = 5
-FILTERS: tuple[Filter, ...] = ("nearest", "linear")
 
 
 def cases(data: Any, quick: bool) -> list[tuple[Any, list[float], int, str | None]]:

@@ -33,9 +33,8 @@ from wavetex.bench.datasets import DEFAULT_DATA
 from wavetex.bench.harness import RESULTS, write_results
 from wavetex.bench.shared_data import shared_datasets
 from wavetex.bench.stress import CODE
-from wavetex.shaders import Filter
+from wavetex.encoder.container import FILTERS
 
-FILTERS: tuple[Filter, ...] = ("nearest", "linear")
 PAIRS = (
     "numpy-float64",
     "onnx-float64",

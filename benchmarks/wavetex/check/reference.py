@@ -23,14 +23,14 @@ from itertools import product
 import numpy as np
 from numpy.typing import NDArray
 
-from wavetex.encoder.container import Container, Manifest
+from wavetex.encoder import color
+from wavetex.encoder.container import Container, Filter, Manifest
 from wavetex.encoder.tree import WORD_BITS
-from wavetex.shaders import Filter
 
 U32 = 2.0**-24  # float32 unit roundoff (eps32 / 2)
 TINY = 2.0**-126  # smallest normal float32: what one flushed subnormal can lose
 SAFETY = 1.01  # first-order bound: the neglected O(u^2) terms
-OPPONENT_INVERSE = np.array([[1, 1, 0.5], [1, 0, -1], [1, -1, 0.5]], np.float64)
+OPPONENT_INVERSE = color.OPPONENT_INVERSE.astype(np.float64)  # exact: entries 0, +-1, 0.5
 
 
 @dataclass(frozen=True)

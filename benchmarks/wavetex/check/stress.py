@@ -17,18 +17,16 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Literal
 
 import numpy as np
 from numpy.typing import NDArray
 
 from wavetex.check.reference import SAFETY, U32, Float64Walk, a_priori_bound, reference_sample
 from wavetex.check.validate import Check, check_points, check_render
-from wavetex.encoder.container import Container, Quant
+from wavetex.encoder.container import FILTERS, ColorTransform, Container, Filter, Quant
 from wavetex.encoder.encoding import EncodeOptions, encode
 from wavetex.encoder.errors import InputError, NonFiniteError
 from wavetex.encoder.haar import MAX_ABS
-from wavetex.shaders import Filter
 
 Make = Callable[[np.random.Generator, bool], NDArray]
 U16 = 2.0**-11  # float16 unit roundoff
@@ -88,9 +86,7 @@ def _size(full: bool, ci: int, big: int) -> int:
 _LOSSLESS = EncodeOptions(lossless=True, base_levels=0)
 
 
-def _kept(
-    quant: Quant, base: int = 0, color: Literal["none", "opponent"] = "none"
-) -> EncodeOptions:
+def _kept(quant: Quant, base: int = 0, color: ColorTransform = "none") -> EncodeOptions:
     return EncodeOptions(threshold=0.0, quant=quant, base_levels=base, color=color)
 
 
@@ -311,7 +307,7 @@ def run_case(
     full: bool = False,
     points: int = 2000,
     gl: bool = False,
-    filters: Sequence[Filter] = ("nearest", "linear"),
+    filters: Sequence[Filter] = FILTERS,
     seed: int = 0,
 ) -> Result:
     """Encode the case and check every decoder (``gl``: also the GLSL quad render)."""
