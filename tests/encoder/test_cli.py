@@ -115,6 +115,7 @@ def test_decode_npy_keeps_the_original_shape(tmp_path):
         (["decode", "good.wct", "-o", "x.png", "--level", "99"], "--level 99 outside"),
         (["decode", "good.wct", "-o", "x.jpg"], "output must end in one of"),
         (["nosuchcommand"], "unknown command"),
+        (["info", "ftp://example.org/x.wct"], "wavetex reads no ftp:// URLs"),
     ],
 )
 def test_user_errors_are_one_line_and_leave_no_file(tmp_path, png, args, message):

@@ -147,28 +147,39 @@ def run_command(body: Callable[[], int | None]) -> int:
         return 130
 
 
-def is_url(text: str) -> bool:
-    return text.startswith(("http://", "https://"))
+OPENERS = "wavetex.openers"  # entry points: URL scheme -> a function opening a container
+
+
+def url_scheme(text: str) -> str | None:
+    """The scheme of a URL (``http``), or None for a path."""
+    scheme, sep, _ = text.partition("://")
+    return scheme.lower() if sep and scheme.isalpha() else None
 
 
 def open_container(path_or_url: str | Path) -> Container:
-    """A local ``.wct`` file, or a dataset on a server (``http(s)://HOST/v1/datasets/ID``,
-    through :class:`wavetex.client.remote.RemoteContainer`, imported only for a URL; it
-    fetches what ``require(level)`` asks for, and the caller closes it with
-    :func:`close_container`)."""
-    text = str(path_or_url)
-    if is_url(text):
-        try:
-            from wavetex.client.remote import RemoteContainer
-        except ImportError as exc:
-            raise InputError(
-                f"{text}: reading a URL needs the remote extra: pip install 'wavetex[remote]'"
-                f" ({exc})"
-            ) from None
-        return RemoteContainer.open(text)
-    from wavetex.encoder.container import Container
+    """A local ``.wct`` file, or a container by URL (``http(s)://HOST/v1/datasets/ID``).
 
-    return Container.open(Path(text))
+    A URL is opened by the entry point of its scheme in the group ``wavetex.openers``
+    (the client registers :class:`wavetex.client.remote.RemoteContainer` for http and
+    https), loaded only for a URL. A remote container fetches what ``require(level)``
+    asks for; the caller closes it with :func:`close_container`."""
+    text = str(path_or_url)
+    scheme = url_scheme(text)
+    if scheme is None:
+        from wavetex.encoder.container import Container
+
+        return Container.open(Path(text))
+    found = entry_points(group=OPENERS, name=scheme)
+    if not found:
+        raise InputError(f"{text}: wavetex reads no {scheme}:// URLs")
+    try:
+        opener = next(iter(found)).load()
+    except ImportError as exc:
+        raise InputError(
+            f"{text}: reading a URL needs the remote extra: pip install 'wavetex[remote]' ({exc})"
+        ) from None
+    container: Container = opener(text)
+    return container
 
 
 def close_container(container: Container) -> None:
