@@ -2,9 +2,14 @@
 
 from __future__ import annotations
 
+import ast
 import re
+import subprocess
+import sys
 import tomllib
+import uuid
 from importlib.metadata import entry_points
+from pathlib import Path
 
 from tests.conftest import ROOT
 
@@ -71,3 +76,50 @@ def test_the_client_only_renders():
             assert not found, f"{path} imports wavetex.{found and found[2]}"
     for name in ("validate", "stress", "bench"):
         assert not (ROOT / "client" / "wavetex" / "client" / f"{name}.py").exists()
+
+
+def _module_file(name: str) -> Path | None:
+    """The file of module ``name`` found from paths alone, as a structure tool would: the
+    folders that hold a ``wavetex/`` are the roots (no mapping consulted)."""
+    parts = name.split(".")
+    for folder in FOLDERS:
+        base = ROOT / folder / Path(*parts)
+        for candidate in (base.with_suffix(".py"), base / "__init__.py"):
+            if candidate.is_file():
+                return candidate
+    return None
+
+
+def test_every_wavetex_import_resolves_to_a_file_by_its_path():
+    sources = [p for folder in (*FOLDERS, "tests") for p in (ROOT / folder).rglob("*.py")]
+    imported: set[str] = set()
+    for path in sources:
+        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+            if isinstance(node, ast.Import):
+                imported |= {a.name for a in node.names if a.name.startswith("wavetex")}
+            elif isinstance(node, ast.ImportFrom) and (node.module or "").startswith("wavetex"):
+                assert node.module is not None
+                imported.add(node.module)
+                # `from wavetex.encoder import container` names a module, not an attribute
+                for alias in node.names:
+                    if _module_file(f"{node.module}.{alias.name}"):
+                        imported.add(f"{node.module}.{alias.name}")
+    assert len(imported) > 50  # not vacuous
+    unresolved = sorted(name for name in imported if _module_file(name) is None)
+    assert unresolved == []
+    assert _module_file("wavetex.encoder.no_such_module") is None  # the check can fail
+
+
+def test_a_new_module_imports_without_reinstalling():
+    """The editable install is setuptools' lenient one: it maps package folders, not files."""
+    name = f"probe_{uuid.uuid4().hex[:12]}"
+    path = ROOT / "encoder" / "wavetex" / "encoder" / f"{name}.py"
+    path.write_text("VALUE = 42\n")
+    try:
+        out = subprocess.run(
+            [sys.executable, "-c", f"import wavetex.encoder.{name} as m; print(m.VALUE)"],
+            capture_output=True, text=True, cwd=ROOT.parent, check=False,
+        )  # fmt: skip
+    finally:
+        path.unlink()
+    assert out.stdout.strip() == "42", out.stderr

@@ -142,12 +142,13 @@ def sample(
 
     from wavetex.encoder.decoder import sample as sample_container
     from wavetex.encoder.errors import InputError
+    from wavetex.encoder.vocabulary import FILTERS
 
-    if filter not in ("nearest", "linear"):
+    if filter not in FILTERS:
         raise InputError(f"unknown filter {filter!r}: use nearest or linear")
     container = _container(source)
     array = np.asarray(points, np.float64)
     if array.ndim != 2 or array.shape[1] != container.manifest.dims:
         raise InputError(f"points of shape {array.shape}: expected (m, {container.manifest.dims})")
     container.require(container.manifest.levels)
-    return sample_container(container, array, level, filter)  # type: ignore[arg-type]
+    return sample_container(container, array, level, filter)

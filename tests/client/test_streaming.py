@@ -13,7 +13,7 @@ import pytest
 
 from wavetex.client.streaming import quad_level, texel_size
 from wavetex.encoder.container import Container, Manifest, base_texture_size
-from wavetex.encoder.decoder import TreeReader, _walk_to
+from wavetex.encoder.decoder import TreeReader, walk_to_level
 from wavetex.encoder.encoding import EncodeOptions, encode
 from wavetex.encoder.plan import (
     Box,
@@ -171,7 +171,7 @@ def _expected_nodes(container: Container, level: int, box: Box) -> list[np.ndarr
     out = []
     for i, lv in enumerate(range(m.base_levels, level)):
         positions = (
-            np.arange(int(np.prod(m.level_shape(lv)))) if i == 0 else _walk_to(reader, lv)[1]
+            np.arange(int(np.prod(m.level_shape(lv)))) if i == 0 else walk_to_level(reader, lv)[1]
         )
         valid = positions >= 0
         coords = np.stack(np.unravel_index(np.maximum(positions, 0), m.level_shape(lv)), 1)

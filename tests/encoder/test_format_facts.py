@@ -4,7 +4,7 @@ The decoders (numpy, ONNX, GLSL) walk the tree independently, so that they check
 other, but they take the facts they walk by from one place: the child word size from
 :mod:`wavetex.encoder.tree`, the first group from ``Manifest.first_group``, the opponent
 pair from :mod:`wavetex.encoder.color`, the vocabularies (kinds, quantizations, color
-transforms, filters) from :mod:`wavetex.encoder.container`. A grep of the source tree
+transforms, filters) from :mod:`wavetex.encoder.vocabulary`. A grep of the source tree
 fails on a fact typed again elsewhere; the test first proves the grep can fail.
 Tests themselves may restate a fact to check it, so ``tests/`` is not searched.
 """
@@ -26,32 +26,30 @@ from wavetex.encoder.color import (
     from_opponent,
     to_opponent,
 )
-from wavetex.encoder.container import (
+from wavetex.encoder.container import QUANT_DTYPE, CoeffTexture, parse_manifest
+from wavetex.encoder.encoding import EncodeOptions, encode
+from wavetex.encoder.tree import WORD_BITS, WORD_SHIFT, word_count, word_range
+from wavetex.encoder.vocabulary import (
     COLOR_TRANSFORMS,
     FILTERS,
     KINDS,
-    QUANT_DTYPE,
     QUANTS,
-    CoeffTexture,
     ColorTransform,
     Filter,
     Kind,
     Quant,
-    parse_manifest,
 )
-from wavetex.encoder.encoding import EncodeOptions, encode
-from wavetex.encoder.tree import WORD_BITS, WORD_SHIFT, word_count, word_range
 
 ROOT = Path(__file__).resolve().parents[2]
 SOURCES = ("encoder", "server", "client", "shaders", "benchmarks")
-TREE, CONTAINER, COLOR = (
-    f"encoder/wavetex/encoder/{name}.py" for name in ("tree", "container", "color")
+TREE, VOCABULARY, COLOR = (
+    f"encoder/wavetex/encoder/{name}.py" for name in ("tree", "vocabulary", "color")
 )
 
 # fact -> (pattern of a retyped copy, the files where it is defined). Homes: the child
 # words tree.WORD_BITS/WORD_SHIFT (GLSL: WT_WORD_BITS, WT_WORD_SHIFT), the first group
 # Manifest.first_group, the opponent pair color.py (GLSL: WT_OPPONENT_INVERSE), the
-# vocabularies container.Kind/Quant/ColorTransform/Filter (KINDS, QUANTS, ..., FILTERS),
+# vocabularies vocabulary.Kind/Quant/ColorTransform/Filter (KINDS, QUANTS, ..., FILTERS),
 # the coefficient textures container.CoeffTexture.
 FACTS: dict[str, tuple[re.Pattern[str], frozenset[str]]] = {
     "child words": (
@@ -74,10 +72,10 @@ FACTS: dict[str, tuple[re.Pattern[str], frozenset[str]]] = {
             r'|\(\s*"nearest",\s*"linear"\s*\)'
             r'|"none",\s*"opponent"'
         ),
-        frozenset({CONTAINER}),
+        frozenset({VOCABULARY}),
     ),
     "Filter import": (
-        re.compile(r"^\s*from wavetex\.(?!encoder\.container\b)[\w.]+ import .*\bFilter\b", re.M),
+        re.compile(r"^\s*from wavetex\.(?!encoder\.vocabulary\b)[\w.]+ import .*\bFilter\b", re.M),
         frozenset(),
     ),
     "coeff_textures tuples": (
@@ -87,14 +85,6 @@ FACTS: dict[str, tuple[re.Pattern[str], frozenset[str]]] = {
         ),
         frozenset(),
     ),
-}
-
-# TODO(issue 11): files this change was not allowed to touch (being moved at the same
-# time); remove each entry once its file takes the fact from its home.
-LEFTOVERS: dict[str, frozenset[str]] = {
-    "encoder/wavetex/__init__.py": frozenset({"vocabularies"}),
-    "encoder/wavetex/encoder/options.py": frozenset({"vocabularies"}),
-    "server/wavetex/server/options.py": frozenset({"vocabularies"}),
 }
 
 
@@ -146,7 +136,7 @@ def test_the_check_finds_a_retyped_fact(snippet: str, fact: str):
 
 def test_the_check_passes_code_that_takes_the_facts_from_their_home():
     clean = """
-from wavetex.encoder.container import Filter
+from wavetex.encoder.vocabulary import Filter
 word = node // WORD_BITS; bit = node % WORD_BITS
 first = m.first_group + m.zero_nodes * rank
 for t in m.coeff_textures: rows = m.nodes_through(t.levels) + t.components
@@ -162,8 +152,7 @@ def test_no_fact_of_the_format_is_typed_twice():
     found = []
     for p in files:
         path = p.relative_to(ROOT).as_posix()
-        hits = retyped_facts(path, p.read_text(encoding="utf-8"))
-        found += [hit for hit in hits if hit[1] not in LEFTOVERS.get(path, frozenset())]
+        found += retyped_facts(path, p.read_text(encoding="utf-8"))
     assert found == []
 
 

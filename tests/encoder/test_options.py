@@ -8,7 +8,7 @@ from dataclasses import fields
 
 import pytest
 
-from wavetex.encoder import container, tree
+from wavetex.encoder import vocabulary
 from wavetex.encoder.encoding import EncodeOptions
 from wavetex.encoder.errors import InputError
 from wavetex.encoder.options import (
@@ -40,8 +40,8 @@ def test_the_table_is_the_python_records():
         assert spec.default == expected, name
         assert spec.help, name
     assert set(EXCLUSIVE) <= set(table)
-    assert container.KINDS == table["kind"].choices
-    assert tree.DEFAULT_MAX_WIDTH == table["max_width"].default
+    assert vocabulary.KINDS == table["kind"].choices
+    assert vocabulary.DEFAULT_MAX_WIDTH == table["max_width"].default
 
 
 def _parser() -> argparse.ArgumentParser:

@@ -7,6 +7,7 @@ from __future__ import annotations
 import gzip
 import re
 from pathlib import Path
+from typing import Any
 
 import httpx
 import numpy as np
@@ -16,6 +17,7 @@ from tests.server.conftest import Server, encode_file, npy_bytes, png_bytes
 from wavetex.client.api import ls_main, upload_main
 from wavetex.client.cli import render_main
 from wavetex.encoder.container import Container, parse_manifest
+from wavetex.encoder.errors import InputError
 from wavetex.encoder.plan import full_bytes, level_prefix, quad_box, region_plan
 
 
@@ -288,3 +290,20 @@ def test_ls_shows_shape_and_stats_and_prints_json(
     assert ls_main(["--limit", "1000"]) == 0
     line = next(x for x in capsys.readouterr().out.splitlines() if x.split()[0].endswith(photo))
     assert "image 96x128x3" in line and "nan" not in line and "x?" not in line
+
+
+def test_a_failed_open_closes_its_connection(server: Server, monkeypatch: pytest.MonkeyPatch):
+    """A 404 (or any failure) in RemoteContainer.open is a user error and leaks no client."""
+    from wavetex.client.remote import RemoteContainer
+
+    clients: list[httpx.Client] = []
+    real = httpx.Client
+
+    def recording(*args: Any, **kwargs: Any) -> httpx.Client:
+        clients.append(real(*args, **kwargs))
+        return clients[-1]
+
+    monkeypatch.setattr(httpx, "Client", recording)
+    with pytest.raises(InputError, match="HTTP 404"):
+        RemoteContainer.open(f"{server.url}/v1/datasets/{'0' * 32}")
+    assert len(clients) == 1 and clients[0].is_closed

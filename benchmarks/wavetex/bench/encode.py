@@ -76,10 +76,11 @@ from wavetex.bench.harness import (
     proc_status,
     write_results,
 )
-from wavetex.encoder.container import Filter, Quant
+from wavetex.encoder.container import Quant
 from wavetex.encoder.decoder import TreeReader, decode, sample
 from wavetex.encoder.encoding import Encoded, EncodeOptions, encode
 from wavetex.encoder.readers import read_dataset
+from wavetex.encoder.vocabulary import Filter
 
 REPEATS = 3
 MIB = 1 << 20

@@ -38,7 +38,7 @@ import numpy as np
 
 from wavetex.bench import datasets as ds
 from wavetex.bench import harness, probe
-from wavetex.encoder.container import FILTERS
+from wavetex.encoder.vocabulary import FILTERS
 
 FRAMES = 5
 CLOSE_UP = (0.45, 0.45, 0.55, 0.55)
@@ -102,7 +102,8 @@ def container(work: Path, item: ds.Item, key: str, base: int | None, options: di
 
 def quad_rows(c: Any, name: str, size: tuple[int, int], frames: int, extra: dict) -> list[dict]:
     import wavetex.client.quad as quad
-    from wavetex.client.streaming import FULL_REGION, quad_level
+    from wavetex.client.streaming import quad_level
+    from wavetex.encoder.plan import FULL_REGION
 
     m = c.manifest
     rows = []

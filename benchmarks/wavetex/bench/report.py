@@ -23,7 +23,7 @@ from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
-from wavetex.encoder.container import FILTERS
+from wavetex.encoder.vocabulary import FILTERS
 
 BEGIN = "<!-- wavetex bench: generated part, begin -->"
 END = "<!-- wavetex bench: generated part, end -->"

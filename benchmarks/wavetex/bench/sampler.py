@@ -42,8 +42,9 @@ from numpy.typing import NDArray
 from wavetex.bench import probe
 from wavetex.bench.harness import RESULTS, write_results
 from wavetex.client.context import HeadlessContext
-from wavetex.encoder.container import FILTERS, Container, Filter
+from wavetex.encoder.container import Container
 from wavetex.encoder.encoding import EncodeOptions, encode
+from wavetex.encoder.vocabulary import FILTERS, Filter
 from wavetex.shaders import quad_vertex_source
 
 PLAIN_FRAMES = 4  # plain frames per wt_sample frame

@@ -37,8 +37,8 @@ import numpy as np
 
 from wavetex.bench import datasets as ds
 from wavetex.bench import harness, probe
-from wavetex.encoder.container import FILTERS
 from wavetex.encoder.metrics import peak_value
+from wavetex.encoder.vocabulary import FILTERS
 
 VIEW = (1024, 1024)  # nearest; linear (2**n walks per sample): LINEAR_VIEW
 LINEAR_VIEW = (512, 512)

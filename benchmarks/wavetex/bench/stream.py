@@ -89,7 +89,8 @@ def _row(name: str, view: str, local: Any, remote: Any, level: int, gpu: int,
 def quad_views(name: str, local: Any, url: str, size: tuple[int, int], rows: list) -> None:
     import wavetex.client.quad as quad
     from wavetex.client.remote import RemoteContainer
-    from wavetex.client.streaming import FULL_REGION, View, quad_level
+    from wavetex.client.streaming import quad_level
+    from wavetex.encoder.plan import FULL_REGION, View
 
     m = local.manifest
     views = (  # (view, region, cache folder): the last one reuses the overview's cache

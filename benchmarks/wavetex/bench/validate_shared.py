@@ -33,7 +33,7 @@ from wavetex.bench.datasets import DEFAULT_DATA
 from wavetex.bench.harness import RESULTS, write_results
 from wavetex.bench.shared_data import shared_datasets
 from wavetex.bench.stress import CODE
-from wavetex.encoder.container import FILTERS
+from wavetex.encoder.vocabulary import FILTERS
 
 PAIRS = (
     "numpy-float64",

@@ -24,8 +24,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from wavetex.encoder import color
-from wavetex.encoder.container import Container, Filter, Manifest
+from wavetex.encoder.container import Container, Manifest
 from wavetex.encoder.tree import WORD_BITS
+from wavetex.encoder.vocabulary import Filter
 
 U32 = 2.0**-24  # float32 unit roundoff (eps32 / 2)
 TINY = 2.0**-126  # smallest normal float32: what one flushed subnormal can lose

@@ -23,10 +23,11 @@ from numpy.typing import NDArray
 
 from wavetex.check.reference import SAFETY, U32, Float64Walk, a_priori_bound, reference_sample
 from wavetex.check.validate import Check, check_points, check_render
-from wavetex.encoder.container import FILTERS, ColorTransform, Container, Filter, Quant
+from wavetex.encoder.container import ColorTransform, Container, Quant
 from wavetex.encoder.encoding import EncodeOptions, encode
 from wavetex.encoder.errors import InputError, NonFiniteError
 from wavetex.encoder.haar import MAX_ABS
+from wavetex.encoder.vocabulary import FILTERS, Filter
 
 Make = Callable[[np.random.Generator, bool], NDArray]
 U16 = 2.0**-11  # float16 unit roundoff

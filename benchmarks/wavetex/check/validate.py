@@ -22,8 +22,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from wavetex.check.reference import Reference, reference_sample
-from wavetex.encoder.container import Container, Filter
+from wavetex.encoder.container import Container
 from wavetex.encoder.errors import InputError
+from wavetex.encoder.vocabulary import Filter
 
 
 def differences(a: NDArray, b: NDArray) -> dict[str, float]:

@@ -47,10 +47,11 @@ from numpy.typing import NDArray
 from wavetex.client.remote import RemoteContainer
 from wavetex.client.streaming import quad_level, texel_size
 from wavetex.encoder.cli import CommandParser, close_container, open_container, run_command
-from wavetex.encoder.container import Container, Filter, Manifest
+from wavetex.encoder.container import Container, Manifest
 from wavetex.encoder.errors import InputError
 from wavetex.encoder.output import atomic_write, check_output, write_image
 from wavetex.encoder.plan import FULL_REGION, Region, View, full_bytes
+from wavetex.encoder.vocabulary import Filter
 
 SCENES = ("quad", "terrain", "volume", "brdf")
 MAX_SIZE = 16384

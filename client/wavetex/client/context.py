@@ -35,7 +35,8 @@ class HeadlessContext:
         count = EGL.EGLint()
         devices = (EGL.EGLDeviceEXT * 16)()
         try:
-            eglQueryDevicesEXT(16, devices, ctypes.byref(count))
+            # PyOpenGL's stubs do not list ctypes byref pointers, which it accepts
+            eglQueryDevicesEXT(16, devices, ctypes.byref(count))  # type: ignore[arg-type]
         except (EGL.EGLError, NullFunctionError) as exc:
             raise GLUnavailable(f"EGL cannot list devices: {exc}") from None
         errors = []

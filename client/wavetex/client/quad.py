@@ -22,8 +22,9 @@ from OpenGL import GL
 from OpenGL.raw.GL.VERSION import GL_1_0  # type: ignore[attr-defined]  # PyOpenGL's stubs lack it
 
 from wavetex.client.textures import upload
-from wavetex.encoder.container import Container, Filter
+from wavetex.encoder.container import Container
 from wavetex.encoder.plan import FULL_REGION, Region, View
+from wavetex.encoder.vocabulary import Filter
 from wavetex.shaders import GLSL_VERSION, quad_sources
 
 AUTO = -1  # the level argument that lets the shader pick the level (wt_auto_level)

@@ -163,10 +163,14 @@ class RemoteContainer(Container):
                 "rendering from a server needs the remote extra: pip install 'wavetex[remote]'"
             ) from None
         http = httpx.Client(timeout=TIMEOUT, follow_redirects=True)
-        raw = _json(http, url)
-        if "manifest" not in raw:
-            raise InputError(f"{url}: not a wavetex dataset")
-        return cls(url, raw, http, cache or cache_dir())
+        try:
+            raw = _json(http, url)
+            if "manifest" not in raw:
+                raise InputError(f"{url}: not a wavetex dataset")
+            return cls(url, raw, http, cache or cache_dir())
+        except BaseException:
+            http.close()  # nothing else holds it: a failed open leaks no connection
+            raise
 
     def close(self) -> None:
         self.http.close()

@@ -44,8 +44,9 @@ from wavetex.client.context import HeadlessContext
 from wavetex.client.scene_renderer import Shading, Uniform, WavetexRenderer, scene_glsl
 from wavetex.client.textures import Textures, upload
 from wavetex.encoder import brdf
-from wavetex.encoder.container import Container, Filter, Manifest
+from wavetex.encoder.container import Container, Manifest
 from wavetex.encoder.readers import read_dataset
+from wavetex.encoder.vocabulary import Filter
 from wavetex.shaders import sampler_source
 
 SCENES = ("terrain", "volume", "brdf")  # the keys of BUILDERS

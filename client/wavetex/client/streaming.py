@@ -21,10 +21,6 @@ import math
 from wavetex.encoder.container import Manifest
 from wavetex.encoder.plan import FULL_REGION, Region
 
-# TODO(issue 11): remove once validate/bench/stress move (the stream benchmark imports
-# View and FULL_REGION from here; their home is wavetex.encoder.plan)
-from wavetex.encoder.plan import View as View
-
 
 def texels_per_pixel(m: Manifest, size: tuple[int, int], region: Region = FULL_REGION) -> float:
     """Finest-level texels per pixel along the worst displayed axis of a ``(width, height)``

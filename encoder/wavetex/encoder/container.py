@@ -51,7 +51,7 @@ import tempfile
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Literal, Protocol, cast, get_args
+from typing import TYPE_CHECKING, Any, Protocol, cast
 
 import numpy as np
 from numpy.typing import NDArray
@@ -59,6 +59,14 @@ from numpy.typing import NDArray
 from wavetex.encoder import tree
 from wavetex.encoder.errors import ContainerError, UnsupportedVersion
 from wavetex.encoder.haar import MAX_CHANNELS, MAX_DIMS, level_count, level_shape
+from wavetex.encoder.vocabulary import (
+    COLOR_TRANSFORMS,
+    KINDS,
+    QUANTS,
+    ColorTransform,
+    Kind,
+    Quant,
+)
 
 if TYPE_CHECKING:
     from wavetex.encoder.plan import View
@@ -67,14 +75,6 @@ MAGIC = b"WAVETEX\0"
 FORMAT_VERSION = 2
 HEADER = struct.Struct("<8sIIQQ32s")
 ALIGN = 4096
-Kind = Literal["image", "volume", "brdf", "array"]
-Quant = Literal["f32", "f16", "u8"]  # docs/format.md, "Quantization"
-ColorTransform = Literal["none", "opponent"]  # docs/format.md, "Color"
-Filter = Literal["nearest", "linear"]  # how a decoder samples (docs/format.md, coordinates)
-KINDS: tuple[Kind, ...] = get_args(Kind)
-QUANTS: tuple[Quant, ...] = get_args(Quant)
-COLOR_TRANSFORMS: tuple[ColorTransform, ...] = get_args(ColorTransform)
-FILTERS: tuple[Filter, ...] = get_args(Filter)
 # numpy dtype, GL internal format per component count
 _GL_FORMATS = {
     "<f4": ("R32F", "RG32F", "RGB32F", "RGBA32F"),

@@ -24,14 +24,12 @@ import numpy as np
 from numpy.typing import NDArray
 
 from wavetex.encoder.color import from_opponent
-from wavetex.encoder.container import QUANT_DTYPE, BlobSource, ContainerError, Filter, Manifest
+from wavetex.encoder.container import QUANT_DTYPE, BlobSource, ContainerError, Manifest
 from wavetex.encoder.haar import child_offsets, child_positions, inverse_level, sign_matrix
 from wavetex.encoder.quantization import dequantize
 from wavetex.encoder.tree import WORD_BITS, word_count
+from wavetex.encoder.vocabulary import Filter
 from wavetex.encoder.walk import walk_texels
-
-# TODO(issue 11): wavetex.bench.encode still imports Filter from here (its home is
-# wavetex.encoder.container); point it there once validate/bench/stress move.
 
 
 class TreeReader:
@@ -89,7 +87,7 @@ def _reader(source: BlobSource | TreeReader) -> TreeReader:
     return source if isinstance(source, TreeReader) else TreeReader(source)
 
 
-def _walk_to(r: TreeReader, level: int) -> tuple[NDArray[np.float32], NDArray[np.int64]]:
+def walk_to_level(r: TreeReader, level: int) -> tuple[NDArray[np.float32], NDArray[np.int64]]:
     """Dense averages of ``level`` (b <= level < h) and the flat position of each node of
     node level ``level`` (-1 for a padding child), following the child ranks down."""
     m = r.m
@@ -130,7 +128,7 @@ def iter_bands(
         yield 0, to_output_color(m, r.base[level].copy())
         return
     coarse = level - 1
-    averages, positions = _walk_to(r, coarse)
+    averages, positions = walk_to_level(r, coarse)
     start, end = m.level_nodes[coarse - m.base_levels]
     shape, fine = m.level_shape(coarse), m.level_shape(level)
     stride = int(np.prod(shape[1:]))

@@ -45,13 +45,8 @@ from wavetex.encoder.haar import MAX_CHANNELS, check_range, check_shape
 from wavetex.encoder.metrics import measure_error, peak_value
 from wavetex.encoder.packing import Tree, pack_tree
 from wavetex.encoder.selection import Pyramid, Selector, build_pyramid, measure_norms
-from wavetex.encoder.tree import (
-    DEFAULT_MAX_WIDTH,
-    Layout,
-    children_words,
-    plan_layout,
-    word_range,
-)
+from wavetex.encoder.tree import Layout, children_words, plan_layout, word_range
+from wavetex.encoder.vocabulary import DEFAULT_MAX_WIDTH
 
 Progress = Callable[[float, str], None]
 

@@ -31,9 +31,10 @@ import numpy as np
 from numpy.typing import NDArray
 
 from wavetex.encoder.color import OPPONENT_INVERSE
-from wavetex.encoder.container import FILTERS, BlobSource, Filter, Manifest
+from wavetex.encoder.container import BlobSource, Manifest
 from wavetex.encoder.errors import InputError
 from wavetex.encoder.tree import WORD_BITS, WORD_SHIFT
+from wavetex.encoder.vocabulary import FILTERS, Filter
 
 OPSET = 18
 CHUNK = 1 << 18  # points per run: bounded temporaries

@@ -24,10 +24,9 @@ from dataclasses import dataclass
 from typing import Any
 
 from wavetex.encoder.errors import InputError
+from wavetex.encoder.vocabulary import DEFAULT_MAX_WIDTH, KINDS, QUANTS
 
-KINDS = ("image", "volume", "brdf", "array")  # as wavetex.encoder.container.KINDS
-QUANTS = ("auto", "f32", "f16", "u8")
-DEFAULT_MAX_WIDTH = 16384  # as wavetex.encoder.tree.DEFAULT_MAX_WIDTH (a test holds them equal)
+QUANT_CHOICES = ("auto", *QUANTS)
 MAX_TEXTURE_WIDTH = 1 << 16
 
 __all__ = [
@@ -127,7 +126,7 @@ ENCODE_OPTIONS: tuple[OptionSpec, ...] = (
         name="quant",
         type=str,
         default="auto",
-        choices=QUANTS,
+        choices=QUANT_CHOICES,
         help="coefficients (auto: u8 for integer sources, f16 for float)",
     ),
     OptionSpec(

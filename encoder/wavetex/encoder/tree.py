@@ -33,7 +33,6 @@ from numpy.typing import NDArray
 
 from wavetex.encoder.errors import TargetError
 
-DEFAULT_MAX_WIDTH = 16384
 WORD_BITS = 32  # nodes per child word
 WORD_SHIFT = WORD_BITS.bit_length() - 1  # log2(WORD_BITS): node >> WORD_SHIFT is its word
 WORD_BYTES = 8  # one (mask, rank) RG32UI texel

@@ -18,9 +18,9 @@ import numpy as np
 from fastapi import Query
 from pydantic import BaseModel, ConfigDict, Field, create_model, model_validator
 
-from wavetex.encoder.container import KINDS
 from wavetex.encoder.errors import InputError
 from wavetex.encoder.options import ENCODE_OPTIONS, OptionSpec, check_exclusive
+from wavetex.encoder.vocabulary import DEFAULT_MAX_WIDTH, KINDS, Quant
 from wavetex.server.errors import ParameterError
 
 if TYPE_CHECKING:
@@ -36,9 +36,9 @@ class EncodeRequest:
     target_ratio: float | None = None
     target_psnr: float | None = None
     lossless: bool = False
-    quant: Literal["auto", "f32", "f16", "u8"] = "auto"
+    quant: Quant | Literal["auto"] = "auto"
     base_levels: int | Literal["auto"] = "auto"
-    max_width: int = 16384
+    max_width: int = DEFAULT_MAX_WIDTH
     nonfinite: float | None = None
     shape: tuple[int, ...] | None = None
     dtype: str | None = None

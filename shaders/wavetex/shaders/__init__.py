@@ -27,11 +27,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from wavetex.encoder.color import OPPONENT_INVERSE
-from wavetex.encoder.container import FILTERS, QUANTS, Filter, Manifest
+from wavetex.encoder.container import QUANTS, Manifest
 from wavetex.encoder.tree import WORD_BITS, WORD_SHIFT
-
-# TODO(issue 11): wavetex.bench and wavetex.check still import Filter from here (its home
-# is wavetex.encoder.container); point them there once validate/bench/stress move.
+from wavetex.encoder.vocabulary import FILTERS, Filter
 
 GLSL_VERSION = "330 core"
 
