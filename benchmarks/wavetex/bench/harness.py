@@ -151,7 +151,7 @@ def errors(
     """rms, psnr (None: exact), max_abs_error and peak of ``rec`` against ``src``, in
     float64 (:func:`wavetex.encoder.metrics.measure_error`, about ``rows`` values at a
     time); ``peak`` defaults to the library's (:func:`~wavetex.encoder.metrics.peak_value`)."""
-    peak = peak_value(src.dtype, src) if peak is None else peak
+    peak = peak_value("array", src.dtype, src) if peak is None else peak
     rec = rec.reshape(src.shape)
     step = max(1, rows // max(src[:1].size, 1))
     bands = ((i, rec[i : i + step]) for i in range(0, src.shape[0], step))

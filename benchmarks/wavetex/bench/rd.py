@@ -268,7 +268,7 @@ def main() -> int:
                 "channels": item.data.shape[-1],
                 "dtype": item.data.dtype.name,
                 "source_bytes": item.data.nbytes,
-                "peak": peak_value(item.data.dtype, item.data),
+                "peak": peak_value(item.kind, item.data.dtype, item.data),
                 "note": item.note,
                 "full_grid": full,
                 "seconds": time.perf_counter() - t,
