@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 import struct
 
@@ -102,17 +103,72 @@ def test_any_changed_byte_is_refused(wct_bytes, pos, flip):
         _open_and_read(bytes(raw))
 
 
+def _manifest_json(raw: bytes) -> dict:
+    return json.loads(raw[HEADER.size : HEADER.size + struct.unpack_from("<Q", raw, 24)[0]])
+
+
+def _with_manifest(raw: bytes, manifest: dict, version: int) -> bytes:
+    """``raw`` with its manifest replaced (same length, space-padded) and the header's
+    version and manifest hash rewritten: a file another build could have written."""
+    size = struct.unpack_from("<Q", raw, 24)[0]
+    text = json.dumps(manifest, separators=(",", ":")).encode()
+    assert len(text) <= size
+    text = text + b" " * (size - len(text))
+    out = bytearray(raw)
+    out[HEADER.size : HEADER.size + size] = text
+    struct.pack_into("<I", out, 8, version)
+    out[32:64] = hashlib.sha256(text).digest()
+    return bytes(out)
+
+
 def test_unknown_version_is_refused_by_name(wct_bytes):
     raw = bytearray(wct_bytes)
     struct.pack_into("<I", raw, 8, 99)
     with pytest.raises(UnsupportedVersion, match=f"version 99; this build reads {FORMAT_VERSION}"):
         Container.from_buffer(bytes(raw))
-    manifest = json.loads(
-        wct_bytes[HEADER.size : HEADER.size + struct.unpack_from("<Q", wct_bytes, 24)[0]]
-    )
-    manifest["version"] = FORMAT_VERSION - 1
-    with pytest.raises(UnsupportedVersion):
-        parse_manifest(manifest)
+    manifest = _manifest_json(wct_bytes)
+    for version in (FORMAT_VERSION + 1, 1, "3", True):  # version 4 (a later build), ...
+        with pytest.raises(UnsupportedVersion, match=f"version {version!r}"):
+            parse_manifest({**manifest, "version": version})
+    with pytest.raises(UnsupportedVersion, match="version 4; this build reads 3 \\(and 2\\)"):
+        Container.from_buffer(_with_manifest(wct_bytes, {**manifest, "version": 4}, 4))
+
+
+def test_version_2_reads_as_no_transform_and_no_nodata(wct_bytes):
+    """A version 2 file (no transform, no nodata field) reads and decodes as before."""
+    assert FORMAT_VERSION == 3
+    manifest = _manifest_json(wct_bytes)
+    assert manifest["transform"] == {"type": "none"} and manifest["nodata"] is None
+    old = {k: v for k, v in manifest.items() if k not in ("transform", "nodata")}
+    raw = _with_manifest(wct_bytes, {**old, "version": 2}, 2)
+    c = Container.from_buffer(raw)
+    assert c.manifest.version == 2 and c.manifest.transform == {"type": "none"}
+    assert c.manifest.nodata is None and c.manifest.data_channels == c.manifest.channels
+    assert np.array_equal(decode(c), decode(Container.from_buffer(wct_bytes)))
+    with pytest.raises(ContainerError, match="header version 3 != manifest version 2"):
+        Container.from_buffer(_with_manifest(wct_bytes, {**old, "version": 2}, 3))
+    with pytest.raises(ContainerError, match="transform"):  # version 3 needs both fields
+        parse_manifest({**old, "version": 3})
+
+
+def test_transform_and_nodata_fields_are_checked(wct_bytes):
+    manifest = _manifest_json(wct_bytes)
+    assert parse_manifest(manifest).data_channels == 3
+    for field, value in [
+        ("transform", {"type": "log"}),
+        ("transform", {"type": "asinh"}),
+        ("transform", {"type": "asinh", "scale": -1.0}),
+        ("transform", {"type": "asinh", "scale": float("inf")}),
+        ("nodata", {"value": float("nan")}),
+        ("nodata", {"value": "-32768"}),
+        ("nodata", {"value": 1.0, "mask": 3}),
+        ("nodata", -32768),
+        ("nodata", {"value": -32768.0}),  # no "valid" channel: channel 2 is data
+    ]:
+        with pytest.raises(ContainerError):
+            parse_manifest({**manifest, field: value})
+    asinh = parse_manifest({**manifest, "transform": {"type": "asinh", "scale": 2}})
+    assert asinh.transform == {"type": "asinh", "scale": 2.0}
 
 
 def test_inconsistent_manifest_is_refused(wct_bytes):

@@ -21,7 +21,8 @@ from wavetex.encoder.options import (
 )
 from wavetex.encoder.readers import read_dataset
 
-PYTHON_ONLY = {"color"}  # EncodeOptions fields no front end spells
+# EncodeOptions fields no front end spells (nodata: spelled as the reader's, see the table)
+PYTHON_ONLY = {"color", "nodata"}
 
 
 def test_the_table_is_the_python_records():

@@ -44,6 +44,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import mmap
 import os
 import struct
@@ -59,6 +60,7 @@ from numpy.typing import NDArray
 from wavetex.encoder import tree
 from wavetex.encoder.errors import ContainerError, UnsupportedVersion
 from wavetex.encoder.haar import MAX_CHANNELS, MAX_DIMS, level_count, level_shape
+from wavetex.encoder.transform import parse_transform
 from wavetex.encoder.vocabulary import (
     COLOR_TRANSFORMS,
     KINDS,
@@ -72,7 +74,8 @@ if TYPE_CHECKING:
     from wavetex.encoder.plan import View
 
 MAGIC = b"WAVETEX\0"
-FORMAT_VERSION = 2
+FORMAT_VERSION = 3
+READ_VERSIONS = (2, 3)  # version 2: no value transform, no nodata (docs/format.md)
 HEADER = struct.Struct("<8sIIQQ32s")
 ALIGN = 4096
 # numpy dtype, GL internal format per component count
@@ -140,6 +143,11 @@ class Manifest:
     coeff_textures : one :class:`CoeffTexture` per coefficient texture
     color_transform : "none", or "opponent": channels 0-2 are Y, C1, C2 of an RGB(A)
                   source, decoders return RGB(A) (:mod:`wavetex.encoder.color`)
+    transform   : the value transform of the data channels, ``{"type": "none"}`` or
+                  ``{"type": "asinh", "scale": s}`` (:mod:`wavetex.encoder.transform`)
+    nodata      : None (every sample valid), or ``{"value": V}``: the last stored channel
+                  ("valid") is the validity mask, decoders return V (None: NaN) where it
+                  is below 0.5 and drop it (:attr:`data_channels` are returned)
     """
 
     kind: Kind
@@ -160,6 +168,8 @@ class Manifest:
     coeff_textures: tuple[CoeffTexture, ...]
     color_transform: ColorTransform
     blobs: dict[str, BlobSpec]
+    transform: dict[str, Any] = field(default_factory=lambda: {"type": "none"})
+    nodata: dict[str, Any] | None = None
     selection: dict[str, Any] = field(default_factory=dict)
     stats: dict[str, Any] = field(default_factory=dict)
     extra: dict[str, Any] = field(default_factory=dict)
@@ -168,6 +178,22 @@ class Manifest:
     @property
     def dims(self) -> int:
         return len(self.shape)
+
+    @property
+    def data_channels(self) -> int:
+        """The channels decoders return: all but the validity mask (the last) with nodata."""
+        return self.channels - (1 if self.nodata is not None else 0)
+
+    @property
+    def mask_channel(self) -> int | None:
+        """The stored channel holding the validity mask, or None without nodata."""
+        return self.channels - 1 if self.nodata is not None else None
+
+    @property
+    def nodata_value(self) -> float:
+        """What decoders return at void samples (NaN when the manifest's value is null)."""
+        value = None if self.nodata is None else self.nodata.get("value")
+        return math.nan if value is None else float(value)
 
     @property
     def coefficients(self) -> int:
@@ -240,16 +266,42 @@ def _as_int(value: Any, what: str, path: object, lo: int = 0) -> int:
     return value
 
 
+def _unsupported(path: object, version: object) -> UnsupportedVersion:
+    return UnsupportedVersion(
+        f"{path}: container format version {version!r}; this build reads {FORMAT_VERSION}"
+        f" (and {', '.join(map(str, READ_VERSIONS[:-1]))})"
+    )
+
+
+def parse_nodata(raw: Any) -> dict[str, Any] | None:
+    """Validate a manifest's ``nodata``: null, or ``{"value": V}`` with V finite or null
+    (NaN); ValueError otherwise."""
+    if raw is None:
+        return None
+    if not isinstance(raw, dict) or set(raw) != {"value"}:
+        raise ValueError(f"nodata must be null or {{'value': V}}, got {raw!r}")
+    value = raw["value"]
+    if value is None:
+        return {"value": None}
+    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
+        raise ValueError(f"nodata value must be a finite number or null, got {value!r}")
+    return {"value": float(value)}
+
+
 def parse_manifest(raw: Any, path: object = "<container>") -> Manifest:
-    """Validate a decoded JSON manifest and build the in-memory :class:`Manifest`."""
+    """Validate a decoded JSON manifest and build the in-memory :class:`Manifest`.
+
+    Version 2 manifests read as transform none, nodata null."""
     if not isinstance(raw, dict) or raw.get("format") != "wavetex":
         raise _fail(path, "not a wavetex manifest")
     version = raw.get("version")
-    if version != FORMAT_VERSION:
-        raise UnsupportedVersion(
-            f"{path}: container format version {version!r}; this build reads {FORMAT_VERSION}"
-        )
+    if version not in READ_VERSIONS or isinstance(version, bool):
+        raise _unsupported(path, version)
     try:
+        if version >= 3:
+            transform, nodata = parse_transform(raw["transform"]), parse_nodata(raw["nodata"])
+        else:
+            transform, nodata = parse_transform(None), None
         blobs = {
             name: BlobSpec(
                 **{**spec, "level_ranges": tuple(tuple(r) for r in spec.get("level_ranges", ()))}
@@ -276,9 +328,12 @@ def parse_manifest(raw: Any, path: object = "<container>") -> Manifest:
             coeff_textures=tuple(CoeffTexture.from_json(t) for t in raw["coeff_textures"]),
             color_transform=cast(ColorTransform, str(raw["color_transform"])),
             blobs=blobs,
+            transform=transform,
+            nodata=nodata,
             selection=dict(raw.get("selection", {})),
             stats=dict(raw.get("stats", {})),
             extra=dict(raw.get("extra", {})),
+            version=version,
         )
     except (KeyError, TypeError, ValueError) as exc:
         if isinstance(exc, ContainerError):
@@ -321,6 +376,12 @@ def check_manifest(m: Manifest, path: object = "<container>") -> None:
         m.color_transform == "opponent" and m.channels < 3
     ):
         raise _fail(path, f"color transform {m.color_transform!r} does not fit the channels")
+    if m.nodata is not None and (
+        m.channels < 2
+        or m.channel_names[-1] != "valid"
+        or (m.color_transform == "opponent" and m.data_channels < 3)
+    ):
+        raise _fail(path, "nodata needs a last channel 'valid' beside the data channels")
     if len(m.scales) != len(m.level_nodes) or any(len(r) != m.coefficients for r in m.scales):
         raise _fail(path, "scales must be one row of K values per node level")
     covered = 0
@@ -444,10 +505,8 @@ class Container:
         magic, version, header_size, m_off, m_size, m_sha = HEADER.unpack_from(view, 0)
         if magic != MAGIC:
             raise _fail(path, "not a wavetex container (bad magic)")
-        if version != FORMAT_VERSION:
-            raise UnsupportedVersion(
-                f"{path}: container format version {version}; this build reads {FORMAT_VERSION}"
-            )
+        if version not in READ_VERSIONS:
+            raise _unsupported(path, version)
         if header_size != HEADER.size or m_off != HEADER.size or m_off + m_size > len(view):
             raise _fail(path, "truncated or corrupt header")
         raw = bytes(view[m_off : m_off + m_size])
@@ -458,6 +517,8 @@ class Container:
         except (UnicodeDecodeError, json.JSONDecodeError) as exc:
             raise _fail(path, f"corrupt manifest ({exc})") from None
         manifest = parse_manifest(decoded, path)
+        if manifest.version != version:
+            raise _fail(path, f"header version {version} != manifest version {manifest.version}")
         spans = sorted((s.offset, s.offset + s.nbytes) for s in manifest.blobs.values())
         if spans[-1][1] != len(view):
             raise _fail(path, f"truncated or padded: {len(view)} bytes, expected {spans[-1][1]}")
@@ -583,7 +644,7 @@ def serialize_container(manifest: Manifest, blobs: dict[str, NDArray]) -> list[b
     """The container's bytes as a list of chunks (header, manifest, padding, blobs)."""
     manifest, raw = finalize_manifest(manifest, blobs)
     header = HEADER.pack(
-        MAGIC, FORMAT_VERSION, HEADER.size, HEADER.size, len(raw), hashlib.sha256(raw).digest()
+        MAGIC, manifest.version, HEADER.size, HEADER.size, len(raw), hashlib.sha256(raw).digest()
     )
     chunks: list[bytes | memoryview] = [header, raw]
     pos = HEADER.size + len(raw)

@@ -7,6 +7,10 @@ It reads only the container (manifest and blobs), never the encoder's state.
 - :func:`sample` evaluates arbitrary points the way a shader does: from the base texel,
   one node per level, ``value += sum_j sign(j, q) * coeff_j``, then ``node = pointer + q``.
 
+Both return the data channels in source units (:func:`to_output`): the color inverse,
+then the value transform's inverse, then the nodata value where the validity mask is below
+0.5, the mask dropped. Linear filtering blends the walk's (coded) values first.
+
 Coordinates: ``points`` are ``(m, n)`` in array axis order, normalized so that ``[0, 1]``
 spans the valid extent of each axis (a texel ``i`` of an axis of ``s`` texels covers
 ``[i/s, (i+1)/s)``). At level ``L`` an axis has ``S = ceil(s / 2**(h-L))`` texels and a
@@ -27,6 +31,7 @@ from wavetex.encoder.color import from_opponent
 from wavetex.encoder.container import QUANT_DTYPE, BlobSource, ContainerError, Manifest
 from wavetex.encoder.haar import child_offsets, child_positions, inverse_level, sign_matrix
 from wavetex.encoder.quantization import dequantize
+from wavetex.encoder.transform import inverse
 from wavetex.encoder.tree import WORD_BITS, word_count
 from wavetex.encoder.vocabulary import Filter
 from wavetex.encoder.walk import walk_texels
@@ -83,6 +88,32 @@ def to_output_color(m: Manifest, values: NDArray[np.float32]) -> NDArray[np.floa
     return from_opponent(values) if m.color_transform == "opponent" else values
 
 
+def to_output(m: Manifest, values: NDArray[np.float32]) -> NDArray[np.float32]:
+    """The walk's ``(..., C)`` values -> what the decoders return, ``(..., data_channels)``
+    in source units, in the order of docs/format.md: the color inverse, the value
+    transform's inverse on the data channels, the nodata value where the mask (the last
+    channel) is below 0.5, the mask dropped."""
+    values = to_output_color(m, values)
+    if m.nodata is None and m.transform["type"] == "none":
+        return values
+    out = inverse(values[..., : m.data_channels], m.transform)
+    if m.mask_channel is not None:
+        out = np.concatenate([out, values[..., m.mask_channel :]], axis=-1)
+    return drop_mask(m, out)
+
+
+def drop_mask(m: Manifest, values: NDArray[np.float32]) -> NDArray[np.float32]:
+    """``(..., C)`` values in source units with the raw mask channel (what GLSL's
+    ``wt_sample`` returns) -> ``(..., data_channels)``: the nodata value where the mask is
+    below 0.5, the mask dropped. Without nodata, ``values`` as they are."""
+    if m.mask_channel is None:
+        return values
+    k = m.mask_channel
+    void = values[..., k : k + 1] < 0.5
+    out = np.where(void, np.float32(m.nodata_value), values[..., :k])
+    return np.ascontiguousarray(out, dtype=np.float32)
+
+
 def _reader(source: BlobSource | TreeReader) -> TreeReader:
     return source if isinstance(source, TreeReader) else TreeReader(source)
 
@@ -125,7 +156,7 @@ def iter_bands(
     if not 0 <= level <= m.levels:
         raise ValueError(f"level {level} outside 0..{m.levels}")
     if level <= m.base_levels:
-        yield 0, to_output_color(m, r.base[level].copy())
+        yield 0, to_output(m, r.base[level].copy())
         return
     coarse = level - 1
     averages, positions = walk_to_level(r, coarse)
@@ -147,7 +178,7 @@ def iter_bands(
         out = inverse_level(
             averages[lo:hi], details.reshape(hi - lo, *shape[1:], -1), (rows, *fine[1:])
         )
-        yield 2 * lo, to_output_color(m, out)
+        yield 2 * lo, to_output(m, out)
 
 
 def decode(source: BlobSource | TreeReader, level: int | None = None) -> NDArray[np.float32]:
@@ -161,7 +192,7 @@ def decode(source: BlobSource | TreeReader, level: int | None = None) -> NDArray
     out: NDArray[np.float32] | None = None
     for first, band in iter_bands(r, level):
         if out is None:
-            out = np.empty((*r.m.level_shape(level), r.m.channels), np.float32)
+            out = np.empty((*r.m.level_shape(level), r.m.data_channels), np.float32)
         out[first : first + band.shape[0]] = band
     assert out is not None
     return out
@@ -219,7 +250,7 @@ def sample(
     t = pts * scale
     if filter == "nearest":
         texels = np.clip(np.floor(t).astype(np.int64), 0, size - 1)
-        return to_output_color(m, _texel_values(r, texels, level, fast))
+        return to_output(m, _texel_values(r, texels, level, fast))
     if filter != "linear":
         raise ValueError(f"unknown filter {filter!r}")
     t = t - 0.5
@@ -231,4 +262,4 @@ def sample(
         tap = np.clip(lo + corner, 0, size - 1)
         w = np.prod(np.where(corner == 1, frac, 1 - frac), axis=1)
         out += w[:, None] * _texel_values(r, tap, level, fast)
-    return to_output_color(m, out)
+    return to_output(m, out)

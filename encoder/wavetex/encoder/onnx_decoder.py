@@ -14,7 +14,10 @@ at opset 18 and cached:
   by ``q``, a sum per channel, and the next node from the (mask, rank) word: popcount by
   the SWAR bit trick on uint32. A clear bit leads to the zero group, which adds 0;
 - linear filtering walks the ``2**n`` clamped taps as one batch and blends them with
-  float32 weights; the opponent color inverse is a MatMul at the end.
+  float32 weights; the opponent color inverse is a MatMul at the end;
+- then, as every decoder (docs/format.md, "Version 3"): the value transform's inverse on
+  the data channels (Exp, Sub, Mul), the nodata value where the mask is below 0.5
+  (Less, Where), the mask channel dropped (Slice): the output is ``(m, data_channels)``.
 
 Without ``onnx`` and ``onnxruntime`` installed the module imports; using it raises
 :class:`~wavetex.encoder.errors.InputError`.
@@ -23,6 +26,7 @@ Without ``onnx`` and ``onnxruntime`` installed the module imports; using it rais
 from __future__ import annotations
 
 import importlib.util
+import math
 from itertools import product
 from pathlib import Path
 from typing import Any
@@ -154,10 +158,33 @@ def build_model(m: Manifest, level: int, filter: Filter = "nearest", source: str
         inverse = np.eye(chans, dtype=np.float32)
         inverse[:3, :3] = OPPONENT_INVERSE
         value = g.op("MatMul", value, g.const(inverse.T, "float32"))
+    value = _to_output(g, m, value)
     g.nodes.append(h.make_node("Identity", [value], ["values"]))
-    output = h.make_tensor_value_info("values", 1, ["m", chans])
+    output = h.make_tensor_value_info("values", 1, ["m", m.data_channels])
     graph = h.make_graph(g.nodes, f"wavetex_L{level}_{filter}", inputs, [output], g.inits)
     return h.make_model(graph, opset_imports=[h.make_opsetid("", OPSET)], producer_name="wavetex")
+
+
+def _to_output(g: _Builder, m: Manifest, value: str) -> str:
+    """``(M, C)`` walked values (after the color inverse) -> ``(M, data_channels)`` in
+    source units: ``(exp(y + ln s) - exp(ln s - y)) / 2`` on the data channels for asinh,
+    the nodata value where the mask channel is below 0.5, the mask dropped."""
+    if m.nodata is None and m.transform["type"] == "none":
+        return value
+    data = value
+    if m.mask_channel is not None:
+        data = g.op("Slice", value, g.i64([0]), g.i64([m.data_channels]), g.i64([1]))
+    if m.transform["type"] == "asinh":
+        log_scale = g.const(np.float32(math.log(m.transform["scale"])), "float32")
+        up = g.op("Exp", g.op("Add", data, log_scale))
+        down = g.op("Exp", g.op("Sub", log_scale, data))
+        data = g.op("Mul", g.op("Sub", up, down), g.const(0.5, "float32"))
+    if m.mask_channel is not None:
+        k = m.mask_channel
+        mask = g.op("Slice", value, g.i64([k]), g.i64([k + 1]), g.i64([1]))
+        void = g.op("Less", mask, g.const(0.5, "float32"))  # (M, 1), broadcast over channels
+        data = g.op("Where", void, g.const(m.nodata_value, "float32"), data)
+    return data
 
 
 def _walk(g: _Builder, m: Manifest, level: int, texels: str, inputs: list[Any]) -> str:
@@ -302,7 +329,7 @@ class OnnxDecoder:
         feeds = self._feeds(level)
         wanted = {i.name for i in session.get_inputs()}
         feeds = {k: v for k, v in feeds.items() if k in wanted}
-        out = np.empty((coords.shape[0], self.manifest.channels), np.float32)
+        out = np.empty((coords.shape[0], self.manifest.data_channels), np.float32)
         for lo in range(0, coords.shape[0], CHUNK):
             feeds[source] = coords[lo : lo + CHUNK]
             out[lo : lo + CHUNK] = session.run(["values"], feeds)[0]

@@ -151,7 +151,21 @@ ENCODE_OPTIONS: tuple[OptionSpec, ...] = (
         name="nonfinite",
         type=float,
         metavar="VALUE",
-        help="replace NaN/Inf with VALUE (default: refuse them)",
+        help="replace NaN/Inf with VALUE (default: they are nodata, decoded as NaN)",
+    ),
+    OptionSpec(
+        name="nodata",
+        type=float,
+        metavar="V",
+        help="samples equal to V carry no value: not in the error, filled, decoded as V",
+        reader=True,  # the Dataset's nodata (SRTM: -32768), which encode_dataset applies
+    ),
+    OptionSpec(
+        name="transform",
+        type=str,
+        default="auto",
+        choices=("auto", "none", "asinh"),
+        help="value domain (auto: asinh for BRDFs and float images, relative error)",
     ),
     OptionSpec(
         name="shape",

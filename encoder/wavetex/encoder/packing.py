@@ -15,7 +15,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from wavetex.encoder.haar import child_positions
-from wavetex.encoder.selection import Pyramid, Selector
+from wavetex.encoder.selection import Pyramid, Selector, keep_threshold
 from wavetex.encoder.tree import Layout, plan_layout
 
 
@@ -39,7 +39,7 @@ def pack_tree(
     dims, h = pyr.dims, pyr.levels
     z = 1 << dims
     k_count = ((1 << dims) - 1) * pyr.channels
-    t = np.float32(threshold)
+    t = keep_threshold(threshold)
 
     coeff_parts = [np.zeros((z, k_count), np.float32)]
     child_parts = [np.zeros(z, bool)]

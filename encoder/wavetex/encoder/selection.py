@@ -22,6 +22,13 @@ however tiny (subnormal) it is. Threshold 0, and lossless mode, keep every such 
 
 Channel classes: *full* channels keep details down to the finest level; *short* channels
 (opponent-color chroma) stop ``chroma_cut`` levels earlier, their finer details always dropped.
+
+Kept at every threshold: a key in the top histogram bin (``KEEP_EDGE``, about 3.39e38, and
+above) is stored whatever ``T`` is, infinity included (:func:`keep_threshold`). Node norms
+clipped to float32's largest value land there, and so do *forced* groups: with nodata, each
+group holding a nonzero detail of the validity mask (:func:`mask_groups`) gets the key
+``F32_MAX``, so the decoded mask is the source's validity at every threshold and target
+(the mask channel itself weighs 0 in the error).
 """
 
 from __future__ import annotations
@@ -104,6 +111,27 @@ def _block_reduce(x: NDArray, dims: int, op: Callable) -> NDArray:
 F32_MAX = float(np.finfo(np.float32).max)
 F32_TINY = np.float32(2.0**-149)  # the smallest positive float32
 BAND_NODES = 1 << 16  # nodes per band of measure_norms: float64 temporaries stay small
+# the lowest float32 of F32_MAX's histogram bin (Selector.BIN_SHIFT = 15): keys from here up
+# are kept at every threshold (module docstring)
+KEEP_EDGE = float(np.array((0x7F7FFFFF >> 15) << 15, np.uint32).view(np.float32))
+
+
+def keep_threshold(threshold: float) -> np.float32:
+    """The float32 threshold a group's key is compared with: ``threshold``, at most
+    ``KEEP_EDGE`` (so forced and clipped groups stay at ``T = inf``)."""
+    return np.float32(min(float(threshold), KEEP_EDGE))
+
+
+def mask_groups(pyr: Pyramid, channel: int) -> list[NDArray[np.bool_]]:
+    """Per parent level ``L < h - 1``: ``(*S[L])`` bool, the groups (children at ``L + 1``)
+    holding a nonzero detail of channel ``channel`` (the validity mask)."""
+    d = (1 << pyr.dims) - 1
+    out = []
+    for level in range(pyr.levels - 1):
+        slots = pyr.details[level + 1][..., channel * d : (channel + 1) * d]
+        nonzero = np.any(slots != 0, axis=-1)
+        out.append(_block_reduce(nonzero, pyr.dims, np.any))
+    return out
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -216,7 +244,14 @@ class Selector:
     BIN_SHIFT = 15
     BINS = (0x7F800000 >> BIN_SHIFT) + 1  # positive finite float32 bit patterns
 
-    def __init__(self, norms: Norms, dims: int, chroma_cut: int = 0) -> None:
+    def __init__(
+        self,
+        norms: Norms,
+        dims: int,
+        chroma_cut: int = 0,
+        forced: Sequence[NDArray[np.bool_]] | None = None,
+    ) -> None:
+        """``forced``: per parent level, groups kept at every threshold (module docstring)."""
         h = len(norms.full)
         z = 1 << dims
         self.levels, self.dims, self.chroma_cut = h, dims, chroma_cut
@@ -242,10 +277,11 @@ class Selector:
             if lv + 1 < h - chroma_cut:
                 child = np.hypot(child, norms.short[lv + 1])
             weight[lv] = group_weights(child, dims)
+            own = weight[lv]
+            if forced is not None:
+                own = np.where(forced[lv], np.float32(F32_MAX), own)
             self.key[lv] = (
-                weight[lv]
-                if below is None
-                else np.maximum(weight[lv], _block_reduce(below, dims, np.max))
+                own if below is None else np.maximum(own, _block_reduce(below, dims, np.max))
             )
             below = self.key[lv]
         if h:
@@ -276,18 +312,19 @@ class Selector:
         ]
 
     def _edge(self, threshold: float) -> int | None:
-        """Index i with candidates[i] == threshold (E for inf), or None for other values."""
-        if threshold == math.inf:
-            return self.candidates.size
+        """Index i with candidates[i] == threshold (E: nothing stored, as inf where no key
+        reaches ``KEEP_EDGE``), or None for other values."""
         if threshold == 0:
             return 0
-        i = int(np.searchsorted(self.candidates, np.float32(threshold)))
-        exact = i < self.candidates.size and self.candidates[i] == np.float32(threshold)
-        return i if exact else None
+        t = keep_threshold(threshold)
+        i = int(np.searchsorted(self.candidates, t))
+        if i < self.candidates.size and self.candidates[i] == t:
+            return i
+        return self.candidates.size if float(t) == KEEP_EDGE else None
 
     def _stored_mask(self, level: int, threshold: float) -> NDArray[np.bool_]:
         k = self.key[level]
-        return (k >= np.float32(threshold)) & (k > 0)
+        return (k >= keep_threshold(threshold)) & (k > 0)
 
     def groups(self, base_levels: int, threshold: float) -> list[int]:
         """Stored groups for parents at levels ``base_levels .. h-2``."""

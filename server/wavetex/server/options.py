@@ -40,6 +40,8 @@ class EncodeRequest:
     base_levels: int | Literal["auto"] = "auto"
     max_width: int = DEFAULT_MAX_WIDTH
     nonfinite: float | None = None
+    nodata: float | None = None
+    transform: Literal["auto", "none", "asinh"] = "auto"
     shape: tuple[int, ...] | None = None
     dtype: str | None = None
     channels_last: bool = False

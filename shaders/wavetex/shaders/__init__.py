@@ -1,4 +1,4 @@
-"""wavetex.shaders: the GLSL sampler of ``.wct`` containers (format version 2).
+"""wavetex.shaders: the GLSL sampler of ``.wct`` containers (format version 3).
 
 ``sampler_source(manifest)`` returns GLSL that defines ``vec4 wt_sample(WT_VEC uv)`` and
 ``vec4 wt_sample_lod(WT_VEC uv, int level)`` for that container: the ``#version`` line, a
@@ -12,6 +12,11 @@ valid extent. Uniforms to set (all prefixed ``wt_``):
   (u8); ``wt_children``: the ``children`` blob, ``usampler2D`` (RG32UI). All texelFetch'ed.
 - ``wt_scales``: ``vec4[node levels * textures]`` from :func:`scale_uniform` (f16, u8).
 
+``wt_sample*`` return the data channels in source units (the value transform's inverse
+applied, ``WT_ASINH`` and ``WT_LOG_SCALE``); with nodata the mask channel comes back raw in
+component ``WT_MASK_CHANNEL`` (-1 without nodata) and ``bool wt_valid(vec4 v)`` tells a
+void sample (mask < 0.5). ``WT_DATA_CHANNELS`` counts the data channels.
+
 The facts of the format come from the encoder's format layer, not from this text: the
 child word size (``WT_WORD_BITS``, :data:`wavetex.encoder.tree.WORD_BITS`), the first
 group (:attr:`~wavetex.encoder.container.Manifest.first_group`) and the opponent inverse
@@ -21,6 +26,7 @@ itself is written here independently of the numpy and ONNX decoders.
 
 from __future__ import annotations
 
+import math
 from importlib.resources import files
 
 import numpy as np
@@ -59,6 +65,10 @@ def defines(
     return {
         "WT_DIMS": str(m.dims),
         "WT_CHANNELS": str(m.channels),
+        "WT_DATA_CHANNELS": str(m.data_channels),
+        "WT_MASK_CHANNEL": str(-1 if m.mask_channel is None else m.mask_channel),
+        "WT_ASINH": str(int(m.transform["type"] == "asinh")),
+        "WT_LOG_SCALE": _float(_log_scale(m)),
         "WT_LEVELS": str(m.levels),
         "WT_MAX_LEVEL": str(m.levels if max_level is None else max_level),
         "WT_BASE_LEVELS": str(m.base_levels),
@@ -78,6 +88,19 @@ def defines(
         "WT_LINEAR": str(int(filter == "linear")),
         **({} if early_exit else {"WT_NO_EARLY_EXIT": "1"}),
     }
+
+
+def _log_scale(m: Manifest) -> float:
+    """``ln s`` of an asinh transform, rounded to float32 as every decoder uses it (0 else)."""
+    if m.transform["type"] != "asinh":
+        return 0.0
+    return float(np.float32(math.log(m.transform["scale"])))
+
+
+def _float(value: float) -> str:
+    """A GLSL float literal that parses back to ``value`` (a float32) exactly."""
+    text = repr(float(value))
+    return text if any(c in text for c in ".e") else text + ".0"
 
 
 def _mat3(matrix: NDArray[np.float32]) -> str:

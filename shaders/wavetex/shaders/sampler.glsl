@@ -1,4 +1,4 @@
-// wavetex sampler, container format version 2 (docs/format.md).
+// wavetex sampler, container format version 3 (docs/format.md).
 //
 //   vec4 wt_sample(WT_VEC uv)                 the finest level, filter WT_LINEAR
 //   vec4 wt_sample_lod(WT_VEC uv, int level)  level 0..WT_LEVELS (clamped)
@@ -6,6 +6,15 @@
 //   int wt_auto_level(WT_VEC uv)              the finest level with at most one texel per
 //                                             pixel, from screen-space derivatives (mipmaps
 //                                             for free), at most WT_MAX_LEVEL (the uploaded)
+//   bool wt_valid(vec4 v)                     false where a sample is void (nodata): the
+//                                             mask component v[WT_MASK_CHANNEL] < 0.5;
+//                                             always true without nodata (WT_MASK_CHANNEL -1)
+//
+// The wt_sample* functions return the data components (.x .. WT_DATA_CHANNELS - 1) in
+// source units: the color inverse, then the value transform's inverse (WT_ASINH: x =
+// (exp(y + WT_LOG_SCALE) - exp(WT_LOG_SCALE - y)) / 2, WT_LOG_SCALE = ln s). The mask
+// component is left as walked (1 valid, 0 void, blended by the linear filter): test it
+// with wt_valid. The linear filter blends in the coded domain, before the inverse.
 //
 // WT_NO_EARLY_EXIT (defined before this text) makes the walk go on through the zero group
 // (which adds 0) instead of stopping at a node without children: the same values, for
@@ -173,6 +182,26 @@ vec4 wt_texel(ivec4 t, int level) {
     return wt_base_texel(level, t);
 }
 
+// The walked (coded) value -> source units on the data components (see the header).
+vec4 wt_to_output(vec4 value) {
+#if WT_OPPONENT
+    value.xyz = WT_OPPONENT_INVERSE * value.xyz;
+#endif
+#if WT_ASINH
+    vec4 x = 0.5 * (exp(value + WT_LOG_SCALE) - exp(WT_LOG_SCALE - value));
+    value = mix(value, x, lessThan(ivec4(0, 1, 2, 3), ivec4(WT_DATA_CHANNELS)));
+#endif
+    return value;
+}
+
+bool wt_valid(vec4 v) {
+#if WT_MASK_CHANNEL >= 0
+    return v[WT_MASK_CHANNEL] >= 0.5;
+#else
+    return true;
+#endif
+}
+
 vec4 wt_sample_lod(WT_VEC uv, int level) {
     level = clamp(level, 0, WT_LEVELS);
     ivec4 size = wt_size(level);
@@ -191,10 +220,7 @@ vec4 wt_sample_lod(WT_VEC uv, int level) {
 #else
     vec4 value = wt_texel(clamp(ivec4(floor(t)), ivec4(0), size - 1), level);
 #endif
-#if WT_OPPONENT
-    value.xyz = WT_OPPONENT_INVERSE * value.xyz;
-#endif
-    return value;
+    return wt_to_output(value);
 }
 
 vec4 wt_sample(WT_VEC uv) {
