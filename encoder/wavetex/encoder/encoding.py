@@ -40,11 +40,19 @@ from wavetex.encoder.container import (
     write_container,
 )
 from wavetex.encoder.decoder import iter_bands
-from wavetex.encoder.errors import InputError, NonFiniteError, TargetError
+from wavetex.encoder.errors import InputError, TargetError
 from wavetex.encoder.haar import MAX_CHANNELS, check_range, check_shape
-from wavetex.encoder.metrics import measure_error, peak_value
+from wavetex.encoder.metrics import describe_values, measure_error, metric_name, peak_from_range
+from wavetex.encoder.nodata import fill_nodata, valid_mask
 from wavetex.encoder.packing import Tree, pack_tree
-from wavetex.encoder.selection import Pyramid, Selector, build_pyramid, measure_norms
+from wavetex.encoder.selection import (
+    Pyramid,
+    Selector,
+    build_pyramid,
+    mask_groups,
+    measure_norms,
+)
+from wavetex.encoder.transform import IDENTITY, default_scale, forward
 from wavetex.encoder.tree import Layout, children_words, plan_layout, word_range
 from wavetex.encoder.vocabulary import DEFAULT_MAX_WIDTH
 
@@ -57,7 +65,8 @@ MAX_3D_TEXTURE = 2048  # GL_MAX_3D_TEXTURE_SIZE of common drivers (Mesa llvmpipe
 
 @dataclass(frozen=True, kw_only=True)
 class EncodeOptions:
-    """How to encode. Leave all targets unset for the default, ``target_psnr=40``."""
+    """How to encode. Leave all targets unset for the default: a PSNR target per class of
+    data (:data:`DEFAULT_PSNR`)."""
 
     lossless: bool = False
     threshold: float | None = None
@@ -67,7 +76,10 @@ class EncodeOptions:
     base_levels: int | Literal["auto"] = "auto"
     color: ColorTransform | Literal["auto"] = "auto"  # auto: opponent for 3-4 channels, lossy
     max_width: int = DEFAULT_MAX_WIDTH
-    nonfinite: float | None = None  # None: refuse NaN/Inf; a number: replace them with it
+    nonfinite: float | None = None  # None: NaN/Inf are nodata; a number: replace them with it
+    nodata: float | None = None  # samples equal to this (in every channel) carry no value
+    # the value transform: auto is asinh for BRDFs and float images, none otherwise
+    transform: Literal["auto", "none", "asinh"] = "auto"
 
     def mode(self) -> tuple[str, float]:
         given = {
@@ -86,6 +98,33 @@ class EncodeOptions:
         if not math.isfinite(value) or value < 0 or (mode != "threshold" and value == 0):
             raise TargetError(f"{mode} target {value} is not a positive finite number")
         return mode, float(value)
+
+
+# The default PSNR target (dB, in the metric of wavetex.encoder.metrics) of each class of
+# data, chosen by measurement: the numpy decode at the finest level, display-mapped
+# (wavetex.encoder.display), against the source's, SSIM of the Rec.601 luma of the 8-bit
+# images (README, "The command"; the figures in the comments).
+DEFAULT_PSNR: dict[str, float] = {
+    "photo": 44.0,  # aerial JPEG: 40 dB SSIM 0.946, 44 dB 0.983 (ratio 4.6)
+    "elevation": 50.0,  # SRTM N37W118 (peak: valid range): 45 dB 0.959, 50 dB 0.985 (ratio 10)
+    "volume": 55.0,  # CT uint16, 12 bits: 50 dB 0.957, 55 dB 0.991 (ratio 2.4)
+    "hdr": 55.0,  # EXR, asinh domain: GoldenGate 50 dB 0.974, 55 dB 0.986 (ratio 4.4)
+    "brdf": 50.0,  # MERL, asinh domain: 54 dB 0.9995 smooth, 45 dB 0.9965 faint rings
+    "array": 50.0,  # no display to judge by: as elevation data
+}
+LOW_RATIO = 2.0  # below this the default target says so (stats "note", ``wavetex info``)
+
+
+def default_class(kind: str, metric: str) -> str:
+    """The class of :data:`DEFAULT_PSNR` a dataset belongs to: photographs (PSNR against
+    the type maximum), HDR images (images coded in the log domain), BRDFs, volumes, other
+    images (elevations, single-channel or integer data that does not span its type) and
+    arrays."""
+    if kind == "image":
+        if metric == "psnr-type-max":
+            return "photo"
+        return "hdr" if metric == "psnr-log-domain" else "elevation"
+    return kind if kind in ("brdf", "volume") else "array"
 
 
 @dataclass(frozen=True)
@@ -111,9 +150,13 @@ class _Meta:
     extra: dict[str, Any] = field(default_factory=dict)
 
 
-def _prepare(data: NDArray, options: EncodeOptions) -> tuple[NDArray, dict[str, Any]]:
-    """Validate ``data``, refusing or replacing NaN/Inf; it stays in its dtype (bands are
-    converted to float32 as the transform reads them)."""
+def _prepare(
+    data: NDArray, options: EncodeOptions
+) -> tuple[NDArray, dict[str, Any], NDArray[np.bool_] | None]:
+    """Validate ``data``: ``(source, notes, valid)``. The source stays in its dtype (bands
+    are converted to float32 as the transform reads them); NaN/Inf are replaced by
+    ``options.nonfinite`` when given, else they are nodata, as are samples equal to
+    ``options.nodata``; ``valid`` ``(*shape,)`` marks the samples that count (None: all)."""
     if data.ndim < 2:
         raise InputError(f"array of shape {data.shape}: expected (*spatial, channels)")
     check_shape(data.shape[:-1])
@@ -126,28 +169,64 @@ def _prepare(data: NDArray, options: EncodeOptions) -> tuple[NDArray, dict[str, 
         raise InputError(f"unsupported dtype {data.dtype}")
     if np.issubdtype(data.dtype, np.complexfloating):
         raise InputError("complex data is not supported")
+    if options.nodata is not None and not math.isfinite(options.nodata):
+        raise InputError(f"nodata {options.nodata} is not finite (NaN/Inf are nodata already)")
     notes: dict[str, Any] = {}
+    values = data.astype(np.uint8) if data.dtype == np.bool_ else data
     if np.issubdtype(data.dtype, np.floating):
-        values = data
         # min and max are NaN or infinite exactly when a NaN or Inf is present, so the
         # full-size mask is only built for data that has them
         lo, hi = float(np.min(data)), float(np.max(data))
-        if not (math.isfinite(lo) and math.isfinite(hi)):
+        if not (math.isfinite(lo) and math.isfinite(hi)) and options.nonfinite is not None:
             bad = ~np.isfinite(data)
-            count = int(bad.sum())
-            if options.nonfinite is None:
-                *first, channel = (int(i) for i in np.argwhere(bad)[0])
-                raise NonFiniteError(
-                    f"{count} NaN/Inf values, the first at index {tuple(first)} channel "
-                    f"{channel}; replace them with --nonfinite VALUE"
-                )
             values = data.astype(np.float32)
             values[bad] = np.float32(options.nonfinite)
-            notes["nonfinite_replaced"] = count
+            notes["nonfinite_replaced"] = int(bad.sum())
+    valid: NDArray[np.bool_] | None = None
+    nonfinite = np.issubdtype(values.dtype, np.floating) and not bool(
+        np.isfinite(np.min(values)) and np.isfinite(np.max(values))
+    )
+    if nonfinite or options.nodata is not None:
+        valid = valid_mask(values, options.nodata)
+        if valid.all():
+            valid = None
+    if valid is not None:
+        notes["void_samples"] = int(valid.size - np.count_nonzero(valid))
+        if values.shape[-1] == MAX_CHANNELS:
+            raise InputError(
+                f"{notes['void_samples']} void samples in {MAX_CHANNELS}-channel data: the "
+                f"validity mask needs a channel of its own; drop a channel or fill the voids"
+            )
+    if np.issubdtype(values.dtype, np.floating):
+        if valid is None:
             lo, hi = float(np.min(values)), float(np.max(values))
+        elif valid.any():
+            kept = values[valid]
+            lo, hi = float(np.min(kept)), float(np.max(kept))
+        else:
+            lo = hi = 0.0
         check_range(lo, hi)  # also refuses float64 beyond float32's range
-        return values, notes
-    return (data.astype(np.uint8) if data.dtype == np.bool_ else data), notes
+    return values, notes, valid
+
+
+def _value_transform(
+    options: EncodeOptions,
+    kind: Kind,
+    source: NDArray,
+    source_dtype: np.dtype,
+    valid: NDArray[np.bool_] | None,
+) -> dict[str, Any]:
+    """The manifest's ``transform``: asinh with the default scale for ``transform="asinh"``
+    and, under ``"auto"``, for BRDFs and float images; none otherwise."""
+    chosen = options.transform
+    if chosen == "auto":
+        floating = np.issubdtype(source_dtype, np.floating)
+        chosen = "asinh" if kind == "brdf" or (kind == "image" and floating) else "none"
+    if chosen == "none":
+        return dict(IDENTITY)
+    if chosen != "asinh":
+        raise InputError(f"unknown transform {chosen!r}: use auto, none or asinh")
+    return {"type": "asinh", "scale": default_scale(source, valid)}
 
 
 CHROMA_CUTS = (0, 1, 2, 3)  # how many finest levels may drop chroma detail
@@ -299,7 +378,10 @@ def texture_plan(
 class _Resolved:
     """What the options mean for this data: the selection mode and its target, the
     quantization and color transform, the validated source ``(*shape, C)`` in its dtype,
-    and the peak its PSNR is measured against."""
+    the samples that count (``valid`` ``(*shape,)``, None: all) and the value transform,
+    the peak its PSNR is measured against and what that PSNR is (``metric``), the valid
+    values' statistics (:func:`wavetex.encoder.metrics.describe_values`), and the default
+    class whose PSNR is the target (None when the user gave a target)."""
 
     mode: str
     value: float
@@ -309,11 +391,19 @@ class _Resolved:
     source_dtype: np.dtype
     peak: float
     notes: dict[str, Any]
+    metric: str = "psnr-valid-range"
+    values: dict[str, Any] = field(default_factory=dict)
+    default_class: str | None = None
+    valid: NDArray[np.bool_] | None = None
+    transform: dict[str, Any] | None = None
+    nodata: dict[str, Any] | None = None  # the manifest's nodata (None: no void sample)
 
 
-def _resolve(data: NDArray, options: EncodeOptions) -> _Resolved:
-    """Step 1: resolve the "auto" options against ``data`` and validate it."""
+def _resolve(data: NDArray, options: EncodeOptions, kind: Kind = "array") -> _Resolved:
+    """Step 1: resolve the "auto" options against ``data`` and validate it; without a
+    selection option the target is the default PSNR of the data's class."""
     mode, value = options.mode()
+    defaulted = mode == "psnr" and options.target_psnr is None
     quant = options.quant
     if quant == "auto":
         quant = "u8" if np.issubdtype(data.dtype, np.integer) or data.dtype == np.bool_ else "f16"
@@ -321,7 +411,7 @@ def _resolve(data: NDArray, options: EncodeOptions) -> _Resolved:
         quant = "f32"
     if quant not in QUANTS:
         raise InputError(f"unknown quantization {quant!r}: use f32, f16 or u8")
-    source, notes = _prepare(data, options)
+    source, notes, valid = _prepare(data, options)
     channels = source.shape[-1]
     color = options.color
     if color == "auto":
@@ -331,7 +421,15 @@ def _resolve(data: NDArray, options: EncodeOptions) -> _Resolved:
             f"the opponent color transform needs 3 or 4 channels, the data has {channels}"
         )
     source_dtype = np.dtype(np.uint8) if data.dtype == np.bool_ else data.dtype
-    peak = peak_value(source_dtype, data if np.issubdtype(source_dtype, np.integer) else source)
+    transform = _value_transform(options, kind, source, source_dtype, valid)
+    nodata = None if valid is None else {"value": options.nodata}
+    values = describe_values(source, valid)
+    lo, hi = values["range"]
+    peak = peak_from_range(kind, source_dtype, lo, hi, transform)
+    metric = metric_name(kind, source_dtype, hi, transform)
+    cls = default_class(kind, metric) if defaulted else None
+    if cls is not None:
+        value = DEFAULT_PSNR[cls]
     return _Resolved(
         mode=mode,
         value=value,
@@ -341,23 +439,62 @@ def _resolve(data: NDArray, options: EncodeOptions) -> _Resolved:
         source_dtype=source_dtype,
         peak=peak,
         notes=notes,
+        metric=metric,
+        values=values,
+        default_class=cls,
+        valid=valid,
+        transform=transform,
+        nodata=nodata,
     )
 
 
+def _coded(r: _Resolved) -> NDArray[np.float32] | None:
+    """The values the pyramid transforms, in the encoding order of docs/format.md: the
+    value transform, the color transform, the voids filled (pull-push), then the validity
+    mask appended as the last channel; None where there is no transform and no void (the
+    pyramid then converts bands of the source as it reads them, with no full copy)."""
+    if r.transform is None or (r.transform["type"] == "none" and r.valid is None):
+        return None
+    values = r.source if r.valid is None else np.where(r.valid[..., None], r.source, 0)
+    coded = forward(values, r.transform)
+    if r.color == "opponent":
+        coded = to_opponent(coded)
+    if r.valid is None:
+        return coded
+    filled = fill_nodata(coded, r.valid)
+    return np.concatenate([filled, r.valid[..., None].astype(np.float32)], axis=-1)
+
+
 def _transform(r: _Resolved, report: Progress) -> tuple[Pyramid, dict[int, Selector]]:
-    """Step 2: the wavelet pyramid and, per chroma cut, the selector that ranks its groups."""
+    """Step 2: the wavelet pyramid and, per chroma cut, the selector that ranks its groups.
+
+    With nodata the mask channel weighs nothing in the error, and every group holding a
+    nonzero mask detail is kept whatever the threshold (``Selector``'s ``forced``), so the
+    decoded mask at 0.5 is the source's validity exactly."""
     report(0.0, "transform")
+    coded = _coded(r)
 
     def convert(band: NDArray) -> NDArray[np.float32]:
         band = band.astype(np.float32)
         return to_opponent(band) if r.color == "opponent" else band
 
-    pyr = build_pyramid(r.source, convert, lambda f: report(0.35 * f, "transform"))
+    if coded is None:
+        pyr = build_pyramid(r.source, convert, lambda f: report(0.35 * f, "transform"))
+    else:
+        pyr = build_pyramid(
+            coded, lambda b: b.astype(np.float32), lambda f: report(0.35 * f, "transform")
+        )
     channels = r.source.shape[-1]
     weights = OPPONENT_WEIGHTS[:channels] if r.color == "opponent" else (1.0,) * channels
+    forced = None
+    if r.nodata is not None:
+        weights = (*weights, 0.0)
+        forced = mask_groups(pyr, pyr.channels - 1)
     norms = measure_norms(pyr, weights, (1, 2) if r.color == "opponent" else ())
     cuts = CHROMA_CUTS if r.color == "opponent" else (0,)
-    selectors = {cut: Selector(norms, pyr.dims, cut) for cut in cuts if cut <= pyr.levels}
+    selectors = {
+        cut: Selector(norms, pyr.dims, cut, forced=forced) for cut in cuts if cut <= pyr.levels
+    }
     report(0.4, "select")
     return pyr, selectors
 
@@ -392,6 +529,8 @@ def _pack(
         r.color,
         meta=meta,
         source_dtype=r.source_dtype,
+        transform=r.transform,
+        nodata=r.nodata,
         # threshold null: no group below the base is stored
         selection={
             "mode": r.mode,
@@ -413,7 +552,7 @@ def _search(
     """Steps 3 to 5: choose a plan, pack it and measure it by decoding; for a PSNR target,
     again with less dropped while quantization pushed the measured PSNR below it."""
     pyr, selectors = planner.pyr, planner.selectors
-    samples = r.source.size
+    samples = r.values.get("valid_samples", math.prod(r.source.shape[:-1])) * r.source.shape[-1]
     target_sq = (r.peak / 10 ** (r.value / 20)) ** 2 * samples if r.mode == "psnr" else 0.0
     allowed = target_sq
     for attempt in range(8):
@@ -425,7 +564,14 @@ def _search(
             pyr.details.clear()
             pyr.averages.clear()
             selectors.clear()
-        stats = measure_error(r.source, iter_bands(container_from_blobs(manifest, blobs)), r.peak)
+        stats = measure_error(
+            r.source,
+            iter_bands(container_from_blobs(manifest, blobs)),
+            r.peak,
+            valid=r.valid,
+            transform=r.transform,
+            metric=r.metric,
+        )
         if r.mode != "psnr" or stats["psnr"] is None or stats["psnr"] >= r.value:
             break
         # Quantization added error on top of what was dropped: drop less, by measurement;
@@ -434,7 +580,9 @@ def _search(
             bases = [b for b in bases if b > plan.base_levels]
             allowed = target_sq
         else:
-            quant_sq = max(stats["rms"] ** 2 * samples - plan.dropped, 0.0)
+            # in the coded domain, where the pyramid and its dropped energy are
+            coded_rms = stats.get("coded_rms", stats["rms"])
+            quant_sq = max(coded_rms**2 * samples - plan.dropped, 0.0)
             allowed = max((target_sq - quant_sq) * 0.97, 0.0) if attempt < 4 else 0.0
         if not bases:
             break
@@ -447,18 +595,30 @@ def _search(
 
 
 def _size_stats(
-    blobs: dict[str, NDArray], plan: _Plan, source: NDArray, source_bytes: int
+    blobs: dict[str, NDArray], plan: _Plan, r: _Resolved, source_bytes: int
 ) -> dict[str, Any]:
-    """The statistics of the result's size, beside the measured errors."""
+    """The statistics of the result's size and of the source's valid values, beside the
+    measured errors; a default target whose ratio is below :data:`LOW_RATIO` says so."""
     gpu = sum(int(a.nbytes) for a in blobs.values())
-    return {
+    source = r.source
+    stats: dict[str, Any] = {
         "gpu_bytes": gpu,
         "source_bytes": source_bytes,
         "ratio": source_bytes / gpu,
         "bits_per_texel": 8 * gpu / math.prod(source.shape[:-1]),
-        # the cut alone, before quantization
+        # the cut alone, before quantization (in the coded domain with a value transform)
         "predicted_rms": math.sqrt(plan.dropped / source.size),
+        **r.values,
     }
+    if r.default_class is not None:
+        stats["default_target"] = {"class": r.default_class, "psnr": r.value}
+        if stats["ratio"] < LOW_RATIO:
+            stats["note"] = (
+                f"the default target for {r.default_class} data ({r.value:g} dB) compresses "
+                f"this dataset only {stats['ratio']:.2g}x; a lower --target-psnr or a "
+                "--target-ratio trades accuracy for size"
+            )
+    return stats
 
 
 def encode(
@@ -481,7 +641,7 @@ def encode(
     started = time.perf_counter()
     options = options or EncodeOptions()
     report = progress or (lambda fraction, stage: None)
-    r = _resolve(data, options)
+    r = _resolve(data, options, kind)
     dims, channels = r.source.ndim - 1, r.source.shape[-1]
     pyr, selectors = _transform(r, report)
     source_bytes = r.source.size * r.source_dtype.itemsize
@@ -497,7 +657,7 @@ def encode(
         extra={**(extra or {}), **r.notes},
     )
     plan, manifest, blobs, stats = _search(r, planner, bases, meta, options.max_width, report)
-    stats.update(_size_stats(blobs, plan, r.source, source_bytes))
+    stats.update(_size_stats(blobs, plan, r, source_bytes))
     stats["encode_seconds"] = time.perf_counter() - started
     manifest, _ = finalize_manifest(replace(manifest, stats=stats), blobs)
     report(1.0, "done")
@@ -507,7 +667,11 @@ def encode(
 def encode_dataset(
     ds: Dataset, options: EncodeOptions | None = None, progress: Progress | None = None
 ) -> Encoded:
-    """:func:`encode` a :class:`~wavetex.encoder.readers.Dataset` with its metadata."""
+    """:func:`encode` a :class:`~wavetex.encoder.readers.Dataset` with its metadata; the
+    dataset's ``nodata`` (SRTM voids) applies unless ``options`` give one."""
+    options = options or EncodeOptions()
+    if options.nodata is None and ds.nodata is not None:
+        options = replace(options, nodata=ds.nodata)
     return encode(
         ds.data,
         options,
@@ -540,8 +704,11 @@ def _assemble(
     meta: _Meta,
     source_dtype: np.dtype,
     selection: dict[str, Any],
+    transform: dict[str, Any] | None = None,
+    nodata: dict[str, Any] | None = None,
 ) -> tuple[Manifest, dict[str, NDArray]]:
-    """Quantize the packed tree and lay every blob out as its texture."""
+    """Quantize the packed tree and lay every blob out as its texture (with ``nodata``,
+    the pyramid's last channel is the validity mask, named "valid")."""
     layout = tree.layout
     w = layout.width
     textures = texture_plan(pyr, color, len(layout.level_nodes), plan.chroma_cut)
@@ -592,7 +759,7 @@ def _assemble(
         shape=pyr.shape,
         channels=pyr.channels,
         axes=meta.axes,
-        channel_names=meta.channel_names,
+        channel_names=(*meta.channel_names, "valid") if nodata is not None else meta.channel_names,
         source_dtype=np.dtype(source_dtype).name,
         levels=pyr.levels,
         base_levels=plan.base_levels,
@@ -605,6 +772,8 @@ def _assemble(
         coeff_textures=tuple(coeff_textures),
         color_transform=color,
         blobs=specs,
+        transform=dict(transform or IDENTITY),
+        nodata=nodata,
         selection=selection,
         extra=meta.extra,
     )
