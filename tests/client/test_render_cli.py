@@ -15,7 +15,7 @@ from types import ModuleType, SimpleNamespace
 import numpy as np
 import pytest
 
-from wavetex.client.cli import png_peak, render_main, to_png_pixels
+from wavetex.client.cli import quad_pixels, render_main
 from wavetex.client.context import HeadlessContext
 from wavetex.encoder.container import Container
 from wavetex.encoder.decoder import sample
@@ -114,7 +114,7 @@ def test_quad_output_equals_reference(
     want = sample(container, points, level, filter).reshape(got.shape)
     span = float(m.stats["peak"])  # u8: 255 (the data spans about that); float: max - min
     assert float(np.abs(got.astype(np.float64) - want).max()) <= TOLERANCE * span
-    assert np.array_equal(_read_png(png), to_png_pixels(got, png_peak(m)))
+    assert np.array_equal(_read_png(png), quad_pixels(got, m)[0])
     uploaded = level_prefix(m, level).nbytes
     assert f"{width}x{height} level {level}/{m.levels} {filter}," in out
     assert f"uploaded {uploaded} of {full_bytes(m)} bytes" in out
@@ -140,16 +140,53 @@ def test_render_json_is_the_summary_as_one_object(
     assert record["output"] == str(png) and png.is_file()
 
 
-def test_png_mapping():
+def _manifest(kind: str, dtype: str, channels: int, stats: dict, nodata: object = None):
+    return SimpleNamespace(kind=kind, source_dtype=dtype, channels=channels, stats=stats,
+                           nodata=nodata)  # fmt: skip
+
+
+def test_quad_pixels_photo_as_stored():
     image = np.array([[[-1.0, 0.0, 127.4], [127.6, 255.0, 300.0]]], np.float32)
-    assert to_png_pixels(image, 255.0).tolist() == [[[0, 0, 127], [128, 255, 255]]]
-    assert to_png_pixels(image / 255, 1.0).tolist() == [[[0, 0, 127], [128, 255, 255]]]
+    pixels, display = quad_pixels(image, _manifest("image", "uint8", 3, {"range": [0, 255]}))
+    assert pixels.tolist() == [[[0, 0, 127], [128, 255, 255]]]  # RGB: no alpha to keep
+    assert display.mapping == "photo"
 
 
-def test_png_peak(files: SimpleNamespace):
-    assert png_peak(Container.open(files.image).manifest) == 255.0
-    m = Container.open(files.volume).manifest
-    assert png_peak(m) == m.stats["peak"] > 0  # the float data's range
+def test_quad_pixels_data_through_its_window():
+    """An int16 DEM is shown through stats["window"], not divided by 32767; without a
+    window (a container written before), through the range, then the old peak."""
+    image = np.array([[[700.0], [1850.0], [3000.0]]], np.float32)
+    stats = {"range": [605, 3175], "window": [700, 3000], "peak": 2570}
+    pixels, display = quad_pixels(image, _manifest("image", "int16", 1, stats))
+    assert pixels[0, :, 0].tolist() == [0, 128, 255] and pixels.shape == (1, 3, 3)
+    assert display.record() == {"mapping": "window", "window": [700, 3000], "exposure": 1.0,
+                                "srgb": False}  # fmt: skip
+    pixels, _ = quad_pixels(image, _manifest("image", "int16", 1, stats), window=(0, 3000))
+    assert pixels[0, :, 0].tolist() == [60, 157, 255]
+    older = _manifest("image", "int16", 1, {"range": [0, 3000]})
+    assert quad_pixels(image, older)[0][0, :, 0].tolist() == [60, 157, 255]
+    oldest = _manifest("image", "int16", 1, {"peak": 3000})
+    assert quad_pixels(image, oldest)[0][0, :, 0].tolist() == [5, 14, 23]  # / 32767
+
+
+def test_quad_pixels_float_rgba_keeps_alpha_and_gets_srgb():
+    """An RGBA EXR: alpha as stored (not 1/peak), colour times the exposure through sRGB."""
+    image = np.array([[[0.18, 0.18, 0.18, 1.0], [0.0, 1.0, 4.0, 0.5]]], np.float32)
+    m = _manifest("image", "float32", 4, {"range": [0, 4], "peak": 4.0})
+    pixels, display = quad_pixels(image, m, exposure=1.0)
+    assert pixels.tolist() == [[[118, 118, 118, 255], [0, 255, 255, 128]]]
+    assert display.srgb and display.mapping == "exposure"
+    _, auto = quad_pixels(image, m)  # default: the median luminance at 0.18
+    assert 0.18 / auto.exposure == pytest.approx(np.median([0.18, 0.7152 + 4 * 0.0722]))
+
+
+def test_quad_pixels_nodata_is_transparent():
+    """With nodata the readback's last channel is the raw mask (void < 0.5); NaN is void."""
+    image = np.array([[[100.0, 1.0], [200.0, 0.2], [np.nan, 1.0]]], np.float32)
+    m = _manifest("image", "int16", 2, {"window": [100, 200]}, nodata={"value": -32768.0})
+    pixels, _ = quad_pixels(image, m)
+    assert pixels.shape == (1, 3, 4) and pixels[0, :, 3].tolist() == [255, 0, 0]
+    assert pixels[0, 0, :3].tolist() == [0, 0, 0]
 
 
 def _corrupt(source: Path, target: Path, offset: int) -> Path:
@@ -171,6 +208,11 @@ ERRORS = {  # extra arguments (after INPUT -o OUT.png), expected message
     "leading on 2D": (["--leading", "0.5"], "takes no --leading"),
     "width": (["--width", "0"], "--width 0 outside"),
     "camera on quad": (["--camera", "0,0,1"], "takes --region, not --camera"),
+    "slices on quad": (["--slices", "32"], "--slices is for the volume scene only"),
+    "dem on quad": (["--dem", "x.npy"], "--dem is for the terrain scene only"),
+    "window text": (["--window", "1"], "--window '1': expected LO,HI"),
+    "window order": (["--window", "5,1"], "needs finite LO < HI"),
+    "exposure": (["--exposure", "0"], "--exposure 0.0: must be a positive number"),
     "frames": (["--frames", "0"], "--frames 0"),
     "float suffix": (["--float", "{tmp}/out.exr"], "must end in one of .npy"),
 }
@@ -261,11 +303,14 @@ def test_scene_dispatch(
         4,
     )
     assert call.height is None and call.filter is None and call.frames == 3  # scene defaults
+    assert call.window is None and call.exposure is None
     assert (_read_png(png) == 255).all() and _read_png(png).shape == (4, 6, 4)
     assert "terrain 6x4 level 6/6 linear, 2.00 ms/frame, 3.00 M samples/s, uploaded 1000 of" in out
     assert out.rstrip().endswith(", +234 other bytes (meshes)")
-    rc, _, _ = _run(capsys, files.image, "-o", png, "--scene", "volume")
+    rc, _, _ = _run(capsys, files.image, "-o", png, "--scene", "volume", "--window=-1,2.5",
+                    "--exposure", "2")  # fmt: skip
     assert rc == 0 and calls[-1].level is None  # auto: the scene's finest
+    assert calls[-1].window == (-1.0, 2.5) and calls[-1].exposure == 2.0
 
 
 @pytest.mark.parametrize(
@@ -275,6 +320,11 @@ def test_scene_dispatch(
         (["--float", "{tmp}/out.npy"], "--float is for the quad scene only"),
         (["--region", "0,0,1,1"], "--region is for the quad scene only"),
         (["--level", "9"], "--level 9 outside 0..6"),
+        (["--dem", "x.npy"], "--dem is for the terrain scene only"),
+        (["--slices", "8"], "--slices is for the volume scene only"),
+        (["--window", "0,1"], "--window is for the quad, terrain and volume scenes only"),
+        (["--scene", "terrain", "--slices", "8"], "--slices is for the volume scene only"),
+        (["--scene", "volume", "--dem", "x.npy"], "--dem is for the terrain scene only"),
     ],
 )
 def test_scene_errors(

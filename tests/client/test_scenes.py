@@ -16,6 +16,7 @@ from wavetex.client.context import HeadlessContext
 from wavetex.encoder import brdf
 from wavetex.encoder.container import Container
 from wavetex.encoder.decoder import sample
+from wavetex.encoder.display import srgb_decode, srgb_encode
 from wavetex.encoder.encoding import EncodeOptions, encode
 from wavetex.encoder.plan import level_prefix
 from wavetex.encoder.readers import read_dataset
@@ -40,7 +41,8 @@ def image_container() -> Container:
     """A smooth RGB uint8 image (40, 52, 3): ramps and a slow wave."""
     y, x = np.mgrid[0:40, 0:52] / 40.0
     rgb = np.stack([0.2 + 0.6 * x / 1.3, 0.3 + 0.5 * y, 0.5 + 0.3 * np.sin(3 * x + 2 * y)], -1)
-    return encode((rgb * 255).round().astype(np.uint8), EncodeOptions(threshold=1.0)).container()
+    data = (rgb * 255).round().astype(np.uint8)
+    return encode(data, EncodeOptions(threshold=1.0), kind="image").container()
 
 
 @cache
@@ -108,22 +110,24 @@ def test_auto_level_uploads_only_what_a_distant_view_shows(scenes: ModuleType, t
 def test_terrain_centre_pixel(scenes: ModuleType, tmp_path: Path) -> None:
     """The default camera looks at the centre vertex (uv (0.5, 0.5)); at an odd render size
     the centre pixel's ray passes through it. Expected: the reference decoder's sample
-    there / 255 as sRGB albedo (^2.2), times ambient + light * max(n . l, 0), ^(1/2.2)."""
+    there / 255 as sRGB albedo (the sRGB decode), times ambient + light * max(n . l, 0),
+    through the sRGB transfer."""
     dem = bump_dem(tmp_path / "bump.npy")
     width, height = 97, 73
     args = scenes.SceneArgs(width=width, height=height, dem=dem, grid=33, filter="linear")
-    image, _ = scenes.render("terrain", image_container(), args)
+    image, stats = scenes.render("terrain", image_container(), args)
     _, normals, uv, _ = scenes.terrain_mesh(scenes.load_dem(dem), 33, args.relief)
     centre = len(uv) // 2
     np.testing.assert_allclose(uv[centre], (0.5, 0.5))
-    value = sample(image_container(), np.array([[0.5, 0.5]]), filter="linear")[0]
+    point = np.array([[0.5, 0.5]])
+    value = sample(image_container(), point, stats["level"], filter="linear")[0]
     towards, color, intensity = scenes.TERRAIN_LIGHT
     light = np.asarray(towards) / np.linalg.norm(towards)
     lighting = np.asarray(scenes.AMBIENT) + np.asarray(color) * intensity * max(
         float(normals[centre] @ light), 0.0
     )
-    albedo = np.clip(value / 255.0, 0, 1) ** 2.2
-    expected = np.clip(albedo * lighting, 0, 1) ** (1 / 2.2) * 255
+    albedo = srgb_decode(value / 255.0)
+    expected = srgb_encode(albedo * lighting) * 255
     got = image[height // 2, width // 2, :3].astype(float)
     np.testing.assert_allclose(got, expected, atol=TOLERANCE_8BIT)
 

@@ -17,18 +17,27 @@ The other scenes are ``wavetex.client.scenes.render(scene, container, args)``, i
 only for them; it returns ``(H, W, 4)`` uint8 RGBA (row 0 = top), written as the PNG, and
 its statistics (``ms_per_frame``, ``samples_per_second``, ``level``, ``bytes_uploaded``
 and ``texture_bytes``: the container's part of it).
-``args`` carries ``width``, ``height``, ``filter``, ``camera``, ``frames``, ``dem``, ``slices``
-and ``exposure`` as given
+``args`` carries ``width``, ``height``, ``filter``, ``camera``, ``frames``, ``dem``, ``slices``,
+``window`` and ``exposure`` as given
 (None: the scene's default) and ``level`` (None for auto: the finest); its ValueErrors
 (a container the scene does not draw, a bad camera) are user errors.
 
+Flags a scene does not use are refused (one line, exit 2), not ignored: ``--region``,
+``--leading`` and ``--float`` are for quad; ``--camera`` for the 3D scenes; ``--dem`` for
+terrain; ``--slices`` for volume; ``--window LO,HI`` for quad, terrain and volume;
+``--exposure`` for every scene.
+
 Output (quad). ``--float``: the float32 readback ``(H, W, C)``, row 0 = the region's lowest
-y (array axis 0 ascending). PNG: the same rows top to bottom (a 2D image shows as its array
-does), 8 bits per channel, ``round(255 * clip(value / peak, 0, 1))`` with ``peak`` the
-source dtype's maximum for integer sources and the data range (max - min) for float
-sources (the manifest's ``stats.peak``, as PSNR uses it; negative values clip to 0).
+y (array axis 0 ascending), every stored channel (a nodata container's mask last). PNG:
+the same rows top to bottom (a 2D image shows as its array does), 8 bits per channel
+through :mod:`wavetex.encoder.display` (:func:`quad_pixels`): photos as stored, linear float
+images times ``--exposure`` (default: the median luminance at 0.18) through the sRGB
+transfer, other data through ``--window`` (default: the encoder's ``stats["window"]``, the
+0.5-99.5 percentiles of the valid data), grey for one channel. RGB, or RGBA when the data
+has an alpha channel or the view holds nodata samples (alpha 0 there).
 It prints the time per frame (quad: median of ``--frames`` finished draws after one
-warm-up), samples per second, and the bytes uploaded against a full upload of the container.
+warm-up), samples per second, and the bytes uploaded against a full upload of the container;
+``--json`` adds the display mapping used (``display``).
 """
 
 from __future__ import annotations
@@ -48,6 +57,15 @@ from wavetex.client.remote import RemoteContainer
 from wavetex.client.streaming import quad_level, texel_size
 from wavetex.encoder.cli import CommandParser, close_container, open_container, run_command
 from wavetex.encoder.container import Container, Manifest
+from wavetex.encoder.display import (
+    Display,
+    display_for,
+    manifest_nodata,
+    parse_exposure,
+    parse_window,
+    to_pixels,
+    valid_samples,
+)
 from wavetex.encoder.errors import InputError
 from wavetex.encoder.output import atomic_write, check_output, write_image
 from wavetex.encoder.plan import FULL_REGION, Region, View, full_bytes
@@ -60,7 +78,8 @@ MAX_SIZE = 16384
 class Frame(NamedTuple):
     """A rendered frame: ``pixels`` ``(H, W, C)`` uint8 for the PNG (row 0 = top), the
     float32 readback ``(H, W, C)`` (quad only), seconds per frame, samples per second,
-    container bytes uploaded, what was drawn (e.g. the level) and a note for the summary."""
+    container bytes uploaded, what was drawn (e.g. the level), a note for the summary and
+    the display mapping used (JSON)."""
 
     pixels: NDArray[np.uint8]
     image: NDArray[np.float32] | None
@@ -69,6 +88,30 @@ class Frame(NamedTuple):
     uploaded: int
     what: str
     note: str = ""
+    display: dict[str, object] | None = None
+
+
+# the flags only some scenes use (the others: every scene)
+SCENE_FLAGS: dict[str, tuple[str, ...]] = {
+    "region": ("quad",),
+    "leading": ("quad",),
+    "float": ("quad",),
+    "camera": ("terrain", "volume", "brdf"),
+    "dem": ("terrain",),
+    "slices": ("volume",),
+    "window": ("quad", "terrain", "volume"),
+}
+
+
+def check_scene_flags(args: argparse.Namespace) -> None:
+    """Refuse a flag given that ``args.scene`` does not use (:data:`SCENE_FLAGS`)."""
+    for name, scenes in SCENE_FLAGS.items():
+        if getattr(args, name) is None or args.scene in scenes:
+            continue
+        if name == "camera":
+            raise InputError("the quad scene takes --region, not --camera")
+        names = scenes[0] if len(scenes) == 1 else f"{', '.join(scenes[:-1])} and {scenes[-1]}"
+        raise InputError(f"--{name} is for the {names} scene{'s' if len(scenes) > 1 else ''} only")
 
 
 def _floats(text: str, what: str, count: int) -> tuple[float, ...]:
@@ -126,8 +169,6 @@ def _size(
 
 def _render_quad(container: Container, args: argparse.Namespace) -> Frame:
     m = container.manifest
-    if args.camera is not None:
-        raise InputError("the quad scene takes --region, not --camera")
     region, level = _region(args.region), _level(args.level, m)
     leading_count = max(m.dims - 2, 0)
     leading = (0.5,) * leading_count
@@ -154,15 +195,13 @@ def _render_quad(container: Container, args: argparse.Namespace) -> Frame:
     finally:
         context.close()
     median = statistics.median(seconds)
-    pixels = to_png_pixels(image, png_peak(m))
+    pixels, display = quad_pixels(image, m, parse_window(args.window), args.exposure)
     what = f"level {level}/{m.levels} {args.filter or 'nearest'}"
-    return Frame(pixels, image, median, size[0] * size[1] / median, uploaded, what)
+    rate = size[0] * size[1] / median
+    return Frame(pixels, image, median, rate, uploaded, what, display=display.record())
 
 
 def _render_scene(container: Container, args: argparse.Namespace) -> Frame:
-    for name in ("float", "region", "leading"):
-        if getattr(args, name) is not None:
-            raise InputError(f"--{name} is for the quad scene only")
     m = container.manifest
     level = _level(args.level, m)
     try:
@@ -173,7 +212,7 @@ def _render_scene(container: Container, args: argparse.Namespace) -> Frame:
             f" ({type(exc).__name__}: {exc})"
         ) from None
     keys = ("width", "height", "filter", "camera", "frames", "dem", "slices", "exposure")
-    given = {k: getattr(args, k) for k in keys}
+    given = {k: getattr(args, k) for k in keys} | {"window": parse_window(args.window)}
     try:
         pixels, stats = scenes.render(
             args.scene, container, argparse.Namespace(**given, level=level)
@@ -185,21 +224,33 @@ def _render_scene(container: Container, args: argparse.Namespace) -> Frame:
     other = stats["bytes_uploaded"] - uploaded
     note = f", +{other} other bytes (meshes)" if other else ""
     seconds = stats["ms_per_frame"] / 1e3
-    return Frame(pixels, None, seconds, stats["samples_per_second"], uploaded, what, note)
+    rate = stats["samples_per_second"]
+    return Frame(pixels, None, seconds, rate, uploaded, what, note, stats.get("display"))
 
 
-def to_png_pixels(image: NDArray[np.float32], peak: float) -> NDArray[np.uint8]:
-    """``(H, W, C)`` values -> 8-bit: ``round(255 * clip(value / peak, 0, 1))``."""
-    return np.rint(np.clip(image / np.float32(peak), 0.0, 1.0) * 255).astype(np.uint8)
-
-
-def png_peak(m: Manifest) -> float:
-    """What maps to 255: the source dtype's maximum (integer sources), else the data range
-    (``stats.peak``; 1 when absent)."""
-    dtype = np.dtype(m.source_dtype)
-    if np.issubdtype(dtype, np.integer):
-        return float(np.iinfo(dtype).max)
-    return float(m.stats.get("peak") or 1.0)
+def quad_pixels(
+    image: NDArray[np.float32],
+    m: Manifest,
+    window: tuple[float, float] | None = None,
+    exposure: float | None = None,
+) -> tuple[NDArray[np.uint8], Display]:
+    """The quad's readback ``(H, W, C)`` -> the PNG's ``(H, W, 3 or 4)`` uint8 (the same
+    rows: row 0 = array row 0 at the top), through :func:`wavetex.encoder.display.display_for`
+    (module docstring), and the mapping used. With nodata, channel C - 1 is the validity
+    mask (the sampler leaves it raw: void where < 0.5); NaN samples are void too."""
+    has_nodata, _ = manifest_nodata(m)
+    data_channels = m.channels - 1 if has_nodata else m.channels
+    values = image[..., :data_channels]
+    valid = valid_samples(values, None)
+    if has_nodata:
+        valid &= image[..., data_channels] >= 0.5
+    display = display_for(
+        m.kind, m.source_dtype, m.stats, window=window, exposure=exposure,
+        values=values, valid=valid,
+    )  # fmt: skip
+    rgba = to_pixels(values, display, valid)
+    keep_alpha = data_channels == 4 or not valid.all()
+    return (rgba if keep_alpha else np.ascontiguousarray(rgba[..., :3])), display
 
 
 def open_input(text: str) -> Container:
@@ -222,6 +273,7 @@ def render_record(
         "samples_per_second": frame.samples_per_second,
         "bytes_uploaded": frame.uploaded,
         "full_bytes": full,
+        "display": frame.display,
     }
     if isinstance(container, RemoteContainer):
         st = container.stats
@@ -262,7 +314,18 @@ def render_main(argv: Sequence[str]) -> int:
         help="terrain: elevation (SRTM .hgt, .npy, or an image); default: matplotlib's bundled DEM",
     )
     p.add_argument("--slices", type=int, help="volume: view-aligned slices (default 128)")
-    p.add_argument("--exposure", type=float, help="brdf: radiance scale (default 1)")
+    p.add_argument(
+        "--window",
+        metavar="LO,HI",
+        help="quad, terrain, volume: data values shown black (or transparent) to white"
+        " (default: the 0.5-99.5 percentiles of the valid data)",
+    )
+    p.add_argument(
+        "--exposure",
+        type=float,
+        help="every scene: linear radiance scale before the sRGB transfer (float images:"
+        " default the median luminance at 0.18; brdf: 1)",
+    )
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     args = p.parse_args(argv)
 
@@ -271,6 +334,9 @@ def render_main(argv: Sequence[str]) -> int:
             raise InputError(f"unknown scene {args.scene!r} (scenes: {', '.join(SCENES)})")
         if args.frames < 1:
             raise InputError(f"--frames {args.frames} must be >= 1")
+        check_scene_flags(args)
+        parse_window(args.window)
+        parse_exposure(args.exposure)
         for name in ("width", "height"):
             value = getattr(args, name)
             if value is not None and not 1 <= value <= MAX_SIZE:

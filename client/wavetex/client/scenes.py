@@ -6,12 +6,22 @@ the rest of each scene (a floor) is lit by pyrender's own shader. World space: z
 scene's object fits in about [-1, 1]^3; pyrender's cameras look down their -z axis.
 
 - ``terrain``: a DEM (``args.dem``: SRTM ``.hgt``, ``.npy``/``.npz`` array, or an image;
-  default matplotlib's ``jacksboro_fault_dem.npz``) as a grid mesh with exaggerated
-  elevation, textured with a 2D image container (uv over [0, 1], image row 0 = the DEM's
-  row 0 = north = +y), Lambert-lit by a directional light.
+  without one, the container itself when it is elevation data (:func:`is_elevation`:
+  decoded at about ``args.grid`` samples a side), else matplotlib's
+  ``jacksboro_fault_dem.npz``) as a grid mesh with exaggerated elevation, textured with a
+  2D image container (uv over [0, 1], image row 0 = the DEM's row 0 = north = +y),
+  Lambert-lit by a directional light. The colour (:func:`terrain_color`): photos as
+  stored (sRGB), linear float images times the exposure, other data through the window
+  (one channel: the hypsometric tint :data:`TINT`). The default camera sees the whole
+  mesh (:func:`fit_distance`).
 - ``volume``: a 3D container drawn as ``args.slices`` view-aligned quads between the near
   and far depth of its box, back to front, premultiplied alpha, through the transfer
-  function :func:`transfer_function` (``shaders/scene_volume.glsl``).
+  function :func:`transfer_function` (``shaders/scene_volume.glsl``); the window defaults
+  to the encoder's ``stats["window"]`` (0.5-99.5 percentiles of the valid data).
+
+Every scene writes linear radiance times ``args.exposure`` through the sRGB transfer
+(``wt_display``); samples the sampler marks void (``wt_valid``) are left out (volume:
+transparent; terrain: grey).
 - ``brdf``: a sphere shaded per pixel from a BRDF container (``extra["brdf"]``: the 3D
   isotropic (theta_h, theta_d, phi_d) or 4D (theta_h, phi_h, theta_d, phi_d) grid) under a
   point and a directional light: ``f(wi, wo) cos(theta_i) radiance`` per light, with
@@ -45,6 +55,14 @@ from wavetex.client.scene_renderer import Shading, Uniform, WavetexRenderer, sce
 from wavetex.client.textures import Textures, upload
 from wavetex.encoder import brdf
 from wavetex.encoder.container import Container, Manifest
+from wavetex.encoder.decoder import decode
+from wavetex.encoder.display import (
+    Display,
+    display_for,
+    is_photo,
+    manifest_nodata,
+    valid_samples,
+)
 from wavetex.encoder.readers import read_dataset
 from wavetex.encoder.vocabulary import Filter
 from wavetex.shaders import sampler_source
@@ -59,6 +77,16 @@ BRDF_DIRECTIONAL_LIGHT = ((-1.0, -0.7, 0.4), (0.75, 0.85, 1.0), 1.2)
 VOLUME_OPACITY = 0.35  # alpha at v = 1 for slices REFERENCE_SPACING apart
 VOLUME_LOW = (0.55, 0.12, 0.05)  # transfer function color at v = 0
 VOLUME_HIGH = (1.0, 0.93, 0.80)  # ... and at v = 1
+# hypsometric tint of one-channel terrain data, sRGB colours at window fractions 0 .. 1
+TINT = (
+    (0.0, (0.20, 0.42, 0.25)),
+    (0.25, (0.52, 0.66, 0.38)),
+    (0.5, (0.86, 0.80, 0.55)),
+    (0.75, (0.66, 0.50, 0.36)),
+    (1.0, (0.96, 0.96, 0.96)),
+)
+VOID_COLOR = (0.35, 0.35, 0.35)  # terrain samples marked void (sRGB)
+TERRAIN_FIT = 0.9  # the default terrain camera keeps the mesh within this NDC extent
 REFERENCE_SPACING = 1.0 / 64
 AXIS_COMPONENT = {"theta_h": "a.x", "phi_h": "a.y", "theta_d": "a.z", "phi_d": "a.w"}
 DEFAULT_DEM = ("sample_data", "jacksboro_fault_dem.npz")
@@ -106,9 +134,10 @@ class SceneArgs:
     grid: int = 257  # terrain: vertices along the DEM's longer side (odd: a centre vertex)
     relief: float = 0.35  # terrain: elevation range in world units (the width is 2)
     slices: int = 128  # volume
-    window: tuple[float, float] | None = None  # volume: data values mapped to v = 0, 1
-    exposure: float = 1.0  # brdf
-    floor: bool = True  # a pyrender-lit floor under the volume and the sphere
+    # volume, terrain data: the values mapped to 0, 1 (None: stats["window"])
+    window: tuple[float, float] | None = None
+    exposure: float | None = None  # linear radiance scale (None: 1; float images: the key)
+    floor: bool | None = None  # a pyrender-lit floor (None: under the sphere, not the volume)
     frames: int = 1  # timed frames after the first (which compiles and uploads)
 
 
@@ -192,12 +221,6 @@ def view_level(
     return int(
         np.clip(m.levels - max(0, math.ceil(math.log2(r))) if r > 1 else m.levels, 0, m.levels)
     )
-
-
-def _value_scale(m: Manifest) -> float:
-    """1 / the dtype maximum for integer sources (8-bit images: 1/255), else 1."""
-    dtype = np.dtype(m.source_dtype)
-    return 1.0 / float(np.iinfo(dtype).max) if np.issubdtype(dtype, np.integer) else 1.0
 
 
 def _mesh(material: pyrender.Material | None = None, **arrays: NDArray) -> pyrender.Mesh:
@@ -312,13 +335,148 @@ def terrain_mesh(
             uv.astype(np.float32), faces.astype(np.uint32))  # fmt: skip
 
 
+def is_elevation(m: Manifest) -> bool:
+    """Elevation data: a 2D image container with one data channel that is not a photo
+    (:func:`wavetex.encoder.display.is_photo`), e.g. an SRTM tile."""
+    has_nodata, _ = manifest_nodata(m)
+    one = m.channels - int(has_nodata) == 1
+    return (
+        m.kind == "image" and m.dims == 2 and one and not is_photo(m.kind, m.source_dtype, m.stats)
+    )
+
+
+def elevation_level(m: Manifest, grid: int) -> int:
+    """The coarsest level with at least ``grid`` samples along the longer side (or the
+    finest): where the terrain decodes a container's own elevation."""
+    k = max(0, math.floor(math.log2(max(m.shape) / max(grid, 1))))
+    return max(m.levels - k, 0)
+
+
+def container_dem(container: Container, grid: int = 257) -> NDArray[np.float64]:
+    """The elevation ``(rows, cols)`` float64 of an elevation container, decoded by the
+    reference decoder at :func:`elevation_level`; void samples (NaN or the nodata value)
+    become the lowest valid elevation, as in :func:`load_dem`."""
+    m = container.manifest
+    level = elevation_level(m, grid)
+    container.require(level)
+    data = decode(container, level)
+    _, nodata = manifest_nodata(m)
+    values = data[..., 0].astype(np.float64)
+    valid = valid_samples(data[..., :1], nodata)
+    if not valid.any():
+        return np.zeros_like(values)
+    return np.where(valid, values, values[valid].min())
+
+
+def tint(t: NDArray) -> NDArray[np.float64]:
+    """The hypsometric tint :data:`TINT` of window fractions ``t`` (...): sRGB ``(..., 3)``,
+    piecewise linear, clamped (as ``wt_tint`` in GLSL)."""
+    at = [stop for stop, _ in TINT]
+    rgb = np.asarray([c for _, c in TINT])
+    x = np.clip(np.asarray(t, float), 0.0, 1.0)
+    return np.stack([np.interp(x, at, rgb[:, i]) for i in range(3)], axis=-1)
+
+
+def _tint_source() -> str:
+    """GLSL ``vec3 wt_tint(float t)``: :func:`tint` (``TINT`` as constant arrays)."""
+    n = len(TINT)
+    at = ", ".join(_glsl_float(stop) for stop, _ in TINT)
+    rgb = ", ".join(f"vec3({', '.join(_glsl_float(c) for c in col)})" for _, col in TINT)
+    return (
+        f"const float wt_tint_at[{n}] = float[]({at});\n"
+        f"const vec3 wt_tint_rgb[{n}] = vec3[]({rgb});\n"
+        "vec3 wt_tint(float t) {\n"
+        "    t = clamp(t, 0.0, 1.0);\n"
+        f"    for (int i = 1; i < {n}; ++i) {{\n"
+        "        if (t <= wt_tint_at[i]) return mix(wt_tint_rgb[i - 1], wt_tint_rgb[i],"
+        " (t - wt_tint_at[i - 1]) / (wt_tint_at[i] - wt_tint_at[i - 1]));\n"
+        "    }\n"
+        f"    return wt_tint_rgb[{n - 1}];\n"
+        "}\n"
+    )
+
+
+def _preview(container: Container, level: int = 7) -> NDArray[np.float32]:
+    """The data at a coarse level (at most ``level``) in source units: what a default
+    exposure is measured on."""
+    m = container.manifest
+    level = min(level, m.levels)
+    container.require(level)
+    return decode(container, level)
+
+
+def terrain_color(container: Container, a: SceneArgs) -> tuple[int, dict[str, Uniform], Display]:
+    """How the terrain colours its container (``WT_TERRAIN_COLOR``, its uniforms, and the
+    :class:`~wavetex.encoder.display.Display` it follows): 0 photos, albedo = the sRGB
+    decode of ``value / type max``; 1 linear float images, albedo = ``value * exposure``
+    (default: the median luminance at 0.18); 2 other data, ``t = (value - lo) / (hi - lo)``
+    through the window (default ``stats["window"]``), one channel through :func:`tint`,
+    more as an sRGB colour. ``args.exposure`` scales the lit radiance of 0 and 2."""
+    m = container.manifest
+    preview = None
+    if m.kind == "image" and np.issubdtype(np.dtype(m.source_dtype), np.floating):
+        if a.window is None and a.exposure is None and not is_elevation(m):
+            preview = _preview(container)
+    d = display_for(m.kind, m.source_dtype, m.stats, window=a.window, exposure=a.exposure,
+                    values=preview)  # fmt: skip
+    if is_elevation(m) and d.mapping == "exposure":  # a float DEM: through its window
+        d = display_for(m.kind, m.source_dtype, m.stats, window=_window(m))
+    mode = {"photo": 0, "exposure": 1, "window": 2}[d.mapping]
+    scale = d.exposure if mode == 1 else 1.0 / (d.hi - d.lo) if mode == 2 else 1.0 / d.hi
+    uniforms: dict[str, Uniform] = {
+        "wt_value_scale": scale,
+        "wt_window": np.asarray((d.lo, d.hi), float),
+        "wt_exposure": 1.0 if mode == 1 else float(a.exposure or 1.0),
+    }
+    return mode, uniforms, d
+
+
+def _window(m: Manifest) -> tuple[float, float]:
+    lo, hi = m.stats.get("window") or m.stats.get("range") or (0.0, 1.0)
+    return float(lo), float(hi)
+
+
+def fit_distance(
+    points: NDArray, target: NDArray, direction: NDArray, camera: Camera, aspect: float,
+    fit: float = TERRAIN_FIT,
+) -> float:  # fmt: skip
+    """The distance along unit ``direction`` from ``target`` at which a perspective
+    ``camera`` (its ``yfov``, ``up``) looking at ``target`` sees every one of ``points``
+    ``(P, 3)`` within ``fit`` of the frame's half-extent (bisection)."""
+    tan_y = math.tan(math.radians(camera.yfov) / 2)
+
+    def inside(distance: float) -> bool:
+        pose = look_at(target + distance * direction, target, camera.up)
+        local = (points - pose[:3, 3]) @ pose[:3, :3]
+        depth = -local[:, 2]
+        if depth.min() <= 0.05:
+            return False
+        x = np.abs(local[:, 0]) / (depth * tan_y * aspect)
+        y = np.abs(local[:, 1]) / (depth * tan_y)
+        return bool(max(x.max(), y.max()) <= fit)
+
+    lo, hi = 0.1, 2.0
+    while not inside(hi) and hi < 1e3:
+        lo, hi = hi, 2 * hi
+    for _ in range(40):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (lo, mid) if inside(mid) else (mid, hi)
+    return hi
+
+
 def _terrain(container: Container, textures_for: TexturesFor, a: SceneArgs) -> Built:
     m = container.manifest
     if m.dims != 2:
         raise ValueError(f"the terrain scene drapes a 2D image container, not {m.dims}D")
-    positions, normals, uv, faces = terrain_mesh(load_dem(a.dem), a.grid, a.relief)
+    own = a.dem is None and is_elevation(m)
+    dem = container_dem(container, a.grid) if own else load_dem(a.dem)
+    positions, normals, uv, faces = terrain_mesh(dem, a.grid, a.relief)
     centre = positions[len(positions) // 2]
-    default = Camera(eye=tuple(centre + 2.75 * np.array([0.22, -0.76, 0.62])), target=tuple(centre))
+    direction = np.array([0.22, -0.76, 0.62])
+    direction /= np.linalg.norm(direction)
+    distance = fit_distance(positions, centre, direction, Camera(eye=(0, 0, 1)),
+                            a.width / a.height)  # fmt: skip
+    default = Camera(eye=tuple(centre + distance * direction), target=tuple(centre))
     camera = _camera(a.camera, default)
     edges = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
     level = (
@@ -331,11 +489,25 @@ def _terrain(container: Container, textures_for: TexturesFor, a: SceneArgs) -> B
     _light(scene, *TERRAIN_LIGHT)
     mesh = _mesh(positions=positions, normals=normals, texcoord_0=uv, indices=faces)
     scene.add(mesh)
-    uniforms: dict[str, Uniform] = {"wt_level": level, "wt_value_scale": _value_scale(m)}
-    shading = Shading(_fragment(m, a.filter, scene_glsl("scene_terrain.glsl")), textures, uniforms)
+    mode, color_uniforms, display = terrain_color(container, a)
+    uniforms: dict[str, Uniform] = {"wt_level": level, **color_uniforms}
+    head = f"#define WT_TERRAIN_COLOR {mode}\n#define WT_DATA_CHANNELS {_data_channels(m)}\n"
+    head += f"#define WT_VOID_COLOR vec3({', '.join(_glsl_float(c) for c in VOID_COLOR)})\n"
+    fragment = _fragment(m, a.filter, head, _tint_source(), scene_glsl("scene_terrain.glsl"))
+    shading = Shading(fragment, textures, uniforms)
     size = sum(x.nbytes for x in (positions, normals, uv, faces))
     ny = int(np.count_nonzero(uv[:, 0] == 0))
-    return Built(scene, [(mesh, shading)], size, {"grid": [ny, len(uv) // ny]})
+    stats = {
+        "grid": [ny, len(uv) // ny],
+        "elevation": "container" if own else "dem",
+        "display": display.record(),
+    }
+    return Built(scene, [(mesh, shading)], size, stats)
+
+
+def _data_channels(m: Manifest) -> int:
+    has_nodata, _ = manifest_nodata(m)
+    return m.channels - int(has_nodata)
 
 
 # ---- volume ----
@@ -365,22 +537,32 @@ def world_to_texture(box: NDArray) -> NDArray[np.float64]:
 
 def transfer_function(
     values: NDArray, window: tuple[float, float], spacing_ratio: float,
-    opacity: float = VOLUME_OPACITY,
+    opacity: float = VOLUME_OPACITY, exposure: float = 1.0,
 ) -> NDArray[np.float64]:  # fmt: skip
     """The volume transfer function (as ``scene_volume.glsl``): premultiplied RGBA
     ``(..., 4)`` of data ``values`` (...): ``v = clamp((value - lo) / (hi - lo), 0, 1)``,
-    ``alpha = 1 - (1 - opacity v^2) ** spacing_ratio``, color ``mix(VOLUME_LOW,
+    ``alpha = 1 - (1 - opacity v^2) ** spacing_ratio``, color ``exposure * mix(VOLUME_LOW,
     VOLUME_HIGH, v)``; ``spacing_ratio`` = slice spacing / :data:`REFERENCE_SPACING`."""
     lo, hi = window
     v = np.clip((np.asarray(values, float) - lo) / (hi - lo), 0.0, 1.0)[..., None]
     alpha = 1.0 - (1.0 - opacity * v * v) ** spacing_ratio
-    color = np.asarray(VOLUME_LOW) * (1 - v) + np.asarray(VOLUME_HIGH) * v
+    color = (np.asarray(VOLUME_LOW) * (1 - v) + np.asarray(VOLUME_HIGH) * v) * exposure
     return np.concatenate([color * alpha, alpha], axis=-1)
 
 
+def volume_window(container: Container) -> tuple[float, float]:
+    """The transfer function's default window: the encoder's ``stats["window"]`` (the 0.5
+    and 99.5 percentiles of the valid data), else :func:`auto_window`."""
+    window = container.manifest.stats.get("window")
+    if window is not None and float(window[1]) > float(window[0]):
+        return float(window[0]), float(window[1])
+    return auto_window(container)
+
+
 def auto_window(container: Container) -> tuple[float, float]:
-    """A transfer function window from the finest base level (a small box-filtered copy):
-    ``(0.25 hi, hi)``, ``hi`` its 99.5th percentile."""
+    """A transfer function window for containers written without ``stats["window"]``, from
+    the finest base level (a small box-filtered copy): ``(0.25 hi, hi)``, ``hi`` its 99.5th
+    percentile."""
     m = container.manifest
     values = container.base_level(m.base_levels)[..., 0]
     hi = float(np.percentile(values, 99.5)) or 1.0
@@ -444,10 +626,10 @@ def _volume(container: Container, textures_for: TexturesFor, a: SceneArgs) -> Bu
     material = pyrender.MetallicRoughnessMaterial(alphaMode="BLEND", baseColorFactor=(1, 1, 1, 0.5))
     mesh = _mesh(material, positions=positions, indices=faces)
     scene.add(mesh)
-    if a.floor:
+    if a.floor:  # off by default: a floor under a scan looks odd
         corners = np.abs(box).sum(axis=1) / 2
         scene.add(_floor(-float(corners[2]) - 0.02))
-    window = a.window or auto_window(container)
+    window = a.window or volume_window(container)
     uniforms: dict[str, Uniform] = {
         "wt_level": level,
         "wt_world_to_tex": world_to_texture(box),
@@ -456,10 +638,17 @@ def _volume(container: Container, textures_for: TexturesFor, a: SceneArgs) -> Bu
         "wt_spacing_ratio": spacing / REFERENCE_SPACING,
         "wt_low_color": np.asarray(VOLUME_LOW),
         "wt_high_color": np.asarray(VOLUME_HIGH),
+        "wt_exposure": float(a.exposure or 1.0),
     }
     fragment = _fragment(m, a.filter, scene_glsl("scene_volume.glsl"))
     shading = Shading(fragment, textures, uniforms, blend="premultiplied")
-    stats = {"slices": a.slices, "slice_spacing": spacing, "window": [float(w) for w in window]}
+    stats = {
+        "slices": a.slices,
+        "slice_spacing": spacing,
+        "window": [float(w) for w in window],
+        "display": {"mapping": "transfer", "window": [float(w) for w in window],
+                    "exposure": float(a.exposure or 1.0), "srgb": False},
+    }  # fmt: skip
     return Built(scene, [(mesh, shading)], positions.nbytes + faces.nbytes, stats)
 
 
@@ -501,18 +690,21 @@ def _brdf(container: Container, textures_for: TexturesFor, a: SceneArgs) -> Buil
     faces = np.asarray(sphere.faces, np.uint32)
     mesh = _mesh(positions=positions, normals=normals, indices=faces)
     scene.add(mesh)
-    if a.floor:
+    if a.floor is None or a.floor:
         scene.add(_floor(-1.0))
     level = _level(m, a.level)  # table coordinates follow directions, not the screen
     textures = textures_for(level)
     uniforms: dict[str, Uniform] = {
         "wt_level": level,
         "wt_pole": np.array([0.0, 0.0, 1.0]),
-        "wt_exposure": float(a.exposure),
+        "wt_exposure": float(a.exposure or 1.0),
     }
     parts = (brdf_coords_source(info), scene_glsl("scene_brdf.glsl"))
     shading = Shading(_fragment(m, a.filter, *parts), textures, uniforms, samples_per_fragment=2)
-    stats = {"parameterization": info["parameterization"]}
+    stats = {
+        "parameterization": info["parameterization"],
+        "display": {"mapping": "exposure", "exposure": float(a.exposure or 1.0), "srgb": True},
+    }
     return Built(scene, [(mesh, shading)], positions.nbytes * 2 + faces.nbytes, stats)
 
 

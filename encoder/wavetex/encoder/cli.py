@@ -303,20 +303,26 @@ def info_main(argv: Sequence[str]) -> int:
 
 
 def decode_main(argv: Sequence[str]) -> int:
-    """``wavetex decode FILE.wct|URL -o OUT.(npy|png|exr|tif) [--level L]``."""
+    """``wavetex decode FILE.wct|URL -o OUT.(npy|png|exr|tif) [--level L] [--window LO,HI]
+    [--exposure E]``: a PNG of data other than 8/16-bit unsigned (or with --window or
+    --exposure) is 8-bit through the display mapping (``output.png_display``)."""
     p = CommandParser(prog="wavetex decode", description="Decode a .wct container")
     p.add_argument("file", help="a .wct file, or a dataset URL http://HOST/v1/datasets/ID")
     p.add_argument("-o", "--output", required=True, type=Path, help=".npy, .png, .exr or .tif")
     p.add_argument("--level", type=int, help="level to decode (default: finest)")
+    p.add_argument("--window", metavar="LO,HI", help="8-bit .png: data values shown black..white")
+    p.add_argument("--exposure", type=float, help="8-bit .png of float images: radiance scale")
     args = p.parse_args(argv)
 
     def body() -> int:
         import numpy as np
 
         from wavetex.encoder.decoder import decode
-        from wavetex.encoder.output import check_output, write_array
+        from wavetex.encoder.display import parse_exposure, parse_window
+        from wavetex.encoder.output import check_output, png_display, write_array
 
         check_output(args.output, (".npy", ".png", ".exr", ".tif", ".tiff"))
+        window, exposure = parse_window(args.window), parse_exposure(args.exposure)
         container = open_container(args.file)
         try:
             m = container.manifest
@@ -326,7 +332,8 @@ def decode_main(argv: Sequence[str]) -> int:
             data = decode(container, args.level)
         finally:
             close_container(container)
-        write_array(args.output, data, np.dtype(m.source_dtype))
+        display = png_display(args.output, m, data, window, exposure)
+        write_array(args.output, data, np.dtype(m.source_dtype), *display)
         print(f"{args.output}: {'x'.join(map(str, data.shape[:-1]))} x{data.shape[-1]}")
         return 0
 

@@ -11,14 +11,29 @@ import os
 import tempfile
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
 from wavetex.encoder.container import new_file_mode
+from wavetex.encoder.display import (
+    Display,
+    display_for,
+    manifest_nodata,
+    to_pixels,
+    valid_samples,
+)
 from wavetex.encoder.errors import InputError
 
-__all__ = ["atomic_write", "check_output", "write_array", "write_image"]
+__all__ = [
+    "atomic_write",
+    "check_output",
+    "png_display",
+    "png_keeps_values",
+    "write_array",
+    "write_image",
+]
 
 
 def check_output(path: Path, suffixes: tuple[str, ...]) -> None:
@@ -65,10 +80,49 @@ def write_image(path: str, pixels: NDArray) -> None:
         raise InputError(f"{path}: cannot write ({out.geterror() or oiio.geterror()})")
 
 
-def write_array(path: Path, data: NDArray, source_dtype: np.dtype) -> None:
+def png_keeps_values(source_dtype: np.dtype) -> bool:
+    """A PNG holds ``source_dtype`` data as it is (8- and 16-bit unsigned integers); other
+    data is written to PNG through a display mapping (:func:`write_array`)."""
+    return np.dtype(source_dtype) in (np.dtype(np.uint8), np.dtype(np.uint16))
+
+
+def png_display(
+    path: Path,
+    manifest: Any,
+    data: NDArray,
+    window: tuple[float, float] | None = None,
+    exposure: float | None = None,
+) -> tuple[Display | None, NDArray[np.bool_] | None]:
+    """``(display, valid)`` for :func:`write_array` of decoded ``data`` ``(H, W, C)`` of a
+    container with ``manifest``: for a .png of data a PNG does not hold as it is
+    (:func:`png_keeps_values`), or with a ``window`` or ``exposure``, the container's
+    display mapping (:func:`wavetex.encoder.display.display_for`; void samples: NaN or the
+    nodata value); else ``(None, None)``: the values kept."""
+    keep = window is None and exposure is None and png_keeps_values(manifest.source_dtype)
+    if path.suffix.lower() != ".png" or keep or data.ndim != 3:
+        return None, None
+    _, nodata = manifest_nodata(manifest)
+    valid = valid_samples(data, nodata)
+    display = display_for(
+        manifest.kind, manifest.source_dtype, manifest.stats, window=window, exposure=exposure,
+        values=data, valid=valid,
+    )  # fmt: skip
+    return display, valid
+
+
+def write_array(
+    path: Path,
+    data: NDArray,
+    source_dtype: np.dtype,
+    display: Display | None = None,
+    valid: NDArray[np.bool_] | None = None,
+) -> None:
     """Write ``data`` ``(*shape, C)`` float32 atomically: .npy as float32 in the original
     shape (a trailing channel axis of 1 dropped); images (2D only) through OpenImageIO in the
-    source's integer type (rounded, clipped) or as float32."""
+    source's integer type (rounded, clipped) or as float32. A PNG with ``display`` is 8-bit
+    through :func:`wavetex.encoder.display.to_pixels` (RGB, RGBA when the data has alpha or
+    ``valid`` ``(H, W)`` marks void samples, which get alpha 0); without, the data must be
+    8/16-bit unsigned (:func:`png_keeps_values`), kept as it is."""
     suffix = path.suffix.lower()
     if suffix == ".npy":
         array = data[..., 0] if data.shape[-1] == 1 else data
@@ -76,7 +130,13 @@ def write_array(path: Path, data: NDArray, source_dtype: np.dtype) -> None:
         return
     if data.ndim != 3:
         raise InputError(f"{path}: {data.ndim - 1}D data can be decoded to .npy only")
-    if suffix == ".png" and source_dtype not in (np.dtype(np.uint8), np.dtype(np.uint16)):
+    if suffix == ".png" and display is not None:
+        rgba = to_pixels(data, display, valid)
+        keep_alpha = data.shape[-1] == 4 or (valid is not None and not valid.all())
+        pixels = rgba if keep_alpha else np.ascontiguousarray(rgba[..., :3])
+        atomic_write(path, lambda tmp: write_image(tmp, pixels))
+        return
+    if suffix == ".png" and not png_keeps_values(source_dtype):
         raise InputError(
             f"{path}: PNG holds 8/16-bit integers; decode {source_dtype} data to .exr, .tif or .npy"
         )

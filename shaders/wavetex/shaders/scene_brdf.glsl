@@ -2,7 +2,7 @@
 // t = normalize(cross(wt_pole, n)) (along the parallels around wt_pole), b = cross(n, t).
 // Each light adds f(wi, wo) * cos(theta_i) * radiance, f the container's value at
 // wt_brdf_coords(wi, wo) (0 when wi or wo is at or below the horizon, as in the tables);
-// the sum times wt_exposure is displayed like pyrender's shader (clamp, gamma 1/2.2).
+// the sum times wt_exposure is written through the sRGB transfer (wt_display).
 in vec3 frag_normal;
 uniform vec3 wt_pole;
 uniform float wt_exposure;

@@ -49,7 +49,18 @@ vec3 wt_lambert(vec3 n, vec3 p) {
     return sum;
 }
 
-// Linear radiance to the 8-bit framebuffer: clamp, then gamma 1/2.2 (as pyrender's shader).
+// The sRGB transfer (IEC 61966-2-1, as wavetex.encoder.display.srgb_encode) of [0, 1]
+// values, and its inverse (sRGB colours to linear albedo).
+vec3 wt_srgb_encode(vec3 x) {
+    x = clamp(x, 0.0, 1.0);
+    return mix(1.055 * pow(x, vec3(1.0 / 2.4)) - 0.055, 12.92 * x, vec3(lessThanEqual(x, vec3(0.0031308))));
+}
+vec3 wt_srgb_decode(vec3 c) {
+    c = clamp(c, 0.0, 1.0);
+    return mix(pow((c + 0.055) / 1.055, vec3(2.4)), c / 12.92, vec3(lessThanEqual(c, vec3(0.04045))));
+}
+
+// Linear radiance to the 8-bit framebuffer: clamped, through the sRGB transfer.
 vec4 wt_display(vec3 linear) {
-    return vec4(pow(clamp(linear, 0.0, 1.0), vec3(1.0 / 2.2)), 1.0);
+    return vec4(wt_srgb_encode(linear), 1.0);
 }
