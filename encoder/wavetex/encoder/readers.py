@@ -201,10 +201,30 @@ def read_dataset(
     return dataset
 
 
+def reorient(data: NDArray, orientation: int) -> NDArray:
+    """``data`` ``(H, W, C)`` as stored (row 0 = top) -> as displayed under the EXIF
+    ``orientation`` (1-8; as ``oiio.ImageBufAlgo.reorient``): 2 mirrored, 3 turned 180
+    degrees, 4 flipped, 5 transposed, 6 turned 90 degrees clockwise, 7 transversed, 8 turned
+    90 degrees counter-clockwise. Unknown values leave the data as it is."""
+    ops = {
+        2: lambda a: a[:, ::-1],
+        3: lambda a: a[::-1, ::-1],
+        4: lambda a: a[::-1],
+        5: lambda a: a.transpose(1, 0, 2),
+        6: lambda a: a[::-1].transpose(1, 0, 2),
+        7: lambda a: a[::-1, ::-1].transpose(1, 0, 2),
+        8: lambda a: a[:, ::-1].transpose(1, 0, 2),
+    }
+    op = ops.get(orientation)
+    return data if op is None else np.ascontiguousarray(op(data))
+
+
 def _read_image(path: str) -> Dataset:
     """Subimage 0, miplevel 0 through OpenImageIO, native pixel type (half -> float32).
 
-    Colour values are returned as stored: PNG/TIFF alpha stays unassociated.
+    Colour values are returned as stored: PNG/TIFF alpha stays unassociated. The EXIF
+    ``Orientation`` (2-8) is applied (:func:`reorient`), so the array is the image as
+    viewers show it; ``extra["orientation"]`` records the tag it undid.
     """
     config = oiio.ImageSpec()
     config.attribute("oiio:UnassociatedAlpha", 1)  # values as stored, alpha not premultiplied
@@ -222,7 +242,11 @@ def _read_image(path: str) -> Dataset:
     finally:
         inp.close()
     data = np.asarray(pixels).reshape(spec.height, spec.width, spec.nchannels)
-    extra = {"source": Path(path).name, "pixel_format": str(spec.format)}
+    extra: dict[str, Any] = {"source": Path(path).name, "pixel_format": str(spec.format)}
+    orientation = int(spec.get_int_attribute("Orientation", 1))
+    if orientation != 1:
+        data = reorient(data, orientation)
+        extra["orientation"] = orientation
     return _dataset(
         path, data, "image", ("y", "x"), name=_stem(path),
         channel_names=tuple(spec.channelnames), extra=extra,
