@@ -3,8 +3,8 @@
 #   podman build -f deploy/Dockerfile --target server -t wavetex-server CONTEXT
 #   podman build -f deploy/Dockerfile --target client -t wavetex-client CONTEXT
 #
-# CONTEXT holds the project (pyproject.toml, README.md, encoder/, server/, client/,
-# shaders/); deploy/smoke.sh makes one from the checkout. Build arguments:
+# CONTEXT holds the project (pyproject.toml, README.md, encoder/, server/, client/, shaders/,
+# benchmarks/wavetex/); deploy/smoke.sh makes one from the checkout. Build arguments:
 #   BASE  the Debian base (default debian:bookworm-slim; any Debian 12 image with apt)
 #   PIP_CERT  the CA bundle pip trusts (default: the image's own; a build behind a
 #         TLS-inspecting proxy mounts the host's bundle and names it here)

@@ -84,7 +84,7 @@ fi
 
 # 3. the images
 mkdir "$WORK/context"
-git ls-files -co --exclude-standard -- pyproject.toml README.md encoder server client shaders deploy \
+git ls-files -co --exclude-standard -- pyproject.toml README.md encoder server client shaders benchmarks/wavetex deploy \
   | tar -c -T - | tar -x -C "$WORK/context"
 for target in server client; do
   image=$SERVER_IMAGE; [ "$target" = client ] && image=$CLIENT_IMAGE
