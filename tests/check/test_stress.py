@@ -48,7 +48,7 @@ def test_encoder_budget(name: str):
 
 def test_refused_inputs():
     rows = refused_rows()
-    assert {"nan-refused", "beyond-limit-refused", "limit-next-float-refused"} <= {
+    assert {"nan-nodata", "beyond-limit-refused", "limit-next-float-refused"} <= {
         r.case for r in rows
     }
     assert all(r.passed for r in rows), [r.case for r in rows if not r.passed]
@@ -67,7 +67,17 @@ def test_bound_catches_a_wrong_coefficient():
 
 @pytest.mark.gl
 @pytest.mark.parametrize(
-    "name", ["hdr-1e-8..1e8-f32", "offset-1e6-f32", "growth-4d-f32", "spike-f16", "subnormal-f16"]
+    "name",
+    [
+        "hdr-1e-8..1e8-f32",
+        "offset-1e6-f32",
+        "growth-4d-f32",
+        "spike-f16",
+        "subnormal-f16",
+        "asinh-limit-u8",
+        "asinh-tiny-scale-f32",
+        "voids-tile-u8",
+    ],
 )
 def test_glsl_within_the_bound(name: str):
     import wavetex.client  # noqa: F401

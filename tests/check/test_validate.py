@@ -88,6 +88,97 @@ def test_decoders_within_the_bound(name: str, filter: str):
         assert (gap <= 2 * ref.bound).all()
 
 
+def _v3_data(shape: tuple[int, ...], channels: int, voids: float, seed: int = 5) -> np.ndarray:
+    """HDR-like data (10**U(-4, 4)) with a share ``voids`` of NaN samples."""
+    rng = np.random.default_rng(seed)
+    data = (10.0 ** rng.uniform(-4, 4, (*shape, channels))).astype(np.float32)
+    data[rng.random(shape) < voids] = np.nan
+    return data
+
+
+# format version 3: asinh and nodata containers, name: (shape, channels, voids, options)
+V3_CASES = {
+    "2d-asinh-u8": ((37, 53), 1, 0.0, EncodeOptions(threshold=0.0, quant="u8", transform="asinh")),
+    "2d-asinh-voids-f16-opponent": (
+        (37, 53),
+        3,
+        0.2,
+        EncodeOptions(threshold=0.0, quant="f16", color="opponent", transform="asinh"),
+    ),
+    "2d-voids-lossy": ((40, 33), 2, 0.3, EncodeOptions(target_psnr=30.0, transform="none")),
+    "3d-asinh-voids-lossless": ((9, 10, 11), 1, 0.25, EncodeOptions(lossless=True, base_levels=0)),
+    "4d-asinh-voids-u8": (
+        (5, 6, 7, 4),
+        2,
+        0.1,
+        EncodeOptions(threshold=0.0, quant="u8", transform="asinh"),
+    ),
+    "1d-all-void": ((100,), 1, 1.0, EncodeOptions(threshold=0.0, quant="u8", transform="none")),
+}
+
+
+@cache
+def _v3_container(name: str) -> Container:
+    shape, channels, voids, options = V3_CASES[name]
+    return encode(_v3_data(shape, channels, voids), options, kind="image").container()
+
+
+def test_v3_cases_cover_the_transform_and_nodata():
+    ms = {n: _v3_container(n).manifest for n in V3_CASES}
+    assert {m.dims for m in ms.values()} == {1, 2, 3, 4}
+    assert {m.quant for m in ms.values()} == {"f32", "f16", "u8"}
+    assert {m.transform["type"] for m in ms.values()} == {"none", "asinh"}
+    assert ms["2d-asinh-u8"].nodata is None
+    assert all(m.nodata == {"value": None} for n, m in ms.items() if n != "2d-asinh-u8")
+    assert ms["3d-asinh-voids-lossless"].transform["type"] == "asinh"  # auto: a float image
+
+
+@pytest.mark.parametrize("filter", ["nearest", "linear"])
+@pytest.mark.parametrize("name", V3_CASES)
+def test_v3_decoders_within_the_bound(name: str, filter: str):
+    """numpy and ONNX on asinh and nodata containers against the float64 walk within the
+    relative per-point bound (docs/error_budget.md), voids back as NaN alike, at every level."""
+    c = _v3_container(name)
+    m = c.manifest
+    pts = _points(m.dims)
+    for level in sorted({0, m.base_levels, (m.levels + m.base_levels) // 2, m.levels}):
+        check = check_points(c, pts, level, filter)
+        ref = check.reference
+        assert ref.values.shape == (pts.shape[0], m.data_channels)
+        assert ref.bound.max() <= a_priori_bound(m, level, ref.partial, ref.coeff, filter) * (
+            1 + 1e-9
+        )
+        for decoder in ("numpy", "onnx"):
+            worst, ratio = check.worst(decoder)
+            assert ratio <= 1.0, f"{name} {decoder} level {level}: {worst:.3g} ({ratio:.3g})"
+            assert check.values[decoder].shape == ref.values.shape
+        if ref.void is not None:
+            sure = ~ref.ambiguous
+            for decoder in ("numpy", "onnx"):
+                voided = np.isnan(check.values[decoder]).all(axis=1)
+                assert np.array_equal(voided[sure], ref.void[sure]), decoder
+
+
+def test_bound_catches_a_wrong_inverse_or_a_lost_void():
+    """The relative bound sees a 1e-4 relative error of the inverse, and a void decoded as
+    a value (or a value decoded as void) fails outright."""
+    c = _v3_container("2d-asinh-voids-f16-opponent")
+    pts = _points(2)
+    check = check_points(c, pts, decoders=("numpy",))
+    assert check.passed("numpy")
+    values = check.values["numpy"]
+    valid = np.flatnonzero(~check.reference.void)
+    wrong = values.copy()
+    wrong[valid[:5]] *= 1 + 1e-4
+    check.values["numpy"] = wrong
+    assert not check.passed("numpy")
+    for index in (np.flatnonzero(check.reference.void)[0], valid[0]):
+        lost = values.copy()
+        lost[index] = 1.0 if np.isnan(lost[index]).all() else np.nan
+        check.values["numpy"] = lost
+        assert not check.passed("numpy")
+
+
 def test_texels_and_points_agree():
     c = _container("3d-f16-b1")
     m = c.manifest
@@ -227,6 +318,19 @@ def egl() -> None:
 @pytest.mark.parametrize("name", ["1d-u8-b0", "2d-u8-rgba-opponent", "3d-f16-b1", "4d-f32-b0"])
 def test_glsl_within_the_bound(egl: None, name: str, filter: str):
     c = _container(name)
+    m = c.manifest
+    for level in (m.base_levels, m.levels):
+        check = check_render(c, level, filter)
+        for decoder in ("numpy", "onnx", "glsl"):
+            assert check.passed(decoder), f"{name} {decoder} {level}: {check.worst(decoder)}"
+
+
+@pytest.mark.gl
+@pytest.mark.parametrize("filter", ["nearest", "linear"])
+@pytest.mark.parametrize("name", ["2d-asinh-u8", "2d-asinh-voids-f16-opponent", "1d-all-void"])
+def test_v3_glsl_within_the_bound(egl: None, name: str, filter: str):
+    """The GLSL sampler's inverse (wt_sample) and mask (WT_MASK_CHANNEL) against float64."""
+    c = _v3_container(name)
     m = c.manifest
     for level in (m.base_levels, m.levels):
         check = check_render(c, level, filter)

@@ -205,3 +205,117 @@ def test_automatic_level_from_derivatives_is_the_planned_level(quad, size):
         assert np.array_equal(auto, renderer.render(size, level))
     finally:
         renderer.close()
+
+
+# Format version 3: the value transform and nodata. name: (shape, channels, voids, options)
+V3_CASES = {
+    "2d-asinh-u8": ((37, 53), 1, 0.0, EncodeOptions(threshold=0.0, quant="u8", transform="asinh")),
+    "2d-asinh-voids-f16-opponent": (
+        (37, 53),
+        3,
+        0.2,
+        EncodeOptions(threshold=0.0, quant="f16", color="opponent", transform="asinh"),
+    ),
+    "3d-voids-value-f16": (
+        (9, 10, 11),
+        2,
+        0.3,
+        EncodeOptions(threshold=0.0, quant="f16", nodata=-9999.0, transform="none"),
+    ),
+    "4d-asinh-voids-u8": (
+        (5, 6, 7, 4),
+        1,
+        0.1,
+        EncodeOptions(threshold=0.0, quant="u8", base_levels=1, transform="asinh"),
+    ),
+    "1d-all-void": ((300,), 1, 1.0, EncodeOptions(threshold=0.0, quant="u8", nodata=-9999.0)),
+}
+
+
+@cache
+def _v3(name: str) -> tuple[Container, Container]:
+    """The case's container, and the same blobs read as a transform-less, nodata-less
+    container: its samples are the walk's raw (coded) values with the mask channel."""
+    from dataclasses import replace
+
+    from wavetex.encoder.container import container_from_blobs
+
+    shape, channels, voids, options = V3_CASES[name]
+    rng = np.random.default_rng(3)
+    data = (10.0 ** rng.uniform(-3, 3, (*shape, channels))).astype(np.float32)
+    fill = np.nan if options.nodata is None else options.nodata
+    data[rng.random(shape) < voids] = fill
+    enc = encode(data, options)
+    m = enc.manifest
+    names = tuple(f"c{i}" for i in range(m.channels))
+    raw = replace(m, transform={"type": "none"}, nodata=None, channel_names=names)
+    return enc.container(), container_from_blobs(raw, enc.blobs)
+
+
+@pytest.mark.gl
+@pytest.mark.parametrize("filter", FILTERS)
+@pytest.mark.parametrize("name", V3_CASES)
+def test_quad_v3_applies_the_inverse_and_returns_the_mask(quad: ModuleType, name: str, filter: str):
+    """wt_sample returns the data channels in source units (error 1e-5 against
+    decoder.sample relative to |x| + s for asinh, of the order of the float32 exp; 1e-5 of
+    the data range otherwise, as above) and the raw mask in WT_MASK_CHANNEL
+    (1e-6 of the walked mask); drop_mask of it gives decoder.sample's voids exactly, except
+    where the mask itself is within 1e-5 of 0.5 (a linear blend across a void's edge)."""
+    from wavetex.encoder.decoder import drop_mask
+
+    container, raw = _v3(name)
+    m = container.manifest
+    scale = m.transform.get("scale", 1.0)
+    size = _size(m.shape)
+    with quad.QuadRenderer(container, filter) as renderer:
+        for leading in LEADING[m.dims]:
+            points = quad.pixel_points(m.dims, size, leading).reshape(-1, m.dims)
+            for level in range(m.levels + 1):
+                got = renderer.render(size, level, leading).reshape(-1, m.channels)
+                want = sample(container, points, level, filter)
+                walked = sample(raw, points, level, filter)
+                where = f"{name} {filter} level {level} at {leading}"
+                if m.mask_channel is not None:
+                    k = m.mask_channel
+                    assert np.abs(got[:, k] - walked[:, k]).max() <= 1e-6, where
+                    sure = np.abs(walked[:, k] - 0.5) > 1e-5
+                else:
+                    sure = np.ones(points.shape[0], bool)
+                out = drop_mask(m, got)
+                assert np.array_equal(np.isnan(out)[sure], np.isnan(want)[sure]), where
+                both = sure[:, None] & np.isfinite(out) & np.isfinite(want)
+                both &= (out != -9999.0) & (want != -9999.0)
+                if m.transform["type"] == "asinh":
+                    unit = np.abs(want[both]) + scale
+                else:
+                    unit = float(np.ptp(want[both])) if both.any() else 1.0
+                rel = np.abs(out.astype(np.float64) - want)[both] / unit
+                assert rel.max(initial=0) <= 1e-5, f"{where}: {rel.max():.3g}"
+                void = sure[:, None] & (want == -9999.0)
+                assert (out[void] == -9999.0).all(), where
+
+
+@pytest.mark.gl
+def test_v3_glsl_es_300(quad: ModuleType):
+    """The inverse (mix with a bvec4) and wt_valid compile as GLSL ES 3.00 too."""
+    try:
+        es = HeadlessContext(es=True)
+    except GLUnavailable as exc:
+        pytest.skip(f"no OpenGL ES 3 context: {exc}")
+    try:
+        container, _ = _v3("2d-asinh-voids-f16-opponent")
+        m = container.manifest
+        size = _size(m.shape)
+        points = quad.pixel_points(m.dims, size).reshape(-1, m.dims)
+        with quad.QuadRenderer(container, "nearest", "300 es") as renderer:
+            got = renderer.render(size).reshape(-1, m.channels)
+        want = sample(container, points)
+        from wavetex.encoder.decoder import drop_mask
+
+        out = drop_mask(m, got)
+        assert np.array_equal(np.isnan(out), np.isnan(want))
+        ok = np.isfinite(want)
+        scale = m.transform["scale"]
+        assert (np.abs(out[ok] - want[ok]) / (np.abs(want[ok]) + scale)).max() <= 1e-5
+    finally:
+        es.close()

@@ -138,3 +138,28 @@ def test_scale_uniform_layout():
         assert not rows[:, i, comps:].any()
     tree_less = _manifest((37, 53), 1, lossless=True, base_levels=6)
     assert scale_uniform(tree_less).shape == (0, 4)
+
+
+def test_v3_defines_name_the_transform_and_the_mask():
+    """Format version 3: WT_DATA_CHANNELS, WT_MASK_CHANNEL (-1 without nodata), WT_ASINH and
+    WT_LOG_SCALE, ln s as the float32 every decoder uses, written so GLSL parses it back."""
+    import math
+
+    plain = defines(_manifest((37, 53), 3, threshold=0.0))
+    assert (plain["WT_DATA_CHANNELS"], plain["WT_MASK_CHANNEL"], plain["WT_ASINH"]) == (
+        "3",
+        "-1",
+        "0",
+    )
+    rng = np.random.default_rng(1)
+    data = (10.0 ** rng.uniform(-3, 3, (20, 24, 2))).astype(np.float32)
+    data[3:5, 7:9] = np.nan
+    m = encode(data, EncodeOptions(threshold=0.0, transform="asinh")).manifest
+    d = defines(m)
+    assert (d["WT_CHANNELS"], d["WT_DATA_CHANNELS"], d["WT_MASK_CHANNEL"]) == ("3", "2", "2")
+    assert d["WT_ASINH"] == "1"
+    log_scale = np.float32(math.log(m.transform["scale"]))
+    assert np.float32(float(d["WT_LOG_SCALE"])) == log_scale and "." in d["WT_LOG_SCALE"]
+    source = sampler_source(m)
+    assert "bool wt_valid(vec4 v)" in source and "format version 3" in source
+    assert re.search(r"return wt_to_output\(value\);", source)  # inside wt_sample_lod

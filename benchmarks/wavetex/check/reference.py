@@ -13,10 +13,18 @@ bound of float32 decoding accumulated along the point's own walk: with ``u = 2**
 ``q`` = 1 for u8 (the dequantization product rounds), ``ops`` the float32 operations (an
 absolute term for subnormals, flushed or not); then through linear weights and the color
 inverse as in the budget. :func:`a_priori_bound` is the same with the maxima.
+
+Format version 3 (docs/error_budget.md, "The value transform and nodata"): for an asinh
+container the walk's (coded) value ``y`` and bound ``b`` become ``x = s sinh(y)`` and the
+relative bound ``s cosh(|y| + b) b`` plus the float32 inverse's own roundings
+(:func:`inverse_bound`); with nodata the values are the data channels, the nodata value
+where the mask is below 0.5, and points whose mask lies within its bound of 0.5
+(:attr:`Reference.ambiguous`: a linear blend across a void's edge) may go either way.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from itertools import product
 
@@ -32,17 +40,23 @@ U32 = 2.0**-24  # float32 unit roundoff (eps32 / 2)
 TINY = 2.0**-126  # smallest normal float32: what one flushed subnormal can lose
 SAFETY = 1.01  # first-order bound: the neglected O(u^2) terms
 OPPONENT_INVERSE = color.OPPONENT_INVERSE.astype(np.float64)  # exact: entries 0, +-1, 0.5
+ULP = 2.0**-23  # float32 ulp of 1: relative spacing at most this
 
 
 @dataclass(frozen=True)
 class Reference:
-    """A float64 walk: ``values`` and the per-point float32 error ``bound``, both ``(m, C)``;
-    ``partial`` and ``coeff``: the largest |partial sum| and |coefficient| it met."""
+    """A float64 walk: ``values`` and the per-point float32 error ``bound``, both ``(m, D)``
+    (D: the data channels, in source units); ``partial`` and ``coeff``: the largest
+    |partial sum| and |coefficient| it met (coded domain). With nodata, ``void`` ``(m,)``
+    marks the points whose value is the nodata value (bound 0) and ``ambiguous`` ``(m,)``
+    those whose mask lies within its bound of 0.5 (either answer is right)."""
 
     values: NDArray[np.float64]
     bound: NDArray[np.float64]
     partial: float
     coeff: float
+    void: NDArray[np.bool_] | None = None
+    ambiguous: NDArray[np.bool_] | None = None
 
 
 class Float64Walk:
@@ -155,7 +169,56 @@ def reference_sample(
         bound[:, :3] = bound[:, :3] @ inv.T + extra
         values = values.copy()
         values[:, :3] = rgb
-    return Reference(values, bound, partial, coeff)
+    return to_source_units(m, values, bound, partial, coeff)
+
+
+def exp_ulps(argument: NDArray | float) -> NDArray | float:
+    """The accuracy of float32 ``exp`` the bound allows, in ulps: ``3 + 2 |argument|``, what
+    the GLSL specification requires of ``exp`` (numpy and onnxruntime do better)."""
+    return 3.0 + 2.0 * np.abs(argument)
+
+
+def inverse_bound(
+    y: NDArray[np.float64], b: NDArray[np.float64], scale: float
+) -> NDArray[np.float64]:
+    """Per value: the bound on float32 ``(exp(y' + ln s) - exp(ln s - y')) / 2`` against
+    float64 ``s sinh(y)`` for a coded ``y'`` within ``b`` of ``y``: the propagated part
+    ``s cosh(|y| + b) b`` plus the inverse's roundings (``ln s`` rounded to float32, each
+    argument rounded once, each ``exp`` within :func:`exp_ulps`, the difference rounded
+    once): ``s cosh(Y) (u (Y + 2 |ln s|) + ulps(Y + |ln s|) 2**-23) + u s sinh(Y)``,
+    ``Y = |y| + b``; plus 2**-126 for a subnormal result."""
+    ls = abs(math.log(scale))
+    big = np.abs(y) + b
+    cosh = scale * np.cosh(big)
+    rounding = cosh * (U32 * (big + 2 * ls) + exp_ulps(big + ls) * ULP)
+    rounding += U32 * scale * np.sinh(big)
+    return cosh * b + SAFETY * rounding + TINY
+
+
+def to_source_units(
+    m: Manifest,
+    values: NDArray[np.float64],
+    bound: NDArray[np.float64],
+    partial: float,
+    coeff: float,
+) -> Reference:
+    """The walk's ``(M, C)`` values and bounds (after the color inverse) -> the data channels
+    in source units (the transform's inverse in float64, :func:`inverse_bound`), the
+    nodata value at void points."""
+    void = ambiguous = None
+    k = m.mask_channel
+    if k is not None:
+        void = values[:, k] < 0.5
+        ambiguous = np.abs(values[:, k] - 0.5) <= bound[:, k]
+    data, data_bound = values[:, : m.data_channels], bound[:, : m.data_channels]
+    if m.transform["type"] == "asinh":
+        scale = float(m.transform["scale"])
+        data_bound = inverse_bound(data, data_bound, scale)
+        data = scale * np.sinh(data)
+    if void is not None:
+        data = np.where(void[:, None], m.nodata_value, data)
+        data_bound = np.where(void[:, None], 0.0, data_bound)
+    return Reference(data, data_bound, partial, coeff, void, ambiguous)
 
 
 def a_priori_bound(
@@ -170,4 +233,8 @@ def a_priori_bound(
         walk += SAFETY * U32 * (z + 3 * m.dims * z) * partial
     if m.color_transform == "opponent":
         walk = 2.5 * walk + SAFETY * 2 * U32 * 2.5 * partial
+    if m.transform["type"] == "asinh":  # at the largest coded magnitude met
+        top = 2.5 * partial if m.color_transform == "opponent" else partial
+        y, b = np.array([top], np.float64), np.array([walk], np.float64)
+        return float(inverse_bound(y, b, m.transform["scale"])[0])
     return walk

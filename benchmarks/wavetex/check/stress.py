@@ -2,7 +2,9 @@
 
 Each :class:`Case` builds data meant to break float32 decoding (HDR ranges, subnormals,
 the f16 limit, near-constant data, large offsets, deep trees, high frequencies,
-quantization extremes, error growth across levels), encodes it and checks, at random
+quantization extremes, error growth across levels; format version 3: the asinh transform
+near its scale, at the largest finite values and at tiny and huge scales, and voids:
+random holes, an all-void dataset, a void tile), encodes it and checks, at random
 points (and, for sparse trees, points inside the detail), every decoder against
 :func:`wavetex.check.reference.reference_sample`'s per-point bound. The ``encode`` row
 holds the float64 walk against the source to the encoder's budget (docs/error_budget.md);
@@ -17,15 +19,22 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from typing import Literal
 
 import numpy as np
 from numpy.typing import NDArray
 
-from wavetex.check.reference import SAFETY, U32, Float64Walk, a_priori_bound, reference_sample
+from wavetex.check.reference import (
+    SAFETY,
+    U32,
+    Float64Walk,
+    a_priori_bound,
+    reference_sample,
+)
 from wavetex.check.validate import Check, check_points, check_render
 from wavetex.encoder.container import ColorTransform, Container, Quant
 from wavetex.encoder.encoding import EncodeOptions, encode
-from wavetex.encoder.errors import InputError, NonFiniteError
+from wavetex.encoder.errors import InputError
 from wavetex.encoder.haar import MAX_ABS
 from wavetex.encoder.vocabulary import FILTERS, Filter
 
@@ -89,6 +98,105 @@ _LOSSLESS = EncodeOptions(lossless=True, base_levels=0)
 
 def _kept(quant: Quant, base: int = 0, color: ColorTransform = "none") -> EncodeOptions:
     return EncodeOptions(threshold=0.0, quant=quant, base_levels=base, color=color)
+
+
+def _asinh(quant: Quant | None, color: ColorTransform = "none") -> EncodeOptions:
+    """Every detail kept (``quant`` None: lossless f32), coded in the asinh domain."""
+    if quant is None:
+        return EncodeOptions(lossless=True, base_levels=0, transform="asinh")
+    return EncodeOptions(threshold=0.0, quant=quant, color=color, transform="asinh")
+
+
+def _voids(
+    quant: Quant, nodata: float | None = None, transform: Literal["none", "asinh"] = "none"
+) -> EncodeOptions:
+    return EncodeOptions(
+        threshold=0.0, quant=quant, color="none", nodata=nodata, transform=transform
+    )
+
+
+def _near_scale(r: np.random.Generator, full: bool) -> NDArray:
+    """Signed 10**U(-4, 0): the default scale (median * 2**-7) falls inside the data, so
+    values below, at and above s (the linear and the log part of asinh) all occur."""
+    s = _size(full, 64, 1024)
+    sign = np.where(r.random((s, s, 1)) < 0.3, -1.0, 1.0)
+    data = sign * 10.0 ** r.uniform(-4, 0, (s, s, 1))
+    data[: s // 8] = 0.0  # zeros too
+    return data.astype(np.float32)
+
+
+def _asinh_limit(r: np.random.Generator, full: bool) -> NDArray:
+    """10**U(-3, 0) * 2**123 with random signs: the largest finite values the encoder
+    takes, where exp(y + ln s) is near 2**124 (no float32 overflow)."""
+    s = _size(full, 32, 256)
+    sign = np.where(r.random((s, s, 1)) < 0.5, -1.0, 1.0)
+    data = sign * 10.0 ** r.uniform(-3, 0, (s, s, 1)) * MAX_ABS
+    data[0, 0], data[-1, -1] = MAX_ABS, -MAX_ABS
+    return data.astype(np.float32)
+
+
+def _tiny_scale(r: np.random.Generator, full: bool) -> NDArray:
+    """1e-30 * 10**U(-3, 3): s about 1e-32, ln s about -73."""
+    s = _size(full, 64, 512)
+    return (1e-30 * 10.0 ** r.uniform(-3, 3, (s, s, 1))).astype(np.float32)
+
+
+def _huge_scale(r: np.random.Generator, full: bool) -> NDArray:
+    """1e30 * 10**U(-3, 3): s about 1e28, ln s about +64."""
+    s = _size(full, 64, 512)
+    return (1e30 * 10.0 ** r.uniform(-3, 3, (s, s, 1))).astype(np.float32)
+
+
+def _hdr_rgb(r: np.random.Generator, full: bool) -> NDArray:
+    """HDR radiance 10**U(-6, 6) in three channels over a smooth field (BRDF-like range)."""
+    s = _size(full, 48, 512)
+    i, j = _grid((s, s))
+    field = np.stack([np.sin(i / 7 + c) * np.cos(j / 5) * 6 for c in range(3)], -1)
+    return (10.0 ** (field + 0.3 * r.standard_normal((s, s, 3)))).astype(np.float32)
+
+
+def _holes(r: np.random.Generator, full: bool) -> NDArray:
+    """Smooth data with 30% of the samples NaN, at random."""
+    s = _size(full, 64, 1024)
+    i, j = _grid((s, s))
+    data = (100 * np.sin(i / 9) * np.cos(j / 13) + r.random((s, s)))[..., None]
+    data[r.random((s, s)) < 0.3] = np.nan
+    return data.astype(np.float32)
+
+
+def _hdr_holes(r: np.random.Generator, full: bool) -> NDArray:
+    data = _hdr_rgb(r, full)
+    data[r.random(data.shape[:-1]) < 0.2] = np.nan
+    return data
+
+
+def _all_void(r: np.random.Generator, full: bool) -> NDArray:
+    s = _size(full, 32, 512)
+    return np.full((s, s, 1), -32768, np.int16)
+
+
+def _void_tile(r: np.random.Generator, full: bool) -> NDArray:
+    """An int16 DEM-like field with a void tile (-32768) and scattered void samples."""
+    s = _size(full, 128, 2048)
+    i, j = _grid((s, s))
+    data = 600 + 1200 * np.sin(i / 17) * np.cos(j / 23) + 40 * r.standard_normal((s, s))
+    data[s // 4 : s // 2, s // 8 : s // 8 + s // 4] = -32768
+    data[r.random((s, s)) < 0.01] = -32768
+    return data[..., None].astype(np.int16)
+
+
+def _void_tile_hot(shape: tuple[int, ...]) -> tuple[NDArray, NDArray]:
+    """Points across the void tile's edges (where a linear blend meets the voids)."""
+    s = shape[0]
+    lo = np.array([[s // 4 - 4, s // 8 - 4]]) / s
+    return lo, lo + np.array([[s // 4 + 8, s // 4 + 8]]) / s
+
+
+def _voids_3d(r: np.random.Generator, full: bool) -> NDArray:
+    s = _size(full, 24, 128)
+    data = 10.0 ** r.uniform(-2, 2, (s, s, s, 1))
+    data[r.random((s, s, s)) < 0.25] = np.inf
+    return data.astype(np.float32)
 
 
 def _hdr(r: np.random.Generator, full: bool) -> NDArray:
@@ -255,6 +363,28 @@ def _cases() -> list[Case]:
         Case("u8-source-f32", _u8_src, _LOSSLESS, "lossless u8 source", exact_rint=True),
         Case("u16-source-f32", _u16_src, _LOSSLESS, "lossless u16 source", exact_rint=True),
         Case("u16-3d-source-f32", _u16_3d, _LOSSLESS, "lossless u16 3D source", exact_rint=True),
+        Case("asinh-near-scale-f32", _near_scale, _asinh(None), "signed 10**U(-4, 0), zeros"),
+        Case("asinh-near-scale-f16", _near_scale, _asinh("f16")),
+        Case("asinh-near-scale-u8", _near_scale, _asinh("u8")),
+        Case("asinh-limit-f32", _asinh_limit, _asinh(None), "+-10**U(-3, 0) 2**123"),
+        Case("asinh-limit-u8", _asinh_limit, _asinh("u8")),
+        Case("asinh-tiny-scale-f32", _tiny_scale, _asinh(None), "1e-30 10**U(-3, 3)"),
+        Case("asinh-tiny-scale-u8", _tiny_scale, _asinh("u8")),
+        Case("asinh-huge-scale-f16", _huge_scale, _asinh("f16"), "1e30 10**U(-3, 3)"),
+        Case("asinh-hdr-rgb-opponent-u8", _hdr_rgb, _asinh("u8", "opponent"), "10**U(-6, 6) RGB"),
+        Case("asinh-hdr-rgb-f16", _hdr_rgb, _asinh("f16")),
+        Case("voids-holes-f16", _holes, _voids("f16"), "30% NaN at random"),
+        Case("voids-holes-u8", _holes, _voids("u8")),
+        Case("voids-hdr-asinh-u8", _hdr_holes, _voids("u8", None, "asinh"), "HDR RGB, 20% NaN"),
+        Case("voids-all-u8", _all_void, _voids("u8", -32768.0), "int16, every sample void"),
+        Case(
+            "voids-tile-u8",
+            _void_tile,
+            _voids("u8", -32768.0),
+            "int16 DEM, a void tile and 1% void samples",
+            _void_tile_hot,
+        ),
+        Case("voids-3d-asinh-f16", _voids_3d, _voids("f16", None, "asinh"), "3D, 25% Inf"),
     ]
 
 
@@ -346,25 +476,7 @@ def run_case(
                 )
             )
     if m.color_transform == "none":
-        texels = np.minimum(
-            np.floor(pts * np.array(m.shape)).astype(np.int64), np.array(m.shape) - 1
-        )
-        source = data[tuple(texels.T)].astype(np.float64)
-        peak = float(np.abs(data).max())
-        ref = reference_sample(walk, (texels + 0.5) / np.array(m.shape))
-        allowed = encode_bound(walk, texels, peak)
-        err = np.abs(ref.values - source)
-        ratio = float((err / allowed).max())
-        result.rows.append(
-            Row(
-                case.name,
-                "encode (float64 vs source)",
-                float(err.max()),
-                float(allowed.max()),
-                ratio,
-                ratio <= 1.0,
-            )
-        )
+        result.rows.append(_encode_row(case, walk, data, pts))
     if case.exact_rint:
         from wavetex.encoder.decoder import decode
 
@@ -375,6 +487,45 @@ def run_case(
     return result
 
 
+def _encode_row(case: Case, walk: Float64Walk, data: NDArray, pts: NDArray) -> Row:
+    """The float64 walk against the source at the finest texels of ``pts``: in the coded
+    domain the budget of :func:`encode_bound` (plus, for asinh, the forward transform's
+    float32 rounding ``u |y|``), carried to source units as ``s cosh(|y| + b) b``; a void
+    sample must come back void, a valid one valid."""
+    m = walk.m
+    shape = np.array(m.shape)
+    texels = np.minimum(np.floor(pts * shape).astype(np.int64), shape - 1)
+    source = data[tuple(texels.T)].astype(np.float64)
+    valid = np.isfinite(source).all(axis=-1)
+    if m.nodata is not None and m.nodata["value"] is not None:
+        valid &= ~(source == m.nodata["value"]).all(axis=-1)
+    ref = reference_sample(walk, (texels + 0.5) / shape)
+    wrong_void = int(np.count_nonzero((ref.void if ref.void is not None else False) == valid))
+    ok_source = np.where(valid[:, None], source, 0.0)
+    all_valid = data[np.isfinite(data).all(axis=-1)] if data.dtype.kind == "f" else data
+    if m.transform["type"] == "asinh":
+        scale = float(m.transform["scale"])
+        coded = np.arcsinh(ok_source / scale)
+        top = float(np.abs(np.arcsinh(all_valid.astype(np.float64) / scale)).max(initial=0))
+        b = encode_bound(walk, texels, top)[:, : m.data_channels] + U32 * np.abs(coded)
+        allowed = scale * np.cosh(np.abs(coded) + b) * b
+    else:
+        top = float(np.abs(all_valid.astype(np.float64)).max(initial=0))
+        allowed = encode_bound(walk, texels, top)[:, : m.data_channels]
+    err = np.where(valid[:, None], np.abs(ref.values - ok_source), 0.0)
+    ratio = float((err / allowed).max(initial=0))
+    note = f"{wrong_void} void/valid mismatches" if wrong_void else ""
+    return Row(
+        case.name,
+        "encode (float64 vs source)",
+        float(err.max(initial=0)),
+        float(allowed.max(initial=0)),
+        ratio,
+        ratio <= 1.0 and not wrong_void,
+        note,
+    )
+
+
 def _rename(check: Check, name: str, filter: str) -> Check:
     return Check({f"{name} {filter}": check.values[name]}, check.reference)
 
@@ -383,24 +534,21 @@ _LIMIT = np.float32(MAX_ABS), np.float32(np.inf)
 
 
 def refused_rows() -> list[Row]:
-    """NaN and Inf are refused by default (NonFiniteError) and replaced on request; data
-    beyond the encoder's limit (|x| > 2**123) is refused with a one-line InputError."""
+    """NaN and Inf are nodata by default (decoded as NaN, the rest exact) and replaced on
+    request; data beyond the encoder's limit (|x| > 2**123) is refused with a one-line
+    InputError."""
     from wavetex.encoder.decoder import decode
 
     rows = []
     for label, bad in (("nan", np.nan), ("inf", np.inf), ("-inf", -np.inf)):
         data = np.ones((16, 16, 1), np.float32)
         data[3, 5] = bad
-        try:
-            encode(data, EncodeOptions(lossless=True))
-            refused = False
-        except NonFiniteError:
-            refused = True
-        replaced = encode(data, EncodeOptions(lossless=True, nonfinite=0.0)).container()
-        out = decode(replaced)
-        ok = refused and out[3, 5, 0] == 0.0 and bool(np.isfinite(out).all())
-        note = "NonFiniteError; nonfinite=0 decodes 0 there"
-        rows.append(Row(f"{label}-refused", "encode", 0.0, 0.0, 0.0, ok, note))
+        out = decode(encode(data, EncodeOptions(lossless=True)).container())
+        void = bool(np.isnan(out[3, 5, 0])) and int(np.isnan(out).sum()) == 1
+        replaced = decode(encode(data, EncodeOptions(lossless=True, nonfinite=0.0)).container())
+        ok = void and replaced[3, 5, 0] == 0.0 and bool(np.isfinite(replaced).all())
+        note = "nodata by default (NaN back there only); nonfinite=0 decodes 0 there"
+        rows.append(Row(f"{label}-nodata", "encode", 0.0, 0.0, 0.0, ok, note))
     rng = np.random.default_rng(0)
     for label, data in (
         ("beyond-limit-refused", rng.uniform(2e38, 3.4e38, (16, 16, 1)).astype(np.float32)),

@@ -2,7 +2,8 @@
 
 ``wavetex validate FILE.wct [--points N] [--level L] [--filter F] [--render]`` samples N
 random points with the numpy decoder, the ONNX decoder and (``--render``) the GLSL sampler
-through a quad render, evaluates the same walk in float64
+through a quad render (the nodata value put where its mask is below 0.5, as the numpy and
+ONNX decoders return it), evaluates the same walk in float64
 (:func:`wavetex.check.reference.reference_sample`, written from ``docs/format.md``), prints
 the max and mean absolute and relative difference of every pair and against float64, and
 exits 1 when a decoder leaves the documented bound of ``docs/error_budget.md`` at any point
@@ -27,10 +28,25 @@ from wavetex.encoder.errors import InputError
 from wavetex.encoder.vocabulary import Filter
 
 
-def differences(a: NDArray, b: NDArray) -> dict[str, float]:
-    """Max and mean absolute and relative (to the larger magnitude) difference."""
+def _abs_error(a: NDArray, b: NDArray) -> NDArray[np.float64]:
+    """``|a - b|`` in float64, 0 where both are NaN (nodata decoded as NaN) or equal, inf
+    where only one is NaN."""
     a64, b64 = np.asarray(a, np.float64), np.asarray(b, np.float64)
-    diff = np.abs(a64 - b64)
+    with np.errstate(invalid="ignore"):
+        diff = np.abs(a64 - b64)
+    nan_a, nan_b = np.isnan(a64), np.isnan(b64)
+    diff[nan_a & nan_b] = 0.0
+    diff[nan_a ^ nan_b] = np.inf
+    diff[a64 == b64] = 0.0  # equal infinities
+    return diff
+
+
+def differences(a: NDArray, b: NDArray) -> dict[str, float]:
+    """Max and mean absolute and relative (to the larger magnitude) difference (NaN equals
+    NaN: a void decoded alike)."""
+    a64, b64 = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    diff = _abs_error(a64, b64)
+    a64, b64 = np.nan_to_num(a64), np.nan_to_num(b64)
     scale = np.maximum(np.abs(a64), np.abs(b64))
     rel = np.divide(diff, scale, out=np.zeros_like(diff), where=scale > 0)
     return {
@@ -49,8 +65,11 @@ class Check:
     reference: Reference
 
     def worst(self, name: str) -> tuple[float, float]:
-        """Worst |error| against float64 and the worst error / per-point bound."""
-        err = np.abs(self.values[name].astype(np.float64) - self.reference.values)
+        """Worst |error| against float64 and the worst error / per-point bound (a void point
+        must decode to the nodata value exactly; an ambiguous one, either way)."""
+        err = _abs_error(self.values[name], self.reference.values)
+        if self.reference.ambiguous is not None:
+            err[self.reference.ambiguous] = 0.0
         ratio = np.divide(
             err,
             self.reference.bound,
@@ -102,6 +121,7 @@ def check_render(
     per side (see :func:`render_size`)."""
     import wavetex.client  # noqa: F401  (selects EGL before any OpenGL import)
     from wavetex.client.context import GLUnavailable, HeadlessContext
+    from wavetex.encoder.decoder import drop_mask
 
     m = container.manifest
     lead = tuple(leading) if leading is not None else (0.5,) * max(m.dims - 2, 0)
@@ -115,7 +135,7 @@ def check_render(
 
         points = pixel_points(m.dims, size, lead).reshape(-1, m.dims)
         with QuadRenderer(container, filter) as renderer:
-            glsl = renderer.render(size, level, lead).reshape(-1, m.channels)
+            glsl = drop_mask(m, renderer.render(size, level, lead).reshape(-1, m.channels))
     check = check_points(container, points, level, filter)
     return Check({**check.values, "glsl": glsl}, check.reference)
 
