@@ -57,7 +57,9 @@ def _run(capsys: pytest.CaptureFixture[str], *argv: object) -> tuple[int, str, s
 def _read_png(path: Path) -> np.ndarray:
     import OpenImageIO as oiio
 
-    image = oiio.ImageInput.open(str(path))
+    config = oiio.ImageSpec()
+    config.attribute("oiio:UnassociatedAlpha", 1)  # colour as stored, not times alpha
+    image = oiio.ImageInput.open(str(path), config)
     assert image is not None and image.spec().format == oiio.UINT8
     pixels = image.read_image(oiio.UINT8)
     image.close()
@@ -373,3 +375,51 @@ def test_terrain_scene_takes_a_dem_file(
     rc, _, err = _run(capsys, files.image, "--scene", "terrain", "--dem", tmp_path / "no.npy",
                       "-o", tmp_path / "u.png")  # fmt: skip
     assert rc == 2 and "no.npy" in err and not (tmp_path / "u.png").exists()
+
+
+@pytest.mark.gl
+def test_rgba_float_keeps_its_alpha_and_gets_srgb(
+    quad: ModuleType, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+):
+    """An RGBA float image (an EXR with alpha) renders with its alpha as stored (not
+    1/peak: the review's 52/255) and its colour through the sRGB transfer."""
+    y, x = np.mgrid[0:16, 0:16] / 16.0
+    rgb = np.stack([0.18 + 0 * x, 0.05 + 0.4 * x, 0.5 * y], -1)
+    data = np.concatenate([rgb, np.full_like(x, 0.5)[..., None]], -1).astype(np.float32)
+    path = tmp_path / "rgba.wct"
+    encode(data, EncodeOptions(target_ratio=2), kind="image").write(str(path))
+    png = tmp_path / "rgba.png"
+    rc, out, err = _run(capsys, path, "-o", png, "--exposure", "1", "--json")
+    assert rc == 0, err
+    pixels = _read_png(png)
+    assert pixels.shape == (16, 16, 4)
+    assert np.abs(pixels[..., 3].astype(int) - 128).max() <= 1
+    assert np.abs(pixels[..., 0].astype(int) - 118).max() <= 2  # 0.18 linear: sRGB 118/255
+    import json
+
+    assert json.loads(out)["display"] == {"mapping": "exposure", "window": [0.0, 1.0],
+                                          "exposure": 1.0, "srgb": True}  # fmt: skip
+
+
+@pytest.mark.gl
+def test_nodata_renders_transparent(
+    quad: ModuleType, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+):
+    """An int16 DEM with SRTM voids (-32768): the voids get alpha 0, the rest is opaque and
+    shown through the window of the valid values (not stretched to -32768)."""
+    y, x = np.mgrid[0:32, 0:32]
+    dem = (1000 + 40 * x + 20 * y).astype(np.int16)
+    dem[4:10, 20:28] = -32768
+    path = tmp_path / "dem.wct"
+    encode(dem[..., None], EncodeOptions(target_ratio=2, nodata=-32768), kind="image").write(
+        str(path)
+    )
+    png = tmp_path / "dem.png"
+    rc, _, err = _run(capsys, path, "-o", png)
+    assert rc == 0, err
+    pixels = _read_png(png)
+    void = dem == -32768
+    assert pixels.shape == (32, 32, 4)
+    assert (pixels[void][:, 3] == 0).all() and (pixels[~void][:, 3] == 255).all()
+    grey = pixels[~void][:, 0].astype(float)
+    assert np.percentile(grey, 99) - np.percentile(grey, 1) > 200

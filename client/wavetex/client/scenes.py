@@ -159,7 +159,9 @@ class Built:
 Builder = Callable[[Container, TexturesFor, SceneArgs], Built]
 
 
-def look_at(eye: Sequence[float], target: Sequence[float], up: Sequence[float]) -> NDArray:
+def look_at(
+    eye: Sequence[float] | NDArray, target: Sequence[float] | NDArray, up: Sequence[float]
+) -> NDArray:
     """A camera/light pose (4, 4) float64: columns right, up, back (-z looks at target), eye."""
     eye_, target_ = np.asarray(eye, float), np.asarray(target, float)
     back = eye_ - target_

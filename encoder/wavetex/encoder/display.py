@@ -137,7 +137,7 @@ def valid_samples(values: NDArray[np.floating], nodata: float | None) -> NDArray
     no channel NaN and, when the container's nodata is a number, not every channel equal
     to it (the decoders write it, or NaN, into voids)."""
     v = np.asarray(values)
-    valid = ~np.isnan(v).any(axis=-1)
+    valid = np.asarray(~np.isnan(v).any(axis=-1))
     if nodata is not None:
         valid &= ~(v == np.float32(nodata)).all(axis=-1)
     return valid

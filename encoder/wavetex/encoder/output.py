@@ -59,7 +59,8 @@ def atomic_write(path: Path, write: Callable[[str], None]) -> None:
 
 def write_image(path: str, pixels: NDArray) -> None:
     """Write ``pixels`` ``(H, W, C)`` (uint8, uint16, int8, int16 or float32; row 0 = top)
-    through OpenImageIO, the format chosen by ``path``'s extension."""
+    through OpenImageIO, the format chosen by ``path``'s extension, values as given (a
+    fourth channel is unassociated alpha, as PNG stores it)."""
     import OpenImageIO as oiio
 
     kinds = {
@@ -74,6 +75,8 @@ def write_image(path: str, pixels: NDArray) -> None:
     if out is None:
         raise InputError(f"{path}: cannot write ({oiio.geterror()})")
     spec = oiio.ImageSpec(width, height, channels, kinds[pixels.dtype.type])
+    # the values as given: without this, PNG and TIFF writers divide colour by alpha
+    spec.attribute("oiio:UnassociatedAlpha", 1)
     ok = out.open(path, spec) and out.write_image(np.ascontiguousarray(pixels))
     out.close()
     if not ok:
