@@ -253,3 +253,43 @@ def test_frame_loop_is_the_render(scenes: ModuleType, tmp_path: Path) -> None:
     assert set(scenes.BUILDERS) == set(scenes.SCENES)
     with pytest.raises(ValueError, match="unknown scene"):
         scenes.render_frames("teapot", image_container(), args)
+
+
+def test_nodata_in_the_scenes(scenes: ModuleType) -> None:
+    """Void samples (nodata: the sampler's mask) are left out: a volume's void half is
+    transparent (the background shows through), and a DEM container's voids do not pull
+    its own terrain down to the nodata value (they take the lowest valid elevation)."""
+    grids = np.meshgrid(*[np.linspace(0, 1, s) for s in (12, 16, 20)], indexing="ij")
+    data = (0.6 + 0.3 * grids[0]).astype(np.float32)
+    data[6:] = np.nan  # array axis 0 (world x) >= 0.5: void
+    c = encode(data[..., None], EncodeOptions(threshold=1e-3), kind="volume").container()
+    assert c.manifest.nodata is not None
+    camera = scenes.Camera(eye=(0.0, 0.0, 4.0), up=(0.0, 1.0, 0.0), ortho=1.2)
+    args = scenes.SceneArgs(width=SIZE[0], height=SIZE[1], camera=camera, slices=8,
+                            window=(0.3, 0.9), filter="nearest")  # fmt: skip
+    image, _ = scenes.render("volume", c, args)
+    box = scenes.volume_box(c.manifest)
+    cols, rows = np.meshgrid(np.arange(SIZE[0]), np.arange(SIZE[1]))
+    x = ((cols + 0.5) / SIZE[0] * 2 - 1) * 1.2 * SIZE[0] / SIZE[1]
+    y = (1 - (rows + 0.5) / SIZE[1] * 2) * 1.2
+    u = np.stack([x, y, np.zeros_like(x)], -1) @ np.linalg.inv(box).T + 0.5
+    inside = np.all((u > 0.05) & (u < 0.95), axis=-1)
+    background = np.asarray(scenes.BACKGROUND[:3]) * 255
+    void, valid = inside & (u[..., 0] > 0.55), inside & (u[..., 0] < 0.45)
+    assert void.sum() > 300 and valid.sum() > 300
+    np.testing.assert_allclose(image[void][:, :3], np.broadcast_to(background, (void.sum(), 3)),
+                               atol=1)  # fmt: skip
+    assert np.abs(image[valid][:, :3] - background).max(axis=-1).min() > 10
+
+    y2, x2 = np.mgrid[0:33, 0:33]
+    dem = (1000 + 30 * x2 + 10 * y2).astype(np.int16)
+    dem[10:20, 10:20] = -32768
+    dem_c = encode(dem[..., None], EncodeOptions(threshold=0.5, nodata=-32768),
+                   kind="image").container()  # fmt: skip
+    elevation = scenes.container_dem(dem_c, 33)
+    # the tree's error is below a metre here; a void would read -32768
+    assert elevation.min() == pytest.approx(1000, abs=2)
+    assert elevation.max() == pytest.approx(1000 + 30 * 32 + 10 * 32, abs=2)
+    image, stats = scenes.render("terrain", dem_c, scenes.SceneArgs(width=SIZE[0],
+                                 height=SIZE[1], grid=33))  # fmt: skip
+    assert stats["elevation"] == "container" and stats["display"]["window"][0] >= 1000

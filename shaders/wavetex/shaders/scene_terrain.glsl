@@ -33,11 +33,7 @@ void main() {
     vec3 albedo = wt_srgb_decode(t);
 #endif
 #endif
-#ifdef WT_MASK_CHANNEL
-#if WT_MASK_CHANNEL >= 0
     if (!wt_valid(s)) albedo = wt_srgb_decode(WT_VOID_COLOR);
-#endif
-#endif
     vec3 radiance = albedo * wt_lambert(normalize(frag_normal), frag_position);
     frag_color = wt_display(radiance * wt_exposure);
 }

@@ -18,11 +18,7 @@ void main() {
     vec3 uvw = (wt_world_to_tex * vec4(frag_position, 1.0)).xyz;
     if (any(lessThan(uvw, vec3(0.0))) || any(greaterThan(uvw, vec3(1.0)))) discard;
     vec4 s = wt_sample_lod(uvw, wt_level);
-#ifdef WT_MASK_CHANNEL
-#if WT_MASK_CHANNEL >= 0
     if (!wt_valid(s)) discard;
-#endif
-#endif
     float v = clamp((s.x - wt_window.x) / (wt_window.y - wt_window.x), 0.0, 1.0);
     float alpha = 1.0 - pow(1.0 - wt_opacity * v * v, wt_spacing_ratio);
     frag_color = vec4(mix(wt_low_color, wt_high_color, v) * alpha * wt_exposure, alpha);
