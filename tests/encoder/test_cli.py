@@ -30,6 +30,20 @@ INFO_KEYS = {
     "psnr",
     "max_abs_error",
     "encode_seconds",
+    # issue 12: what the PSNR is, the valid values, the default's class
+    "peak",
+    "metric",
+    "coded_rms",
+    "rms_rel_error",
+    "median_rel_error",
+    "range",
+    "window",
+    "valid_samples",
+    "void_samples",
+    "default_target",
+    "note",
+    "transform",
+    "nodata",
 }
 
 
@@ -109,7 +123,8 @@ def test_decode_npy_keeps_the_original_shape(tmp_path):
         (["encode", "photo.png", "-o", "x.wct", "--target-ratio", "1e9"], "not reachable"),
         (["encode", "photo.png", "-o", "x.wct", "--target-psnr", "-1"], "not a positive"),
         (["encode", "photo.png", "-o", "x.wct", "--max-width", "1000"], "not a power of two"),
-        (["encode", "nan.npy", "-o", "x.wct"], "1 NaN/Inf values, the first at index (1, 2)"),
+        # issue 12: NaN/Inf are nodata now, not an error; a non-finite --nodata still is
+        (["encode", "nan.npy", "-o", "x.wct", "--nodata", "nan"], "nodata nan is not a finite"),
         (["info", "junk.wct"], "bad magic"),
         (["info", "cut.wct"], "truncated"),
         (["decode", "good.wct", "-o", "x.png", "--level", "99"], "--level 99 outside"),
@@ -207,3 +222,28 @@ def test_encode_help_lists_every_option_with_help():
     for spec in ENCODE_OPTIONS:
         assert spec.flag in r.stdout
         assert spec.help.split()[0] in r.stdout
+
+
+def test_info_names_the_metric_and_the_voids(tmp_path):
+    """An SRTM tile with voids, no options: PSNR against the valid range at the elevation
+    default; ``--nodata`` from the command line replaces the file's -32768."""
+    y, x = np.mgrid[0:1201, 0:1201] / 1201
+    heights = np.rint(1800 + 700 * np.sin(6 * x) * np.cos(4 * y)).astype(">i2")
+    heights[50:90, 100:160] = -32768
+    heights.tofile(tmp_path / "N05E005.hgt")
+    r = wavetex("encode", "N05E005.hgt", "-o", "dem.wct", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    lo, hi = int(heights[heights != -32768].min()), int(heights.max())
+    assert f"dB against the valid range {lo}..{hi}," in r.stdout
+    assert "x1 + validity mask int16" in r.stdout and "2400 void samples" in r.stdout
+    record = json.loads(wavetex("info", "dem.wct", "--json", cwd=tmp_path).stdout)
+    assert record["metric"] == "psnr-valid-range" and record["peak"] == hi - lo
+    assert record["range"] == [lo, hi] and record["void_samples"] == 2400
+    assert record["valid_samples"] == 1201 * 1201 - 2400
+    assert record["default_target"]["class"] == "elevation" and record["psnr"] >= 50
+    assert record["nodata"] == {"value": -32768.0}
+    assert record["median_rel_error"] is None  # a linear domain: no relative error
+    r = wavetex("encode", "N05E005.hgt", "-o", "own.wct", "--nodata", str(lo), cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    own = json.loads(wavetex("info", "own.wct", "--json", cwd=tmp_path).stdout)
+    assert own["nodata"] == {"value": float(lo)} and own["range"][0] == -32768

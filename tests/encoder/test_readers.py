@@ -301,6 +301,7 @@ def test_srtm_tile(tmp_path):
     assert ds.data.shape == (1201, 1201, 1) and ds.data.dtype == np.int16 and ds.data.dtype.isnative
     np.testing.assert_array_equal(ds.data[..., 0], heights)
     assert ds.extra["void_value"] == -32768 and ds.extra["void_count"] == 5
+    assert ds.nodata == -32768  # the voids carry no value (issue 12)
     (tmp_path / "bad.hgt").write_bytes(b"\0" * 1000)
     assert_input_error("1000 bytes is not an SRTM tile", tmp_path / "bad.hgt")
 
@@ -530,3 +531,51 @@ def test_real_neural_merl_fits():
     peak = felt[0, 10].mean() / felt[40, 10].mean()
     assert 0.5 < peak < 5  # a rough material has no sharp peak
     assert_input_error("unknown material 'unobtainium'", NBRDF_ZIP, material="unobtainium")
+
+
+# --- what the file says about its values (issue 12) ------------------------------------------
+
+
+def test_a_user_nodata_replaces_the_files_own(tmp_path):
+    heights = np.full((1201, 1201), 1500, ">i2")
+    heights[3, 4] = -32768
+    heights[5, 6] = -1
+    heights.tofile(tmp_path / "N01E001.hgt")
+    assert read_dataset(tmp_path / "N01E001.hgt", nodata=-1).nodata == -1
+    np.save(tmp_path / "a.npy", np.arange(12.0).reshape(3, 4))
+    assert read_dataset(tmp_path / "a.npy").nodata is None  # arrays declare none
+    assert read_dataset(tmp_path / "a.npy", nodata=0).nodata == 0
+    (tmp_path / "v.raw").write_bytes(np.zeros(8, "<u2").tobytes())
+    assert read_dataset(tmp_path / "v.raw", shape=(2, 2, 2), dtype="<u2", nodata=7).nodata == 7
+    for bad in (math.nan, math.inf):
+        assert_input_error("is not a finite number", tmp_path / "a.npy", nodata=bad)
+
+
+def test_encode_dataset_applies_the_datasets_nodata_unless_the_options_give_one(tmp_path):
+    from wavetex.encoder.encoding import EncodeOptions, encode_dataset
+
+    heights = (1000 + np.arange(1201 * 1201) % 700).reshape(1201, 1201).astype(">i2")
+    heights[:40, :40] = -32768
+    heights[600, 600] = 5
+    heights.tofile(tmp_path / "N02E002.hgt")
+    ds = read_dataset(tmp_path / "N02E002.hgt")
+    m = encode_dataset(ds, EncodeOptions(target_psnr=30)).manifest
+    assert m.nodata == {"value": -32768.0} and m.stats["void_samples"] == 1600
+    assert m.stats["range"] == [5.0, 1699.0]
+    own = encode_dataset(ds, EncodeOptions(target_psnr=30, nodata=5)).manifest
+    assert own.nodata == {"value": 5.0} and own.stats["void_samples"] == 1
+    assert own.stats["range"][0] == -32768  # the SRTM voids count when the user says so
+
+
+def test_float_images_are_linear_radiance(tmp_path):
+    exr = read_dataset(
+        write_image(tmp_path / "a.exr", RNG.random((4, 5, 3)).astype(np.float32), "float")
+    )
+    hdr = read_dataset(
+        write_image(tmp_path / "b.hdr", RNG.random((4, 5, 3)).astype(np.float32), "float")
+    )
+    png = read_dataset(
+        write_image(tmp_path / "c.png", RNG.integers(0, 255, (4, 5, 3)).astype(np.uint8), "uint8")
+    )
+    assert exr.extra["color"] == hdr.extra["color"] == "linear"
+    assert "color" not in png.extra

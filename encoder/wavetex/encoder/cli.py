@@ -239,6 +239,37 @@ def encode_main(argv: Sequence[str]) -> int:
     return run_command(body)
 
 
+INFO_STATS = (  # the manifest's stats that `info --json` prints, null where absent
+    "gpu_bytes",
+    "source_bytes",
+    "ratio",
+    "bits_per_texel",
+    "rms",
+    "psnr",
+    "max_abs_error",
+    "peak",
+    "encode_seconds",
+    # what the PSNR is (wavetex.encoder.metrics): its metric and, for the log domain, the
+    # rms it comes from and the relative errors; the valid values' range, display window
+    # and counts; the default target's class and a note when it compresses little
+    "metric",
+    "coded_rms",
+    "rms_rel_error",
+    "median_rel_error",
+    "range",
+    "window",
+    "valid_samples",
+    "void_samples",
+    "default_target",
+    "note",
+)
+METRIC_WORDS = {
+    "psnr-type-max": "against the type maximum",
+    "psnr-valid-range": "against the valid range",
+    "psnr-log-domain": "in the log domain (asinh) of the valid range",
+}
+
+
 def info_record(m: dict[str, Any]) -> dict[str, Any]:
     """The flat record ``wavetex info --json`` prints, from a manifest's JSON form."""
     stats = m.get("stats", {})
@@ -253,33 +284,43 @@ def info_record(m: dict[str, Any]) -> dict[str, Any]:
         "quant": m["quant"],
         "node_count": m["node_count"],
         "texture_width": m["texture_width"],
-        **{
-            k: stats.get(k)
-            for k in (
-                "gpu_bytes",
-                "source_bytes",
-                "ratio",
-                "bits_per_texel",
-                "rms",
-                "psnr",
-                "max_abs_error",
-                "peak",
-                "encode_seconds",
-            )
-        },
+        **{k: stats.get(k) for k in INFO_STATS},
+        "transform": m.get("transform", {"type": "none"}),
+        "nodata": m.get("nodata"),
         "selection": m.get("selection", {}),
         "version": m["version"],
     }
 
 
+def _psnr_words(r: dict[str, Any]) -> str:
+    """``PSNR 52.10 dB against the valid range 605..3175`` (a container of format version 2,
+    which does not name its metric: ``PSNR 52.10 dB``)."""
+    psnr = "exact" if r["psnr"] is None else f"{r['psnr']:.2f} dB"
+    words = METRIC_WORDS.get(r["metric"] or "")
+    if words is None:
+        return f"PSNR {psnr}"
+    if r["metric"] == "psnr-type-max":
+        return f"PSNR {psnr} {words} {r['peak']:.6g}"
+    lo, hi = r["range"] or (None, None)
+    span = f" {lo:.6g}..{hi:.6g}" if lo is not None else ""
+    text = f"PSNR {psnr} {words}{span}"
+    if r["median_rel_error"] is not None:
+        text += f", median relative error {r['median_rel_error']:.2g}"
+    return text
+
+
 def _summary(m: dict[str, Any], path: object) -> str:
     r = info_record(m)
-    psnr = "exact" if r["psnr"] is None else f"{r['psnr']:.2f} dB"
+    channels = f"x{r['channels']}"
+    if r["nodata"] is not None:  # the last stored channel is the validity mask
+        channels = f"x{r['channels'] - 1} + validity mask"
+    voids = f", {r['void_samples']} void samples" if r["void_samples"] else ""
+    note = f"; note: {r['note']}" if r["note"] else ""
     return (
-        f"{path}: {r['kind']} {'x'.join(map(str, r['shape']))} x{r['channels']} {r['dtype']}, "
+        f"{path}: {r['kind']} {'x'.join(map(str, r['shape']))} {channels} {r['dtype']}, "
         f"{r['levels']} levels (base {r['base_levels']}), {r['quant']}, {r['node_count']} nodes, "
-        f"{r['gpu_bytes']} GPU bytes, ratio {r['ratio']:.2f}, PSNR {psnr}, "
-        f"max error {r['max_abs_error']:.4g}, {r['encode_seconds']:.2f} s"
+        f"{r['gpu_bytes']} GPU bytes, ratio {r['ratio']:.2f}, {_psnr_words(r)}, "
+        f"max error {r['max_abs_error']:.4g}{voids}, {r['encode_seconds']:.2f} s{note}"
     )
 
 

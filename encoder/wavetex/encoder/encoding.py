@@ -94,23 +94,37 @@ class EncodeOptions:
             return "lossless", 0.0
         if len(chosen) > 1:
             raise InputError("give at most one of threshold, target ratio, target PSNR")
-        mode, value = next(iter(chosen.items()), ("psnr", 40.0))
+        # no selection option: a PSNR target, the default of the data's class, which
+        # _resolve sets (DEFAULT_PSNR; "array" stands in here)
+        mode, value = next(iter(chosen.items()), ("psnr", DEFAULT_PSNR["array"]))
         if not math.isfinite(value) or value < 0 or (mode != "threshold" and value == 0):
             raise TargetError(f"{mode} target {value} is not a positive finite number")
         return mode, float(value)
 
 
 # The default PSNR target (dB, in the metric of wavetex.encoder.metrics) of each class of
-# data, chosen by measurement: the numpy decode at the finest level, display-mapped
-# (wavetex.encoder.display), against the source's, SSIM of the Rec.601 luma of the 8-bit
-# images (README, "The command"; the figures in the comments).
+# data, chosen by measurement on ../shared/data: the numpy decode at the finest level and
+# the source, both mapped by the dataset's default display (wavetex.encoder.display), SSIM
+# (scikit-image) of the Rec.601 luma of the 8-bit pictures (3-D for volumes); the figures
+# are SSIM (ratio). The target is the lowest whole dB that keeps every dataset of the
+# class at SSIM >= 0.98 (README, "The command").
 DEFAULT_PSNR: dict[str, float] = {
-    "photo": 44.0,  # aerial JPEG: 40 dB SSIM 0.946, 44 dB 0.983 (ratio 4.6)
-    "elevation": 50.0,  # SRTM N37W118 (peak: valid range): 45 dB 0.959, 50 dB 0.985 (ratio 10)
-    "volume": 55.0,  # CT uint16, 12 bits: 50 dB 0.957, 55 dB 0.991 (ratio 2.4)
-    "hdr": 55.0,  # EXR, asinh domain: GoldenGate 50 dB 0.974, 55 dB 0.986 (ratio 4.4)
-    "brdf": 50.0,  # MERL, asinh domain: 54 dB 0.9995 smooth, 45 dB 0.9965 faint rings
-    "array": 50.0,  # no display to judge by: as elevation data
+    # aerial JPEGs 2212/2168/2280: 44 dB 0.978/0.983/0.983, 45 dB 0.983/0.989/0.988 (4.0-4.2)
+    "photo": 45.0,
+    # SRTM N37W118, N36W116 (peak: valid range): 45 dB 0.959/0.964 (31-35), 50 dB
+    # 0.985/0.986 (10.4-12.0), 55 dB 0.993
+    "elevation": 50.0,
+    # CT head uint16: 50 dB 0.955 (7.3), 55 dB 0.987 (2.4); MNI int16 and brainmask uint8
+    # at 55 dB: 0.999/0.998 (8.6/9.5)
+    "volume": 55.0,
+    # EXR in the asinh domain, exposure to middle grey: Kerner 55 dB 0.979, 56 dB 0.982,
+    # 57 dB 0.985 (4.6); GoldenGate 55 dB 0.986, 57 dB 0.990 (3.5); MtTamWest, Tree,
+    # StillLife >= 0.998 from 55 dB (2.1-2.4 at 57)
+    "hdr": 57.0,
+    # MERL fits, brdf scene against the lossless render: see the README's table
+    "brdf": 50.0,
+    # no display to judge by: as elevation data
+    "array": 50.0,
 }
 LOW_RATIO = 2.0  # below this the default target says so (stats "note", ``wavetex info``)
 

@@ -22,7 +22,7 @@ reconstruction has rms 0 and PSNR ``None`` (JSON null: infinite).
 
 Whatever the PSNR's domain, ``rms`` and ``max_abs_error`` are in data units, over the valid
 samples. With asinh, also the relative errors ``|x' - x| / (|x| + s)``: ``rms_rel_error``
-(exact) and ``median_rel_error`` (exact up to 2**24 valid values; beyond, the median of an
+(exact) and ``median_rel_error`` (exact up to 2**23 valid values; beyond, the median of an
 evenly strided subsample of about that many), and ``coded_rms``, the rms the PSNR comes from.
 
 :func:`describe_values` gives the valid data's ``range`` ([min, max] over all channels, exact)
@@ -46,7 +46,7 @@ METRIC_VALID_RANGE = "psnr-valid-range"
 METRIC_LOG_DOMAIN = "psnr-log-domain"
 WINDOW_PERCENTILES = (0.5, 99.5)
 WINDOW_SAMPLES = 1 << 20  # most samples the window's percentiles are taken from
-REL_SAMPLES = 1 << 24  # most relative errors the median is taken from
+REL_SAMPLES = 1 << 23  # most relative errors the median is taken from (float64: 64 MiB)
 BAND_ROWS = 1 << 20  # samples per band of the exact range scan
 
 
@@ -136,11 +136,15 @@ def describe_values(data: NDArray, valid: NDArray[np.bool_] | None = None) -> di
     ``window``, ``valid_samples`` and ``void_samples`` (counted per position, not per
     channel)."""
     total = math.prod(data.shape[:-1])
-    count = total if valid is None else int(np.count_nonzero(valid))
     lo, hi = valid_range(data, valid)
+    if (
+        valid is None
+        and data.dtype.kind == "f"
+        and not (math.isfinite(np.min(data)) and math.isfinite(np.max(data)))
+    ):
+        valid = np.isfinite(data).all(axis=-1)  # NaN/Inf count as void anyway
+    count = total if valid is None else int(np.count_nonzero(valid))
     flat = data.reshape(total, data.shape[-1])
-    if valid is None and data.dtype.kind == "f":
-        valid = np.isfinite(data).all(axis=-1)
     mask = None if valid is None else valid.reshape(total)
     if count <= WINDOW_SAMPLES:
         picked = flat if mask is None else flat[mask]
@@ -190,7 +194,7 @@ def measure_error(
     stride = max(1, -(-n // REL_SAMPLES))
     sq = coded_sq = rel_sq = 0.0
     worst = 0.0
-    rel_parts: list[NDArray[np.float32]] = []
+    rel_parts: list[NDArray[np.float64]] = []
     for first, band in bands:
         src = source[first : first + band.shape[0]]
         if valid is not None:
@@ -205,7 +209,7 @@ def measure_error(
             coded_sq += float(np.dot(cd, cd))
             rel = np.abs(diff) / (np.abs(x) + scale)
             rel_sq += float(np.dot(rel, rel))
-            rel_parts.append(rel[::stride].astype(np.float32))
+            rel_parts.append(rel[::stride])
     rms = math.sqrt(sq / max(n, 1))
     stats: dict[str, Any] = {
         "rms": rms,
@@ -216,7 +220,7 @@ def measure_error(
     }
     if asinh:
         coded_rms = math.sqrt(coded_sq / max(n, 1))
-        rels = np.concatenate(rel_parts) if rel_parts else np.zeros(1, np.float32)
+        rels = np.concatenate(rel_parts) if rel_parts else np.zeros(1)
         stats["coded_rms"] = coded_rms
         stats["psnr"] = psnr_db(peak, coded_rms)
         stats["rms_rel_error"] = math.sqrt(rel_sq / max(n, 1))

@@ -5,6 +5,12 @@ native dtype (uint8, int8, uint16, int16, uint32, int32, float32, float64; float
 float32, bool becomes uint8; big-endian data becomes native-endian). Values are neither
 normalised nor checked for NaN/Inf. Every bad input raises :class:`InputError` with a one-line
 message that starts with the path.
+
+What the file says about its values travels with them: :attr:`Dataset.nodata` is the value
+that marks a sample without data (SRTM voids: -32768; a user's ``nodata``), which the encoder
+leaves out of the error and fills (:mod:`wavetex.encoder.nodata`); float images (EXR, HDR,
+float TIFF) are linear radiance, ``extra["color"] = "linear"``, which the display path
+shows through an exposure and the sRGB transfer (:mod:`wavetex.encoder.display`).
 """
 
 from __future__ import annotations
@@ -17,7 +23,7 @@ import os
 import zipfile
 import zlib
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path, PurePosixPath
 from typing import Any
 
@@ -62,6 +68,9 @@ class Dataset:
     name: short name (file stem, "merl:alum-bronze", "analytic:ward").
     axes: one name per spatial axis; channel_names: one per channel.
     extra: JSON-serialisable metadata for the manifest (source, spacing, BRDF convention, ...).
+    nodata: the value of the samples that carry none (in every channel), or None; NaN/Inf in
+        float data are nodata anyway. :func:`~wavetex.encoder.encoding.encode_dataset` uses
+        it unless its options give one.
     """
 
     data: NDArray
@@ -70,6 +79,7 @@ class Dataset:
     axes: tuple[str, ...]
     channel_names: tuple[str, ...]
     extra: dict[str, Any]
+    nodata: float | None = None
 
 
 def _error(path: str, problem: str) -> InputError:
@@ -148,15 +158,18 @@ def read_dataset(
     dtype: str | None = None,
     channels_last: bool = False,
     material: str | None = None,
+    nodata: float | None = None,
 ) -> Dataset:
     """Read ``path`` into a :class:`Dataset`; ``kind=None`` infers the kind from the extension.
+    ``nodata`` (a finite number) marks the samples without data, replacing the file's own
+    (SRTM: -32768).
 
     * images (PNG, JPEG, TIFF, EXR, HDR, anything OpenImageIO reads): (H, W, C), row 0 = top.
     * volumes (.nii, .nii.gz, .mgz, .mgh): (X, Y, Z, 1), NIfTI axis order.
     * .npy: all axes spatial (C = 1) unless ``channels_last``; kind "array" unless given.
     * raw (.raw, .bin, or any path when ``shape`` and ``dtype`` are given): ``shape`` in array
       order (including the channel axis when ``channels_last``), numpy ``dtype`` string.
-    * SRTM .hgt: (N, N, 1) int16 elevation, row 0 = north edge.
+    * SRTM .hgt: (N, N, 1) int16 elevation, row 0 = north edge, nodata -32768 (voids).
     * BRDFs: MERL .binary, neural MERL fits ``fits.zip`` / ``fits.zip#NAME`` (or ``material``),
       and ``analytic:NAME[:RES]`` (NAME in ward, blinn); see :mod:`wavetex.encoder.brdf`.
     """
@@ -166,6 +179,8 @@ def read_dataset(
         raise _error(text, f"unknown kind {kind!r} (expected one of {', '.join(KINDS)})")
     if (shape is None) != (dtype is None):
         raise _error(text, "raw input needs both shape and dtype")
+    if nodata is not None and not math.isfinite(nodata):
+        raise _error(text, f"nodata {nodata} is not a finite number (NaN/Inf are nodata anyway)")
     zip_path, zip_material = split_material(text)
     if zip_material and material not in (None, zip_material):
         raise _error(text, f"material {material!r} contradicts the '#{zip_material}' suffix")
@@ -179,10 +194,10 @@ def read_dataset(
     if raw:
         if shape is None or dtype is None:
             raise _error(text, "raw files need shape and dtype")
-        return _read_raw(text, kind, shape, dtype, channels_last)
-    if suffix == ".npy":
-        return _read_npy(text, kind, channels_last)
-    if text.startswith("analytic:"):
+        dataset = _read_raw(text, kind, shape, dtype, channels_last)
+    elif suffix == ".npy":
+        dataset = _read_npy(text, kind, channels_last)
+    elif text.startswith("analytic:"):
         dataset = _read_analytic(text)
     elif is_zip:
         dataset = _read_neural_brdf(zip_path, zip_material or material)
@@ -193,12 +208,21 @@ def read_dataset(
     elif suffix in VOLUME_SUFFIXES:
         dataset = _read_volume(text)
     elif suffix in _image_suffixes() or kind == "image":
-        dataset = _read_image(text)
+        dataset = _mark_linear(_read_image(text))
     else:
         raise _error(text, f"unsupported file extension {suffix or '(none)'!r}")
     if kind not in (None, dataset.kind):
         raise _error(text, f"this file holds kind {dataset.kind!r}, not {kind!r}")
+    if nodata is not None:
+        dataset = replace(dataset, nodata=float(nodata))
     return dataset
+
+
+def _mark_linear(dataset: Dataset) -> Dataset:
+    """Float images (EXR, HDR, float TIFF) hold linear radiance: ``extra["color"]``."""
+    if dataset.data.dtype.kind != "f":
+        return dataset
+    return replace(dataset, extra={**dataset.extra, "color": "linear"})
 
 
 def reorient(data: NDArray, orientation: int) -> NDArray:
@@ -341,7 +365,7 @@ def _read_hgt(path: str) -> Dataset:
     }
     return _dataset(
         path, data[..., None], "image", ("y", "x"), name=_stem(path),
-        channel_names=("elevation",), extra=extra,
+        channel_names=("elevation",), extra=extra, nodata=float(SRTM_VOID),
     )  # fmt: skip
 
 
