@@ -60,7 +60,7 @@ def pair_rows(check: Any, where: str) -> list[dict[str, Any]]:
         if b != "float64" and a != "glsl" and b == "glsl":
             a, b = b, a  # glsl first, as PAIRS names them
         allowed = ref.bound * (1.0 if b == "float64" else 2.0)
-        err = np.abs(values[a].astype(np.float64) - values[b])
+        err = check.error(a, b)  # NaN voids alike, points at a void's edge either way
         ratio = np.divide(err, allowed, out=np.where(err > 0, np.inf, 0.0), where=allowed > 0)
         worst = float(ratio.max(initial=0))
         rows.append(

@@ -67,9 +67,7 @@ class Check:
     def worst(self, name: str) -> tuple[float, float]:
         """Worst |error| against float64 and the worst error / per-point bound (a void point
         must decode to the nodata value exactly; an ambiguous one, either way)."""
-        err = _abs_error(self.values[name], self.reference.values)
-        if self.reference.ambiguous is not None:
-            err[self.reference.ambiguous] = 0.0
+        err = self.error(name)
         ratio = np.divide(
             err,
             self.reference.bound,
@@ -77,6 +75,15 @@ class Check:
             where=self.reference.bound > 0,
         )
         return float(err.max(initial=0)), float(ratio.max(initial=0))
+
+    def error(self, a: str, b: str = "float64") -> NDArray[np.float64]:
+        """``|a - b|`` per point and channel between two decoders (or one and the float64
+        walk): NaN equals NaN, a NaN against a value is infinite, ambiguous points are 0."""
+        values = {**self.values, "float64": self.reference.values}
+        err = _abs_error(values[a], values[b])
+        if self.reference.ambiguous is not None:
+            err[self.reference.ambiguous] = 0.0
+        return err
 
     def passed(self, name: str) -> bool:
         return self.worst(name)[1] <= 1.0

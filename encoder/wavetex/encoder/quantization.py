@@ -12,6 +12,13 @@ Every mode dequantizes the same way, in float32, in every decoder (numpy, GLSL, 
   texelFetch), scale = max |coefficient| / 127 per (level, k), rounded to nearest.
 
 Zero stays exactly zero in every mode, so the zero nodes and pruned subtrees stay exact.
+
+The validity mask (format version 3: a channel of 0 and 1) quantizes like any channel and
+still decodes on the right side of 0.5 everywhere: its details are signed means of 0/1
+children, so ``|d| <= 1/2``, and in u8 each rounds by at most ``scale / 2 <= 1/508``; a
+walk through ``s`` node levels adds at most ``s (2**n - 1) / 508`` (2D 16384**2: 0.083,
+3D 2048**3: 0.15, 4D up to 16 levels, 65536 per axis: 0.47), below 0.5 in all of them;
+f16 and f32 round far less (and the selection keeps every mask detail).
 ``quantize`` and ``dequantize`` are an inverse pair up to the rounding of each mode.
 """
 
