@@ -120,7 +120,12 @@ ENCODE_OPTIONS: tuple[OptionSpec, ...] = (
     ),
     OptionSpec(name="threshold", type=float, metavar="T", help="drop details below T (data units)"),
     OptionSpec(name="target_ratio", type=float, metavar="R", help="source bytes / GPU bytes"),
-    OptionSpec(name="target_psnr", type=float, metavar="DB", help="dB, measured (default 40)"),
+    OptionSpec(
+        name="target_psnr",
+        type=float,
+        metavar="DB",
+        help="dB in the data's own metric, measured (default: a target per kind of data)",
+    ),
     OptionSpec(name="lossless", type=bool, default=False, help="drop nothing, f32"),
     OptionSpec(
         name="quant",
