@@ -79,7 +79,7 @@ class Check:
     def error(self, a: str, b: str = "float64") -> NDArray[np.float64]:
         """``|a - b|`` per point and channel between two decoders (or one and the float64
         walk): NaN equals NaN, a NaN against a value is infinite, ambiguous points are 0."""
-        values = {**self.values, "float64": self.reference.values}
+        values: dict[str, NDArray] = {**self.values, "float64": self.reference.values}
         err = _abs_error(values[a], values[b])
         if self.reference.ambiguous is not None:
             err[self.reference.ambiguous] = 0.0
