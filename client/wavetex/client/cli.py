@@ -311,14 +311,16 @@ def render_main(argv: Sequence[str]) -> int:
     p.add_argument("--frames", type=int, default=3, help="timed frames (median)")
     p.add_argument(
         "--dem",
-        help="terrain: elevation (SRTM .hgt, .npy, or an image); default: matplotlib's bundled DEM",
+        help="terrain: elevation (SRTM .hgt, .npy, or an image); default: the container"
+        " itself when it is elevation data (one channel, not a photo), else matplotlib's DEM",
     )
     p.add_argument("--slices", type=int, help="volume: view-aligned slices (default 128)")
     p.add_argument(
         "--window",
         metavar="LO,HI",
-        help="quad, terrain, volume: data values shown black (or transparent) to white"
-        " (default: the 0.5-99.5 percentiles of the valid data)",
+        help="quad, terrain, volume: the data values shown black (volume: transparent) to"
+        " white (default: the 0.5-99.5 percentiles of the valid data; --window=-5,5 for a"
+        " negative LO)",
     )
     p.add_argument(
         "--exposure",

@@ -360,7 +360,7 @@ def container_dem(container: Container, grid: int = 257) -> NDArray[np.float64]:
     become the lowest valid elevation, as in :func:`load_dem`."""
     m = container.manifest
     level = elevation_level(m, grid)
-    container.require(level)
+    container.require(m.levels)  # a URL: fetch all (the decoder checks every child word)
     data = decode(container, level)
     _, nodata = manifest_nodata(m)
     values = data[..., 0].astype(np.float64)
@@ -402,9 +402,8 @@ def _preview(container: Container, level: int = 7) -> NDArray[np.float32]:
     """The data at a coarse level (at most ``level``) in source units: what a default
     exposure is measured on."""
     m = container.manifest
-    level = min(level, m.levels)
-    container.require(level)
-    return decode(container, level)
+    container.require(m.levels)  # a URL: fetch all (the decoder checks every child word)
+    return decode(container, min(level, m.levels))
 
 
 def terrain_color(container: Container, a: SceneArgs) -> tuple[int, dict[str, Uniform], Display]:
