@@ -247,3 +247,28 @@ def test_info_names_the_metric_and_the_voids(tmp_path):
     assert r.returncode == 0, r.stderr
     own = json.loads(wavetex("info", "own.wct", "--json", cwd=tmp_path).stdout)
     assert own["nodata"] == {"value": float(lo)} and own["range"][0] == -32768
+
+
+def test_info_of_a_container_that_names_no_metric():
+    """A format version 2 manifest has none of issue 12's stats: the line says only the PSNR."""
+    from wavetex.encoder.cli import _summary, info_record
+
+    m = {
+        "kind": "image",
+        "name": "old",
+        "shape": [4, 4],
+        "channels": 1,
+        "source_dtype": "uint8",
+        "levels": 2,
+        "base_levels": 0,
+        "quant": "u8",
+        "node_count": 5,
+        "texture_width": 4,
+        "version": 2,
+        "stats": {"gpu_bytes": 10, "ratio": 1.6, "psnr": 41.5, "max_abs_error": 3.0,
+                  "encode_seconds": 0.1},
+    }  # fmt: skip
+    line = _summary(m, "old.wct")
+    assert "PSNR 41.50 dB, max error 3" in line and "x1 uint8" in line and "note" not in line
+    record = info_record(m)
+    assert record["metric"] is None and record["transform"] == {"type": "none"}

@@ -169,9 +169,14 @@ def test_unreadable_file_fails_the_job_with_one_line(server: Server, client: htt
     message = job["error"]
     assert message.startswith("broken.png: ") and "\n" not in message, message
     assert str(server.data) not in message
-    array = npy_bytes(np.full((4, 4), np.nan, np.float32))
-    job, _ = follow_job(client, upload(client, array, "holes.npy")["id"])
-    assert job["state"] == "failed" and "NaN" in job["error"]
+    # an encoder error is one line too (NaN no longer is one: issue 12 makes it nodata)
+    array = npy_bytes(np.arange(20, dtype=np.float32).reshape(4, 5))
+    job, _ = follow_job(client, upload(client, array, "a.npy", target_ratio=1e6)["id"])
+    assert job["state"] == "failed" and "not reachable" in job["error"], job
+    assert "\n" not in job["error"]
+    holes = npy_bytes(np.full((4, 4), np.nan, np.float32))
+    job, _ = follow_job(client, upload(client, holes, "holes.npy")["id"])
+    assert job["state"] == "done", job  # all void: nodata, decoded as NaN
 
 
 @pytest.mark.parametrize(
