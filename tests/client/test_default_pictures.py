@@ -170,10 +170,14 @@ def test_default_quad_shows_the_data(
     shows_data(pixels)
 
 
-@pytest.mark.parametrize(("name", "scene"), [("dem", "terrain"), ("ct", "volume")])
+@pytest.mark.parametrize(
+    ("name", "scene"), [("dem", "terrain"), ("photo", "terrain"), ("ct", "volume")]
+)
 def test_default_scene_shows_the_data(
     files: SimpleNamespace, tmp_path: Path, name: str, scene: str
 ):
+    """The DEM is its own terrain; the photo drapes the default DEM (matplotlib's, which
+    ran out of frame before); both whole in the frame."""
     extra = ("--slices", "48") if scene == "volume" else ()
     pixels = _render(getattr(files, name), tmp_path / "s.png", "--scene", scene, *SIZE, *extra)
     covered = _covered(pixels)
