@@ -14,7 +14,16 @@ import numpy as np
 import pytest
 
 from wavetex.bench import defaults
-from wavetex.bench.defaults import SSIM_PASS, compare, measure_case, read_png, synthetic_cases
+from wavetex.bench.defaults import (
+    SSIM_PASS,
+    compare,
+    encode_both,
+    measure_case,
+    read_png,
+    render,
+    synthetic_cases,
+)
+from wavetex.client.cli import render_main
 
 pytestmark = pytest.mark.gl
 
@@ -104,3 +113,19 @@ def test_a_coarse_encode_scores_lower(photo_case: defaults.Case, tmp_path: Path)
     row = measure_case(photo_case, tmp_path, options={"target_ratio": 60})
     assert row["quad"]["ssim"] < SSIM_PASS and row["quad"]["flip"] > 0.01
     assert not row["pass"] and row["ratio"] >= 60
+
+
+@pytest.mark.parametrize("kind", ["dem", "volume", "ward"])
+def test_scene_pictures_are_the_commands(kind: str, tmp_path: Path) -> None:
+    """The benchmark draws a scene once through wavetex.client.scenes.render; the command
+    (``wavetex render --scene S``, at least two frames) writes the same pixels."""
+    case = next(c for c in synthetic_cases() if c.kind == kind)
+    _, paths = encode_both(case.load(), tmp_path, kind)
+    scene = defaults.SCENE[kind]
+    assert scene is not None
+    mine, record = render(paths["default"], tmp_path / "mine.png", scene, (96, 72))
+    argv = [str(paths["default"]), "-o", str(tmp_path / "cli.png"), "--scene", scene]
+    assert render_main([*argv, "--width", "96", "--height", "72", "--frames", "1"]) == 0
+    assert np.array_equal(mine, read_png(tmp_path / "cli.png"))
+    assert np.array_equal(mine, read_png(tmp_path / "mine.png"))
+    assert record["drawn"].startswith("level ")

@@ -4,7 +4,7 @@
   and BC4 of one channel scaled to 8 bits (:func:`bc4_encode`);
 - ZFP (zfpy) per channel, fixed rate or fixed accuracy;
 - JPEG 2000 (glymur on OpenJPEG, the 9/7 wavelet);
-- a separable rank-k SVD (:func:`svd_factors`);
+- a separable rank-k SVD (:func:`svd_factors`), of the values or of their log domain;
 - resampling (own numpy code, not OpenImageIO): an area filter down to the largest grid
   that fits a byte budget, then linear interpolation back up with texel-centre alignment
   and edge clamping (GL_LINEAR) (:func:`downsample`, :func:`resize`);
@@ -228,9 +228,15 @@ def jpeg2000_decode(path: Path) -> NDArray:
 # --- SVD --------------------------------------------------------------------------------------
 
 
-def svd_factors(a: NDArray) -> list[tuple[NDArray, NDArray]]:
+def svd_factors(a: NDArray, scale: float | None = None) -> list[tuple[NDArray, NDArray]]:
     """Per channel ``(U sqrt(S), V sqrt(S))`` of the table ``a`` (*table, C) as a matrix:
-    the first two axes as rows, the rest as columns."""
+    the first two axes as rows, the rest as columns. With ``scale``: of the log-domain
+    table ``asinh(a / scale)`` (the encoder's value transform,
+    :mod:`wavetex.encoder.transform`), for :func:`svd_reconstruct` with the same ``scale``."""
+    if scale is not None:
+        from wavetex.encoder.transform import forward
+
+        a = forward(a, {"type": "asinh", "scale": scale})
     rows, cols = math.prod(a.shape[:2]), math.prod(a.shape[2:-1])
     factors = []
     for c in range(a.shape[-1]):
@@ -239,16 +245,32 @@ def svd_factors(a: NDArray) -> list[tuple[NDArray, NDArray]]:
     return factors
 
 
+def svd_rank_bytes(factors: Sequence[tuple[NDArray, NDArray]], dtype: Any = np.float16) -> int:
+    """The bytes one more rank costs: a column of ``U sqrt(S)`` and of ``V sqrt(S)`` per
+    channel, stored as ``dtype``."""
+    return sum(u.shape[0] + v.shape[0] for u, v in factors) * np.dtype(dtype).itemsize
+
+
 def svd_reconstruct(
-    factors: Sequence[tuple[NDArray, NDArray]], rank: int, shape: tuple[int, ...]
+    factors: Sequence[tuple[NDArray, NDArray]],
+    rank: int,
+    shape: tuple[int, ...],
+    scale: float | None = None,
+    dtype: Any = np.float16,
 ) -> NDArray[np.float32]:
-    """The rank-``rank`` table (*shape, C) from :func:`svd_factors`, factors stored as
-    float16."""
+    """The rank-``rank`` table (*shape, C) from :func:`svd_factors`, the factors stored as
+    ``dtype`` (float16 or float32); with ``scale`` (the factors of the log-domain table)
+    mapped back through ``scale * sinh``."""
 
-    def f16(x: NDArray) -> NDArray:
-        return x[:, :rank].astype(np.float16).astype(np.float32)
+    def stored(x: NDArray) -> NDArray:
+        return x[:, :rank].astype(dtype).astype(np.float32)
 
-    return np.stack([(f16(u) @ f16(v).T).reshape(shape) for u, v in factors], axis=-1)
+    out = np.stack([(stored(u) @ stored(v).T).reshape(shape) for u, v in factors], axis=-1)
+    if scale is not None:
+        from wavetex.encoder.transform import inverse
+
+        out = inverse(out, {"type": "asinh", "scale": scale})
+    return out
 
 
 # --- pywavelets -------------------------------------------------------------------------------

@@ -9,22 +9,26 @@ material of brdf/merl_nbrdf.zip and ``analytic:ward``), as ``wavetex encode`` re
 
 1. encode with no options (the defaults) and with ``lossless`` (``encode_dataset`` of the
    reader's dataset, as the command does);
-2. render both as ``wavetex render`` does by default (:func:`wavetex.client.cli.render_main`
-   in-process, ``--json``, one timed frame): the ``quad`` view with no size (the whole
-   dataset at the finest level; 3D/4D: the slice at 0.5 of the leading axes), and the
-   kind's default scene at its default size (:data:`SCENE`: photos and HDR have only the
-   quad; DEM ``terrain`` with no ``--dem``; volumes ``volume``; BRDFs ``brdf``);
+2. render both as ``wavetex render`` does by default (:func:`render`: the command's main
+   in-process for the quad, the scene function it calls for the scenes): the ``quad``
+   view with no size (the whole dataset at the finest level; 3D/4D: the slice at 0.5 of
+   the leading axes), and the kind's default scene at its default size (:data:`SCENE`:
+   photos and HDR have only the quad; DEM ``terrain`` with no ``--dem``; volumes
+   ``volume``; BRDFs ``brdf``);
 3. compare each default render with the lossless one on the 8-bit sRGB RGB of the PNGs
    (:func:`compare`): SSIM (``skimage.metrics.structural_similarity`` on Rec.601 luma,
    ``data_range`` 255, its default 7x7 window) and the mean FLIP error
-   (``flip_evaluator.evaluate``, LDR, the lossless render as the reference); a dataset
-   passes when every SSIM is >= :data:`SSIM_PASS`.
+   (``flip_evaluator.evaluate``, LDR, the lossless render as the reference; a frame
+   larger than 2048^2, i.e. a whole photo, by its centre 2048^2); a dataset passes when
+   every SSIM is >= :data:`SSIM_PASS`.
 
 Writes ``OUT/defaults.json`` and ``.md`` (machine, commit, date, total time, one row per
 dataset, a summary per kind) and, for one dataset of each kind (:data:`THUMBNAILS`),
 ``IMAGES/<kind>.png``: default | lossless | 4x the absolute difference, side by side.
-``--quick``: one small crop of each kind (synthetic data without ../shared/data), the
-scenes at 160x120, written as ``defaults_quick``; images under ``OUT/images``.
+``--keep-renders DIR`` keeps the renders and rows (:mod:`wavetex.bench.brdf` reuses the
+BRDFs'). ``--quick``: one small crop of each kind (synthetic data without
+../shared/data), the scenes at 160x120, written as ``defaults_quick``; images under
+``OUT/images``.
 """
 
 from __future__ import annotations
@@ -76,6 +80,7 @@ SSIM_PASS = 0.98
 LUMA = (0.299, 0.587, 0.114)  # Rec.601
 THUMB_SIZE = (480, 360)  # larger renders show their centre at 1:1 (width, height)
 DIFF_GAIN = 4
+FLIP_SIDE = 2048  # FLIP (30 s for a 16-megapixel photo here) sees at most the centre 2048^2
 QUICK_SCENE_SIZE = (160, 120)  # --quick: the scenes smaller than their default 640x480
 STATS_KEYS = (  # what the row keeps of the default encode's stats (those present)
     "ratio", "psnr", "metric", "peak", "rms", "max_abs_error", "median_rel_error",
@@ -194,20 +199,50 @@ def quick_cases(data: Path | None) -> list[Case]:
 def render(
     wct: Path, png: Path, scene: str | None = None, size: tuple[int, int] | None = None
 ) -> tuple[NDArray[np.uint8], dict]:
-    """``wavetex render WCT -o PNG [--scene SCENE] --frames 1 --json`` in-process (with
-    ``size``: ``--width W --height H``): the PNG as ``(H, W, C)`` uint8 (read back) and the
-    printed record. Raises RuntimeError with the command's message when it fails."""
+    """The picture ``wavetex render WCT -o PNG [--scene SCENE]`` makes with no other flags
+    (with ``size``: ``--width W --height H``), as ``(H, W, C)`` uint8, and a record
+    (``drawn``, ``ms_per_frame``), written to ``png`` too. The quad: the command's main
+    in-process (``--frames 1 --json``), the PNG read back. A scene:
+    :func:`wavetex.client.scenes.render`, which the command calls with the flags given
+    (here none), drawing the frame once (``frames=0``: the command draws at least two);
+    tests/bench/test_defaults.py holds the two paths to the same pixels. Raises
+    RuntimeError with the command's message when the quad fails."""
+    if scene is not None:
+        return _render_scene(wct, png, scene, size)
     from wavetex.client.cli import render_main
 
     argv = [str(wct), "-o", str(png), "--frames", "1", "--json"]
-    argv += ["--scene", scene] if scene else []
     argv += ["--width", str(size[0]), "--height", str(size[1])] if size else []
     out, err = io.StringIO(), io.StringIO()
     with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
         rc = render_main(argv)
     if rc:
-        raise RuntimeError(f"render {scene or 'quad'}: {err.getvalue().strip()}")
+        raise RuntimeError(f"render quad: {err.getvalue().strip()}")
     return read_png(png), json.loads(out.getvalue().strip().splitlines()[-1])
+
+
+def _render_scene(
+    wct: Path, png: Path, scene: str, size: tuple[int, int] | None
+) -> tuple[NDArray[np.uint8], dict]:
+    import wavetex.client  # noqa: F401  (EGL before any OpenGL import)
+    from wavetex.client.scenes import SceneArgs
+    from wavetex.client.scenes import render as render_scene
+    from wavetex.encoder.container import Container
+    from wavetex.encoder.output import write_image
+
+    args = (
+        SceneArgs(frames=0) if size is None else SceneArgs(frames=0, width=size[0], height=size[1])
+    )
+    container = Container.open(wct)
+    try:
+        pixels, stats = render_scene(scene, container, args)
+    finally:
+        close = getattr(container, "close", None)
+        if callable(close):
+            close()
+    write_image(str(png), pixels)
+    drawn = f"level {stats['level']}/{container.manifest.levels} {stats.get('filter', '')}"
+    return pixels, {"drawn": drawn.rstrip(), "ms_per_frame": stats["ms_per_frame"]}
 
 
 def read_png(path: Path) -> NDArray[np.uint8]:
@@ -239,7 +274,8 @@ def luma(pixels: NDArray[np.uint8]) -> NDArray[np.float64]:
 
 def compare(test: NDArray[np.uint8], reference: NDArray[np.uint8]) -> dict[str, float]:
     """``ssim`` (luma, data_range 255, skimage's default window) and ``flip`` (mean FLIP
-    error, LDR, ``reference`` as the reference) of two 8-bit renders of one size."""
+    error, LDR, ``reference`` as the reference; of the centre ``FLIP_SIDE``^2 pixels of a
+    larger render) of two 8-bit renders of one size."""
     import flip_evaluator  # type: ignore[import-untyped]
     from skimage.metrics import structural_similarity
 
@@ -248,9 +284,15 @@ def compare(test: NDArray[np.uint8], reference: NDArray[np.uint8]) -> dict[str, 
     a, b = luma(test), luma(reference)
     win = min(7, *a.shape) // 2 * 2 + 1 if min(a.shape) < 7 else 7
     ssim = float(structural_similarity(a, b, data_range=255, win_size=win))
-    t, r = (np.ascontiguousarray(rgb(x), np.float32) / np.float32(255) for x in (test, reference))
+    t, r = (np.ascontiguousarray(centre(rgb(x)), np.float32) / 255 for x in (test, reference))
     flip = float(flip_evaluator.evaluate(r, t, "LDR", applyMagma=False)[1])
     return {"ssim": ssim, "flip": flip}
+
+
+def centre(pixels: NDArray[np.uint8], side: int = FLIP_SIDE) -> NDArray[np.uint8]:
+    """The centre ``side`` x ``side`` pixels of a larger render (FLIP's part of a photo)."""
+    y0, x0 = (max(0, (n - side) // 2) for n in pixels.shape[:2])
+    return pixels[y0 : y0 + side, x0 : x0 + side]
 
 
 def difference(test: NDArray[np.uint8], reference: NDArray[np.uint8]) -> NDArray[np.uint8]:
@@ -278,6 +320,11 @@ def thumbnail_strip(test: NDArray[np.uint8], reference: NDArray[np.uint8]) -> ND
 
 
 # --- one dataset ------------------------------------------------------------------------------
+
+
+def slug(name: str) -> str:
+    """A dataset's name as a file name: ``merl/alum-bronze`` -> ``merl-alum-bronze``."""
+    return "".join(c if c.isalnum() else "-" for c in name)
 
 
 def encode_both(
@@ -332,8 +379,8 @@ def measure_case(
         "channels": int(ds.data.shape[-1]),
         "dtype": ds.data.dtype.name,
     }
-    slug = "".join(c if c.isalnum() else "-" for c in case.name)
-    facts, paths = encode_both(ds, work, slug, options)
+    name = slug(case.name)
+    facts, paths = encode_both(ds, work, name, options)
     del ds
     row.update(facts)
     renders: dict[str, tuple[NDArray[np.uint8], NDArray[np.uint8]]] = {}
@@ -341,8 +388,8 @@ def measure_case(
     for view in views:
         scene = None if view == "quad" else view
         size = scene_size if scene else None
-        test, record = render(paths["default"], work / f"{slug}-{view}-default.png", scene, size)
-        ref, _ = render(paths["lossless"], work / f"{slug}-{view}-lossless.png", scene, size)
+        test, record = render(paths["default"], work / f"{name}-{view}-default.png", scene, size)
+        ref, _ = render(paths["lossless"], work / f"{name}-{view}-lossless.png", scene, size)
         row[view] = {
             **compare(test, ref),
             "size": [int(test.shape[1]), int(test.shape[0])],
@@ -356,6 +403,7 @@ def measure_case(
     row["ssim_min"] = min(row[v]["ssim"] for v in views)
     row["pass"] = row["ssim_min"] >= SSIM_PASS
     row["seconds"] = time.perf_counter() - started
+    (work / f"{name}.json").write_text(json.dumps(row, default=str))
     if keep:
         row["renders"] = renders
     return row
@@ -449,7 +497,8 @@ def markdown(record: dict[str, Any]) -> str:
         f"scene at {meta['scene_size']} (DEM: `--scene terrain`, volumes `--scene volume`, BRDFs "
         "`--scene brdf`; photos and HDR: the quad is their scene). SSIM: scikit-image on "
         "Rec.601 luma of the 8-bit renders, data_range 255; FLIP: mean error of "
-        "flip-evaluator (LDR, the lossless render as reference; 0 = identical). Pass: every "
+        "flip-evaluator (LDR, the lossless render as reference; 0 = identical; of a whole "
+        "photo its centre 2048^2). Pass: every "
         f"view's SSIM >= {SSIM_PASS}. Ratio, PSNR and metric: the default encode's own "
         "report (`wavetex info`). Method: docs/accuracy.md.",
         "",
@@ -514,6 +563,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--images", type=Path, help="thumbnails (default docs/images/defaults; "
                    "quick: OUT/images)")  # fmt: skip
     p.add_argument("--materials", type=int, help="the first N BRDF materials only")
+    p.add_argument("--keep-renders", type=Path, metavar="DIR", help="keep every render's PNG "
+                   "and row there (NAME-VIEW-default.png, ...-lossless.png, NAME.json), e.g. "
+                   "for python -m wavetex.bench.brdf --renders DIR")  # fmt: skip
     args = p.parse_args(argv)
     data = args.data if present(args.data) else None
     if not args.quick and data is None:
@@ -523,8 +575,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     started = time.perf_counter()
     cases = quick_cases(data) if args.quick else full_cases(data, args.materials)  # type: ignore[arg-type]
-    with tempfile.TemporaryDirectory(prefix="wavetex-defaults-") as tmp:
-        rows = run(cases, Path(tmp), images, QUICK_SCENE_SIZE if args.quick else None)
+    size = QUICK_SCENE_SIZE if args.quick else None
+    if args.keep_renders:
+        args.keep_renders.mkdir(parents=True, exist_ok=True)
+        rows = run(cases, args.keep_renders, images, size)
+    else:
+        with tempfile.TemporaryDirectory(prefix="wavetex-defaults-") as tmp:
+            rows = run(cases, Path(tmp), images, size)
     record: dict[str, Any] = {
         "meta": {
             **harness.meta(args.quick, data),
