@@ -276,6 +276,16 @@ def test_nodata_without_voids_adds_no_channel_and_voids_cost_nothing():
     assert np.abs(out[32:] - holed[32:]).max() < 1e-3
 
 
+def test_nodata_outside_the_integer_type_marks_nothing():
+    """uint8 data with nodata -1 (or 0.5): no sample can equal it, so none is void (a cast
+    would have turned -1 into 255)."""
+    data = np.full((8, 8, 1), 255, np.uint8)
+    data[0, 0] = 0
+    for nodata in (-1.0, 0.5, 256.0):
+        assert encode(data, EncodeOptions(nodata=nodata)).manifest.nodata is None
+    assert encode(data, EncodeOptions(nodata=255.0)).manifest.extra["void_samples"] == 63
+
+
 def test_transform_auto_rule_and_asinh_round_trip():
     """auto: asinh for BRDFs and float images, none otherwise; asinh decodes in source
     units with a relative error (|x' - x| / (|x| + s)) set by the coded-domain error."""

@@ -32,6 +32,10 @@ def valid_mask(data: NDArray, nodata: float | None) -> NDArray[np.bool_]:
     if np.issubdtype(data.dtype, np.floating):
         valid &= np.isfinite(data).all(axis=-1)
     if nodata is not None:
+        if np.issubdtype(data.dtype, np.integer):
+            info = np.iinfo(data.dtype)
+            if not (info.min <= nodata <= info.max and float(nodata).is_integer()):
+                return valid  # no sample of this type can equal it (-1 is not 255 in uint8)
         valid &= ~(data == np.asarray(nodata).astype(data.dtype)).all(axis=-1)
     return valid
 
