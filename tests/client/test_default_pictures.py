@@ -27,9 +27,10 @@ from wavetex.encoder.readers import read_dataset
 pytestmark = pytest.mark.gl
 
 # A spread of 0.3 is the contrast of a mid-grey picture with features at +-15% of full
-# scale, well below what any of these data give when shown right (0.5-0.9 measured) and
-# far above the old near-black mappings (0.06 for the DEM over 32767); the mean bounds
-# keep a picture off the bottom and top sixths of the scale, where detail is lost.
+# scale, below what every render here gives (measured 0.40 HDR quad .. 0.98 DEM quad; means
+# 0.25 CT slice .. 0.74 DEM terrain) and far above the old near-black mappings (spread
+# 0.08, mean 0.06 for the DEM over 32767; 0.00 for the HDR image over its range); the mean
+# bounds keep a picture off the bottom and top sixths of the scale, where detail is lost.
 MIN_SPREAD = 0.3
 MEAN_RANGE = (0.15, 0.85)
 SIZE = ("--width", "96", "--height", "72", "--frames", "1")
