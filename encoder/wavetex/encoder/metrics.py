@@ -26,8 +26,8 @@ samples. With asinh, also the relative errors ``|x' - x| / (|x| + s)``: ``rms_re
 evenly strided subsample of about that many), and ``coded_rms``, the rms the PSNR comes from.
 
 :func:`describe_values` gives the valid data's ``range`` ([min, max] over all channels, exact)
-and ``window`` ([0.5, 99.5] percentiles, from a fixed-seed random subsample of at most 2**20
-samples for larger data), which the display path reads (:mod:`wavetex.encoder.display`).
+and ``window`` ([0.5, 99.5] percentiles; beyond 2**20 valid samples, of a fixed-seed random
+subsample of about that many), which the display path reads (:mod:`wavetex.encoder.display`).
 """
 
 from __future__ import annotations
@@ -152,9 +152,10 @@ def describe_values(data: NDArray, valid: NDArray[np.bool_] | None = None) -> di
         rng = np.random.default_rng(0)
         if mask is None:
             picked = flat[np.sort(rng.integers(0, total, WINDOW_SAMPLES))]
-        else:
-            where = np.flatnonzero(mask)
-            picked = flat[where[np.sort(rng.integers(0, where.size, WINDOW_SAMPLES))]]
+        else:  # draw enough positions that about WINDOW_SAMPLES of them are valid
+            draws = min(total, -(-WINDOW_SAMPLES * total // count))
+            where = np.sort(rng.integers(0, total, draws))
+            picked = flat[where[mask[where]]]
     if picked.size:
         window = [float(v) for v in np.percentile(picked, WINDOW_PERCENTILES)]
     else:
