@@ -45,7 +45,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from wavetex.bench import baselines, harness
+from wavetex.bench import baselines, harness, probe
 from wavetex.bench.datasets import DEFAULT_DATA, present
 from wavetex.bench.defaults import compare, materials, read_png, render, slug
 from wavetex.encoder.readers import Dataset
@@ -306,6 +306,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         for z in sorted((data / "brdf").glob("*.zip")) if data else []:
             sources += [(f"merl/{m}", f"{z}#{m}") for m in materials(z)[: args.materials]]
         sources.append(("analytic:ward", "analytic:ward"))
+    commit = probe.commit()  # the code the run imports, at its start
     started = time.perf_counter()
     rows: list[dict[str, Any]] = []
     with tempfile.TemporaryDirectory(prefix="wavetex-brdf-") as tmp:
@@ -329,6 +330,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     record: dict[str, Any] = {
         "meta": {
             **harness.meta(args.quick, data),
+            "commit": commit,
+            "commit_end": probe.commit(),
             "date": time.strftime("%Y-%m-%d %H:%M", time.gmtime()),
             "wall_seconds": time.perf_counter() - started,
             "factors": args.factors,

@@ -573,6 +573,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     images = args.images or (
         args.out / "images" if args.quick else probe.CHECKOUT / "docs" / "images" / "defaults"
     )
+    commit = probe.commit()  # the code the run imports, at its start
     started = time.perf_counter()
     cases = quick_cases(data) if args.quick else full_cases(data, args.materials)  # type: ignore[arg-type]
     size = QUICK_SCENE_SIZE if args.quick else None
@@ -585,6 +586,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     record: dict[str, Any] = {
         "meta": {
             **harness.meta(args.quick, data),
+            "commit": commit,
+            "commit_end": probe.commit(),
             "date": time.strftime("%Y-%m-%d %H:%M", time.gmtime()),
             "wall_seconds": time.perf_counter() - started,
             "ssim_pass": SSIM_PASS,
