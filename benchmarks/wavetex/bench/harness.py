@@ -22,7 +22,7 @@ from numpy.typing import NDArray
 
 from wavetex.bench import probe
 from wavetex.bench.datasets import DEFAULT_DATA, Item, present, scales
-from wavetex.encoder.metrics import measure_error, peak_value
+from wavetex.encoder.metrics import measure_error, metric_name, peak_value
 
 RESULTS = probe.CHECKOUT / "benchmarks" / "results"  # where full runs write by default
 STARTED = time.perf_counter()
@@ -146,16 +146,25 @@ def measure(fn: Callable[[], Any], repeats: int = 1) -> tuple[Any, float, dict[s
 
 
 def errors(
-    src: NDArray, rec: NDArray, peak: float | None = None, rows: int = 1 << 22
+    src: NDArray,
+    rec: NDArray,
+    peak: float | None = None,
+    rows: int = 1 << 22,
+    *,
+    kind: str = "array",
+    transform: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     """rms, psnr (None: exact), max_abs_error and peak of ``rec`` against ``src``, in
     float64 (:func:`wavetex.encoder.metrics.measure_error`, about ``rows`` values at a
-    time); ``peak`` defaults to the library's (:func:`~wavetex.encoder.metrics.peak_value`)."""
-    peak = peak_value("array", src.dtype, src) if peak is None else peak
+    time), in the library's metric for a wavetex ``kind`` coded with ``transform``;
+    ``peak`` defaults to the library's (:func:`~wavetex.encoder.metrics.peak_value`)."""
+    if peak is None:
+        peak = peak_value(kind, src.dtype, src, transform=transform)
+    metric = metric_name(kind, src.dtype, float(np.max(src)), transform)
     rec = rec.reshape(src.shape)
     step = max(1, rows // max(src[:1].size, 1))
     bands = ((i, rec[i : i + step]) for i in range(0, src.shape[0], step))
-    return measure_error(src, bands, peak)
+    return measure_error(src, bands, peak, transform=transform, metric=metric)
 
 
 # --- containers -------------------------------------------------------------------------------

@@ -4,8 +4,9 @@
 
 Every dataset of :func:`wavetex.bench.datasets.datasets` (each kind of ../shared/data), one
 error function for every method (the library's, :mod:`wavetex.encoder.metrics`: PSNR = 20
-log10(peak / rms), peak = the dtype maximum for integer sources, max - min for float
-ones), bits per texel = 8 * stored bytes / spatial texels (all channels together); the
+log10(peak / rms), peak = the type maximum for photos, the valid range otherwise, in the
+asinh domain of the encoder's default transform for BRDFs and float images), bits per
+texel = 8 * stored bytes / spatial texels (all channels together); the
 baselines are :mod:`wavetex.bench.baselines`:
 
 - wavetex, at the bits per texel ``BPT[kind]`` (``target_ratio`` = source bits / target)
@@ -45,6 +46,7 @@ from numpy.typing import NDArray
 from wavetex.bench import baselines, harness
 from wavetex.bench.datasets import Item, datasets
 from wavetex.encoder.metrics import peak_value
+from wavetex.encoder.transform import default_scale
 
 BPT = {  # bits per texel targets
     "photo": (8.0, 4.0, 2.0, 1.0, 0.5),
@@ -55,6 +57,15 @@ BPT = {  # bits per texel targets
 }
 QUANTS = ("u8", "f16", "f32")
 TOLERANCE_EXPONENTS = (1, 2, 3, 4, 5, 7)  # ZFP fixed accuracy: tolerance = range * 2**-k
+
+
+def value_transform(item: Item) -> dict[str, Any] | None:
+    """The value transform wavetex's encoder picks for ``item`` by default (asinh for BRDFs
+    and float images), so that every method is measured in the metric wavetex reports."""
+    kind = item.meta.get("kind", "array")
+    if kind == "brdf" or (kind == "image" and item.data.dtype.kind == "f"):
+        return {"type": "asinh", "scale": default_scale(item.data)}
+    return None
 
 
 def default_quant(a: NDArray) -> str:
@@ -72,7 +83,9 @@ def _row(item: Item, method: str, setting: str, nbytes: int, rec: NDArray, sec: 
         "bytes": int(nbytes),
         "bits_per_texel": 8 * nbytes / item.texels,
         "ratio": a.nbytes / nbytes,
-        **harness.errors(a, rec),
+        **harness.errors(
+            a, rec, kind=item.meta.get("kind", "array"), transform=value_transform(item)
+        ),
         "encode_seconds": sec,
         "random_access": random_access,
         **extra,
@@ -268,7 +281,12 @@ def main() -> int:
                 "channels": item.data.shape[-1],
                 "dtype": item.data.dtype.name,
                 "source_bytes": item.data.nbytes,
-                "peak": peak_value(item.kind, item.data.dtype, item.data),
+                "peak": peak_value(
+                    item.meta.get("kind", "array"),
+                    item.data.dtype,
+                    item.data,
+                    transform=value_transform(item),
+                ),
                 "note": item.note,
                 "full_grid": full,
                 "seconds": time.perf_counter() - t,

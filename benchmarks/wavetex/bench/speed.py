@@ -51,7 +51,7 @@ def cases(data: Any, quick: bool) -> list[tuple[Any, list[float], int, str | Non
     out: list[tuple[Any, list[float], int, str | None]] = []
 
     def relative(item: ds.Item, exponents: tuple[int, ...]) -> list[float]:
-        peak = peak_value(item.kind, item.data.dtype, item.data)
+        peak = peak_value(item.meta.get("kind", "array"), item.data.dtype, item.data)
         return [float(f"{peak * 2.0**-k:.3g}") for k in exponents]
 
     if data:
@@ -104,7 +104,7 @@ def measure(item: ds.Item, threshold: float, repeats: int, work: Any, quick: boo
         "kind": item.kind,
         "shape": list(item.data.shape[:-1]),
         "threshold": threshold,
-        "peak": peak_value(item.kind, item.data.dtype, item.data),
+        "peak": peak_value(item.meta.get("kind", "array"), item.data.dtype, item.data),
         "encode_seconds": encode_sec,
         "encode_runs": encode_runs,
         "psnr": s["psnr"],
