@@ -3,9 +3,10 @@
     .venv/bin/python -m wavetex.bench.encode [--quick] [--data DIR] [--out DIR] [--no-large]
 
 Measured side by side in one run, on the same pixels, with one error function for every
-method (the library's, :mod:`wavetex.encoder.metrics`: PSNR = 20 log10(peak / rms); peak =
-dtype maximum for integer sources, max - min for float sources; the error of each method
-is computed here from its decoded array):
+method (the library's, :mod:`wavetex.encoder.metrics`, as for an image: PSNR = 20
+log10(peak / rms); peak = the type maximum for 8/16-bit data spanning its type, max - min
+otherwise, in data units; the error of each method is computed here from its decoded
+array):
 
 - Quality vs baselines, per dataset and setting: GPU bytes, bits per texel, ratio (source
   bytes / GPU bytes), PSNR, max error, encode seconds (one run) and peak memory (RSS added
@@ -158,7 +159,7 @@ def _row(
         "gpu_bytes": nbytes,
         "bits_per_texel": 8 * nbytes / texels,
         "ratio": a.nbytes / nbytes,
-        **errors(a, rec),
+        **errors(a, rec, kind="image"),
         "encode_seconds": seconds,
         "peak_extra_mib": None if mem["extra"] is None else mem["extra"] / MIB,
         **extra,
