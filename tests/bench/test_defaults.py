@@ -63,6 +63,7 @@ def test_table_has_every_column_and_kind(quick: SimpleNamespace) -> None:
         assert r["scene"] == (defaults.SCENE[r["kind"]] or "quad")
         for v in views:
             assert 0.0 <= r[v]["flip"] <= 1.0 and -1.0 <= r[v]["ssim"] <= 1.0
+            assert 0.0 <= r[v]["spread"] <= 1.0
         assert r["ssim_min"] == min(r[v]["ssim"] for v in views)
         assert r["pass"] == (r["ssim_min"] >= SSIM_PASS)
         assert r["ratio"] > 0 and r["lossless_ratio"] > 0 and r["encode_wall_seconds"] > 0
@@ -94,6 +95,9 @@ def test_compare_can_fail() -> None:
     assert worse["ssim"] < 0.9 and worse["flip"] > 0.05
     gray = compare(a[..., :1], a[..., :1])  # a one-channel render counts as gray RGB
     assert gray == {"ssim": 1.0, "flip": 0.0}
+    black = np.zeros_like(a)  # a blank picture matches itself: flagged flat, not proof
+    assert compare(black, black)["ssim"] == 1.0 and defaults.spread(black) == 0.0
+    assert defaults.spread(black) < defaults.FLAT_SPREAD < defaults.spread(a)
 
 
 @pytest.fixture(scope="module")

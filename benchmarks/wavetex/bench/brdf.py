@@ -25,7 +25,8 @@ grid, 90 x 90 x 180 x RGB) and the analytic Ward table (32^4 x RGB):
 ``--renders DIR`` (a ``wavetex.bench.defaults --keep-renders DIR`` run of the same
 commit) reuses its default and lossless renders and the default encode's facts, so only
 the SVD is computed here. Writes ``OUT/brdf.json`` and ``.md`` (machine, commit, date,
-total time, one row per material, where each method wins). ``--quick``: the analytic
+total time, one row per material, where each method wins), after every table (so that a
+run cut short leaves its table so far; ``--resume`` keeps those rows). ``--quick``: the analytic
 Ward table at 16^4 only, written as ``brdf_quick``.
 """
 
@@ -225,7 +226,9 @@ def markdown(record: dict[str, Any]) -> str:
         + (" (quick)" if quick else ""),
         "",
         f"Machine: {meta['machine']}. Commit: {meta['commit']}. Date: {meta['date']} UTC. "
-        f"Total time: {meta['wall_seconds']:.0f} s ({len(rows)} tables). Regenerate: "
+        f"Total time: {meta['wall_seconds']:.0f} s ({len(rows)} tables"
+        f"{'' if meta.get('complete', True) else ' so far: the run is not complete'}"
+        f"{', resumed' if meta.get('resumed') else ''}). Regenerate: "
         f"`.venv/bin/python -m wavetex.bench.brdf{' --quick' if quick else ''}`.",
         "",
         "Each table is encoded with no options (wavetex) and as a rank-k SVD per channel of "
@@ -299,6 +302,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                    "--keep-renders folder: its BRDF renders and rows are reused")  # fmt: skip
     p.add_argument("--wait", type=float, default=0.0, metavar="SECONDS",
                    help="wait for each material's renders (a defaults run writes)")  # fmt: skip
+    p.add_argument("--resume", action="store_true", help="keep the rows of OUT/brdf.json")
     args = p.parse_args(argv)
     data = args.data if present(args.data) else None
     sources = [("analytic:ward:16", "analytic:ward:16")] if args.quick else []
@@ -308,9 +312,38 @@ def main(argv: Sequence[str] | None = None) -> int:
         sources.append(("analytic:ward", "analytic:ward"))
     commit = probe.commit()  # the code the run imports, at its start
     started = time.perf_counter()
+    out_name = "brdf_quick" if args.quick else "brdf"
+    done: dict[str, dict[str, Any]] = {}
+    previous = args.out / f"{out_name}.json"
+    if args.resume and previous.exists():
+        done = {
+            r["material"]: r for r in json.loads(previous.read_text())["rows"] if "error" not in r
+        }
     rows: list[dict[str, Any]] = []
+
+    def write(complete: bool) -> None:
+        record: dict[str, Any] = {
+            "meta": {
+                **harness.meta(args.quick, data),
+                "commit": commit,
+                "commit_end": probe.commit(),
+                "date": time.strftime("%Y-%m-%d %H:%M", time.gmtime()),
+                "wall_seconds": time.perf_counter() - started,
+                "factors": args.factors,
+                "tables": len(sources),
+                "complete": complete,
+                "resumed": len(done),
+            },
+            "rows": rows,
+            "findings": findings(rows),
+        }
+        harness.write_results(args.out, out_name, record, markdown(record))
+
     with tempfile.TemporaryDirectory(prefix="wavetex-brdf-") as tmp:
         for i, (name, source) in enumerate(sources):
+            if name in done:
+                rows.append(done[name])
+                continue
             harness.log(f"brdf: [{i + 1}/{len(sources)}] {name}")
             try:
                 ds = read_dataset(source)
@@ -327,21 +360,9 @@ def main(argv: Sequence[str] | None = None) -> int:
                 f" ({row['seconds']:.1f} s)"
             )
             rows.append(row)
-    record: dict[str, Any] = {
-        "meta": {
-            **harness.meta(args.quick, data),
-            "commit": commit,
-            "commit_end": probe.commit(),
-            "date": time.strftime("%Y-%m-%d %H:%M", time.gmtime()),
-            "wall_seconds": time.perf_counter() - started,
-            "factors": args.factors,
-        },
-        "rows": rows,
-    }
-    record["findings"] = findings(rows)
-    name = "brdf_quick" if args.quick else "brdf"
-    harness.write_results(args.out, name, record, markdown(record))
-    harness.log(f"wrote {args.out / name}.json and .md")
+            write(complete=False)  # a table so far, should the run be cut short
+    write(complete=True)
+    harness.log(f"wrote {args.out / out_name}.json and .md")
     return 0
 
 

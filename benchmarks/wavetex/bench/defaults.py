@@ -80,6 +80,7 @@ SSIM_PASS = 0.98
 LUMA = (0.299, 0.587, 0.114)  # Rec.601
 THUMB_SIZE = (480, 360)  # larger renders show their centre at 1:1 (width, height)
 DIFF_GAIN = 4
+FLAT_SPREAD = 0.05  # a lossless render whose luma spread (1-99%) is below this is flagged flat
 FLIP_SIDE = 2048  # FLIP (30 s for a 16-megapixel photo here) sees at most the centre 2048^2
 QUICK_SCENE_SIZE = (160, 120)  # --quick: the scenes smaller than their default 640x480
 STATS_KEYS = (  # what the row keeps of the default encode's stats (those present)
@@ -295,6 +296,13 @@ def centre(pixels: NDArray[np.uint8], side: int = FLIP_SIDE) -> NDArray[np.uint8
     return pixels[y0 : y0 + side, x0 : x0 + side]
 
 
+def spread(pixels: NDArray[np.uint8]) -> float:
+    """The 1-99 percentile spread of a render's luma, 0..1: near 0 for a blank (e.g. black)
+    picture, which any encode matches; :data:`FLAT_SPREAD` flags it in the table."""
+    p1, p99 = np.percentile(luma(pixels), (1, 99))
+    return float(p99 - p1) / 255
+
+
 def difference(test: NDArray[np.uint8], reference: NDArray[np.uint8]) -> NDArray[np.uint8]:
     """``DIFF_GAIN`` times the absolute RGB difference, clipped: ``(H, W, 3)`` uint8."""
     d = np.abs(rgb(test).astype(np.int16) - rgb(reference).astype(np.int16)) * DIFF_GAIN
@@ -392,6 +400,7 @@ def measure_case(
         ref, _ = render(paths["lossless"], work / f"{name}-{view}-lossless.png", scene, size)
         row[view] = {
             **compare(test, ref),
+            "spread": spread(ref),
             "size": [int(test.shape[1]), int(test.shape[0])],
             "drawn": record.get("drawn"),
             "ms_per_frame": record.get("ms_per_frame"),
@@ -423,6 +432,7 @@ def summarize(rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
             continue
         flips = [r[v]["flip"] for r in ok for v in dict.fromkeys(("quad", r["scene"]))]
         ratios = [r["ratio"] for r in ok if r.get("ratio") is not None]
+        flat = sorted({v for r in ok for v in ("quad", r["scene"]) if _flat(r[v])})
         out.append({
             "kind": kind,
             "datasets": len(ok) + len(failed),
@@ -432,8 +442,18 @@ def summarize(rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
             "flip_mean": float(np.mean(flips)) if flips else None,
             "ratio_min": min(ratios, default=None),
             "ratio_max": max(ratios, default=None),
+            "flat_views": flat,
+            "flat_count": sum(_flat(r[v]) for r in ok for v in dict.fromkeys(("quad", r["scene"]))),
         })  # fmt: skip
     return out
+
+
+def _flat(view: dict[str, Any]) -> bool:
+    return view.get("spread", 1.0) < FLAT_SPREAD
+
+
+def _ssim(view: dict[str, Any]) -> str:
+    return f"{view['ssim']:.4f}" + (" (flat)" if _flat(view) else "")
 
 
 def _f(value: Any, fmt: str) -> str:
@@ -446,15 +466,17 @@ def _psnr(r: dict[str, Any]) -> str:
 
 def summary_table(summary: Sequence[dict[str, Any]]) -> list[str]:
     lines = [
-        "| kind | datasets | pass (SSIM >= 0.98) | min SSIM | mean FLIP | default ratio |",
-        "|---|---|---|---|---|---|",
+        "| kind | datasets | pass (SSIM >= 0.98) | min SSIM | mean FLIP | default ratio "
+        "| flat renders |",
+        "|---|---|---|---|---|---|---|",
     ]
     for s in summary:
         failed = f" ({s['failed_to_run']} failed to run)" if s["failed_to_run"] else ""
+        flat = f"{s['flat_count']} ({', '.join(s['flat_views'])})" if s.get("flat_count") else "0"
         lines.append(
             f"| {s['kind']} | {s['datasets']} | {s['passed']}/{s['datasets']}{failed} "
             f"| {_f(s['ssim_min'], '.4f')} | {_f(s['flip_mean'], '.4f')} "
-            f"| {_f(s['ratio_min'], '.3g')} - {_f(s['ratio_max'], '.3g')} |"
+            f"| {_f(s['ratio_min'], '.3g')} - {_f(s['ratio_max'], '.3g')} | {flat} |"
         )
     return lines
 
@@ -472,11 +494,11 @@ def rows_table(rows: Sequence[dict[str, Any]]) -> list[str]:
                          "|||||||||")  # fmt: skip
             continue
         q, s = r["quad"], r.get(r["scene"]) if r["scene"] != "quad" else None
-        scene = f"{r['scene']} | {s['ssim']:.4f} | {s['flip']:.4f}" if s else "(quad) | - | -"
+        scene = f"{r['scene']} | {_ssim(s)} | {s['flip']:.4f}" if s else "(quad) | - | -"
         lines.append(
             f"| {r['dataset']} | {r['kind']} | {shape} | {_f(r.get('ratio'), '.2f')} "
             f"| {_psnr(r)} | {r.get('metric') or '-'} | {r['encode_wall_seconds']:.2f} "
-            f"| {q['ssim']:.4f} | {q['flip']:.4f} | {scene} | {'yes' if r['pass'] else '**NO**'} |"
+            f"| {_ssim(q)} | {q['flip']:.4f} | {scene} | {'yes' if r['pass'] else '**NO**'} |"
         )
     return lines
 
@@ -499,8 +521,10 @@ def markdown(record: dict[str, Any]) -> str:
         "Rec.601 luma of the 8-bit renders, data_range 255; FLIP: mean error of "
         "flip-evaluator (LDR, the lossless render as reference; 0 = identical; of a whole "
         "photo its centre 2048^2). Pass: every "
-        f"view's SSIM >= {SSIM_PASS}. Ratio, PSNR and metric: the default encode's own "
-        "report (`wavetex info`). Method: docs/accuracy.md.",
+        f"view's SSIM >= {SSIM_PASS}; (flat): the lossless render's luma spread (1-99%) is "
+        f"below {FLAT_SPREAD} of the range, a blank picture that any encode matches. Ratio, "
+        "PSNR and metric: the default encode's own report (`wavetex info`). Method: "
+        "docs/accuracy.md.",
         "",
         "## Summary per kind",
         "",
