@@ -221,9 +221,6 @@ def test_decoded_mask_is_the_source_validity(
     data = make_data(shape, channels, "float32", "noise", seed)
     valid = _voids(shape, pattern, seed)
     assume(not valid.all())
-    # TODO(engineer B): metrics.measure_error takes the median of no relative error when no
-    # sample is valid (RuntimeWarning); until then the all-void asinh case is skipped here
-    assume(valid.any() or transform == "none")
     data[~valid] = -9999.0
     mode = {
         "threshold-0": {"threshold": 0.0},

@@ -221,11 +221,12 @@ def measure_error(
     }
     if asinh:
         coded_rms = math.sqrt(coded_sq / max(n, 1))
-        rels = np.concatenate(rel_parts) if rel_parts else np.zeros(1)
+        rels = np.concatenate(rel_parts) if rel_parts else np.zeros(0)
         stats["coded_rms"] = coded_rms
         stats["psnr"] = psnr_db(peak, coded_rms)
         stats["rms_rel_error"] = math.sqrt(rel_sq / max(n, 1))
-        stats["median_rel_error"] = float(np.median(rels))
+        # no valid sample: no error (as rms is 0 over no samples)
+        stats["median_rel_error"] = float(np.median(rels)) if rels.size else 0.0
     else:
         stats["psnr"] = psnr_db(peak, rms)
     return stats
