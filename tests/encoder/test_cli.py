@@ -272,3 +272,18 @@ def test_info_of_a_container_that_names_no_metric():
     assert "PSNR 41.50 dB, max error 3" in line and "x1 uint8" in line and "note" not in line
     record = info_record(m)
     assert record["metric"] is None and record["transform"] == {"type": "none"}
+
+
+@pytest.mark.parametrize("args", [["--help"], ["--version"]])
+def test_a_reader_that_leaves_early_is_no_error(args):
+    """`wavetex --help | head -1`: the pipe closes before wavetex writes; exit 0, no traceback."""
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "wavetex.encoder", *args],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+    )  # fmt: skip
+    assert proc.stdout is not None and proc.stderr is not None
+    proc.stdout.close()  # before the interpreter has even started: its write gets EPIPE
+    with proc.stderr:
+        err = proc.stderr.read().decode()
+    assert proc.wait(timeout=60) == 0, err
+    assert "Traceback" not in err and "Error" not in err

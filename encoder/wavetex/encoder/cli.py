@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
@@ -105,7 +106,15 @@ def usage(commands: dict[str, Any]) -> str:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``wavetex``: ``wavetex COMMAND [ARGS...]``."""
-    args = list(sys.argv[1:] if argv is None else argv)
+    try:
+        return _dispatch(list(sys.argv[1:] if argv is None else argv))
+    except BrokenPipeError:  # e.g. `wavetex info --json | head`: the reader left, no error
+        # stdout is gone: point it at /dev/null so the interpreter's final flush is quiet
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 0
+
+
+def _dispatch(args: list[str]) -> int:
     if args and args[0] in ("-V", "--version"):
         print(f"wavetex {version()}")
         return 0
@@ -121,12 +130,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             file=sys.stderr,
         )
         return 2
-    try:
-        with one_line_usage_errors():
-            return int(commands[name].load()(rest) or 0)
-    except BrokenPipeError:  # e.g. `wavetex info --json | head`
-        sys.stderr.close()
-        return 0
+    with one_line_usage_errors():
+        return int(commands[name].load()(rest) or 0)
 
 
 def run_command(body: Callable[[], int | None]) -> int:
