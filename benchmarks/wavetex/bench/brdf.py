@@ -225,11 +225,17 @@ def markdown(record: dict[str, Any]) -> str:
         "# BRDFs: the default encode and a log-domain SVD at equal bytes, as rendered"
         + (" (quick)" if quick else ""),
         "",
-        f"Machine: {meta['machine']}. Commit: {meta['commit']}. Date: {meta['date']} UTC. "
+        f"Machine: {meta['machine']}; GL: {meta.get('gl_renderer')}. "
+        f"Commit: {meta['commit']}. Date: {meta['date']} UTC. "
         f"Total time: {meta['wall_seconds']:.0f} s ({len(rows)} tables"
         f"{'' if meta.get('complete', True) else ' so far: the run is not complete'}"
         f"{', resumed' if meta.get('resumed') else ''}). Regenerate: "
-        f"`.venv/bin/python -m wavetex.bench.brdf{' --quick' if quick else ''}`.",
+        f"`.venv/bin/python -m wavetex.bench.brdf{' --quick' if quick else ''}`."
+        + (
+            f" Default and lossless renders: {meta['renders_from']}."
+            if meta.get("renders_from")
+            else ""
+        ),
         "",
         "Each table is encoded with no options (wavetex) and as a rank-k SVD per channel of "
         "its log-domain table asinh(x / s) (s = the default encode's scale; rows = the first "
@@ -286,7 +292,44 @@ def findings(rows: Sequence[dict[str, Any]]) -> list[str]:
         text += f"wavetex leads most on {', '.join(wt_best)}. "
     if svd_best:
         text += f"SVD leads most on {', '.join(svd_best)}."
-    return [text.strip()]
+    return [text.strip(), *by_ratio(ok)]
+
+
+RATIO_BANDS = ((0.0, 12.0), (12.0, 25.0), (25.0, math.inf))  # of the default encode
+
+
+def by_ratio(rows: Sequence[dict[str, Any]]) -> list[str]:
+    """Where each wins, by the default encode's ratio (how much the default keeps: a
+    glossy table keeps many bytes, a smooth diffuse one few), and in the table itself."""
+    lines = []
+    for lo, hi in RATIO_BANDS:
+        band = [r for r in rows if lo <= (r["default_ratio"] or 0) < hi]
+        if not band:
+            continue
+        d = np.array([r["wavetex"]["psnr"] - r["svd"]["psnr"] for r in band])
+        ranks = [r["svd_rank"] for r in band]
+        wins = [winner(r) for r in band]
+        name = f"ratio {lo:g}-{hi:g}" if math.isfinite(hi) else f"ratio >= {lo:g}"
+        lines.append(
+            f"- Default {name}: {len(band)} tables, SVD rank {min(ranks)}-{max(ranks)}; image "
+            f"PSNR wavetex - SVD median {np.median(d):+.1f} dB; wins wavetex "
+            f"{wins.count('wavetex')}, SVD {wins.count('SVD')}, tie {wins.count('tie')}."
+        )
+    tw = [r["wavetex"]["table_psnr"] for r in rows if r["wavetex"]["table_psnr"] is not None]
+    ts = [r["svd"]["table_psnr"] for r in rows]
+    ahead = sum(
+        1
+        for r in rows
+        if r["wavetex"]["table_psnr"] is not None
+        and r["svd"]["table_psnr"] > r["wavetex"]["table_psnr"]
+    )
+    if tw:
+        lines.append(
+            f"- In the table's log domain (every direction, not only those the scene shows): "
+            f"wavetex {min(tw):.1f}-{max(tw):.1f} dB, SVD {min(ts):.1f}-{max(ts):.1f} dB; "
+            f"SVD ahead on {ahead} of {len(rows)}."
+        )
+    return ["", *lines] if lines else []
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -311,6 +354,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             sources += [(f"merl/{m}", f"{z}#{m}") for m in materials(z)[: args.materials]]
         sources.append(("analytic:ward", "analytic:ward"))
     commit = probe.commit()  # the code the run imports, at its start
+    renderer = probe.egl_renderer()
     started = time.perf_counter()
     out_name = "brdf_quick" if args.quick else "brdf"
     done: dict[str, dict[str, Any]] = {}
@@ -327,12 +371,14 @@ def main(argv: Sequence[str] | None = None) -> int:
                 **harness.meta(args.quick, data),
                 "commit": commit,
                 "commit_end": probe.commit(),
+                "gl_renderer": renderer,
                 "date": time.strftime("%Y-%m-%d %H:%M", time.gmtime()),
                 "wall_seconds": time.perf_counter() - started,
                 "factors": args.factors,
                 "tables": len(sources),
                 "complete": complete,
                 "resumed": len(done),
+                "renders_from": str(args.renders) if args.renders else None,
             },
             "rows": rows,
             "findings": findings(rows),

@@ -509,7 +509,8 @@ def markdown(record: dict[str, Any]) -> str:
     lines = [
         "# The defaults against lossless, as rendered" + (" (quick)" if quick else ""),
         "",
-        f"Machine: {meta['machine']}. Commit: {meta['commit']}. Date: {meta['date']} UTC. "
+        f"Machine: {meta['machine']}; GL: {meta.get('gl_renderer')}. "
+        f"Commit: {meta['commit']}. Date: {meta['date']} UTC. "
         f"Total time: {meta['wall_seconds']:.0f} s ({len(record['rows'])} datasets). "
         f"Regenerate: `.venv/bin/python -m wavetex.bench.defaults{' --quick' if quick else ''}`.",
         "",
@@ -598,6 +599,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         args.out / "images" if args.quick else probe.CHECKOUT / "docs" / "images" / "defaults"
     )
     commit = probe.commit()  # the code the run imports, at its start
+    renderer = probe.egl_renderer()
     started = time.perf_counter()
     cases = quick_cases(data) if args.quick else full_cases(data, args.materials)  # type: ignore[arg-type]
     size = QUICK_SCENE_SIZE if args.quick else None
@@ -612,6 +614,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             **harness.meta(args.quick, data),
             "commit": commit,
             "commit_end": probe.commit(),
+            "gl_renderer": renderer,
             "date": time.strftime("%Y-%m-%d %H:%M", time.gmtime()),
             "wall_seconds": time.perf_counter() - started,
             "ssim_pass": SSIM_PASS,
