@@ -162,6 +162,7 @@ def test_the_check_fails_on_the_old_mappings(files: SimpleNamespace, tmp_path: P
         ("dem", ()),
         ("hdr", ()),
         ("ct", ("--leading", "0.5")),
+        ("brdf", ()),  # a slice of the table: through the log-domain window
     ],
 )
 def test_default_quad_shows_the_data(

@@ -144,7 +144,7 @@ def test_render_json_is_the_summary_as_one_object(
 
 def _manifest(kind: str, dtype: str, channels: int, stats: dict, nodata: object = None):
     return SimpleNamespace(kind=kind, source_dtype=dtype, channels=channels, stats=stats,
-                           nodata=nodata)  # fmt: skip
+                           nodata=nodata, transform={"type": "none"})  # fmt: skip
 
 
 def test_quad_pixels_photo_as_stored():

@@ -40,3 +40,19 @@ def test_nodata_is_transparent():
     d = Display(lo=0, hi=1)
     px = to_pixels(np.zeros((1, 2, 1), np.float32), d, valid=np.array([[True, False]]))
     assert px[0, :, 3].tolist() == [255, 0]
+
+
+def test_log_domain_tables_show_their_diffuse_values():
+    """A BRDF slice (diffuse 0.05, one specular sample 2000) through the window of the
+    whole table: linear, the diffuse part is black; in the asinh domain it is grey."""
+    stats = {"range": [0.0, 2000.0], "window": [0.001, 1500.0]}
+    values = np.array([[[0.05], [0.06], [2000.0]]], np.float32)
+    linear = to_pixels(values, display_for("brdf", "float32", stats))
+    assert linear[0, :2, 0].max() <= 1
+    t = {"type": "asinh", "scale": 2.0**-10}
+    d = display_for("brdf", "float32", stats, transform=t)
+    assert d.mapping == "log-window" and d.log_scale == t["scale"]
+    px = to_pixels(values, d)
+    assert 50 < px[0, 0, 0] < px[0, 1, 0] < px[0, 2, 0] == 255  # 68, 71, 255
+    # images keep their own mappings whatever the transform
+    assert display_for("image", "float32", stats, transform=t).mapping == "exposure"

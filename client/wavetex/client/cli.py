@@ -246,7 +246,7 @@ def quad_pixels(
         valid &= image[..., data_channels] >= 0.5
     display = display_for(
         m.kind, m.source_dtype, m.stats, window=window, exposure=exposure,
-        values=values, valid=valid,
+        values=values, valid=valid, transform=m.transform,
     )  # fmt: skip
     rgba = to_pixels(values, display, valid)
     keep_alpha = data_channels == 4 or not valid.all()

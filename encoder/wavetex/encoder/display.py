@@ -15,9 +15,11 @@ One mapping per kind of data, chosen from the manifest (:func:`display_for`):
   before the window was recorded fall back to ``stats["range"]``, then to ``[0, peak]``
   (the dtype maximum of integer sources, ``stats["peak"]`` of float ones).
 
-Samples that carry no value (nodata: :func:`valid_samples`) get alpha 0. BRDF values are
-radiance: they are shown by the brdf scene (exposure, sRGB), and as a table through the
-window here.
+Data coded in the log domain that is not an image (BRDF tables: values over six orders
+of magnitude) goes through the window in that domain: ``asinh(value / s)`` between
+``asinh(lo / s)`` and ``asinh(hi / s)`` (``s`` the manifest's transform scale), so a
+diffuse slice is not lost below the first 8-bit step of a window stretched by the
+specular peak. Samples that carry no value (nodata: :func:`valid_samples`) get alpha 0.
 """
 
 from __future__ import annotations
@@ -41,7 +43,9 @@ class Display:
     exposure: float = 1.0
     srgb: bool = False
     alpha_peak: float = 1.0
-    mapping: str = "window"  # "photo", "exposure" (linear float through sRGB) or "window"
+    mapping: str = "window"  # "photo", "exposure" (linear float through sRGB), "window",
+    # or "log-window": values through asinh(v / log_scale) first, lo and hi in that domain
+    log_scale: float | None = None
 
     def record(self) -> dict[str, object]:
         """The mapping as JSON (``wavetex render --json``'s ``display``)."""
@@ -50,6 +54,7 @@ class Display:
             "window": [self.lo, self.hi],
             "exposure": self.exposure,
             "srgb": self.srgb,
+            **({"log_scale": self.log_scale} if self.log_scale is not None else {}),
         }
 
 
@@ -72,11 +77,13 @@ def display_for(
     exposure: float | None = None,
     values: NDArray[np.floating] | None = None,
     valid: NDArray[np.bool_] | None = None,
+    transform: dict[str, Any] | None = None,
 ) -> Display:
     """The :class:`Display` of a dataset (module docstring); ``window`` and ``exposure``
     override the defaults where the kind uses them. ``values`` ``(..., C)`` (with
     ``valid`` ``(...)``): what will be shown, for the default exposure of linear float
-    images (:func:`key_exposure`; without them: 1)."""
+    images (:func:`key_exposure`; without them: 1). ``transform``: the manifest's value
+    transform (an asinh one puts non-image data through the log-domain window)."""
     dtype = np.dtype(source_dtype)
     if window is None and is_photo(kind, source_dtype, stats):
         peak = float(np.iinfo(dtype).max)
@@ -89,9 +96,18 @@ def display_for(
         lo, hi = stats.get("window") or stats.get("range") or (0.0, _old_peak(dtype, stats))
         window = (float(lo), float(hi))
     lo, hi = window
+    alpha = float(np.iinfo(dtype).max) if np.issubdtype(dtype, np.integer) else 1.0
+    if transform and transform.get("type") == "asinh" and kind != "image":
+        s = float(transform["scale"])
+        lo, hi = float(np.arcsinh(lo / s)), float(np.arcsinh(hi / s))
+        if not hi > lo:
+            hi = lo + 1.0
+        return Display(
+            lo=lo, hi=hi, exposure=exposure or 1.0, alpha_peak=alpha, mapping="log-window",
+            log_scale=s,
+        )  # fmt: skip
     if not hi > lo:
         hi = lo + 1.0
-    alpha = float(np.iinfo(dtype).max) if np.issubdtype(dtype, np.integer) else 1.0
     return Display(lo=lo, hi=hi, exposure=exposure or 1.0, alpha_peak=alpha)
 
 
@@ -188,6 +204,8 @@ def to_pixels(
     channel is grey, two are red and green; ``valid`` ``(H, W)`` false -> alpha 0."""
     v = np.nan_to_num(np.asarray(values, np.float32), nan=0.0)
     colour = v[..., : min(v.shape[-1], 3)] * np.float32(display.exposure)
+    if display.log_scale is not None:
+        colour = np.arcsinh(colour / np.float32(display.log_scale))
     colour = (colour - np.float32(display.lo)) / np.float32(display.hi - display.lo)
     if display.srgb:
         colour = srgb_encode(colour)

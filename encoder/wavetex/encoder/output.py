@@ -108,7 +108,7 @@ def png_display(
     valid = valid_samples(data, nodata)
     display = display_for(
         manifest.kind, manifest.source_dtype, manifest.stats, window=window, exposure=exposure,
-        values=data, valid=valid,
+        values=data, valid=valid, transform=manifest.transform,
     )  # fmt: skip
     return display, valid
 
