@@ -77,11 +77,10 @@ from wavetex.bench.harness import (
     proc_status,
     write_results,
 )
-from wavetex.encoder.container import Quant
 from wavetex.encoder.decoder import TreeReader, decode, sample
 from wavetex.encoder.encoding import Encoded, EncodeOptions, encode
 from wavetex.encoder.readers import read_dataset
-from wavetex.encoder.vocabulary import Filter
+from wavetex.encoder.vocabulary import Filter, Kind, Quant
 
 REPEATS = 3
 MIB = 1 << 20
@@ -144,8 +143,11 @@ def _row(
     seconds: float,
     mem: dict,
     synthetic: bool,
+    *,
+    kind: Kind = "image",
     **extra: Any,
 ) -> dict:
+    """One result row, its errors in the metric wavetex reports for ``kind``."""
     texels = math.prod(a.shape[:-1])
     return {
         "dataset": name,
@@ -159,15 +161,18 @@ def _row(
         "gpu_bytes": nbytes,
         "bits_per_texel": 8 * nbytes / texels,
         "ratio": a.nbytes / nbytes,
-        **errors(a, rec, kind="image"),
+        **errors(a, rec, kind=kind),
         "encode_seconds": seconds,
         "peak_extra_mib": None if mem["extra"] is None else mem["extra"] / MIB,
         **extra,
     }
 
 
-def _wavetex_row(name: str, a: NDArray, ratio: float, quant: Quant, synthetic: bool) -> dict:
-    enc, sec, mem = measure(lambda: encode(a, EncodeOptions(target_ratio=ratio, quant=quant)))
+def _wavetex_row(
+    name: str, a: NDArray, ratio: float, quant: Quant, synthetic: bool, kind: Kind = "image"
+) -> dict:
+    options = EncodeOptions(target_ratio=ratio, quant=quant)
+    enc, sec, mem = measure(lambda: encode(a, options, kind=kind))
     s = enc.manifest.stats
     row = _row(
         name,
@@ -180,6 +185,7 @@ def _wavetex_row(name: str, a: NDArray, ratio: float, quant: Quant, synthetic: b
         sec,
         mem,
         synthetic,
+        kind=kind,
         levels=enc.manifest.levels,
         base_levels=enc.manifest.base_levels,
     )
@@ -210,8 +216,8 @@ def _image_rows(name: str, a: NDArray, syn: bool) -> list[dict]:
 
 def _volume_rows(name: str, a: NDArray, syn: bool) -> list[dict]:
     """wavetex at ratio 23 (u8, f16), ZFP and trilinear at the bytes of the u8 result."""
-    wt = _wavetex_row(name, a, VOLUME_RATIO, "u8", syn)
-    rows = [wt, _wavetex_row(name, a, VOLUME_RATIO, "f16", syn)]
+    wt = _wavetex_row(name, a, VOLUME_RATIO, "u8", syn, "volume")
+    rows = [wt, _wavetex_row(name, a, VOLUME_RATIO, "f16", syn, "volume")]
     budget = wt["gpu_bytes"]
     x = a[..., 0].astype(np.float32)
     nominal = 8 * a.dtype.itemsize / VOLUME_RATIO  # bits per voxel of the source dtype
@@ -219,11 +225,16 @@ def _volume_rows(name: str, a: NDArray, syn: bool) -> list[dict]:
     (z,), sec, mem = measure(lambda: zfp_encode(x[..., None], rate=rate))
     rec = zfp_decode([z])
     setting = f"fixed rate {rate:.4f} bits/voxel (nominal {nominal:.4f})"
-    rows.append(_row(name, a, "ZFP", setting, VOLUME_RATIO, len(z), rec, sec, mem, syn))
+    rows.append(
+        _row(name, a, "ZFP", setting, VOLUME_RATIO, len(z), rec, sec, mem, syn, kind="volume")
+    )
     small, sec, mem = measure(lambda: downsample(a, budget))
     rec = resize(small, a.shape[:-1], "linear")
     setting = "area down to " + "x".join(map(str, small.shape[:-1])) + ", linear up"
-    rows.append(_row(name, a, "trilinear", setting, VOLUME_RATIO, small.nbytes, rec, sec, mem, syn))
+    rows.append(
+        _row(name, a, "trilinear", setting, VOLUME_RATIO, small.nbytes, rec, sec, mem, syn,
+             kind="volume")
+    )  # fmt: skip
     return rows
 
 
