@@ -20,6 +20,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
+from tests.client.pngs import read_png
 from wavetex.client.cli import render_main
 from wavetex.encoder.encoding import EncodeOptions, encode
 from wavetex.encoder.readers import read_dataset
@@ -57,22 +58,9 @@ def shows_data(pixels: np.ndarray, region: np.ndarray | None = None) -> tuple[fl
     return spread, mean
 
 
-def _read_png(path: Path) -> np.ndarray:
-    import OpenImageIO as oiio
-
-    config = oiio.ImageSpec()
-    config.attribute("oiio:UnassociatedAlpha", 1)  # colour as stored, not times alpha
-    image = oiio.ImageInput.open(str(path), config)
-    assert image is not None and image.spec().format == oiio.UINT8
-    pixels = image.read_image(oiio.UINT8)
-    image.close()
-    assert isinstance(pixels, np.ndarray)
-    return pixels
-
-
 def _render(path: Path, out: Path, *argv: str) -> np.ndarray:
     assert render_main([str(path), "-o", str(out), *argv]) == 0
-    return _read_png(out)
+    return read_png(out)
 
 
 def _covered(pixels: np.ndarray) -> np.ndarray:

@@ -15,6 +15,7 @@ from types import ModuleType, SimpleNamespace
 import numpy as np
 import pytest
 
+from tests.client.pngs import read_png
 from wavetex.client.cli import quad_pixels, render_main
 from wavetex.client.context import HeadlessContext
 from wavetex.encoder.container import Container
@@ -52,19 +53,6 @@ def _run(capsys: pytest.CaptureFixture[str], *argv: object) -> tuple[int, str, s
     rc = render_main([str(a) for a in argv])
     out, err = capsys.readouterr()
     return rc, out, err
-
-
-def _read_png(path: Path) -> np.ndarray:
-    import OpenImageIO as oiio
-
-    config = oiio.ImageSpec()
-    config.attribute("oiio:UnassociatedAlpha", 1)  # colour as stored, not times alpha
-    image = oiio.ImageInput.open(str(path), config)
-    assert image is not None and image.spec().format == oiio.UINT8
-    pixels = image.read_image(oiio.UINT8)
-    image.close()
-    assert isinstance(pixels, np.ndarray)
-    return pixels
 
 
 VIEWS = {  # file, extra arguments, (width, height), level, leading, region
@@ -116,7 +104,7 @@ def test_quad_output_equals_reference(
     want = sample(container, points, level, filter).reshape(got.shape)
     span = float(m.stats["peak"])  # u8: 255 (the data spans about that); float: max - min
     assert float(np.abs(got.astype(np.float64) - want).max()) <= TOLERANCE * span
-    assert np.array_equal(_read_png(png), quad_pixels(got, m)[0])
+    assert np.array_equal(read_png(png), quad_pixels(got, m)[0])
     uploaded = level_prefix(m, level).nbytes
     assert f"{width}x{height} level {level}/{m.levels} {filter}," in out
     assert f"uploaded {uploaded} of {full_bytes(m)} bytes" in out
@@ -306,7 +294,7 @@ def test_scene_dispatch(
     )
     assert call.height is None and call.filter is None and call.frames == 3  # scene defaults
     assert call.window is None and call.exposure is None
-    assert (_read_png(png) == 255).all() and _read_png(png).shape == (4, 6, 4)
+    assert (read_png(png) == 255).all() and read_png(png).shape == (4, 6, 4)
     assert "terrain 6x4 level 6/6 linear, 2.00 ms/frame, 3.00 M samples/s, uploaded 1000 of" in out
     assert out.rstrip().endswith(", +234 other bytes (meshes)")
     rc, _, _ = _run(capsys, files.image, "-o", png, "--scene", "volume", "--window=-1,2.5",
@@ -356,7 +344,7 @@ def test_command_is_registered_and_runs(files: SimpleNamespace, tmp_path: Path):
     if r.returncode == 2 and "cannot render without OpenGL" in r.stderr:
         pytest.skip(r.stderr.strip())
     assert r.returncode == 0, r.stderr
-    assert _read_png(png).shape == (48, 64, 3)
+    assert read_png(png).shape == (48, 64, 3)
 
 
 @pytest.mark.gl
@@ -371,7 +359,7 @@ def test_terrain_scene_takes_a_dem_file(
                            tmp_path / "hill.npy", "-o", out, "--width", "48", "--height", "36",
                            "--frames", "1")  # fmt: skip
     assert rc == 0, err
-    assert "terrain 48x36" in stdout and _read_png(out).shape == (36, 48, 4)
+    assert "terrain 48x36" in stdout and read_png(out).shape == (36, 48, 4)
     rc, _, err = _run(capsys, files.image, "--scene", "terrain", "--dem", tmp_path / "no.npy",
                       "-o", tmp_path / "u.png")  # fmt: skip
     assert rc == 2 and "no.npy" in err and not (tmp_path / "u.png").exists()
@@ -391,7 +379,7 @@ def test_rgba_float_keeps_its_alpha_and_gets_srgb(
     png = tmp_path / "rgba.png"
     rc, out, err = _run(capsys, path, "-o", png, "--exposure", "1", "--json")
     assert rc == 0, err
-    pixels = _read_png(png)
+    pixels = read_png(png)
     assert pixels.shape == (16, 16, 4)
     assert np.abs(pixels[..., 3].astype(int) - 128).max() <= 1
     assert np.abs(pixels[..., 0].astype(int) - 118).max() <= 2  # 0.18 linear: sRGB 118/255
@@ -417,7 +405,7 @@ def test_nodata_renders_transparent(
     png = tmp_path / "dem.png"
     rc, _, err = _run(capsys, path, "-o", png)
     assert rc == 0, err
-    pixels = _read_png(png)
+    pixels = read_png(png)
     void = dem == -32768
     assert pixels.shape == (32, 32, 4)
     assert (pixels[void][:, 3] == 0).all() and (pixels[~void][:, 3] == 255).all()
