@@ -11,7 +11,7 @@ Everything below the route layer raises these (or the encoder's errors), never
      │    │    ├── JobNotFound
      │    │    └── BlobNotFound
      │    ├── Unauthorized(PermissionError)      401 (no or a wrong bearer token)
-     │    ├── WritesDisabled(PermissionError)    403 (no token configured, not on loopback)
+     │    ├── WritesDisabled(PermissionError)    403 (no token: not on loopback, or cross-site)
      │    ├── PayloadTooLarge(ValueError)        413
      │    ├── RangeNotSatisfiable(ValueError)    416
      │    └── ParameterError(ValueError)         422
@@ -84,7 +84,7 @@ class ParameterError(ServiceError, ValueError):
 ANSWERS: tuple[tuple[type[Exception], int, str], ...] = (
     (NotFound, 404, "no such dataset, job or blob"),
     (Unauthorized, 401, "no or a wrong bearer token"),
-    (WritesDisabled, 403, "writes are disabled (no token, not on loopback)"),
+    (WritesDisabled, 403, "writes are disabled (no token: not on loopback, or cross-site)"),
     (PayloadTooLarge, 413, "the upload exceeds the server's limit"),
     (RangeNotSatisfiable, 416, "the range lies outside the representation"),
     (ParameterError, 422, "a bad parameter"),

@@ -14,6 +14,7 @@ documents each route's error answers.
 
 import asyncio
 import hmac
+import ipaddress
 import json
 from collections.abc import AsyncIterator, Callable
 from dataclasses import dataclass
@@ -63,18 +64,62 @@ class Dependencies:
     authorize: Callable[..., None]  # raises Unauthorized / WritesDisabled, or returns
 
 
+def _loopback_authority(authority: str, port: int, default_port: int) -> bool:
+    """Whether ``authority`` (``host[:port]``, as in a Host header or an Origin) names this
+    machine's loopback (127.0.0.0/8, ``::1``, ``localhost``) at ``port``."""
+    host, sep, given = authority.rpartition(":")
+    if not sep or host.endswith(":") or (host.startswith("[") != host.endswith("]")):
+        host, given = authority, ""  # no port (a bare IPv6 address has colons too)
+    if given and not given.isdigit():
+        return False
+    if (int(given) if given else default_port) != port:
+        return False
+    host = host.removeprefix("[").removesuffix("]").lower()
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+def same_machine(request: Request) -> bool:
+    """Whether a request was addressed to this loopback server and, when it names one,
+    comes from a page served by it: its ``Host`` is a loopback name with the server's port
+    (no DNS rebinding) and its ``Origin``, when present, is too (no cross-site write)."""
+    server = request.scope.get("server")
+    port = int(server[1]) if server and server[1] is not None else 0
+    host = request.headers.get("host")
+    if host is None or not _loopback_authority(host, port, 80):
+        return False
+    origin = request.headers.get("origin")
+    if origin is None:
+        return True
+    scheme, sep, rest = origin.partition("://")
+    if not sep or scheme.lower() not in ("http", "https") or "/" in rest:
+        return False  # also "null" (a sandboxed or file page)
+    return _loopback_authority(rest, port, 443 if scheme.lower() == "https" else 80)
+
+
 def bearer_auth(settings: Settings) -> Callable[..., None]:
     """Writes need ``Authorization: Bearer TOKEN`` when a token is configured; without one
-    they are open on a loopback-bound server and refused on any other."""
+    they are open on a loopback-bound server, to requests addressed to it from this machine
+    (:func:`same_machine`), and refused on any other."""
     token = settings.token.get_secret_value().encode() if settings.token else None
     host = settings.host
 
-    def authorize(authorization: Annotated[str | None, Header()] = None) -> None:
+    def authorize(request: Request, authorization: Annotated[str | None, Header()] = None) -> None:
         if token is None:
             if not settings.loopback:
                 raise WritesDisabled(
                     f"writes are disabled: the server listens on {host} and has no token"
                     " (set WAVETEX_TOKEN)"
+                )
+            if not same_machine(request):
+                raise WritesDisabled(
+                    "writes are disabled for this request: without a token (WAVETEX_TOKEN)"
+                    " only a request to a loopback Host, from no or a loopback Origin, may"
+                    " write"
                 )
             return
         scheme, _, given = (authorization or "").partition(" ")
