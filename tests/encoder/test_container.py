@@ -4,7 +4,10 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 import struct
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -191,3 +194,84 @@ def test_missing_or_foreign_files_are_refused(tmp_path):
     (tmp_path / "x.wct").write_bytes(b"PNG not a container" * 10)
     with pytest.raises(ContainerError, match="bad magic"):
         Container.open(tmp_path / "x.wct")
+
+
+def _rewritten(raw: bytes, manifest: dict, children: np.ndarray | None = None) -> bytes:
+    """``raw`` with another manifest (any length up to the first blob) and, optionally,
+    other child words; every sha256 fixed up, so only the tree's structure is wrong."""
+    out = bytearray(raw)
+    spec = manifest["blobs"]["children"]
+    if children is not None:
+        data = np.ascontiguousarray(children, "<u4").tobytes()
+        assert len(data) == spec["nbytes"]
+        out[spec["offset"] : spec["offset"] + spec["nbytes"]] = data
+        spec["sha256"] = hashlib.sha256(data).hexdigest()
+    old_size = struct.unpack_from("<Q", raw, 24)[0]
+    text = json.dumps(manifest, separators=(",", ":")).encode()
+    first_blob = min(s["offset"] for s in manifest["blobs"].values())
+    assert HEADER.size + len(text) <= first_blob
+    out[HEADER.size : HEADER.size + max(old_size, len(text))] = bytes(max(old_size, len(text)))
+    out[HEADER.size : HEADER.size + len(text)] = text
+    struct.pack_into("<Q", out, 24, len(text))
+    out[32:64] = hashlib.sha256(text).digest()
+    return bytes(out)
+
+
+def _structural_corruptions(raw: bytes) -> dict[str, bytes]:
+    manifest = _manifest_json(raw)
+    spec = manifest["blobs"]["children"]
+    words = np.frombuffer(raw, "<u4", spec["nbytes"] // 4, spec["offset"]).reshape(-1, 2)
+    n = -(-manifest["inner_node_count"] // WORD_BITS)
+    assert n >= 2  # the fixture has a tree to corrupt
+    ones = words.copy()
+    ones[n - 1] = (0xFFFFFFFF, 0x7FFFFFFF)
+    shifted = words.copy()
+    shifted[1:n, 1] += 3
+    out = {
+        "mask all ones, rank 0x7fffffff": _rewritten(raw, json.loads(json.dumps(manifest)), ones),
+        "ranks shifted by 3": _rewritten(raw, json.loads(json.dumps(manifest)), shifted),
+    }
+    for label, end in [("base end 10**12", 10**12), ("base end -100", -100)]:
+        m = json.loads(json.dumps(manifest))
+        m["blobs"]["base"]["level_ranges"][-1][1] = end
+        out[label] = _rewritten(raw, m)
+    m = json.loads(json.dumps(manifest))
+    ranges = m["blobs"]["coeffs0"]["level_ranges"]
+    ranges[0], ranges[-1] = ranges[-1], ranges[0]  # within the blob, not ascending
+    out["coeffs0 ranges out of order"] = _rewritten(raw, m)
+    m = json.loads(json.dumps(manifest))
+    m["blobs"]["children"]["level_ranges"][0][1] += 8  # one word more than the level
+    out["children range past its level"] = _rewritten(raw, m)
+    return out
+
+
+def test_the_unchanged_rewrite_still_opens(wct_bytes):
+    _open_and_read(_rewritten(wct_bytes, _manifest_json(wct_bytes)))
+
+
+STRUCTURAL = [
+    "mask all ones, rank 0x7fffffff",
+    "ranks shifted by 3",
+    "base end 10**12",
+    "base end -100",
+    "coeffs0 ranges out of order",
+    "children range past its level",
+]
+
+
+@pytest.mark.parametrize("label", STRUCTURAL)
+def test_inconsistent_tree_structure_is_refused(tmp_path, wct_bytes, label):
+    """D7: child words and level ranges that disagree with the manifest are refused on
+    open (one line), and ``wavetex decode`` says so in one line with exit status 2."""
+    raw = _structural_corruptions(wct_bytes)[label]
+    path = tmp_path / "bad.wct"
+    path.write_bytes(raw)
+    with pytest.raises(ContainerError) as info:
+        Container.open(path)
+    assert "\n" not in str(info.value)
+    cmd = [sys.executable, "-m", "wavetex.encoder", "decode", str(path), "-o", "out.npy"]
+    env = {k: v for k, v in os.environ.items() if not k.startswith("PYTEST")}
+    run = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=120, env=env)
+    assert run.returncode == 2, run.stderr
+    assert "Traceback" not in run.stderr and len(run.stderr.strip().splitlines()) == 1
+    assert not (tmp_path / "out.npy").exists()

@@ -28,8 +28,10 @@ ranges are in the manifest, and levels ``b..d`` are a byte prefix of every node 
     dims 4: a 2D atlas, width S1*S3, height S0*S2: sample (i0, i1, i2, i3) at
             x = i1*S3 + i3, y = i0*S2 + i2 (tiles of (i2, i3), hardware-filterable)
 
-Reading checks the magic, version, manifest hash, every size and offset, and each blob's
-sha256 before its first use; anything off raises :class:`ContainerError`.
+Reading checks the magic, version, manifest hash, every size and offset, each blob's
+``level_ranges`` (:func:`expected_level_ranges`), the child words (:func:`check_children`:
+ranks, masks, children within the next level) and each blob's sha256 before its first
+use; anything off raises :class:`ContainerError`.
 ``write_container`` and :meth:`Container.open` are an inverse pair.
 
 This module is the typed form of the format's facts: the vocabularies (:data:`Kind`,
@@ -411,6 +413,9 @@ def check_manifest(m: Manifest, path: object = "<container>") -> None:
     ]
     if base.dtype != "<f4" or base.nbytes != sum(sizes) or len(base.level_ranges) != len(sizes):
         raise _fail(path, "base blob does not hold the base pyramid")
+    for name, expected in expected_level_ranges(m).items():
+        if m.blobs[name].level_ranges != expected:
+            raise _fail(path, f"blob {name}: level_ranges do not match the levels it holds")
     spans = sorted((s.offset, s.offset + s.nbytes, n) for n, s in m.blobs.items())
     for (_, a1, n0), (b0, _, n1) in zip(spans, spans[1:], strict=False):
         if a1 > b0:
@@ -418,6 +423,65 @@ def check_manifest(m: Manifest, path: object = "<container>") -> None:
     for name, spec in m.blobs.items():
         if spec.offset % ALIGN or spec.nbytes < 0:
             raise _fail(path, f"blob {name} is not aligned")
+
+
+def expected_level_ranges(m: Manifest) -> dict[str, tuple[tuple[int, int], ...]]:
+    """The byte ``[start, end)`` per level of every blob, as the format defines them from
+    the node counts and base level sizes (so a manifest's ``level_ranges`` lie within the
+    blob, ascend, and hold exactly the levels they name)."""
+    sizes = [
+        4 * m.channels * int(np.prod(base_texture_size(m.level_shape(lv))))
+        for lv in range(m.base_levels + 1)
+    ]
+    offsets = np.cumsum([0, *sizes]).tolist()
+    out = {"base": tuple(zip(offsets[:-1], offsets[1:], strict=True))}
+    words = [tree.word_range(r) for r in m.level_nodes[:-1]]
+    out["children"] = tuple((a * tree.WORD_BYTES, b * tree.WORD_BYTES) for a, b in words)
+    for t in m.coeff_textures:
+        texel = t.components * np.dtype(QUANT_DTYPE[m.quant]).itemsize
+        out[t.blob] = tuple((a * texel, b * texel) for a, b in m.level_nodes[: t.levels])
+    return out
+
+
+def check_children(m: Manifest, children: NDArray[Any], path: object = "<container>") -> None:
+    """Check the child words (the ``children`` blob, any shape of ``(..., 2)`` uint32)
+    against the manifest: each rank is the running popcount of the masks before it, the
+    zero group and the last node level have no children, padding is zero, and the
+    children of node level ``i`` are exactly the groups of level ``i + 1`` (so every
+    child row a reader computes lies in the next level). Vectorised over the words."""
+    flat = np.asarray(children).reshape(-1, 2)
+    n = tree.word_count(m.inner_node_count)
+    if flat.shape[0] < n:
+        raise _fail(path, "corrupt children texture (too few child words)")
+    mask = flat[:n, 0].astype(np.uint32)
+    rank = flat[:n, 1].astype(np.int64)
+    if flat[n:].any():
+        raise _fail(path, "corrupt children texture (padding is not zero)")
+    z = m.zero_nodes
+    tail = m.inner_node_count - (n - 1) * tree.WORD_BITS  # valid bits of the last word
+    if n and (int(mask[0]) & ((1 << z) - 1) or (tail < tree.WORD_BITS and int(mask[-1]) >> tail)):
+        raise _fail(path, "corrupt children texture (children outside the inner nodes)")
+    counts = np.bitwise_count(mask).astype(np.int64)
+    running = np.zeros(n + 1, np.int64)
+    np.cumsum(counts, out=running[1:])
+    if not np.array_equal(rank, running[:-1]):
+        raise _fail(path, "corrupt children texture (ranks are not the running popcount)")
+
+    def groups_before(node: int) -> int:
+        w, b = divmod(node, tree.WORD_BITS)
+        if w >= n:
+            return int(running[n])
+        return int(running[w]) + (int(mask[w]) & ((1 << b) - 1)).bit_count()
+
+    first = m.first_group
+    for i in range(len(m.level_nodes) - 1):
+        stored = (m.level_nodes[i + 1][1] - first) // z
+        if groups_before(m.level_nodes[i][1]) != stored:
+            raise _fail(
+                path,
+                f"corrupt children texture (node level {m.base_levels + i} has children"
+                f" outside node level {m.base_levels + i + 1})",
+            )
 
 
 def _roots(m: Manifest) -> int:
@@ -529,7 +593,9 @@ class Container:
         for lo, hi in gaps:
             if lo > hi or any(view[lo:hi]):
                 raise _fail(path, "corrupt container (bytes between blobs)")
-        return cls(manifest, buffer, path)
+        container = cls(manifest, buffer, path)
+        check_children(manifest, container.blob("children"), path)
+        return container
 
     def require(self, level: int, view: View | None = None) -> None:
         """Make the bytes that render ``level`` (of ``view``: a region, where the container
