@@ -1,14 +1,21 @@
 """Guards on writes against a real server: cross-site and rebound requests in the no-token
-loopback mode (audit D12)."""
+loopback mode (audit D12), the queue limit under concurrent slow uploads (D9)."""
 
 from __future__ import annotations
 
+import contextlib
+import json
+import socket
+import threading
+import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
 
-from tests.server.conftest import TOKEN, Server, npy_bytes, start_server
+from tests.server.conftest import TOKEN, Server, follow_job, npy_bytes, start_server, upload
 
 BODY = npy_bytes(np.eye(4, dtype=np.float32))
 
@@ -69,3 +76,57 @@ def test_with_a_token_a_foreign_origin_still_needs_the_token(tmp_path: Path):
         assert _post(server, foreign, TOKEN) == (202, "")
     finally:
         server.stop()
+
+
+def _slow_upload(
+    port: int, body: bytes, halfway: threading.Barrier, go: threading.Event
+) -> tuple[int, dict[str, Any]]:
+    """POST ``body`` over a raw socket, pausing after its first half until ``go``; the
+    answer's status (0: no answer) and JSON body."""
+    head = (
+        f"POST /v1/datasets?filename=eye.npy HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\n"
+        f"Content-Type: application/octet-stream\r\nContent-Length: {len(body)}\r\n"
+        "Connection: close\r\n\r\n"
+    ).encode()
+    with socket.create_connection(("127.0.0.1", port), timeout=30) as s:
+        s.sendall(head + body[: len(body) // 2])
+        halfway.wait(30)
+        go.wait(30)
+        with contextlib.suppress(OSError):  # a refused upload may be closed already
+            s.sendall(body[len(body) // 2 :])
+        answer = b""
+        with contextlib.suppress(OSError):
+            while chunk := s.recv(65536):
+                answer += chunk
+    if not answer.startswith(b"HTTP/1.1 "):
+        return 0, {}
+    return int(answer.split(b" ", 2)[1]), json.loads(answer.partition(b"\r\n\r\n")[2])
+
+
+def test_concurrent_slow_uploads_cannot_overrun_the_queue_limit(tmp_path: Path):
+    data, n = tmp_path / "data", 6
+    server = start_server(data, max_concurrent_jobs="1", max_queued_jobs="2")
+    try:
+        halfway, go = threading.Barrier(n + 1), threading.Event()
+        with ThreadPoolExecutor(n) as pool:
+            answers = [pool.submit(_slow_upload, server.port, BODY, halfway, go) for _ in range(n)]
+            halfway.wait(30)  # every upload has sent its headers and half its body
+            time.sleep(0.5)
+            go.set()
+            results = [a.result(60) for a in answers]
+        statuses = sorted(status for status, _ in results)
+        assert statuses == [202] * 2 + [422] * (n - 2), results
+        assert all(
+            "WAVETEX_MAX_QUEUED_JOBS" in body["error"]["message"]
+            for status, body in results
+            if status == 422
+        )
+        with server.client() as c:
+            for _, body in (r for r in results if r[0] == 202):
+                assert follow_job(c, body["id"])[0]["state"] == "done"
+            for _ in range(3):  # the places were given back: uploads are accepted again
+                job = upload(c, BODY, "again.npy")
+                assert follow_job(c, job["id"])[0]["state"] == "done"
+    finally:
+        server.stop()
+    assert not list((data / "uploads").iterdir())

@@ -42,6 +42,21 @@ class JobRunner:
         self._slots: asyncio.Semaphore | None = None
         self._tasks: set[asyncio.Task[None]] = set()
         self._processes: dict[str, BaseProcess] = {}
+        self._reserved = 0  # jobs reserved by reserve(): being uploaded, queued or running
+
+    def reserve(self) -> bool:
+        """Take one of the ``max_queued_jobs`` places for a job about to be uploaded, or
+        return False when all are taken. The check and the count are one step on the event
+        loop (no await between them), so concurrent uploads cannot overrun the limit. The
+        place is handed to :meth:`submit`, or given back with :meth:`release`."""
+        if self._reserved >= self.settings.max_queued_jobs:
+            return False
+        self._reserved += 1
+        return True
+
+    def release(self) -> None:
+        """Give back a place taken by :meth:`reserve` (an upload that failed)."""
+        self._reserved -= 1
 
     def upload_dir(self, job_id: str) -> Path:
         return self.uploads / job_id
@@ -60,9 +75,11 @@ class JobRunner:
         await asyncio.to_thread(forkserver.ensure_running)
 
     def submit(self, job_id: str, upload: Path, filename: str) -> None:
+        """Queue a job in the place :meth:`reserve` took for it (released when it ends)."""
         task = asyncio.get_running_loop().create_task(self._run(job_id, upload, filename))
         self._tasks.add(task)
         task.add_done_callback(self._tasks.discard)
+        task.add_done_callback(lambda _: self.release())
 
     async def _run(self, job_id: str, upload: Path, filename: str) -> None:
         assert self._slots is not None, "JobRunner.start() was not awaited"

@@ -191,7 +191,7 @@ def add_dataset_routes(router: APIRouter, deps: Dependencies, settings: Settings
         """Upload a file (raw body or multipart field ``file``) and queue its encoding
         with the options of ``wavetex encode`` (query parameters, names with underscores)."""
         await asyncio.to_thread(params.check, settings.max_axis, settings.max_samples)
-        if await asyncio.to_thread(catalog.unfinished_jobs) >= settings.max_queued_jobs:
+        if not runner.reserve():  # before the body is read: a slow upload holds a place
             raise ParameterError(
                 f"{settings.max_queued_jobs} jobs are queued or running, this server's limit"
                 " (WAVETEX_MAX_QUEUED_JOBS): try again later"
@@ -200,10 +200,11 @@ def add_dataset_routes(router: APIRouter, deps: Dependencies, settings: Settings
         folder = runner.upload_dir(job_id)
         try:
             upload = await receive_upload(request, folder, filename, settings.max_upload_bytes)
+            job = await asyncio.to_thread(catalog.create_job, job_id, upload.name, params.to_json())
         except BaseException:
+            runner.release()
             runner.discard_upload(folder)
             raise
-        job = await asyncio.to_thread(catalog.create_job, job_id, upload.name, params.to_json())
         runner.submit(job_id, upload, upload.name)
         return JSONResponse(job_json(job), 202, headers={"Location": f"/v1/jobs/{job_id}"})
 
