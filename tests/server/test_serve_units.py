@@ -7,10 +7,10 @@ import asyncio
 import numpy as np
 import pytest
 
-from wavetex.server.blobs import etag_matches, parse_range
+from wavetex.server.blobs import etag_matches, parse_levels, parse_range
 from wavetex.server.catalog import Catalog
 from wavetex.server.cli import serve_main, write_policy
-from wavetex.server.errors import STATUS, RangeNotSatisfiable, status_of
+from wavetex.server.errors import STATUS, ParameterError, RangeNotSatisfiable, status_of
 from wavetex.server.options import EncodeRequest, check_limits
 from wavetex.server.settings import Settings
 from wavetex.server.storage import LocalStore
@@ -32,10 +32,22 @@ from wavetex.server.uploads import safe_filename
         ("bytes=a-b", None),
         ("bits=1-2", None),
         ("bytes=-", None),
+        ("bytes=\xb2-5", None),  # latin-1 superscript digits (isdigit, but not int)
+        ("bytes=0-\xb9", None),
+        ("bytes=-\xb3", None),
+        ("bytes=" + "7" * 5000 + "-", None),  # beyond int()'s digit limit
+        ("bytes=-" + "7" * 5000, None),
     ],
 )
 def test_parse_range(header, span):
     assert parse_range(header, 10) == span
+
+
+@pytest.mark.parametrize("text", ["\u00b2", "\u0663", "9" * 5000, "-1", "65", " 1", "1e2", ""])
+def test_parse_levels_takes_ascii_digits_up_to_64_only(text):
+    with pytest.raises(ParameterError):
+        parse_levels(text)
+    assert parse_levels("0") == 0 and parse_levels("64") == 64 and parse_levels("007") == 7
 
 
 @pytest.mark.parametrize("header", ["bytes=10-", "bytes=11-20", "bytes=-0"])

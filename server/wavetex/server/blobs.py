@@ -12,15 +12,20 @@ Range requests apply within it.
 
 from __future__ import annotations
 
+import hashlib
+import logging
 import mmap
+import os
+import re
 import threading
 import zlib
 from collections import OrderedDict
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, BinaryIO
 
 from wavetex.encoder.container import BlobSpec, Container, Manifest
+from wavetex.encoder.errors import ContainerError
 from wavetex.encoder.plan import level_prefix
 from wavetex.server.catalog import Catalog
 from wavetex.server.errors import BlobNotFound, ParameterError, RangeNotSatisfiable
@@ -31,6 +36,19 @@ IMMUTABLE = "public, max-age=31536000, immutable"
 SERVED_DATASETS = 256  # datasets kept open (memory-mapped) for reads
 ZSTD_LEVEL = 3
 GZIP_LEVEL = 6
+MAX_LEVELS = 64  # the largest ``levels`` a request may name (a tree has fewer)
+DIGITS = re.compile(r"[0-9]{1,18}")  # a number in a request: ASCII digits, < 2**63
+
+log = logging.getLogger("wavetex.server")
+
+
+def parse_levels(text: str) -> int:
+    """The ``levels`` query parameter of a blob read: ASCII digits, ``0..MAX_LEVELS``
+    (:class:`ParameterError` otherwise). The fast path and the route both parse with it."""
+    if not DIGITS.fullmatch(text) or int(text) > MAX_LEVELS:
+        shown = text if len(text) <= 20 else f"{text[:20]}..."
+        raise ParameterError(f"levels: expected a whole number 0..{MAX_LEVELS}, not {shown!r}")
+    return int(text)
 
 
 def prefix_length(m: Manifest, name: str, level: int) -> int:
@@ -60,11 +78,11 @@ def parse_range(header: str | None, size: int) -> tuple[int, int] | None:
     unit, _, spec = header.strip().partition("=")
     if unit.strip().lower() != "bytes" or "," in spec:
         return None
-    first, dash, last = spec.strip().partition("-")
-    if not dash or not (first.isdigit() or last.isdigit()):
+    first, dash, last = (part.strip() for part in spec.strip().partition("-"))
+    if not dash or not (first or last):
         return None
-    if (first and not first.isdigit()) or (last and not last.isdigit()):
-        return None
+    if (first and not DIGITS.fullmatch(first)) or (last and not DIGITS.fullmatch(last)):
+        return None  # not ASCII digits, or too many of them: malformed, ignored
     if not first:  # suffix: the last N bytes
         length = int(last)
         if length == 0 or size == 0:
@@ -124,19 +142,36 @@ def iter_compressed(chunks: Iterator[bytes], coding: str) -> Iterator[bytes]:
     yield compressor.flush()
 
 
+def file_identity(f: BinaryIO) -> tuple[int, int, int, int]:
+    """What tells an open file's bytes apart from the ones a reader checked: device,
+    inode, size and modification time (os.fstat)."""
+    st = os.fstat(f.fileno())
+    return st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns
+
+
 @dataclass(frozen=True)
 class Served:
-    """A stored dataset, open for reads: its container (memory-mapped; for plans) and the
-    container file's bytes (``data``; blob bytes are served from it unverified: the encoder
-    process verified them before the dataset became visible)."""
+    """A stored dataset, open for reads: its container (memory-mapped; for plans), the
+    open file (blob bytes are read from it with ``os.pread``, never from the map, so a
+    file that shrinks under the server gives an error, not SIGBUS) and the file's
+    identity when it was opened. Each blob is checked against its sha256 before its
+    first byte is served (:meth:`verify`); a file whose identity changed is opened and
+    checked again (:meth:`ServedCache.get`)."""
 
     container: Container
-    data: memoryview
+    file: BinaryIO
+    identity: tuple[int, int, int, int]
     memo: dict[tuple[str, int | None], tuple[BlobSpec, int, str]] = field(default_factory=dict)
+    verified: set[str] = field(default_factory=set)  # blobs that passed their sha256
+    bad: dict[str, str] = field(default_factory=dict)  # blob name -> why it is refused
 
     @property
     def manifest(self) -> Manifest:
         return self.container.manifest
+
+    def changed(self) -> bool:
+        """Whether the file is no longer the one opened (size, inode or mtime differ)."""
+        return file_identity(self.file) != self.identity
 
     def representation(self, name: str, levels: int | None) -> tuple[BlobSpec, int, str]:
         """Blob ``name`` (``levels``: its prefix): its spec, byte count and ETag."""
@@ -151,10 +186,42 @@ class Served:
             known = self.memo[key] = (spec, size, blob_etag(spec.sha256, levels))
         return known
 
+    def verify(self, name: str, spec: BlobSpec) -> None:
+        """Check blob ``name`` against its sha256 once (read with pread; cached for this
+        identity of the file); :class:`ContainerError` (500) for a blob that fails."""
+        if name in self.bad:
+            raise ContainerError(self.bad[name])
+        if name in self.verified:
+            return
+        digest = hashlib.sha256()
+        for chunk in self.chunks(spec.offset, spec.offset + spec.nbytes):
+            digest.update(chunk)
+        if digest.hexdigest() != spec.sha256:
+            message = f"{self.container.path}: blob {name} is corrupt (sha256 mismatch)"
+            log.error("refusing to serve %s", message)
+            self.bad[name] = message
+            raise ContainerError(message)
+        self.verified.add(name)
+
+    def read(self, start: int, end: int) -> bytes:
+        """File bytes ``[start, end)``; :class:`ContainerError` if the file is shorter."""
+        data = os.pread(self.file.fileno(), end - start, start)
+        if len(data) != end - start:
+            message = f"{self.container.path}: the file shrank under the server"
+            log.error("%s (%d of %d bytes at %d)", message, len(data), end - start, start)
+            raise ContainerError(message)
+        return data
+
+    def chunks(self, start: int, end: int) -> Iterator[bytes]:
+        for lo in range(start, end, CHUNK):
+            yield self.read(lo, min(lo + CHUNK, end))
+
 
 class ServedCache:
     """The last :data:`SERVED_DATASETS` datasets read, by id (thread-safe). Datasets are
-    immutable, so an entry stays right until the dataset is deleted: :meth:`forget`."""
+    immutable, so an entry stays right until the dataset is deleted (:meth:`forget`) or
+    its file changes on disk (each :meth:`get` compares the file's identity; a changed
+    file is logged and opened again, so its damage is found and answered with a 500)."""
 
     def __init__(self, catalog: Catalog, store: Store, size: int = SERVED_DATASETS) -> None:
         self.catalog, self.store, self.size = catalog, store, size
@@ -166,11 +233,26 @@ class ServedCache:
             served = self._entries.get(dataset_id)
             if served is not None:
                 self._entries.move_to_end(dataset_id)
+        if served is not None:
+            if not served.changed():
                 return served
+            log.error(
+                "dataset %s: its container file changed on disk; opening it again", dataset_id
+            )
+            self.forget(dataset_id)
         row = self.catalog.dataset(dataset_id)  # DatasetNotFound
-        with self.store.open(row["key"]) as f:
+        f = self.store.open(row["key"])
+        try:
+            identity = file_identity(f)
             buffer = mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ)
-        served = Served(Container.from_buffer(buffer, f"dataset {dataset_id}"), memoryview(buffer))
+            container = Container.from_buffer(buffer, f"dataset {dataset_id}")
+        except (OSError, ValueError) as exc:  # ContainerError is a ValueError
+            f.close()
+            log.error("dataset %s: cannot open its container: %s", dataset_id, exc)
+            if isinstance(exc, ContainerError):
+                raise
+            raise ContainerError(f"dataset {dataset_id}: cannot read its container") from None
+        served = Served(container, f, identity)
         with self._lock:
             self._entries[dataset_id] = served
             while len(self._entries) > self.size:
@@ -189,11 +271,6 @@ class Answer:
     status: int
     headers: dict[str, str]
     body: bytes | Iterator[bytes]
-
-
-def _chunks(view: memoryview) -> Iterator[bytes]:
-    for start in range(0, len(view), CHUNK):
-        yield bytes(view[start : start + CHUNK])
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -240,15 +317,16 @@ def answer_blob(
     }
     if etag_matches(if_none_match, etag):
         return Answer(304, headers, b"")
+    served.verify(name, spec)  # a blob that fails its sha256 is never served
     start, end = span or (0, size)
-    view = served.data[spec.offset + start : spec.offset + end]
+    lo, hi = spec.offset + start, spec.offset + end
     body: bytes | Iterator[bytes]
     if coding is not None:
         headers["Content-Encoding"] = coding
-        body = iter_compressed(_chunks(view), coding)
+        body = iter_compressed(served.chunks(lo, hi), coding)
     else:
         headers["Content-Length"] = str(end - start)
-        body = bytes(view) if len(view) <= whole_limit else _chunks(view)
+        body = served.read(lo, hi) if end - start <= whole_limit else served.chunks(lo, hi)
     if span is not None:
         headers["Content-Range"] = f"bytes {start}-{end - 1}/{size}"
     return Answer(206 if span else 200, headers, body)

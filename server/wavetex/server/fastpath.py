@@ -16,7 +16,8 @@ from collections.abc import Awaitable, Callable, MutableMapping
 from typing import Any
 from urllib.parse import parse_qsl
 
-from wavetex.server.blobs import Answer, BlobRequest, ServedCache, answer_blob
+from wavetex.server.blobs import Answer, BlobRequest, ServedCache, answer_blob, parse_levels
+from wavetex.server.errors import ParameterError
 
 Scope = MutableMapping[str, Any]
 ASGIApp = Callable[
@@ -34,9 +35,12 @@ def _answer(scope: Scope, served: ServedCache) -> Answer | None:
     levels = None
     if raw := scope.get("query_string"):
         for key, value in parse_qsl(raw.decode("latin-1"), keep_blank_values=True):
-            if key != "levels" or not value.isdigit() or levels is not None:
+            if key != "levels" or levels is not None:
                 return None  # the app validates and answers
-            levels = int(value)
+            try:
+                levels = parse_levels(value)  # the route's parser: the same answers
+            except ParameterError:
+                return None
     headers = {
         key.decode("latin-1"): value.decode("latin-1")
         for key, value in scope["headers"]

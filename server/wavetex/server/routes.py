@@ -22,9 +22,10 @@ from typing import Annotated, Any
 
 from fastapi import APIRouter, Depends, Header, Path, Query, Request, Response
 from fastapi.responses import JSONResponse, StreamingResponse
+from pydantic import BeforeValidator
 
 from wavetex.encoder.plan import DEFAULT_GAP
-from wavetex.server.blobs import BlobRequest, ServedCache, answer_blob
+from wavetex.server.blobs import MAX_LEVELS, BlobRequest, ServedCache, answer_blob, parse_levels
 from wavetex.server.catalog import TERMINAL, Catalog, new_id
 from wavetex.server.errors import ParameterError, Unauthorized, WritesDisabled, error_responses
 from wavetex.server.jobs import JobRunner
@@ -39,6 +40,16 @@ BLOB_NAME = r"^[A-Za-z0-9_]{1,64}$"
 MEDIA = "application/octet-stream"
 EVENT_INTERVAL = 0.2  # seconds between job polls of an event stream
 KEEPALIVE = 15.0  # seconds between comment lines of an idle event stream
+MAX_OFFSET = 1 << 53  # list offsets (SQLite integers end at 2**63 - 1)
+
+
+def _levels(value: Any) -> Any:
+    return parse_levels(value) if isinstance(value, str) else value
+
+
+# ``levels`` of a blob read: an integer in the API's schema, parsed by parse_levels (as the
+# fast path parses it), so ``levels=٣`` or 5000 digits are the same 422 on both
+Levels = Annotated[int | None, BeforeValidator(_levels), Query(ge=0, le=MAX_LEVELS)]
 
 
 BYTES: dict[str, Any] = {"content": {"application/octet-stream": {}}}
@@ -212,7 +223,7 @@ def add_dataset_routes(router: APIRouter, deps: Dependencies, settings: Settings
     def list_datasets(
         catalog: CatalogDep,
         limit: Annotated[int, Query(ge=1, le=1000)] = 100,
-        offset: Annotated[int, Query(ge=0)] = 0,
+        offset: Annotated[int, Query(ge=0, le=MAX_OFFSET)] = 0,
     ) -> dict[str, Any]:
         rows, total = catalog.datasets(limit, offset)
         return {
@@ -244,7 +255,7 @@ def add_dataset_routes(router: APIRouter, deps: Dependencies, settings: Settings
 
 
 def blob_request(
-    levels: Annotated[int | None, Query(ge=0, le=64)] = None,
+    levels: Levels = None,
     range_: Annotated[str | None, Header(alias="range")] = None,
     if_none_match: Annotated[str | None, Header()] = None,
     if_range: Annotated[str | None, Header()] = None,

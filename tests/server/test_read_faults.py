@@ -1,0 +1,149 @@
+"""The read path under bad input and under a faulty disk, against a real uvicorn process:
+every bad parameter or header is a 4xx JSON error (never a plain-text 500), a container
+truncated or corrupted on disk while served is a 5xx JSON error for that dataset (logged),
+never the death of the process nor bytes that fail their sha256."""
+
+from __future__ import annotations
+
+import hashlib
+import os
+from collections.abc import Iterator
+from pathlib import Path
+
+import httpx
+import numpy as np
+import pytest
+
+from tests.server.conftest import Server, encode_file, npy_bytes, png_bytes, start_server
+
+
+@pytest.fixture(scope="module")
+def faulty(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
+    """A server of its own: these tests damage its stored files."""
+    s = start_server(tmp_path_factory.mktemp("faults") / "data", max_upload_bytes="4000000")
+    yield s
+    s.stop()
+
+
+@pytest.fixture(scope="module")
+def fclient(faulty: Server) -> Iterator[httpx.Client]:
+    with faulty.client() as c:
+        yield c
+
+
+def stored(server: Server, client: httpx.Client, dataset_id: str) -> Path:
+    sha = client.get(f"/v1/datasets/{dataset_id}").json()["sha256"]
+    return server.data / "containers" / sha[:2] / f"{sha}.wct"
+
+
+def new_dataset(client: httpx.Client, tmp: Path, seed: int) -> str:
+    pixels = (np.random.default_rng(seed).random((48, 64, 3)) * 255).astype(np.uint8)
+    return encode_file(client, png_bytes(tmp, pixels), f"fault{seed}.png")
+
+
+@pytest.fixture(scope="module")
+def good_id(fclient: httpx.Client, tmp_path_factory: pytest.TempPathFactory) -> str:
+    """A dataset no test damages."""
+    return new_dataset(fclient, tmp_path_factory.mktemp("good"), 1)
+
+
+def is_json_error(r: httpx.Response, low: int, high: int) -> bool:
+    return (
+        low <= r.status_code < high
+        and r.headers["content-type"].startswith("application/json")
+        and "error" in r.json()
+    )
+
+
+BAD_LEVELS = ["%C2%B2", "%D9%A3", "9" * 5000, "-1", "65", "1e2", "%20"]
+
+
+@pytest.mark.parametrize(
+    "levels", BAD_LEVELS, ids=["sup2", "arabic3", "5000", "neg", "65", "e", "sp"]
+)
+@pytest.mark.parametrize("encoding", ["identity", "gzip"])  # the fast path, then the route
+def test_a_bad_levels_is_the_same_422_json_on_the_fast_path_and_the_route(
+    fclient: httpx.Client, good_id: str, levels: str, encoding: str
+):
+    dataset_id = good_id
+    r = fclient.get(
+        f"/v1/datasets/{dataset_id}/blobs/base?levels={levels}",
+        headers={"Accept-Encoding": encoding},
+    )
+    assert is_json_error(r, 422, 423), (r.status_code, r.text[:200])
+
+
+@pytest.mark.parametrize(
+    "header",
+    [
+        b"bytes=\xb2-5",
+        b"bytes=0-\xb9",
+        b"bytes=-\xb3",
+        b"bytes=" + b"7" * 5000 + b"-",
+        b"bytes=0-" + b"7" * 5000,
+        b"bytes=-" + b"7" * 5000,
+    ],
+    ids=["sup-start", "sup-end", "sup-suffix", "long-start", "long-end", "long-suffix"],
+)
+def test_a_bad_range_is_ignored_never_a_500(fclient: httpx.Client, good_id: str, header: bytes):
+    dataset_id = good_id
+    url = f"/v1/datasets/{dataset_id}/blobs/base"
+    whole = fclient.get(url)
+    r = fclient.get(url, headers=[(b"Range", header)])
+    assert r.status_code == 200 and r.content == whole.content, r.text[:200]
+
+
+@pytest.mark.parametrize("offset", ["99999999999999999999", str(1 << 63), "-1", "x"])
+def test_a_list_offset_out_of_range_is_a_422_json(fclient: httpx.Client, offset: str):
+    r = fclient.get(f"/v1/datasets?offset={offset}")
+    assert is_json_error(r, 422, 423), (r.status_code, r.text[:200])
+
+
+def test_a_container_truncated_while_served_is_a_500_and_the_server_lives(
+    faulty: Server, fclient: httpx.Client, tmp_path: Path
+):
+    dataset_id = new_dataset(fclient, tmp_path, 2)
+    url = f"/v1/datasets/{dataset_id}/blobs/coeffs0"
+    hot = fclient.get(url, headers={"Range": "bytes=0-99"})
+    assert hot.status_code == 206  # open (memory-mapped) in the server now
+    path = stored(faulty, fclient, dataset_id)
+    os.truncate(path, path.stat().st_size // 2)
+    for headers in ({"Range": "bytes=0-99"}, {}, {"Accept-Encoding": "gzip"}):
+        r = fclient.get(url, headers=headers)
+        assert is_json_error(r, 500, 600), (r.status_code, r.text[:200])
+    plan = fclient.get(f"/v1/datasets/{dataset_id}/plan?level=1")
+    assert is_json_error(plan, 500, 600), (plan.status_code, plan.text[:200])
+    assert faulty.process is not None and faulty.process.poll() is None
+    assert fclient.get("/v1/health").status_code == 200
+    assert "changed on disk" in faulty.log.read_text(errors="replace")
+
+
+@pytest.mark.parametrize("served_first", [True, False], ids=["hot", "cold"])
+def test_a_blob_corrupted_on_disk_is_refused_with_a_500(
+    faulty: Server, fclient: httpx.Client, tmp_path: Path, served_first: bool
+):
+    rng = np.random.default_rng(3 + served_first)
+    dataset_id = encode_file(
+        fclient, npy_bytes(rng.random((96, 80)).astype(np.float32)), f"c{served_first}.npy"
+    )
+    info = fclient.get(f"/v1/datasets/{dataset_id}").json()
+    name = max(info["manifest"]["blobs"], key=lambda n: info["manifest"]["blobs"][n]["nbytes"])
+    spec = info["manifest"]["blobs"][name]
+    url = f"/v1/datasets/{dataset_id}/blobs/{name}"
+    if served_first:
+        good = fclient.get(url)
+        assert good.status_code == 200
+        assert hashlib.sha256(good.content).hexdigest() == spec["sha256"]
+    path = stored(faulty, fclient, dataset_id)
+    with open(path, "r+b") as f:  # flip 64 bytes inside the blob
+        at = spec["offset"] + spec["nbytes"] // 2 - 32
+        f.seek(at)
+        flipped = bytes(b ^ 0xFF for b in f.read(64))
+        f.seek(at)
+        f.write(flipped)
+    for headers in ({}, {"Range": "bytes=0-99"}, {"Accept-Encoding": "gzip"}):
+        r = fclient.get(url, headers=headers)
+        assert is_json_error(r, 500, 600), (r.status_code, r.headers.get("etag"))
+        assert flipped not in r.content
+    assert fclient.get("/v1/health").status_code == 200
+    assert "sha256 mismatch" in faulty.log.read_text(errors="replace")
