@@ -147,3 +147,44 @@ def test_a_blob_corrupted_on_disk_is_refused_with_a_500(
         assert flipped not in r.content
     assert fclient.get("/v1/health").status_code == 200
     assert "sha256 mismatch" in faulty.log.read_text(errors="replace")
+
+
+def test_head_answers_every_get_route_with_the_get_headers_and_no_body(
+    fclient: httpx.Client, good_id: str
+):
+    job_id = "0" * 32  # no such job: the 404 of both
+    urls = [
+        "/v1/health",
+        "/v1/datasets",
+        f"/v1/datasets/{good_id}",
+        f"/v1/datasets/{good_id}/blobs/base",
+        f"/v1/datasets/{good_id}/blobs/base?levels=0",
+        f"/v1/datasets/{good_id}/plan?level=0",
+        f"/v1/jobs/{job_id}",
+    ]
+    for url in urls:
+        got, head = fclient.get(url), fclient.head(url)
+        assert head.status_code == got.status_code, url
+        assert head.content == b"", url
+        for name in ("content-type", "content-length", "etag"):
+            assert head.headers.get(name) == got.headers.get(name), (url, name)
+    ranged = fclient.head(f"/v1/datasets/{good_id}/blobs/base", headers={"Range": "bytes=0-9"})
+    assert ranged.status_code == 206 and ranged.headers["content-length"] == "10"
+
+
+@pytest.mark.parametrize(
+    ("method", "path", "allow"),
+    [
+        ("PUT", "/v1/datasets", "GET, HEAD, POST"),
+        ("PATCH", "/v1/datasets/{id}", "GET, HEAD, DELETE"),
+        ("POST", "/v1/datasets/{id}/blobs/base", "GET, HEAD"),
+        ("DELETE", "/v1/health", "GET, HEAD"),
+        ("POST", "/v1/jobs/{id}/events", "GET, HEAD"),
+    ],
+)
+def test_a_405_is_json_and_its_allow_lists_every_method_of_the_path(
+    fclient: httpx.Client, good_id: str, method: str, path: str, allow: str
+):
+    r = fclient.request(method, path.format(id=good_id))
+    assert is_json_error(r, 405, 406), (r.status_code, r.text[:200])
+    assert r.headers["allow"] == allow

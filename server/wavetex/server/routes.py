@@ -20,8 +20,9 @@ from collections.abc import AsyncIterator, Callable
 from dataclasses import dataclass
 from typing import Annotated, Any
 
-from fastapi import APIRouter, Depends, Header, Path, Query, Request, Response
+from fastapi import APIRouter, Depends, Header, HTTPException, Path, Query, Request, Response
 from fastapi.responses import JSONResponse, StreamingResponse
+from fastapi.routing import APIRoute
 from pydantic import BeforeValidator
 
 from wavetex.encoder.plan import DEFAULT_GAP
@@ -176,7 +177,49 @@ def create_router(deps: Dependencies, settings: Settings) -> APIRouter:
     add_dataset_routes(router, deps, settings)
     add_blob_routes(router, deps)
     add_job_routes(router, deps)
+    add_head_and_allow(router)
     return router
+
+
+HTTP_METHODS = ("GET", "HEAD", "POST", "PUT", "DELETE", "PATCH", "OPTIONS", "TRACE")
+
+
+def add_head_and_allow(router: APIRouter) -> None:
+    """``HEAD`` on every GET route (the GET answer's headers, no body; not in the API's
+    document), and for every path a last route that answers any other method with a 405
+    whose ``Allow`` lists all the methods of the path (Starlette's names only the first
+    route that matched the path)."""
+    allowed: dict[str, set[str]] = {}
+    for route in list(router.routes):
+        if isinstance(route, APIRoute):
+            methods = allowed.setdefault(route.path, set())
+            methods.update(route.methods or ())
+            if "GET" in (route.methods or ()) and "HEAD" not in methods:
+                methods.add("HEAD")
+                router.add_api_route(
+                    route.path.removeprefix(router.prefix),
+                    route.endpoint,
+                    methods=["HEAD"],
+                    include_in_schema=False,
+                    dependencies=route.dependencies,
+                )
+    for path, methods in allowed.items():
+        others = [m for m in HTTP_METHODS if m not in methods]
+        router.add_api_route(
+            path.removeprefix(router.prefix),
+            method_not_allowed(", ".join(m for m in HTTP_METHODS if m in methods)),
+            methods=others,
+            include_in_schema=False,
+        )
+
+
+def method_not_allowed(allow: str) -> Callable[[], None]:
+    """An endpoint that answers 405 with ``Allow: allow``."""
+
+    def refuse() -> None:
+        raise HTTPException(405, "Method Not Allowed", headers={"Allow": allow})
+
+    return refuse
 
 
 def add_dataset_routes(router: APIRouter, deps: Dependencies, settings: Settings) -> None:
