@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import sqlite3
 import time
 from pathlib import Path
 
+import httpx
 import numpy as np
 import pytest
 
@@ -128,3 +130,36 @@ def test_uploads_beyond_the_job_limit_are_422_and_lose_nothing(tmp_path: Path):
     finally:
         server.stop()
     assert not list((data / "uploads").iterdir())
+
+
+def test_running_jobs_hold_no_thread_that_requests_need(tmp_path: Path):
+    """More jobs run than the request threads (WAVETEX_THREADS=2, 4 encoders held stopped):
+    an upload and a job's event stream still answer (audit D5)."""
+    data, n = tmp_path / "data", 4
+    server = start_server(
+        data, max_upload_bytes="50000000", max_concurrent_jobs=str(n), threads="2"
+    )
+    stopped: list[int] = []
+    try:
+        with server.client() as c:
+            big = npy_bytes(np.random.default_rng(7).random((1500, 1500), np.float32))
+            c.timeout = httpx.Timeout(10.0)  # a starved server would hang the 3rd upload
+            jobs = []
+            for i in range(n):  # each held as soon as it runs
+                jobs.append(upload(c, big, f"big{i}.npy")["id"])
+                pid = _wait_running(data, jobs[-1])
+                os.kill(pid, signal.SIGSTOP)
+                stopped.append(pid)
+            t0 = time.monotonic()
+            r = c.post("/v1/datasets", params={"filename": "x.npy"}, content=b"x" * 100)
+            assert r.status_code == 202, r.text
+            with c.stream("GET", f"/v1/jobs/{jobs[0]}/events") as events:
+                assert events.status_code == 200
+                assert next(events.iter_lines()).startswith(("event:", ":"))
+            assert time.monotonic() - t0 < 10
+    finally:
+        for pid in stopped:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGKILL)
+                os.kill(pid, signal.SIGCONT)
+        server.stop()

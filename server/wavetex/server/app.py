@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import asyncio
 import logging
 from collections.abc import AsyncIterator
+from concurrent.futures import ThreadPoolExecutor
 from contextlib import asynccontextmanager
 
 from fastapi import FastAPI
@@ -35,6 +37,9 @@ def create_app(settings: Settings | None = None, *, store: Store | None = None) 
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        if settings.threads is not None:  # the pool of asyncio.to_thread
+            pool = ThreadPoolExecutor(settings.threads, thread_name_prefix="wavetex")
+            asyncio.get_running_loop().set_default_executor(pool)
         interrupted = catalog.interrupt_unfinished()
         if interrupted:
             log.warning("marked %d unfinished job(s) of a previous run failed", interrupted)

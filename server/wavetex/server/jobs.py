@@ -2,9 +2,10 @@
 once, started from a fork server that has the encoder imported already (so a job starts in
 milliseconds, and no process is forked from the threaded server itself).
 
-The server never waits for a job on its event loop: each job is an asyncio task that waits
-for a slot, starts the process and waits for it to exit in a thread. A process that dies
-without recording an outcome (killed, out of memory) fails its job here.
+The server never blocks its event loop on a job: each job is an asyncio task that waits for
+a slot, starts the process and waits for it to exit on the loop (its sentinel), holding no
+thread. A process that dies without recording an outcome (killed, out of memory) fails its
+job here.
 """
 
 from __future__ import annotations
@@ -30,6 +31,26 @@ def _run_job(*args: Any, **kwargs: Any) -> None:
     from wavetex.server.worker import run_job
 
     run_job(*args, **kwargs)
+
+
+async def _exited(process: BaseProcess) -> None:
+    """Wait until ``process`` exits, on the event loop: its sentinel becomes readable then.
+    No thread is held, so any number of running jobs leave the threads the requests use
+    (the loop's default executor) free."""
+    loop = asyncio.get_running_loop()
+    exited: asyncio.Future[None] = loop.create_future()
+    fd = process.sentinel
+
+    def readable() -> None:
+        if not exited.done():
+            exited.set_result(None)
+
+    loop.add_reader(fd, readable)
+    try:
+        await exited
+    finally:
+        loop.remove_reader(fd)
+    process.join()  # reaps it at once: it has exited
 
 
 class JobRunner:
@@ -94,7 +115,7 @@ class JobRunner:
                 )
                 self._processes[job_id] = process
                 await asyncio.to_thread(process.start)
-                await asyncio.to_thread(process.join)
+                await _exited(process)
                 if process.exitcode != 0:
                     code = process.exitcode
                     how = f"killed by signal {-code}" if code and code < 0 else f"status {code}"
