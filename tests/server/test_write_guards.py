@@ -1,13 +1,17 @@
 """Guards on writes against a real server: cross-site and rebound requests in the no-token
-loopback mode (audit D12), the queue limit under concurrent slow uploads (D9)."""
+loopback mode (audit D12), the queue limit under concurrent slow uploads (D9), declared
+shapes checked before decoding (D4)."""
 
 from __future__ import annotations
 
 import contextlib
+import io
 import json
 import socket
+import struct
 import threading
 import time
+import zlib
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
@@ -130,3 +134,58 @@ def test_concurrent_slow_uploads_cannot_overrun_the_queue_limit(tmp_path: Path):
     finally:
         server.stop()
     assert not list((data / "uploads").iterdir())
+
+
+def _png_declaring(width: int, height: int) -> bytes:
+    """A small 1-bit grey PNG whose header declares ``width`` x ``height`` (a bomb)."""
+
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        return (
+            struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
+        )
+
+    rows = zlib.compress(b"\0" * (1 + (width + 7) // 8) * 16)  # a few rows only
+    ihdr = struct.pack(">IIBBBBB", width, height, 1, 0, 0, 0, 0)
+    return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", rows) + chunk(b"IEND", b"")
+
+
+def _nii_declaring(shape: tuple[int, int, int]) -> bytes:
+    import nibabel
+
+    header = nibabel.Nifti1Header()
+    header.set_data_shape(shape)
+    header.set_data_dtype(np.uint8)
+    header["vox_offset"] = 352
+    return header.binaryblock + b"\0" * 4 + b"\0" * 4096
+
+
+def _npy_declaring(shape: tuple[int, int]) -> bytes:
+    buf = io.BytesIO()
+    np.lib.format.write_array_header_1_0(
+        buf, {"descr": "<f4", "fortran_order": False, "shape": shape}
+    )
+    return buf.getvalue() + b"\0" * 4096
+
+
+@pytest.mark.parametrize(
+    ("filename", "content"),
+    [
+        ("bomb.png", _png_declaring(20000, 20000)),
+        ("bomb.nii", _nii_declaring((2000, 2000, 2000))),
+        ("bomb.npy", _npy_declaring((30000, 30000))),
+    ],
+    ids=["png", "nii", "npy"],
+)
+def test_declared_shapes_beyond_the_limits_fail_before_decoding(
+    tmp_path: Path, filename: str, content: bytes
+):
+    """The shape a header declares is checked before any decode (audit D4): a small file
+    that would decode to a huge array fails with the limit, not after allocating it."""
+    server = start_server(tmp_path / "data", max_samples="1000000")
+    try:
+        with server.client() as c:
+            job, _ = follow_job(c, upload(c, content, filename)["id"])
+        assert job["state"] == "failed", job
+        assert "exceed this server's 1000000" in job["error"], job["error"]
+    finally:
+        server.stop()

@@ -218,6 +218,53 @@ def read_dataset(
     return dataset
 
 
+def declared_shape(
+    path: str | os.PathLike,
+    *,
+    kind: str | None = None,
+    shape: Sequence[int] | None = None,
+    channels_last: bool = False,
+) -> tuple[int, ...] | None:
+    """The spatial shape ``path`` declares in its header, read without decoding any data
+    (an image's spec, a volume's NIfTI/MGH header, a .npy header, a raw ``shape``), so a
+    small file that would decode to a huge array (a decompression bomb) can be refused
+    first; None where the format declares none up front or the header is unreadable
+    (:func:`read_dataset` then says what is wrong). Image axes: (height, width) as stored."""
+    text = os.fspath(path)
+    suffix = _suffix(text)
+    if shape is not None or suffix in RAW_SUFFIXES:
+        dims = tuple(int(n) for n in shape or ())
+        return (dims[:-1] if channels_last else dims) or None
+    try:
+        if suffix == ".npy":
+            with open(text, "rb") as f:
+                version = np.lib.format.read_magic(f)
+                if version == (1, 0):
+                    dims, _, _ = np.lib.format.read_array_header_1_0(f)
+                else:
+                    dims, _, _ = np.lib.format.read_array_header_2_0(f)
+            dims = tuple(int(n) for n in dims)
+            return (dims[:-1] if channels_last else dims) or None
+        if suffix in VOLUME_SUFFIXES:
+            img: Any = nibabel.load(text)  # the header only: the data stays on disk
+            dims = tuple(int(n) for n in img.header.get_data_shape())
+            return dims[:3] if len(dims) == 4 and dims[3] == 1 else dims
+        if text.startswith("analytic:") or suffix in (".zip", ".binary", ".hgt"):
+            return None
+        if suffix in _image_suffixes() or kind == "image":
+            inp = oiio.ImageInput.open(text)
+            if inp is None:
+                return None
+            try:
+                spec = inp.spec()
+                return (int(spec.height), int(spec.width))
+            finally:
+                inp.close()
+    except (ImageFileError, OSError, ValueError, EOFError, zlib.error):
+        return None
+    return None
+
+
 def _mark_linear(dataset: Dataset) -> Dataset:
     """Float images (EXR, HDR, float TIFF) hold linear radiance: ``extra["color"]``."""
     if dataset.data.dtype.kind != "f":

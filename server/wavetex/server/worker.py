@@ -25,7 +25,7 @@ from typing import Any
 from wavetex.encoder.container import MAGIC, Container
 from wavetex.encoder.encoding import encode_dataset
 from wavetex.encoder.errors import WavetexError
-from wavetex.encoder.readers import read_dataset
+from wavetex.encoder.readers import declared_shape, read_dataset
 from wavetex.server.catalog import Catalog
 from wavetex.server.options import EncodeRequest, check_limits
 from wavetex.server.storage import Store
@@ -104,6 +104,11 @@ def run_job(
             catalog.commit_dataset(job_id, store, upload, manifest)
             return
         request = EncodeRequest.from_json(catalog.job_params(job_id))
+        declared = declared_shape(
+            upload, kind=request.kind, shape=request.shape, channels_last=request.channels_last
+        )
+        if declared is not None:  # before decoding: a small file may declare a huge shape
+            check_limits(declared, *limits)
         ds = read_dataset(
             upload,
             kind=request.kind,
