@@ -27,6 +27,7 @@ import json
 import mmap
 import os
 import threading
+import zlib
 from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
@@ -37,7 +38,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from wavetex.encoder.container import BlobSpec, Container, parse_manifest
+from wavetex.encoder.container import BlobSpec, Container, Manifest, parse_manifest
 from wavetex.encoder.errors import ContainerError, InputError
 from wavetex.encoder.plan import (
     FULL_REGION,
@@ -198,11 +199,8 @@ class RemoteContainer(Container):
             if view.leading:
                 params["leading"] = ",".join(str(u) for u in view.leading)
             plan = _json(self.http, f"{self.url}/plan", params)
+            need = plan_ranges(m, level, plan, f"{self.url}/plan")
             self.stats.plans.append({k: v for k, v in plan.items() if k != "blobs"})
-            need = {
-                name: [(int(a), int(b)) for a, b in blob["ranges"]]
-                for name, blob in plan["blobs"].items()
-            }
             whole = set()
         jobs: list[tuple[str, int, int, int | None]] = []
         for name, ranges in need.items():
@@ -224,6 +222,9 @@ class RemoteContainer(Container):
             cache = self.blobs[name]
             with cache.locked():
                 cache.record([(s, e) for n, s, e, _ in jobs if n == name])
+        for name, ranges in need.items():  # a frame is never drawn with data missing
+            if subtract_ranges(ranges, self.blobs[name].have()):
+                raise InputError(f"{self.url}: blob {name} lacks bytes the frame needs")
 
     def _fetch(self, name: str, start: int, end: int, level: int | None) -> None:
         """Fetch ``[start, end)`` of blob ``name`` into its cache file (a whole level
@@ -232,27 +233,132 @@ class RemoteContainer(Container):
         url = f"{self.url}/blobs/{name}"
         import httpx
 
+        if level is not None:
+            request = self.http.build_request(  # gzip only: inflated under a cap here
+                "GET", url, params={"levels": level}, headers={"Accept-Encoding": "gzip"}
+            )
+            status = 200
+        else:
+            request = self.http.build_request(
+                "GET", url, headers={"Range": f"bytes={start}-{end - 1}", "Accept-Encoding": "gzip"}
+            )
+            status = 206
         try:
-            if level is not None:
-                response, expected = self.http.get(url, params={"levels": level}), 200
-            else:
-                range_ = {"Range": f"bytes={start}-{end - 1}"}
-                response, expected = self.http.get(url, headers=range_), 206
+            response = self.http.send(request, stream=True)
+            try:
+                data, wire = _read_capped(response, url, status, spec.sha256, end - start)
+            finally:
+                response.close()
         except httpx.TransportError as exc:
             raise InputError(f"{url}: cannot reach the server ({exc})") from None
-        if response.status_code != expected:
-            raise InputError(f"{url}: HTTP {response.status_code} {_message(response)}")
-        etag = response.headers.get("etag", "")
-        if not etag.startswith(f'"{spec.sha256}'):
-            raise InputError(f"{url}: the server sent another version of the blob ({etag})")
-        data = response.content
-        if len(data) != end - start:
-            raise InputError(f"{url}: expected {end - start} bytes, got {len(data)}")
+        except httpx.DecodingError as exc:
+            raise InputError(f"{url}: the answer does not decompress ({exc})") from None
         self.blobs[name].write(start, data)
         with self._lock:
             self.stats.requests += 1
             self.stats.fetched_bytes += len(data)
-            self.stats.wire_bytes += response.num_bytes_downloaded
+            self.stats.wire_bytes += wire
+
+
+def _read_capped(
+    response: Any, url: str, status: int, sha256: str, expected: int
+) -> tuple[bytes, int]:
+    """The body of a streamed blob response, exactly ``expected`` bytes, and the bytes it
+    took on the wire. ``expected`` (from the manifest and the plan) caps both what is read
+    from the wire (with room for a compressor's framing) and what it inflates to: reading
+    stops, with an error, as soon as either is past it, so a server cannot make the
+    client hold more than one chunk beyond what it asked for."""
+    if response.status_code != status:
+        declared = response.headers.get("content-length", "")
+        message = response.reason_phrase or ""
+        if declared.isdigit() and int(declared) <= 1 << 16:  # a small error answer
+            response.read()
+            message = _message(response)
+        raise InputError(f"{url}: HTTP {response.status_code} {message}")
+    etag = response.headers.get("etag", "")
+    if not etag.startswith(f'"{sha256}'):
+        raise InputError(f"{url}: the server sent another version of the blob ({etag})")
+    wire_cap = expected + expected // 64 + 4096
+    declared = response.headers.get("content-length")
+    if declared is not None and (not declared.isdigit() or int(declared) > wire_cap):
+        raise InputError(f"{url}: the server announces {declared[:30]} bytes, expected {expected}")
+    coding = response.headers.get("content-encoding", "identity").strip().lower()
+    if coding not in ("identity", "gzip"):
+        raise InputError(f"{url}: unasked-for content encoding {coding[:30]!r}")
+    inflate = zlib.decompressobj(16 + zlib.MAX_WBITS) if coding == "gzip" else None
+    too_much = f"{url}: the server sent more than the {expected} bytes expected"
+    chunks: list[bytes] = []
+    got = wire = 0
+    for raw in response.iter_raw():
+        wire += len(raw)
+        if wire > wire_cap:
+            raise InputError(too_much)
+        while raw:  # inflate at most one byte past the cap, whatever the ratio
+            if inflate is None:
+                out, raw = raw, b""
+            else:
+                try:
+                    out = inflate.decompress(raw, expected - got + 1)
+                except zlib.error as exc:
+                    raise InputError(f"{url}: the answer does not decompress ({exc})") from None
+                raw = inflate.unconsumed_tail
+            got += len(out)
+            if got > expected:
+                raise InputError(too_much)
+            chunks.append(out)
+            if inflate is not None and not out and raw:
+                raise InputError(f"{url}: the answer does not decompress")
+    if inflate is not None and (not inflate.eof or inflate.unused_data):
+        raise InputError(f"{url}: the compressed answer is truncated or has trailing bytes")
+    if got != expected:
+        raise InputError(f"{url}: expected {expected} bytes, got {got}")
+    return b"".join(chunks), wire
+
+
+MAX_PLAN_RANGES = 1 << 20  # ranges of one plan, all blobs together
+
+
+def plan_ranges(m: Manifest, level: int, plan: dict[str, Any], url: str) -> dict[str, Ranges]:
+    """A server's plan for ``level``, checked against the manifest before anything is
+    cached: every range ascending, disjoint and inside the level prefix of its blob (the
+    server's ranges always are, :mod:`wavetex.encoder.plan`), at most
+    :data:`MAX_PLAN_RANGES` of them, and each blob's prefix of the levels fetched whole
+    (``min(b, level)``: the base pyramid, the roots) covered; anything else is refused."""
+    prefix = level_prefix(m, level).blobs
+    whole = level_prefix(m, min(m.base_levels, level)).blobs
+    blobs = plan.get("blobs")
+    if not isinstance(blobs, dict) or not set(blobs) <= set(prefix):
+        raise InputError(f"{url}: malformed plan (unknown blobs)")
+    need: dict[str, Ranges] = {}
+    count = 0
+    for name, size in prefix.items():
+        raw = blobs.get(name, {"ranges": []})
+        ranges = raw.get("ranges") if isinstance(raw, dict) else None
+        if not isinstance(ranges, list):
+            raise InputError(f"{url}: malformed plan (blob {name})")
+        count += len(ranges)
+        if count > MAX_PLAN_RANGES:
+            raise InputError(f"{url}: the plan has more than {MAX_PLAN_RANGES} ranges")
+        out: Ranges = []
+        end = 0
+        for r in ranges:
+            if (
+                not isinstance(r, list)
+                or len(r) != 2
+                or not all(isinstance(v, int) and not isinstance(v, bool) for v in r)
+                or not end <= r[0] < r[1] <= size
+            ):
+                raise InputError(
+                    f"{url}: plan range {str(r)[:40]} of blob {name} is outside its"
+                    f" level prefix [0, {size}) or out of order"
+                )
+            out.append((r[0], r[1]))
+            end = r[1]
+        if whole.get(name) and subtract_ranges([(0, whole[name])], out):
+            raise InputError(f"{url}: the plan leaves out levels of blob {name} it must hold")
+        if out:
+            need[name] = out
+    return need
 
 
 def _message(response: Any) -> str:
