@@ -213,3 +213,44 @@ def test_a_blob_answer_past_the_expected_length_is_refused(proxy, upstream, tmp_
     if mode == "endless":
         assert proxy.served < 64 << 20  # it stopped reading (the rest never left)
     assert np.isfinite(peak)
+
+
+class ListHandler(http.server.BaseHTTPRequestHandler):
+    """A server whose one dataset has a name with terminal escapes and spoofed lines."""
+
+    protocol_version = "HTTP/1.1"
+    NAME = "\x1b[2J\x1b[31mPWNED\n/v1/datasets/0000  fake.png  image 1x1x3\u202e\r"
+
+    def log_message(self, *args: object) -> None:
+        pass
+
+    def do_GET(self) -> None:
+        item = {"id": "ab\x1bcd", "name": self.NAME, "kind": "image\n", "file_bytes": 7}
+        body = json.dumps({"items": [item], "total": 1}).encode()
+        self.send_response(200)
+        self.send_header("Content-Type", "application/json")
+        self.send_header("Content-Length", str(len(body)))
+        self.end_headers()
+        self.wfile.write(body)
+
+
+def test_ls_escapes_what_the_server_names(capsys):
+    """D13: ``wavetex ls`` shows control characters of the server's names as escapes:
+    one line per dataset, no terminal escape reaches the terminal."""
+    from wavetex.client.api import ls_main
+
+    fake = http.server.ThreadingHTTPServer(("127.0.0.1", 0), ListHandler)
+    thread = threading.Thread(target=fake.serve_forever, daemon=True)
+    thread.start()
+    try:
+        assert ls_main(["--server", f"http://127.0.0.1:{fake.server_address[1]}"]) == 0
+    finally:
+        fake.shutdown()
+        fake.server_close()
+    out = capsys.readouterr().out
+    lines = out.splitlines()
+    assert len(lines) == 1, out
+    assert not any(ord(ch) < 32 or 0x7F <= ord(ch) < 0xA0 or ch == "\u202e" for ch in out[:-1])
+    assert r"\x1b[2J\x1b[31mPWNED\n/v1/datasets/0000" in lines[0]
+    assert r"\u202e\r" in lines[0] and r"/v1/datasets/ab\x1bcd" in lines[0]
+    assert r"image\n" in lines[0]

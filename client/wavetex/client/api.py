@@ -23,6 +23,7 @@ import socket
 import subprocess
 import sys
 import time
+import unicodedata
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
@@ -237,12 +238,23 @@ def ls_record(base: str, item: dict[str, Any]) -> dict[str, Any]:
     }
 
 
+def printable(text: str) -> str:
+    """``text`` safe to print on a terminal: control and format characters (escapes,
+    newlines, bidi overrides) shown as Python escapes (``\\x1b``, ``\\n``, ``\\u202e``)."""
+    return "".join(
+        ch.encode("unicode_escape").decode("ascii")
+        if unicodedata.category(ch) in ("Cc", "Cf", "Zl", "Zp")
+        else ch
+        for ch in text
+    )
+
+
 def _ls_line(r: dict[str, Any]) -> str:
     shape = "x".join(str(s) for s in r["shape"] or [])
     ratio = "?" if r["ratio"] is None else f"{r['ratio']:.2f}"
     psnr = "exact" if r["psnr"] is None and r["ratio"] is not None else r["psnr"]
     psnr = psnr if isinstance(psnr, str) else "?" if psnr is None else f"{psnr:.2f} dB"
-    return (
+    return printable(  # every field is the server's word
         f"{r['url']}  {r['name']}  {r['kind']} {shape}x{r['channels'] or '?'}"
         f"  {r['file_bytes']} bytes  ratio {ratio}  PSNR {psnr}"
     )
@@ -269,7 +281,7 @@ def ls_main(argv: Sequence[str]) -> int:
             return 0
         for r in records:
             print(_ls_line(r))
-        print(f"{len(records)} of {page['total']} datasets", file=sys.stderr)
+        print(printable(f"{len(records)} of {page['total']} datasets"), file=sys.stderr)
         return 0
 
     return run_command(body)
