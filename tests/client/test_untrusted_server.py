@@ -63,6 +63,9 @@ class Handler(http.server.BaseHTTPRequestHandler):
             plan = up.json()
             proxy.plan_edit(plan)
             body = json.dumps(plan).encode()
+        if proxy.mode == "endless-json" and "/blobs/" not in self.path:
+            self._tampered(proxy, up.headers.get("etag", '""'), up.status_code)
+            return
         if "/blobs/" in self.path and proxy.mode != "pass":
             self._tampered(proxy, up.headers["etag"], up.status_code)
             return
@@ -83,7 +86,7 @@ class Handler(http.server.BaseHTTPRequestHandler):
             chunks: Iterator[bytes] = (
                 proxy.bomb[i : i + 65536] for i in range(0, len(proxy.bomb), 65536)
             )
-        elif proxy.mode == "endless":  # chunked, far longer than asked for
+        elif proxy.mode in ("endless", "endless-json"):  # chunked, far longer than asked
             chunks = (bytes(65536) for _ in range(3200))  # 200 MiB
         else:  # "long-length": announces 1 TB
             self.send_header("Content-Length", str(10**12))
@@ -144,6 +147,15 @@ def test_the_untampered_proxy_renders(proxy, upstream, tmp_path):
         assert c.stats.requests > 0
     finally:
         c.close()
+
+
+def test_an_endless_json_answer_is_refused(proxy, upstream, tmp_path, monkeypatch):
+    """D1: the dataset's (manifest) answer is read streaming, under a cap, too."""
+    monkeypatch.setattr("wavetex.client.remote.MAX_JSON_BYTES", 1 << 20)
+    proxy.mode = "endless-json"
+    with pytest.raises(InputError, match="longer than"):
+        _open(proxy, upstream, tmp_path)
+    assert proxy.served < 64 << 20
 
 
 def _huge_end(plan: dict) -> None:

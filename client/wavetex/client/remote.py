@@ -368,17 +368,33 @@ def _message(response: Any) -> str:
         return response.reason_phrase or ""
 
 
+MAX_JSON_BYTES = 64 << 20  # a dataset's or plan's answer (manifests may carry extras)
+
+
 def _json(http: Any, url: str, params: dict[str, Any] | None = None) -> dict[str, Any]:
+    """A JSON object from ``url``, read streaming, uncompressed, at most MAX_JSON_BYTES."""
     import httpx
 
     try:
-        response = http.get(url, params=params)
+        with http.stream("GET", url, params=params, headers={"Accept-Encoding": "identity"}) as r:
+            if r.status_code != 200:
+                declared = r.headers.get("content-length", "")
+                message = r.reason_phrase or ""
+                if declared.isdigit() and int(declared) <= 1 << 16:
+                    r.read()
+                    message = _message(r)
+                raise InputError(f"{url}: HTTP {r.status_code} {message}")
+            if r.headers.get("content-encoding", "identity").strip().lower() != "identity":
+                raise InputError(f"{url}: unasked-for content encoding")
+            body = bytearray()
+            for chunk in r.iter_raw():
+                body += chunk
+                if len(body) > MAX_JSON_BYTES:
+                    raise InputError(f"{url}: the answer is longer than {MAX_JSON_BYTES} bytes")
     except httpx.TransportError as exc:
         raise InputError(f"{url}: cannot reach the server ({exc})") from None
-    if response.status_code != 200:
-        raise InputError(f"{url}: HTTP {response.status_code} {_message(response)}")
     try:
-        out = response.json()
+        out = json.loads(body)
     except ValueError:
         raise InputError(f"{url}: the answer is not JSON") from None
     if not isinstance(out, dict):
