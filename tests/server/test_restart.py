@@ -163,3 +163,24 @@ def test_running_jobs_hold_no_thread_that_requests_need(tmp_path: Path):
                 os.kill(pid, signal.SIGKILL)
                 os.kill(pid, signal.SIGCONT)
         server.stop()
+
+
+def test_encoder_processes_run_under_the_memory_limit(tmp_path: Path):
+    """WAVETEX_JOB_MEMORY_BYTES becomes each encoder's RLIMIT_AS (audit D4)."""
+    data, memory = tmp_path / "data", 1 << 30
+    server = start_server(data, max_upload_bytes="50000000", job_memory_bytes=str(memory))
+    pid = 0
+    try:
+        with server.client() as c:
+            big = npy_bytes(np.random.default_rng(7).random((1500, 1500), np.float32))
+            pid = _wait_running(data, upload(c, big, "big.npy")["id"])
+            os.kill(pid, signal.SIGSTOP)
+            limits = Path(f"/proc/{pid}/limits").read_text().splitlines()
+            line = next(x for x in limits if x.startswith("Max address space"))
+            assert line.split()[3:5] == [str(memory), str(memory)], line
+    finally:
+        if pid:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGKILL)
+                os.kill(pid, signal.SIGCONT)
+        server.stop()

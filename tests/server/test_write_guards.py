@@ -21,6 +21,7 @@ import pytest
 
 from tests.server.conftest import TOKEN, Server, follow_job, npy_bytes, start_server, upload
 
+MEMORY = 1 << 30  # bytes of address space for an encoder (WAVETEX_JOB_MEMORY_BYTES)
 BODY = npy_bytes(np.eye(4, dtype=np.float32))
 
 
@@ -187,5 +188,31 @@ def test_declared_shapes_beyond_the_limits_fail_before_decoding(
             job, _ = follow_job(c, upload(c, content, filename)["id"])
         assert job["state"] == "failed", job
         assert "exceed this server's 1000000" in job["error"], job["error"]
+    finally:
+        server.stop()
+
+
+def _png_of_zeros(width: int, height: int) -> bytes:
+    """A valid 1-bit grey PNG of ``width`` x ``height`` zeros: small, but large decoded."""
+
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        crc = struct.pack(">I", zlib.crc32(kind + data))
+        return struct.pack(">I", len(data)) + kind + data + crc
+
+    rows = zlib.compress(b"\0" * (1 + (width + 7) // 8) * height, 9)
+    ihdr = struct.pack(">IIBBBBB", width, height, 1, 0, 0, 0, 0)
+    return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", rows) + chunk(b"IEND", b"")
+
+
+def test_an_encoder_beyond_its_memory_limit_fails_out_of_memory(tmp_path: Path):
+    """WAVETEX_JOB_MEMORY_BYTES limits each encoder's address space (audit D4): a job that
+    needs more fails "out of memory", and a small job still completes."""
+    server = start_server(tmp_path / "data", job_memory_bytes=str(MEMORY))
+    try:
+        with server.client() as c:
+            job, _ = follow_job(c, upload(c, _png_of_zeros(8192, 8192), "zeros.png")["id"])
+            assert job["state"] == "failed" and "out of memory" in job["error"], job
+            job, _ = follow_job(c, upload(c, BODY, "small.npy")["id"])
+            assert job["state"] == "done", job
     finally:
         server.stop()

@@ -10,6 +10,7 @@ Variables::
     WAVETEX_MAX_QUEUED_JOBS      jobs queued or running at once (an upload beyond: 422)
     WAVETEX_MAX_AXIS             largest accepted size of one spatial axis
     WAVETEX_MAX_SAMPLES          largest accepted texel count (product of the shape)
+    WAVETEX_JOB_MEMORY_BYTES     address-space limit of each encoder process (none)
     WAVETEX_THREADS              threads for the blocking work of requests (Python's default)
     WAVETEX_ACCESS_LOG           log every request (true)
 """
@@ -36,6 +37,7 @@ class Settings(BaseSettings):
     max_queued_jobs: Annotated[int, Field(ge=1)] = 64
     max_axis: Annotated[int, Field(ge=1)] = 1 << 16
     max_samples: Annotated[int, Field(ge=1)] = 1 << 28
+    job_memory_bytes: Annotated[int, Field(ge=1 << 26)] | None = None
     threads: Annotated[int, Field(ge=1, le=1024)] | None = None
     access_log: bool = True
 

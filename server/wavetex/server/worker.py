@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import multiprocessing
 import os
+import resource
 import sys
 import threading
 import time
@@ -81,8 +82,12 @@ def run_job(
     filename: str,
     tmp_dir: Path,
     limits: tuple[int, int],
+    memory: int | None = None,
 ) -> None:
-    """Encode the job's upload; the outcome (done or failed) is written to the catalog."""
+    """Encode the job's upload; the outcome (done or failed) is written to the catalog.
+    ``memory``: this process's address-space limit in bytes (beyond: "out of memory")."""
+    if memory is not None:
+        resource.setrlimit(resource.RLIMIT_AS, (memory, memory))
     _watch_parent()
     if not catalog.start_job(job_id, os.getpid()):
         return
