@@ -4,6 +4,7 @@ bodies that are too long or inflate far beyond what was asked for (D1)."""
 
 from __future__ import annotations
 
+import hashlib
 import http.server
 import json
 import threading
@@ -21,7 +22,7 @@ from tests.encoder.strategies import make_data
 from tests.server.conftest import Server, encode_file, start_server
 from wavetex.client.remote import RemoteContainer
 from wavetex.encoder.encoding import EncodeOptions, encode
-from wavetex.encoder.errors import InputError
+from wavetex.encoder.errors import ContainerError, InputError
 from wavetex.encoder.plan import View
 
 BOMB_INPUT = 2 << 30  # the gzip body inflates to 2 GiB (about 2 MB on the wire)
@@ -39,6 +40,8 @@ class Proxy(http.server.ThreadingHTTPServer):
         self.plan_edit: Any = None
         self.served = 0  # body bytes written by the tampering answers
         self.bomb = b""
+        self.children = b""
+        self.children_sha = ""
 
     @property
     def url(self) -> str:
@@ -63,19 +66,38 @@ class Handler(http.server.BaseHTTPRequestHandler):
             plan = up.json()
             proxy.plan_edit(plan)
             body = json.dumps(plan).encode()
+        if proxy.mode == "bad-tree":
+            body = self._bad_tree(proxy, up, body)
         if proxy.mode == "endless-json" and "/blobs/" not in self.path:
             self._tampered(proxy, up.headers.get("etag", '""'), up.status_code)
             return
-        if "/blobs/" in self.path and proxy.mode != "pass":
+        if "/blobs/" in self.path and proxy.mode not in ("pass", "bad-tree"):
             self._tampered(proxy, up.headers["etag"], up.status_code)
             return
         self.send_response(up.status_code)
         for key in ("content-type", "etag", "content-range"):
             if key in up.headers:
-                self.send_header(key, up.headers[key])
+                value = up.headers[key]
+                if key == "etag" and proxy.mode == "bad-tree" and "/blobs/children" in self.path:
+                    value = f'"{proxy.children_sha}"'
+                self.send_header(key, value)
         self.send_header("Content-Length", str(len(body)))
         self.end_headers()
         self.wfile.write(body)
+
+    def _bad_tree(self, proxy: Proxy, up: httpx.Response, body: bytes) -> bytes:
+        """Child words with shifted ranks, their sha256 in the manifest: consistent hashes,
+        a wrong tree."""
+        if "/blobs/children" in self.path:
+            if "Range" in self.headers:
+                a, b = self.headers["Range"].removeprefix("bytes=").split("-")
+                return proxy.children[int(a) : int(b) + 1]
+            return proxy.children[: len(body)]
+        if "/blobs/" in self.path or "/plan" in self.path:
+            return body
+        raw = json.loads(body)
+        raw["manifest"]["blobs"]["children"]["sha256"] = proxy.children_sha
+        return json.dumps(raw).encode()
 
     def _tampered(self, proxy: Proxy, etag: str, status: int) -> None:
         self.send_response(status)
@@ -156,6 +178,31 @@ def test_an_endless_json_answer_is_refused(proxy, upstream, tmp_path, monkeypatc
     with pytest.raises(InputError, match="longer than"):
         _open(proxy, upstream, tmp_path)
     assert proxy.served < 64 << 20
+
+
+def test_a_served_tree_with_wrong_ranks_is_refused(proxy, upstream, tmp_path):
+    """D7 for the render client: once the child words are whole (sha256 matching the
+    manifest the server sent), their structure is checked as every reader checks it."""
+    base = f"{upstream[0].url}/v1/datasets/{upstream[1]}"
+    manifest = httpx.get(base).json()["manifest"]
+    words = np.frombuffer(
+        httpx.get(f"{base}/blobs/children", headers={"Accept-Encoding": "identity"}).content,
+        "<u4",
+    ).reshape(-1, 2)
+    n = -(-manifest["inner_node_count"] // 32)
+    assert n >= 2
+    bad = words.copy()
+    bad[1:n, 1] += 3
+    proxy.children = bad.tobytes()
+    proxy.children_sha = hashlib.sha256(proxy.children).hexdigest()
+    proxy.mode = "bad-tree"
+    c = _open(proxy, upstream, tmp_path)
+    try:
+        with pytest.raises(ContainerError, match="ranks") as info:
+            c.require(c.manifest.levels)
+        assert "\n" not in str(info.value)
+    finally:
+        c.close()
 
 
 def _huge_end(plan: dict) -> None:

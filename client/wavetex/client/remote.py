@@ -38,7 +38,13 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from wavetex.encoder.container import BlobSpec, Container, Manifest, parse_manifest
+from wavetex.encoder.container import (
+    BlobSpec,
+    Container,
+    Manifest,
+    check_children,
+    parse_manifest,
+)
 from wavetex.encoder.errors import ContainerError, InputError
 from wavetex.encoder.plan import (
     FULL_REGION,
@@ -154,6 +160,7 @@ class RemoteContainer(Container):
         self.blobs = {name: BlobCache(cache, spec) for name, spec in manifest.blobs.items()}
         self.stats = FetchStats()
         self._lock = threading.Lock()
+        self._tree_checked = False
 
     @classmethod
     def open(cls, url: str, cache: Path | None = None) -> RemoteContainer:  # type: ignore[override]
@@ -215,6 +222,7 @@ class RemoteContainer(Container):
             else:
                 jobs.extend((name, s, e, None) for s, e in missing)
         if not jobs:
+            self._check_tree()
             return
         with ThreadPoolExecutor(FETCH_WORKERS) as pool:
             list(pool.map(lambda job: self._fetch(*job), jobs))
@@ -225,6 +233,16 @@ class RemoteContainer(Container):
         for name, ranges in need.items():  # a frame is never drawn with data missing
             if subtract_ranges(ranges, self.blobs[name].have()):
                 raise InputError(f"{self.url}: blob {name} lacks bytes the frame needs")
+        self._check_tree()
+
+    def _check_tree(self) -> None:
+        """Once the children blob is whole (and its sha256 checked), check the tree's
+        structure as every reader does (:func:`~wavetex.encoder.container.check_children`)."""
+        cache = self.blobs["children"]
+        if not self._tree_checked and cache.complete():
+            words = np.frombuffer(cache.view(), "<u4")
+            check_children(self.manifest, words, self.url)
+            self._tree_checked = True
 
     def _fetch(self, name: str, start: int, end: int, level: int | None) -> None:
         """Fetch ``[start, end)`` of blob ``name`` into its cache file (a whole level
