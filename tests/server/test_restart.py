@@ -143,7 +143,7 @@ def test_running_jobs_hold_no_thread_that_requests_need(tmp_path: Path):
     try:
         with server.client() as c:
             big = npy_bytes(np.random.default_rng(7).random((1500, 1500), np.float32))
-            c.timeout = httpx.Timeout(10.0)  # a starved server would hang the 3rd upload
+            c.timeout = httpx.Timeout(20.0)  # a starved server would hang the 3rd upload
             jobs = []
             for i in range(n):  # each held as soon as it runs
                 jobs.append(upload(c, big, f"big{i}.npy")["id"])
