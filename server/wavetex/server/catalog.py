@@ -98,12 +98,6 @@ class Catalog:
             raise JobNotFound(f"no job {job_id!r}")
         return dict(json.loads(row["params"]))
 
-    def unfinished_jobs(self) -> int:
-        """How many jobs are queued or running."""
-        with self._connect() as db:
-            row = db.execute("SELECT COUNT(*) FROM jobs WHERE state IN ('queued', 'running')")
-            return int(row.fetchone()[0])
-
     def start_job(self, job_id: str, pid: int) -> bool:
         """queued -> running; False when the job is no longer queued."""
         with self._write() as db:
