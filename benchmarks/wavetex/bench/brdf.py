@@ -367,19 +367,18 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     def write(complete: bool) -> None:
         record: dict[str, Any] = {
-            "meta": {
-                **harness.meta(args.quick, data),
-                "commit": commit,
-                "commit_end": probe.commit(),
-                "gl_renderer": renderer,
-                "date": time.strftime("%Y-%m-%d %H:%M", time.gmtime()),
-                "wall_seconds": time.perf_counter() - started,
-                "factors": args.factors,
-                "tables": len(sources),
-                "complete": complete,
-                "resumed": len(done),
-                "renders_from": str(args.renders) if args.renders else None,
-            },
+            "meta": harness.rendered_meta(
+                args.quick,
+                data,
+                commit,
+                renderer,
+                started,
+                factors=args.factors,
+                tables=len(sources),
+                complete=complete,
+                resumed=len(done),
+                renders_from=str(args.renders) if args.renders else None,
+            ),
             "rows": rows,
             "findings": findings(rows),
         }

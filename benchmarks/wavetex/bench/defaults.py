@@ -610,17 +610,16 @@ def main(argv: Sequence[str] | None = None) -> int:
         with tempfile.TemporaryDirectory(prefix="wavetex-defaults-") as tmp:
             rows = run(cases, Path(tmp), images, size)
     record: dict[str, Any] = {
-        "meta": {
-            **harness.meta(args.quick, data),
-            "commit": commit,
-            "commit_end": probe.commit(),
-            "gl_renderer": renderer,
-            "date": time.strftime("%Y-%m-%d %H:%M", time.gmtime()),
-            "wall_seconds": time.perf_counter() - started,
-            "ssim_pass": SSIM_PASS,
-            "scene_size": "x".join(map(str, QUICK_SCENE_SIZE)) if args.quick else "640x480",
-            "images": str(images),
-        },
+        "meta": harness.rendered_meta(
+            args.quick,
+            data,
+            commit,
+            renderer,
+            started,
+            ssim_pass=SSIM_PASS,
+            scene_size="x".join(map(str, QUICK_SCENE_SIZE)) if args.quick else "640x480",
+            images=str(images),
+        ),
         "summary": summarize(rows),
         "rows": rows,
     }

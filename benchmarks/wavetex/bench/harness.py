@@ -61,6 +61,23 @@ def meta(quick: bool, data: Path | None, **extra: Any) -> dict[str, Any]:
     }
 
 
+def rendered_meta(
+    quick: bool, data: Path | None, commit: str, renderer: str | None, started: float, **extra: Any
+) -> dict[str, Any]:
+    """:func:`meta` of a run that renders: the commit at its start (the code it imported)
+    and at its end, the GL renderer, the UTC date and the wall seconds since ``started``."""
+    return meta(
+        quick,
+        data,
+        commit=commit,
+        commit_end=probe.commit(),
+        gl_renderer=renderer,
+        date=time.strftime("%Y-%m-%d %H:%M", time.gmtime()),
+        wall_seconds=time.perf_counter() - started,
+        **extra,
+    )
+
+
 def finish(out: Path, name: str, res: dict[str, Any]) -> None:
     """Write ``out/<name>.json`` with the wall time and the load at the end."""
     res["meta"]["wall_seconds"] = time.perf_counter() - STARTED
