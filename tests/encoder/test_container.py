@@ -15,7 +15,16 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from tests.encoder.strategies import make_data
-from wavetex.encoder.container import ALIGN, FORMAT_VERSION, HEADER, Container, parse_manifest
+from wavetex.encoder.container import (
+    ALIGN,
+    FORMAT_VERSION,
+    HEADER,
+    PAGE_DIGEST_BYTES,
+    PAGE_SIZE,
+    Container,
+    page_digests,
+    parse_manifest,
+)
 from wavetex.encoder.decoder import TreeReader, decode
 from wavetex.encoder.encoding import EncodeOptions, encode
 from wavetex.encoder.errors import ContainerError, UnsupportedVersion
@@ -130,17 +139,79 @@ def test_unknown_version_is_refused_by_name(wct_bytes):
     with pytest.raises(UnsupportedVersion, match=f"version 99; this build reads {FORMAT_VERSION}"):
         Container.from_buffer(bytes(raw))
     manifest = _manifest_json(wct_bytes)
-    for version in (FORMAT_VERSION + 1, 1, "3", True):  # version 4 (a later build), ...
+    for version in (FORMAT_VERSION + 1, 1, "3", True):  # version 5 (a later build), ...
         with pytest.raises(UnsupportedVersion, match=f"version {version!r}"):
             parse_manifest({**manifest, "version": version})
-    with pytest.raises(UnsupportedVersion, match="version 4; this build reads 3 \\(and 2\\)"):
-        Container.from_buffer(_with_manifest(wct_bytes, {**manifest, "version": 4}, 4))
+    with pytest.raises(UnsupportedVersion, match="version 5; this build reads 4 \\(and 2, 3\\)"):
+        Container.from_buffer(_with_manifest(wct_bytes, {**manifest, "version": 5}, 5))
+
+
+def _without_pages(manifest: dict) -> dict:
+    """A version 4 manifest as version 3 wrote it: no page size, no page digests."""
+    blobs = {n: {k: v for k, v in b.items() if k != "pages"} for n, b in manifest["blobs"].items()}
+    return {**{k: v for k, v in manifest.items() if k != "page_size"}, "blobs": blobs}
+
+
+def test_page_digests_cover_every_blob(wct_bytes):
+    """Version 4: one truncated sha256 per page of every blob, the last page shorter; a
+    page's bytes check against it, a changed byte names its page."""
+    c = Container.from_buffer(wct_bytes)
+    m = c.manifest
+    assert m.version == 4 and m.page_size == PAGE_SIZE
+    small = 4096  # pages smaller than the default: a changed byte names its page
+    for name, spec in m.blobs.items():
+        data = bytes(c.blob_bytes(name))
+        assert spec.pages == page_digests(data, m.page_size)
+        assert len(spec.pages) == 2 * PAGE_DIGEST_BYTES * -(-spec.nbytes // m.page_size)
+        assert spec.page_digest(0) == hashlib.sha256(data[:PAGE_SIZE]).hexdigest()[:32]
+        assert spec.check_pages(0, data, m.page_size) is None
+        pages = page_digests(data, small)
+        other = type(spec)(**{**spec.__dict__, "pages": pages})
+        bad = bytearray(data)
+        bad[-1] ^= 1
+        assert other.check_pages(0, bad, small) == (len(data) - 1) // small
+
+
+def test_page_fields_are_checked(wct_bytes):
+    manifest = _manifest_json(wct_bytes)
+    blobs = manifest["blobs"]
+    base = blobs["base"]
+    for change in [
+        {"page_size": 3000},
+        {"page_size": 1 << 25},
+        {"page_size": 1024},
+        {"page_size": "65536"},
+        {"blobs": {**blobs, "base": {**base, "pages": base["pages"][:-2]}}},
+        {"blobs": {**blobs, "base": {**base, "pages": base["pages"] + "00" * 16}}},
+        {"blobs": {**blobs, "base": {**base, "pages": base["pages"].upper()}}},
+        {"blobs": {**blobs, "base": {**base, "pages": 7}}},
+        {"blobs": {**blobs, "base": {**base, "sha256": base["sha256"][:-1]}}},
+    ]:
+        with pytest.raises(ContainerError):
+            parse_manifest({**manifest, **change})
+    assert parse_manifest(manifest).page_size == PAGE_SIZE
+
+
+def test_version_3_reads_without_page_digests(wct_bytes):
+    """A version 3 file (no page_size, no page digests) reads and decodes as before; a
+    version 3 manifest with page digests, or a version 4 one without, is refused."""
+    assert FORMAT_VERSION == 4
+    manifest = _manifest_json(wct_bytes)
+    old = _without_pages(manifest)
+    c = Container.from_buffer(_with_manifest(wct_bytes, {**old, "version": 3}, 3))
+    assert c.manifest.version == 3 and c.manifest.page_size == 0
+    assert all(spec.pages == "" for spec in c.manifest.blobs.values())
+    assert "page_size" not in c.manifest.to_json()
+    assert np.array_equal(decode(c), decode(Container.from_buffer(wct_bytes)))
+    with pytest.raises(ContainerError, match="page digests"):
+        parse_manifest({**manifest, "version": 3, "page_size": 0})
+    with pytest.raises(ContainerError, match="page_size"):
+        parse_manifest({**old, "version": 4})
 
 
 def test_version_2_reads_as_no_transform_and_no_nodata(wct_bytes):
     """A version 2 file (no transform, no nodata field) reads and decodes as before."""
-    assert FORMAT_VERSION == 3
-    manifest = _manifest_json(wct_bytes)
+    manifest = _without_pages(_manifest_json(wct_bytes))
     assert manifest["transform"] == {"type": "none"} and manifest["nodata"] is None
     old = {k: v for k, v in manifest.items() if k not in ("transform", "nodata")}
     raw = _with_manifest(wct_bytes, {**old, "version": 2}, 2)
@@ -148,8 +219,8 @@ def test_version_2_reads_as_no_transform_and_no_nodata(wct_bytes):
     assert c.manifest.version == 2 and c.manifest.transform == {"type": "none"}
     assert c.manifest.nodata is None and c.manifest.data_channels == c.manifest.channels
     assert np.array_equal(decode(c), decode(Container.from_buffer(wct_bytes)))
-    with pytest.raises(ContainerError, match="header version 3 != manifest version 2"):
-        Container.from_buffer(_with_manifest(wct_bytes, {**old, "version": 2}, 3))
+    with pytest.raises(ContainerError, match="header version 4 != manifest version 2"):
+        Container.from_buffer(_with_manifest(wct_bytes, {**old, "version": 2}, 4))
     with pytest.raises(ContainerError, match="transform"):  # version 3 needs both fields
         parse_manifest({**old, "version": 3})
 
@@ -275,3 +346,30 @@ def test_inconsistent_tree_structure_is_refused(tmp_path, wct_bytes, label):
     assert run.returncode == 2, run.stderr
     assert "Traceback" not in run.stderr and len(run.stderr.strip().splitlines()) == 1
     assert not (tmp_path / "out.npy").exists()
+
+
+def test_crafted_numbers_and_sizes_are_refused(wct_bytes):
+    """NaN or infinite scales, stats or transform scale, an ``extra`` past its bound and a
+    header declaring a manifest past MAX_MANIFEST_BYTES are refused with one line."""
+    from wavetex.encoder.container import MAX_EXTRA_BYTES, MAX_MANIFEST_BYTES
+
+    manifest = _manifest_json(wct_bytes)
+    scales = [list(row) for row in manifest["scales"]]
+    scales[-1][0] = float("nan")
+    for change, where in [
+        ({"scales": scales}, "scales"),
+        ({"stats": {**manifest["stats"], "psnr": float("inf")}}, "psnr"),
+        ({"transform": {"type": "asinh", "scale": float("nan")}}, "transform"),
+        ({"extra": {"a": [1.0, float("-inf")]}}, "extra"),
+    ]:
+        with pytest.raises(ContainerError, match=f"NaN or infinity at manifest.*{where}") as e:
+            parse_manifest({**manifest, **change})
+        assert "\n" not in str(e.value)
+    with pytest.raises(ContainerError, match="extra is .* bytes, more than"):
+        parse_manifest({**manifest, "extra": {"x": "y" * MAX_EXTRA_BYTES}})
+    assert parse_manifest({**manifest, "extra": {"x": "y" * 1000}}).extra["x"] == "y" * 1000
+    raw = bytearray(wct_bytes)
+    struct.pack_into("<Q", raw, 24, MAX_MANIFEST_BYTES + 1)
+    big = bytes(raw) + b"\0" * (MAX_MANIFEST_BYTES + 1)
+    with pytest.raises(ContainerError, match="more than"):
+        Container.from_buffer(big)

@@ -49,6 +49,7 @@ import json
 import math
 import mmap
 import os
+import re
 import struct
 import tempfile
 from collections.abc import Sequence
@@ -76,8 +77,8 @@ if TYPE_CHECKING:
     from wavetex.encoder.plan import View
 
 MAGIC = b"WAVETEX\0"
-FORMAT_VERSION = 3
-READ_VERSIONS = (2, 3)  # version 2: no value transform, no nodata (docs/format.md)
+FORMAT_VERSION = 4
+READ_VERSIONS = (2, 3, 4)  # 2: no value transform, no nodata; 3: no page digests (docs/format.md)
 HEADER = struct.Struct("<8sIIQQ32s")
 ALIGN = 4096
 # numpy dtype, GL internal format per component count
@@ -88,6 +89,29 @@ _GL_FORMATS = {
     "<u4": ("R32UI", "RG32UI", "RGB32UI", "RGBA32UI"),
 }
 QUANT_DTYPE: dict[str, str] = {"f32": "<f4", "f16": "<f2", "u8": "|i1"}  # Quant -> stored
+PAGE_SIZE = 1 << 14  # bytes per page digest (version 4; docs/format.md "Version 4")
+PAGE_SIZES = (1 << 12, 1 << 24)  # the page sizes a reader accepts: powers of two in this range
+PAGE_DIGEST_BYTES = 16  # sha256 truncated: 128 bits against a second preimage
+MAX_MANIFEST_BYTES = 32 << 20  # a manifest's JSON (a 12 GiB container's: 25.2 MB of page digests)
+MAX_EXTRA_BYTES = 1 << 20  # the manifest's ``extra`` (reader metadata), as compact JSON
+_HEX64 = re.compile(r"[0-9a-f]{64}")
+_HEX = re.compile(r"[0-9a-f]*")
+
+
+def page_digests(data: Any, page_size: int) -> str:
+    """The page digests of blob bytes ``data``: per ``page_size`` bytes (the last page
+    shorter), sha256 truncated to :data:`PAGE_DIGEST_BYTES`, as lower-case hex, concatenated
+    (:meth:`BlobSpec.page_digest` reads one back)."""
+    view = memoryview(data).cast("B")
+    return "".join(
+        hashlib.sha256(view[lo : lo + page_size]).digest()[:PAGE_DIGEST_BYTES].hex()
+        for lo in range(0, len(view), page_size)
+    )
+
+
+def page_span(start: int, end: int, page_size: int, nbytes: int) -> tuple[int, int]:
+    """Byte range ``[start, end)`` of a blob of ``nbytes`` widened to whole pages."""
+    return start - start % page_size, min(-(-end // page_size) * page_size, nbytes)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -104,6 +128,22 @@ class BlobSpec:
     depth: int = 1
     gl_internal_format: str = ""
     level_ranges: tuple[tuple[int, int], ...] = ()  # byte [start, end) per level
+    pages: str = ""  # version 4: the page digests (:func:`page_digests`); "" before
+
+    def page_digest(self, page: int) -> str:
+        """The hex digest of page ``page`` (version 4)."""
+        width = 2 * PAGE_DIGEST_BYTES
+        return self.pages[page * width : (page + 1) * width]
+
+    def check_pages(self, first: int, data: Any, page_size: int) -> int | None:
+        """The first page of ``data`` (whole pages of this blob from page ``first``; the
+        blob's last page may end it) whose digest differs, or None when all match."""
+        view = memoryview(data).cast("B")
+        for i, lo in enumerate(range(0, len(view), page_size)):
+            digest = hashlib.sha256(view[lo : lo + page_size]).digest()[:PAGE_DIGEST_BYTES]
+            if digest.hex() != self.page_digest(first + i):
+                return first + i
+        return None
 
     @property
     def row_bytes(self) -> int:
@@ -176,6 +216,7 @@ class Manifest:
     stats: dict[str, Any] = field(default_factory=dict)
     extra: dict[str, Any] = field(default_factory=dict)
     version: int = FORMAT_VERSION
+    page_size: int = 0  # version 4: bytes per page digest (the writer sets PAGE_SIZE)
 
     @property
     def dims(self) -> int:
@@ -227,6 +268,10 @@ class Manifest:
         out = asdict(self)
         out["coeff_textures"] = [t.to_json() for t in self.coeff_textures]
         out["format"] = "wavetex"
+        if self.version < 4:  # the fields of version 4 do not exist in earlier versions
+            del out["page_size"]
+            for spec in out["blobs"].values():
+                del spec["pages"]
         return out
 
 
@@ -290,15 +335,46 @@ def parse_nodata(raw: Any) -> dict[str, Any] | None:
     return {"value": float(value)}
 
 
+def manifest_sha256(raw: dict[str, Any]) -> str:
+    """The sha256 (hex) of a manifest's JSON form in canonical form (keys sorted, compact,
+    ASCII): what binds a manifest received from a server to the one a file holds
+    (``manifest_sha256(Container.open(p).manifest.to_json())``)."""
+    text = json.dumps(raw, sort_keys=True, separators=(",", ":"), allow_nan=False)
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def _non_finite(raw: Any, where: str = "manifest") -> str | None:
+    """Where in decoded JSON ``raw`` a NaN or infinity is (the writer never writes one)."""
+    if isinstance(raw, float) and not math.isfinite(raw):
+        return where
+    items = (
+        raw.items() if isinstance(raw, dict) else enumerate(raw) if isinstance(raw, list) else ()
+    )
+    for key, value in items:
+        found = _non_finite(
+            value, f"{where}[{key!r}]" if isinstance(key, str) else f"{where}[{key}]"
+        )
+        if found:
+            return found
+    return None
+
+
 def parse_manifest(raw: Any, path: object = "<container>") -> Manifest:
     """Validate a decoded JSON manifest and build the in-memory :class:`Manifest`.
 
-    Version 2 manifests read as transform none, nodata null."""
+    Version 2 manifests read as transform none, nodata null; version 3 ones as page size 0
+    and no page digests. A NaN or infinity anywhere, or an ``extra`` of more than
+    :data:`MAX_EXTRA_BYTES`, is refused."""
     if not isinstance(raw, dict) or raw.get("format") != "wavetex":
         raise _fail(path, "not a wavetex manifest")
     version = raw.get("version")
     if version not in READ_VERSIONS or isinstance(version, bool):
         raise _unsupported(path, version)
+    if where := _non_finite(raw):
+        raise _fail(path, f"manifest holds a NaN or infinity at {where[:80]}")
+    extra_bytes = len(json.dumps(raw.get("extra", {}), separators=(",", ":")))
+    if extra_bytes > MAX_EXTRA_BYTES:
+        raise _fail(path, f"manifest extra is {extra_bytes} bytes, more than {MAX_EXTRA_BYTES}")
     try:
         if version >= 3:
             transform, nodata = parse_transform(raw["transform"]), parse_nodata(raw["nodata"])
@@ -336,6 +412,7 @@ def parse_manifest(raw: Any, path: object = "<container>") -> Manifest:
             stats=dict(raw.get("stats", {})),
             extra=dict(raw.get("extra", {})),
             version=version,
+            page_size=_as_int(raw["page_size"], "page_size", path, 1) if version >= 4 else 0,
         )
     except (KeyError, TypeError, ValueError) as exc:
         if isinstance(exc, ContainerError):
@@ -423,6 +500,30 @@ def check_manifest(m: Manifest, path: object = "<container>") -> None:
     for name, spec in m.blobs.items():
         if spec.offset % ALIGN or spec.nbytes < 0:
             raise _fail(path, f"blob {name} is not aligned")
+    check_pages_shape(m, path)
+
+
+def check_pages_shape(m: Manifest, path: object = "<container>") -> None:
+    """Version 4: ``page_size`` a power of two in :data:`PAGE_SIZES`, and per blob one
+    digest of :data:`PAGE_DIGEST_BYTES` (lower-case hex) per page; before version 4 none.
+    Every blob's ``sha256`` is 64 lower-case hex digits."""
+    lo, hi = PAGE_SIZES
+    ps = m.page_size
+    if m.version >= 4 and (not lo <= ps <= hi or ps & (ps - 1)):
+        raise _fail(path, f"page_size {ps} is not a power of two in {lo}..{hi}")
+    for name, spec in m.blobs.items():
+        if not isinstance(spec.sha256, str) or not _HEX64.fullmatch(spec.sha256):
+            raise _fail(path, f"blob {name}: sha256 is not 64 hex digits")
+        pages = -(-spec.nbytes // ps) if m.version >= 4 else 0
+        if (
+            not isinstance(spec.pages, str)
+            or len(spec.pages) != 2 * PAGE_DIGEST_BYTES * pages
+            or not _HEX.fullmatch(spec.pages)
+        ):
+            raise _fail(
+                path,
+                f"blob {name}: page digests must be {pages} x {2 * PAGE_DIGEST_BYTES} hex digits",
+            )
 
 
 def expected_level_ranges(m: Manifest) -> dict[str, tuple[tuple[int, int], ...]]:
@@ -573,6 +674,8 @@ class Container:
             raise _unsupported(path, version)
         if header_size != HEADER.size or m_off != HEADER.size or m_off + m_size > len(view):
             raise _fail(path, "truncated or corrupt header")
+        if m_size > MAX_MANIFEST_BYTES:
+            raise _fail(path, f"manifest of {m_size} bytes, more than {MAX_MANIFEST_BYTES}")
         raw = bytes(view[m_off : m_off + m_size])
         if hashlib.sha256(raw).digest() != m_sha:
             raise _fail(path, "corrupt manifest (sha256 mismatch)")
@@ -684,20 +787,24 @@ def write_container(
 def finalize_manifest(manifest: Manifest, blobs: dict[str, NDArray]) -> tuple[Manifest, bytes]:
     """Fill in blob offsets, sizes and hashes; return the manifest and its JSON bytes."""
     specs = dict(manifest.blobs)
+    if manifest.version >= 4 and not manifest.page_size:
+        manifest = Manifest(**{**manifest.__dict__, "page_size": PAGE_SIZE})
+    facts: dict[
+        str, dict[str, Any]
+    ] = {}  # hashed once: only the offsets depend on the manifest's length
+    for name, array in blobs.items():
+        buf = np.ascontiguousarray(array).view(np.uint8)
+        facts[name] = {
+            "nbytes": int(buf.size),
+            "sha256": hashlib.sha256(buf.data).hexdigest(),
+            "pages": page_digests(buf.data, manifest.page_size) if manifest.version >= 4 else "",
+        }
     raw = b""
     for _ in range(3):  # offsets depend on the manifest's length; converges in two rounds
         offset = _align(HEADER.size + len(raw))
-        for name, array in blobs.items():
-            buf = np.ascontiguousarray(array).view(np.uint8)
-            specs[name] = BlobSpec(
-                **{
-                    **asdict(specs[name]),
-                    "offset": offset,
-                    "nbytes": int(buf.size),
-                    "sha256": hashlib.sha256(buf.data).hexdigest(),
-                }
-            )
-            offset = _align(offset + buf.size)
+        for name in blobs:
+            specs[name] = BlobSpec(**{**asdict(specs[name]), **facts[name], "offset": offset})
+            offset = _align(offset + facts[name]["nbytes"])
         manifest = Manifest(**{**manifest.__dict__, "blobs": specs})
         new_raw = json.dumps(manifest.to_json(), separators=(",", ":"), allow_nan=False).encode()
         if new_raw == raw:
