@@ -136,7 +136,7 @@ def test_image_errors(tmp_path):
     assert_input_error("cannot open image", tmp_path / "junk.png")
     good = write_image(tmp_path / "good.png", np.zeros((64, 64, 3), np.uint8) + 9, "uint8")
     (tmp_path / "cut.png").write_bytes(good.read_bytes()[:200])
-    assert_input_error("cut.png: cannot", tmp_path / "cut.png")
+    assert_input_error("cut.png: truncated or damaged image file", tmp_path / "cut.png")
     assert_input_error("cannot open image", tmp_path / "missing.png")
     (tmp_path / "data.xyz").write_bytes(b"1234")
     assert_input_error("unsupported file extension '.xyz'", tmp_path / "data.xyz")

@@ -20,6 +20,8 @@ import json
 import math
 import operator
 import os
+import sys
+import tempfile
 import zipfile
 import zlib
 from collections.abc import Callable, Mapping, Sequence
@@ -290,6 +292,41 @@ def reorient(data: NDArray, orientation: int) -> NDArray:
     return data if op is None else np.ascontiguousarray(op(data))
 
 
+class _HeldStderr:
+    """File descriptor 2 held in a temporary file while a C library decodes: libpng prints
+    its errors there besides reporting them to OpenImageIO, which would add a second line
+    to the one-line error. :meth:`release` passes on what was written (a read that went
+    well); otherwise it is dropped, the error saying it. Where fd 2 cannot be duplicated
+    (closed), nothing is held."""
+
+    def __enter__(self) -> _HeldStderr:
+        self._saved: int | None = None
+        self._file = tempfile.TemporaryFile()
+        self._release = False
+        try:
+            sys.stderr.flush()
+            self._saved = os.dup(2)
+            os.dup2(self._file.fileno(), 2)
+        except (OSError, ValueError):
+            self._saved = None
+        return self
+
+    def release(self) -> None:
+        self._release = True
+
+    def __exit__(self, *exc: object) -> None:
+        with self._file:
+            if self._saved is None:
+                return
+            os.dup2(self._saved, 2)
+            os.close(self._saved)
+            if self._release:
+                self._file.seek(0)
+                text = self._file.read()
+                if text:
+                    os.write(2, text)
+
+
 def _read_image(path: str) -> Dataset:
     """Subimage 0, miplevel 0 through OpenImageIO, native pixel type (half -> float32).
 
@@ -307,9 +344,16 @@ def _read_image(path: str) -> Dataset:
         if spec.deep or spec.depth > 1:
             raise _error(path, "deep and volumetric images are not supported")
         # spec.format is the widest channel format when the channels differ
-        pixels = inp.read_image(0, 0, 0, spec.nchannels, spec.format)
-        if pixels is None:
-            raise _error(path, f"cannot read pixels ({inp.geterror() or oiio.geterror()})")
+        with _HeldStderr() as held:
+            pixels = inp.read_image(0, 0, 0, spec.nchannels, spec.format)
+            # libjpeg fills a truncated JPEG with grey and only warns: any error or warning
+            # the reader recorded (has_error), with or without pixels, refuses the file
+            damaged = pixels is None or inp.has_error
+            if not damaged:
+                held.release()
+        if damaged:
+            problem = (inp.geterror() or oiio.geterror() or "unknown error").strip()
+            raise _error(path, f"truncated or damaged image file ({problem.splitlines()[0]})")
     finally:
         inp.close()
     data = np.asarray(pixels).reshape(spec.height, spec.width, spec.nchannels)
