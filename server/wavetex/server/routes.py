@@ -31,7 +31,7 @@ from wavetex.server.catalog import TERMINAL, Catalog, new_id
 from wavetex.server.errors import ParameterError, Unauthorized, WritesDisabled, error_responses
 from wavetex.server.jobs import JobRunner
 from wavetex.server.options import EncodeRequest, encode_request
-from wavetex.server.planning import plan_for, plan_json
+from wavetex.server.planning import PlanSlots, plan_for, plan_json
 from wavetex.server.settings import Settings
 from wavetex.server.storage import Store
 from wavetex.server.uploads import receive_upload
@@ -41,6 +41,7 @@ BLOB_NAME = r"^[A-Za-z0-9_]{1,64}$"
 MEDIA = "application/octet-stream"
 EVENT_INTERVAL = 0.2  # seconds between job polls of an event stream
 KEEPALIVE = 15.0  # seconds between comment lines of an idle event stream
+PLAN_RETRY_S = 1  # Retry-After of a plan refused because every plan slot is taken
 MAX_OFFSET = 1 << 53  # list offsets (SQLite integers end at 2**63 - 1)
 
 
@@ -175,7 +176,7 @@ def create_router(deps: Dependencies, settings: Settings) -> APIRouter:
         return {"status": "ok"}
 
     add_dataset_routes(router, deps, settings)
-    add_blob_routes(router, deps)
+    add_blob_routes(router, deps, settings)
     add_job_routes(router, deps)
     add_head_and_allow(router)
     return router
@@ -314,10 +315,12 @@ def blob_request(
     )
 
 
-def add_blob_routes(router: APIRouter, deps: Dependencies) -> None:
-    """Blob bytes and the plans that say which of them a view needs."""
+def add_blob_routes(router: APIRouter, deps: Dependencies, settings: Settings) -> None:
+    """Blob bytes and the plans that say which of them a view needs (at most
+    ``settings.max_plans`` computed at once)."""
     ServedDep = Annotated[ServedCache, Depends(deps.served)]
     DatasetId = Annotated[str, Path(pattern=ID)]
+    slots = PlanSlots(settings.max_plans)
 
     @router.get("/datasets/{dataset_id}/blobs/{name}", responses=BLOB_RESPONSES)
     def get_blob(
@@ -350,9 +353,20 @@ def add_blob_routes(router: APIRouter, deps: Dependencies) -> None:
         the level prefix, or with ``region`` (``x0,y0,x1,y1``, normalized, texture order;
         3D/4D: ``leading`` coordinates of the slice) only the nodes under it below level
         ``full`` (default: the base levels). Ranges less than ``gap`` bytes apart are
-        merged."""
-        dataset = served.get(dataset_id)
-        return plan_json(dataset, plan_for(dataset, level, region, leading, full, gap))
+        merged. A region whose plan would walk more than ``WAVETEX_MAX_PLAN_NODES`` nodes
+        gets the whole level prefix (``full_level`` = ``level``); with
+        ``WAVETEX_MAX_PLANS`` plans in flight, 503 and ``Retry-After``."""
+        if not slots.acquire():
+            raise HTTPException(
+                503,
+                f"{slots.size} plans are being computed, this server's limit"
+                " (WAVETEX_MAX_PLANS): try again shortly",
+                headers={"Retry-After": str(PLAN_RETRY_S)},
+            )
+        with slots.held():
+            dataset = served.get(dataset_id)
+            plan = plan_for(dataset, level, region, leading, full, gap, settings.max_plan_nodes)
+            return plan_json(dataset, plan)
 
 
 def add_job_routes(router: APIRouter, deps: Dependencies) -> None:

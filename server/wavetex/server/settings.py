@@ -11,6 +11,8 @@ Variables::
     WAVETEX_MAX_AXIS             largest accepted size of one spatial axis
     WAVETEX_MAX_SAMPLES          largest accepted texel count (product of the shape)
     WAVETEX_JOB_MEMORY_BYTES     address-space limit of each encoder process (none)
+    WAVETEX_MAX_PLANS            plans computed at once (a plan beyond: 503, Retry-After)
+    WAVETEX_MAX_PLAN_NODES       nodes a region plan may walk (beyond: the level prefix)
     WAVETEX_THREADS              threads for the blocking work of requests (Python's default)
     WAVETEX_ACCESS_LOG           log every request (true)
 """
@@ -38,6 +40,8 @@ class Settings(BaseSettings):
     max_axis: Annotated[int, Field(ge=1)] = 1 << 16
     max_samples: Annotated[int, Field(ge=1)] = 1 << 28
     job_memory_bytes: Annotated[int, Field(ge=1 << 26)] | None = None
+    max_plans: Annotated[int, Field(ge=1, le=1024)] = 4
+    max_plan_nodes: Annotated[int, Field(ge=1)] = 1 << 20
     threads: Annotated[int, Field(ge=1, le=1024)] | None = None
     access_log: bool = True
 
