@@ -6,6 +6,12 @@ table :data:`wavetex.encoder.options.ENCODE_OPTIONS` (names, types, defaults, he
 constraints the schema states); :func:`encode_request` is the route's dependency that
 turns it into an :class:`EncodeRequest` (titiler-style: swap it to change the options).
 
+What a JSON schema can state beyond the table is stated here too: per option
+(:data:`SCHEMA_RULES`: a power-of-two ``max_width``, a ``shape`` of positive axes), and for
+the whole query (:func:`encode_query_schema`: at most one selection mode, ``shape`` and
+``dtype`` together), the rules :meth:`EncodeRequest.check` enforces, so that a client or a
+fuzzer that keeps to the API document sends no query the server refuses.
+
 Light on purpose (the encoder is imported on first use), so the server starts fast.
 """
 
@@ -19,7 +25,13 @@ from fastapi import Query
 from pydantic import BaseModel, ConfigDict, Field, create_model, model_validator
 
 from wavetex.encoder.errors import InputError
-from wavetex.encoder.options import ENCODE_OPTIONS, OptionSpec, check_exclusive
+from wavetex.encoder.options import (
+    ENCODE_OPTIONS,
+    EXCLUSIVE,
+    MAX_TEXTURE_WIDTH,
+    OptionSpec,
+    check_exclusive,
+)
 from wavetex.encoder.vocabulary import DEFAULT_MAX_WIDTH, KINDS, Quant
 from wavetex.server.errors import ParameterError
 
@@ -97,6 +109,23 @@ class _QueryBase(BaseModel):
         return self
 
 
+# What the table does not state of an option, as pydantic Field keywords (so both the
+# schema and the query's validation state it): the rules EncodeRequest.check enforces too
+SHAPE_PATTERN = r"^[1-9][0-9]{0,4}([,xX][1-9][0-9]{0,4}){0,4}$"  # positive axes, at most 5
+POSITIVE = {"gt": 0, "allow_inf_nan": False}
+SCHEMA_RULES: dict[str, dict[str, Any]] = {
+    "threshold": {"ge": 0, "allow_inf_nan": False},
+    "target_ratio": POSITIVE,
+    "target_psnr": POSITIVE,
+    # a power of two (documented; the check refuses others with its own message)
+    "max_width": {
+        "json_schema_extra": {"enum": [1 << i for i in range(MAX_TEXTURE_WIDTH.bit_length())]}
+    },
+    "shape": {"pattern": SHAPE_PATTERN},
+}
+TOGETHER = ("shape", "dtype")  # raw input needs both
+
+
 def _query_field(spec: OptionSpec) -> tuple[Any, Any]:
     """The (annotation, Field) of one option as a query parameter: its text form where
     that is not the value's own type (shape, base levels), else the value type."""
@@ -109,14 +138,14 @@ def _query_field(spec: OptionSpec) -> tuple[Any, Any]:
     if spec.default is None:
         kind = kind | None
     default = spec.to_text(spec.default) if spec.parse and spec.default is not None else None
-    field = Field(
-        default if default is not None else spec.default,
-        description=spec.help,
-        ge=spec.minimum,
-        le=spec.maximum,
-        max_length=spec.max_length,
-        pattern=spec.pattern,
-    )
+    rules: dict[str, Any] = {
+        "ge": spec.minimum,
+        "le": spec.maximum,
+        "max_length": spec.max_length,
+        "pattern": spec.pattern,
+        **SCHEMA_RULES.get(spec.name, {}),
+    }
+    field = Field(default if default is not None else spec.default, description=spec.help, **rules)
     return kind, field
 
 
@@ -126,6 +155,55 @@ EncodeQuery: type[BaseModel] = create_model(  # type: ignore[call-overload]
     __doc__="The options of ``wavetex encode`` as query parameters (names with underscores).",
     **{spec.name: _query_field(spec) for spec in ENCODE_OPTIONS},
 )
+
+
+def _given(schema: dict[str, Any]) -> dict[str, Any]:
+    """The schema of an option's value when given (the query form: absent is None)."""
+    branches = [b for b in schema.get("anyOf", [schema]) if b.get("type") != "null"]
+    return branches[0] if len(branches) == 1 else {"anyOf": branches}
+
+
+def encode_query_schema() -> dict[str, Any]:
+    """The JSON schema of the whole encode query, as an object of its options (absent: not
+    given; OpenAPI: one ``in: query`` parameter, ``style: form``, ``explode: true``), with
+    the rules between options that separate parameters cannot state: at most one of
+    :data:`~wavetex.encoder.options.EXCLUSIVE` given (``lossless``: given when true), and
+    :data:`TOGETHER` both or neither."""
+    model = EncodeQuery.model_json_schema()
+    properties = {
+        name: {k: v for k, v in _given(prop).items() if k != "title"}
+        | {k: prop[k] for k in ("description", "default") if prop.get(k) is not None}
+        for name, prop in model["properties"].items()
+    }
+
+    def given(name: str) -> dict[str, Any]:
+        return {"const": True} if properties[name].get("type") == "boolean" else {}
+
+    pairs = [(a, b) for i, a in enumerate(EXCLUSIVE) for b in EXCLUSIVE[i + 1 :]]
+    return {
+        "type": "object",
+        "properties": properties,
+        "dependentRequired": {a: [b for b in TOGETHER if b != a] for a in TOGETHER},
+        "not": {
+            "anyOf": [
+                {"required": [a, b], "properties": {a: given(a), b: given(b)}} for a, b in pairs
+            ]
+        },
+    }
+
+
+def encode_query_openapi() -> dict[str, Any]:
+    """The OpenAPI parameter of the encode options: :func:`encode_query_schema` as one
+    exploded form object (each option its own ``name=value`` in the query)."""
+    return {
+        "name": "options",
+        "in": "query",
+        "style": "form",
+        "explode": True,
+        "required": False,
+        "description": "the options of ``wavetex encode`` (names with underscores)",
+        "schema": encode_query_schema(),
+    }
 
 
 def request_from_query(query: BaseModel) -> EncodeRequest:
