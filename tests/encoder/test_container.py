@@ -20,9 +20,10 @@ from wavetex.encoder.container import (
     FORMAT_VERSION,
     HEADER,
     PAGE_DIGEST_BYTES,
-    PAGE_SIZE,
+    PAGE_SIZES,
     Container,
     page_digests,
+    page_size_for,
     parse_manifest,
 )
 from wavetex.encoder.decoder import TreeReader, decode
@@ -157,13 +158,14 @@ def test_page_digests_cover_every_blob(wct_bytes):
     page's bytes check against it, a changed byte names its page."""
     c = Container.from_buffer(wct_bytes)
     m = c.manifest
-    assert m.version == 4 and m.page_size == PAGE_SIZE
-    small = 4096  # pages smaller than the default: a changed byte names its page
+    total = sum(spec.nbytes for spec in m.blobs.values())
+    assert m.version == 4 and m.page_size == page_size_for(total) == PAGE_SIZES[0] == 512
+    small = 128  # smaller pages: a changed byte names its page
     for name, spec in m.blobs.items():
         data = bytes(c.blob_bytes(name))
         assert spec.pages == page_digests(data, m.page_size)
         assert len(spec.pages) == 2 * PAGE_DIGEST_BYTES * -(-spec.nbytes // m.page_size)
-        assert spec.page_digest(0) == hashlib.sha256(data[:PAGE_SIZE]).hexdigest()[:32]
+        assert spec.page_digest(0) == hashlib.sha256(data[:512]).hexdigest()[:32]
         assert spec.check_pages(0, data, m.page_size) is None
         pages = page_digests(data, small)
         other = type(spec)(**{**spec.__dict__, "pages": pages})
@@ -179,7 +181,7 @@ def test_page_fields_are_checked(wct_bytes):
     for change in [
         {"page_size": 3000},
         {"page_size": 1 << 25},
-        {"page_size": 1024},
+        {"page_size": 256},
         {"page_size": "65536"},
         {"blobs": {**blobs, "base": {**base, "pages": base["pages"][:-2]}}},
         {"blobs": {**blobs, "base": {**base, "pages": base["pages"] + "00" * 16}}},
@@ -189,7 +191,22 @@ def test_page_fields_are_checked(wct_bytes):
     ]:
         with pytest.raises(ContainerError):
             parse_manifest({**manifest, **change})
-    assert parse_manifest(manifest).page_size == PAGE_SIZE
+    assert parse_manifest(manifest).page_size == 512
+
+
+def test_the_page_size_keeps_the_digests_small():
+    """512 B pages up to 1 MiB of blobs, 4 KiB from 8 MiB to 128 MiB of blobs, then 16 KiB: the
+    digests of a 12 GiB container stay within 1/512 of it (24 MiB), within
+    MAX_MANIFEST_BYTES with room to spare."""
+    from wavetex.encoder.container import MAX_MANIFEST_BYTES
+
+    assert page_size_for(0) == page_size_for(1 << 20) == 512 and page_size_for(2 << 20) == 1024
+    assert page_size_for(8 << 20) == page_size_for(128 << 20) == 4096
+    assert page_size_for(129 << 20) == page_size_for(12 << 30) == 16384
+    for total in (1, 5 << 20, 300 << 20, 12 << 30, 1 << 40):
+        digests = -(-total // page_size_for(total)) * 32
+        assert digests <= max(64 << 10, total // 128)
+    assert -(-(12 << 30) // page_size_for(12 << 30)) * 32 + (1 << 20) < MAX_MANIFEST_BYTES
 
 
 def test_version_3_reads_without_page_digests(wct_bytes):

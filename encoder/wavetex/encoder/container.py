@@ -89,10 +89,11 @@ _GL_FORMATS = {
     "<u4": ("R32UI", "RG32UI", "RGB32UI", "RGBA32UI"),
 }
 QUANT_DTYPE: dict[str, str] = {"f32": "<f4", "f16": "<f2", "u8": "|i1"}  # Quant -> stored
-PAGE_SIZE = 1 << 14  # bytes per page digest (version 4; docs/format.md "Version 4")
-PAGE_SIZES = (1 << 12, 1 << 24)  # the page sizes a reader accepts: powers of two in this range
+PAGE_SIZES = (1 << 9, 1 << 24)  # the page sizes a reader accepts: powers of two in this range
+PAGE_DIGESTS_FLOOR = 64 << 10  # the writer's page digests may take this much (page_size_for)
+SMALL_CONTAINER = 128 << 20  # blob bytes up to which the writer's pages are at most 4 KiB
 PAGE_DIGEST_BYTES = 16  # sha256 truncated: 128 bits against a second preimage
-MAX_MANIFEST_BYTES = 32 << 20  # a manifest's JSON (a 12 GiB container's: 25.2 MB of page digests)
+MAX_MANIFEST_BYTES = 32 << 20  # a manifest's JSON (a 12 GiB container's: 24 MiB of digests)
 MAX_EXTRA_BYTES = 1 << 20  # the manifest's ``extra`` (reader metadata), as compact JSON
 _HEX64 = re.compile(r"[0-9a-f]{64}")
 _HEX = re.compile(r"[0-9a-f]*")
@@ -107,6 +108,22 @@ def page_digests(data: Any, page_size: int) -> str:
         hashlib.sha256(view[lo : lo + page_size]).digest()[:PAGE_DIGEST_BYTES].hex()
         for lo in range(0, len(view), page_size)
     )
+
+
+def page_size_for(nbytes: int) -> int:
+    """The page size the writer uses for ``nbytes`` of blobs: the smallest power of two
+    from 512 whose digests fit in 1/128 of the blob bytes (4 KiB pages) but at least
+    64 KiB, and beyond :data:`SMALL_CONTAINER` in 1/512 (16 KiB pages): 512 B pages for
+    up to 1 MiB of blobs, 4 KiB from 8 MiB to 128 MiB, 16 KiB beyond (docs/format.md
+    "Version 4" has the measurements)."""
+    if nbytes <= SMALL_CONTAINER:
+        budget = max(PAGE_DIGESTS_FLOOR, nbytes // 128)
+    else:
+        budget = nbytes // 512
+    size = PAGE_SIZES[0]
+    while -(-nbytes // size) * 2 * PAGE_DIGEST_BYTES > budget and size < PAGE_SIZES[1]:
+        size *= 2
+    return size
 
 
 def page_span(start: int, end: int, page_size: int, nbytes: int) -> tuple[int, int]:
@@ -216,7 +233,7 @@ class Manifest:
     stats: dict[str, Any] = field(default_factory=dict)
     extra: dict[str, Any] = field(default_factory=dict)
     version: int = FORMAT_VERSION
-    page_size: int = 0  # version 4: bytes per page digest (the writer sets PAGE_SIZE)
+    page_size: int = 0  # version 4: bytes per page digest (the writer: page_size_for)
 
     @property
     def dims(self) -> int:
@@ -788,7 +805,8 @@ def finalize_manifest(manifest: Manifest, blobs: dict[str, NDArray]) -> tuple[Ma
     """Fill in blob offsets, sizes and hashes; return the manifest and its JSON bytes."""
     specs = dict(manifest.blobs)
     if manifest.version >= 4 and not manifest.page_size:
-        manifest = Manifest(**{**manifest.__dict__, "page_size": PAGE_SIZE})
+        total = sum(int(np.asarray(a).nbytes) for a in blobs.values())
+        manifest = Manifest(**{**manifest.__dict__, "page_size": page_size_for(total)})
     facts: dict[
         str, dict[str, Any]
     ] = {}  # hashed once: only the offsets depend on the manifest's length
