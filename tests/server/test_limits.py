@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import selectors
+import socket
 import threading
+import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -104,4 +107,83 @@ def test_a_region_plan_beyond_the_node_cap_is_the_level_prefix(tmp_path: Path):
             ).json()
             assert small["full_level"] == m.base_levels and small["bytes"] < prefix.nbytes
     finally:
+        server.stop()
+
+
+STALLED_HEADERS = 40  # connections that never finish their request headers
+STALLED_BODIES = 20  # uploads whose body stops after a few bytes
+STALL_TIMEOUT = 1.0  # WAVETEX_HEADER_TIMEOUT_S and WAVETEX_BODY_TIMEOUT_S of the server
+CLOSE_SLACK = 10.0  # seconds beyond the timeout a loaded host may take to close them all
+
+
+def _read_until_closed(socks: list[socket.socket], deadline: float) -> dict[socket.socket, bytes]:
+    """What each socket received until the server closed it (those still open at
+    ``deadline`` are left out)."""
+    got = {s: b"" for s in socks}
+    closed: dict[socket.socket, bytes] = {}
+    with selectors.DefaultSelector() as sel:
+        for s in socks:
+            sel.register(s, selectors.EVENT_READ)
+        while got and time.monotonic() < deadline:
+            for key, _ in sel.select(max(deadline - time.monotonic(), 0)):
+                s = key.fileobj
+                assert isinstance(s, socket.socket)
+                try:
+                    chunk = s.recv(65536)
+                except ConnectionResetError:
+                    chunk = b""
+                if chunk:
+                    got[s] += chunk
+                else:
+                    sel.unregister(s)
+                    closed[s] = got.pop(s)
+    return closed
+
+
+def test_stalled_headers_and_bodies_are_closed_in_time(tmp_path: Path):
+    server = start_server(
+        tmp_path / "data",
+        header_timeout_s=str(STALL_TIMEOUT),
+        body_timeout_s=str(STALL_TIMEOUT),
+        access_log="false",
+    )
+    socks: list[socket.socket] = []
+    try:
+        host = f"127.0.0.1:{server.port}"
+        for _ in range(STALLED_HEADERS):
+            s = socket.create_connection(("127.0.0.1", server.port))
+            s.sendall(f"GET /v1/health HTTP/1.1\r\nHost: {host}\r\nX-Slow: ".encode())
+            socks.append(s)
+        bodies = []
+        for _ in range(STALLED_BODIES):
+            s = socket.create_connection(("127.0.0.1", server.port))
+            s.sendall(
+                f"POST /v1/datasets?filename=slow.npy HTTP/1.1\r\nHost: {host}\r\n"
+                "Content-Type: application/octet-stream\r\nContent-Length: 100000\r\n\r\n".encode()
+                + b"\x93NUMPY"
+            )
+            socks.append(s)
+            bodies.append(s)
+        started = time.monotonic()
+        with server.client() as c:  # served while they stall
+            assert c.get("/v1/health").status_code == 200
+        closed = _read_until_closed(socks, started + STALL_TIMEOUT + CLOSE_SLACK)
+        took = time.monotonic() - started
+        assert len(closed) == len(socks), (
+            f"{len(socks) - len(closed)} of {len(socks)} stalled connections still open"
+            f" after {took:.1f} s"
+        )
+        for s in bodies:
+            assert closed[s].startswith(b"HTTP/1.1 408"), closed[s][:200]
+            assert b"WAVETEX_BODY_TIMEOUT_S" in closed[s]
+        for s in socks[:STALLED_HEADERS]:
+            assert closed[s] == b"" or closed[s].startswith(b"HTTP/1.1 408"), closed[s][:200]
+        assert not any((server.data / "uploads").iterdir())  # the partial uploads are gone
+        with server.client() as c:  # and their queue places given back
+            eye = npy_bytes(np.eye(4, dtype=np.float32))
+            r = c.post("/v1/datasets", params={"filename": "eye.npy"}, content=eye)
+            assert r.status_code == 202, r.text
+    finally:
+        for s in socks:
+            s.close()
         server.stop()

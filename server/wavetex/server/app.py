@@ -17,6 +17,7 @@ from wavetex.server.jobs import JobRunner
 from wavetex.server.routes import Dependencies, bearer_auth, create_router
 from wavetex.server.settings import Settings
 from wavetex.server.storage import LocalStore, Store
+from wavetex.server.timeouts import BodyTimeout
 
 log = logging.getLogger("wavetex.server")
 
@@ -56,6 +57,7 @@ def create_app(settings: Settings | None = None, *, store: Store | None = None) 
     app.state.settings = settings
     app.state.served = served
     install_error_handlers(app)
+    app.add_middleware(BodyTimeout, seconds=settings.body_timeout_s)
     deps = Dependencies(
         catalog=lambda: catalog,
         store=lambda: store,

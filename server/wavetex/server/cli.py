@@ -40,6 +40,7 @@ def serve_main(argv: Sequence[str]) -> int:
             from wavetex.server.app import create_app
             from wavetex.server.fastpath import fast_blobs
             from wavetex.server.settings import Settings
+            from wavetex.server.timeouts import http_protocol
         except ImportError as exc:
             raise InputError(
                 f"wavetex serve needs the server extra: pip install 'wavetex[server]' ({exc})"
@@ -60,6 +61,9 @@ def serve_main(argv: Sequence[str]) -> int:
             host=settings.host,
             port=settings.port,
             access_log=settings.access_log,
+            http=http_protocol(settings.header_timeout_s),
+            timeout_keep_alive=settings.keep_alive_s,
+            limit_concurrency=settings.max_connections,
         )
         return 0
 

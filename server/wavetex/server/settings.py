@@ -13,6 +13,10 @@ Variables::
     WAVETEX_JOB_MEMORY_BYTES     address-space limit of each encoder process (none)
     WAVETEX_MAX_PLANS            plans computed at once (a plan beyond: 503, Retry-After)
     WAVETEX_MAX_PLAN_NODES       nodes a region plan may walk (beyond: the level prefix)
+    WAVETEX_HEADER_TIMEOUT_S     seconds a request's headers may take (then 408, closed; 10)
+    WAVETEX_BODY_TIMEOUT_S       seconds between two chunks of a request body (then 408; 30)
+    WAVETEX_KEEP_ALIVE_S         seconds an idle keep-alive connection stays open (5)
+    WAVETEX_MAX_CONNECTIONS      connections and requests at once (uvicorn: 503 beyond; 1000)
     WAVETEX_THREADS              threads for the blocking work of requests (Python's default)
     WAVETEX_ACCESS_LOG           log every request (true)
 """
@@ -42,6 +46,10 @@ class Settings(BaseSettings):
     job_memory_bytes: Annotated[int, Field(ge=1 << 26)] | None = None
     max_plans: Annotated[int, Field(ge=1, le=1024)] = 4
     max_plan_nodes: Annotated[int, Field(ge=1)] = 1 << 20
+    header_timeout_s: Annotated[float, Field(gt=0, le=3600)] = 10.0
+    body_timeout_s: Annotated[float, Field(gt=0, le=3600)] = 30.0
+    keep_alive_s: Annotated[int, Field(ge=1, le=3600)] = 5
+    max_connections: Annotated[int, Field(ge=1)] = 1000
     threads: Annotated[int, Field(ge=1, le=1024)] | None = None
     access_log: bool = True
 
