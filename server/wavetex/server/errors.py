@@ -14,18 +14,28 @@ Everything below the route layer raises these (or the encoder's errors), never
      │    ├── WritesDisabled(PermissionError)    403 (no token: not on loopback, or cross-site)
      │    ├── PayloadTooLarge(ValueError)        413
      │    ├── RangeNotSatisfiable(ValueError)    416
-     │    └── ParameterError(ValueError)         422
+     │    ├── ParameterError(ValueError)         422
+     │    └── InsufficientStorage(OSError)       507 (the data dir's disk is full)
      ├── InputError, TargetError (ValueError)    422 (bad encode options)
      └── ContainerError(ValueError)              500 (a stored container is damaged)
+
+An ``OSError`` that reaches the routes (a full disk while an upload is written, an
+``sqlite3`` "database or disk is full") becomes :class:`InsufficientStorage` where it says
+the disk is full, else a 500 JSON answer: never a plain-text 500.
 """
 
 from __future__ import annotations
 
+import errno
+import logging
+import sqlite3
 from typing import Any
 
 from pydantic import BaseModel
 
 from wavetex.encoder.errors import ContainerError, InputError, TargetError, WavetexError
+
+log = logging.getLogger("wavetex.server")
 
 
 class ServiceError(WavetexError):
@@ -79,6 +89,27 @@ class ParameterError(ServiceError, ValueError):
     """A request parameter that is well-formed but not acceptable."""
 
 
+class InsufficientStorage(ServiceError, OSError):
+    """The disk of the data dir is full (or over quota): nothing was stored."""
+
+
+FULL_ERRNOS = frozenset({errno.ENOSPC, errno.EDQUOT, errno.EFBIG})
+SQLITE_FULL = 13  # sqlite3's result code for "database or disk is full"
+
+
+def storage_error(exc: BaseException) -> InsufficientStorage | None:
+    """The :class:`InsufficientStorage` that ``exc`` means (a full disk), or None."""
+    full = (isinstance(exc, OSError) and exc.errno in FULL_ERRNOS) or (
+        isinstance(exc, sqlite3.OperationalError)
+        and getattr(exc, "sqlite_errorcode", None) == SQLITE_FULL
+    )
+    if not full:
+        return None
+    return InsufficientStorage(
+        "the server's disk is full: nothing was stored (free space in WAVETEX_DATA_DIR)"
+    )
+
+
 # The one table: most specific first (the first matching class decides), with what the
 # answer means for the API's documentation (error_responses).
 ANSWERS: tuple[tuple[type[Exception], int, str], ...] = (
@@ -88,6 +119,7 @@ ANSWERS: tuple[tuple[type[Exception], int, str], ...] = (
     (PayloadTooLarge, 413, "the upload exceeds the server's limit"),
     (RangeNotSatisfiable, 416, "the range lies outside the representation"),
     (ParameterError, 422, "a bad parameter"),
+    (InsufficientStorage, 507, "the server's disk is full"),
     (InputError, 422, "a bad encode option or input"),
     (TargetError, 422, "an unreachable compression target"),
     (ContainerError, 500, "a stored container is damaged"),
@@ -164,6 +196,15 @@ def install_error_handlers(app: Any) -> None:
             error_body("HTTPError", str(exc.detail)), exc.status_code, headers=exc.headers
         )
 
+    async def on_os(request: Any, exc: Exception) -> JSONResponse:
+        log.error("%s %s: %s: %s", request.method, request.url.path, type(exc).__name__, exc)
+        full = storage_error(exc)
+        if full is not None:
+            return await on_wavetex(request, full)
+        return JSONResponse(error_body(type(exc).__name__, f"internal error: {exc}"), 500)
+
     app.add_exception_handler(WavetexError, on_wavetex)
     app.add_exception_handler(RequestValidationError, on_validation)
     app.add_exception_handler(StarletteHTTPException, on_http)
+    app.add_exception_handler(OSError, on_os)
+    app.add_exception_handler(sqlite3.OperationalError, on_os)
