@@ -124,3 +124,172 @@ def test_an_uploaded_truncated_jpeg_fails_as_a_job_with_that_reason(tmp_path: Pa
             assert client.get("/v1/datasets").json()["total"] == 0
     finally:
         server.stop()
+
+
+# --- the memory a decode needs, stated and bounded before it starts ----------------------------
+
+BIG = 4096  # a constant BIG x BIG image: 2**24 texels, 64 MiB decoded, a few KB on disk
+BOUND = 32 << 20  # --max-memory for the refusals: far below what the finest level needs
+
+
+@pytest.fixture(scope="module")
+def big_constant(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """``big.wct``: a legitimately encoded constant image, huge in shape, tiny on disk (the
+    shape of issue 13's crafted 20 KB file declaring 2**28 texels, at 2**24)."""
+    import time
+
+    import wavetex
+
+    path = tmp_path_factory.mktemp("big") / "big.wct"
+    start = time.perf_counter()
+    wavetex.encode(np.full((BIG, BIG, 1), 7, np.uint8), path, kind="image")
+    assert time.perf_counter() - start < 60  # about 2 s here: the test stays cheap
+    assert path.stat().st_size < 64 << 10
+    return path
+
+
+def test_decode_beyond_max_memory_is_refused_naming_need_and_a_coarser_level(
+    big_constant: Path, tmp_path: Path
+):
+    import re
+
+    from wavetex.encoder.container import Container
+    from wavetex.encoder.decoder import decode_memory
+
+    work = tmp_path / "work"
+    work.mkdir()
+    (work / "big.wct").write_bytes(big_constant.read_bytes())
+    result = wavetex("decode", "big.wct", "-o", "out.npy", "--max-memory", "32M", cwd=work)
+    assert result.returncode == 2, result
+    (line,) = result.stderr.splitlines()
+    m = Container.open(big_constant).manifest
+    assert line.startswith(f"wavetex: error: big.wct: decoding level {m.levels} of {m.levels} ")
+    assert f"({BIG}x{BIG} x1) needs about" in line and "over the bound of 32 MiB" in line
+    assert "--max-memory" in line
+    assert decode_memory(m) > BOUND >= decode_memory(m, m.levels - 2)  # the checker can fail
+    suggested = int(re.search(r"--level (\d+)", line).group(1))  # type: ignore[union-attr]
+    assert suggested == m.levels - 2  # the finest level that fits
+    assert sorted(p.name for p in work.iterdir()) == ["big.wct"]  # nothing written
+    # the level it names decodes within the same bound
+    ok = wavetex("decode", "big.wct", "-o", "out.npy", "--max-memory", "32M",
+                 "--level", suggested, cwd=work)  # fmt: skip
+    assert ok.returncode == 0, ok
+    assert np.load(work / "out.npy").shape == (BIG // 4, BIG // 4)
+    np.testing.assert_array_equal(np.load(work / "out.npy"), 7)
+
+
+def test_the_python_decode_refuses_with_the_same_message(big_constant: Path, tmp_path: Path):
+    from wavetex.encoder.container import Container
+    from wavetex.encoder.decoder import decode
+    from wavetex.encoder.errors import MemoryLimitError
+
+    with pytest.raises(MemoryLimitError) as caught:
+        decode(Container.open(big_constant), max_memory=BOUND)
+    assert isinstance(caught.value, MemoryError)  # callers can catch the builtin
+    work = tmp_path / "work"
+    work.mkdir()
+    (work / "big.wct").write_bytes(big_constant.read_bytes())
+    cli = wavetex("decode", "big.wct", "-o", "out.npy", "--max-memory", str(BOUND), cwd=work)
+    assert str(caught.value) == f"{big_constant}: " + cli.stderr.strip().split(": ", 3)[-1]
+
+
+def test_a_png_write_counts_in_the_need(big_constant: Path, tmp_path: Path):
+    """The integer image writers hold a float32 copy and the result: a bound that fits the
+    decode and a .npy refuses the .png, before any work."""
+    from wavetex.encoder.container import Container
+    from wavetex.encoder.decoder import decode_memory
+
+    m = Container.open(big_constant).manifest
+    out_bytes = BIG * BIG * 4
+    bound = max(decode_memory(m), out_bytes) + out_bytes // 2
+    npy = wavetex("decode", big_constant, "-o", tmp_path / "a.npy", "--max-memory", bound,
+                  cwd=tmp_path)  # fmt: skip
+    assert npy.returncode == 0, npy
+    png = wavetex("decode", big_constant, "-o", tmp_path / "a.png", "--max-memory", bound,
+                  cwd=tmp_path)  # fmt: skip
+    assert png.returncode == 2 and "needs about" in png.stderr, png
+    assert not (tmp_path / "a.png").exists()
+
+
+def test_the_default_bound_is_what_the_address_space_limit_leaves(big_constant: Path):
+    """Without max_memory the bound is half the RAM or, under RLIMIT_AS (a server's job
+    limit), what the limit leaves: a refusal in one message, not a MemoryError mid-decode."""
+    script = f"""
+import resource, sys
+import numpy as np, wavetex
+import wavetex.encoder.cli, wavetex.encoder.decoder
+from wavetex.encoder.errors import MemoryLimitError
+container = wavetex.open({str(big_constant)!r})  # everything loaded before the limit
+page = resource.getpagesize()
+used = int(open("/proc/self/statm").read().split()[0]) * page
+resource.setrlimit(resource.RLIMIT_AS, (used + (48 << 20), resource.RLIM_INFINITY))
+try:
+    wavetex.decode(container)
+except MemoryLimitError as exc:
+    print("refused:", exc)
+"""
+    if not Path("/proc/self/statm").exists():
+        pytest.skip("needs /proc/self/statm (Linux)")
+    result = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                            timeout=120)  # fmt: skip
+    assert result.returncode == 0, result
+    assert result.stdout.startswith(f"refused: {big_constant}: decoding level"), result.stdout
+    assert "over the bound of" in result.stdout
+
+
+@pytest.mark.parametrize("text", ["0", "-5", "lots", "1.5x", "nan", "inf", "1e30"])
+def test_max_memory_must_be_a_byte_count(big_constant: Path, tmp_path: Path, text: str):
+    result = wavetex("decode", big_constant, "-o", tmp_path / "a.npy", f"--max-memory={text}",
+                     cwd=tmp_path)  # fmt: skip
+    assert result.returncode == 2
+    assert result.stderr == f"wavetex: error: --max-memory {text!r} is not a byte count " \
+        "(e.g. 512M, 4G, 1000000)\n"  # fmt: skip
+
+
+def test_max_memory_units():
+    from wavetex.encoder.cli import parse_bytes
+
+    assert parse_bytes("1000000") == 1000000
+    assert parse_bytes("512M") == parse_bytes("512MiB") == parse_bytes("512mb") == 512 << 20
+    assert parse_bytes("1.5G") == 3 << 29
+    assert parse_bytes("2T") == 2 << 40
+
+
+def _cases() -> dict[str, tuple[np.ndarray, dict[str, object]]]:
+    rng = np.random.default_rng(3)
+    noisy = rng.random((300, 400, 1)).astype(np.float32)
+    return {
+        "constant": (np.full((1024, 1024, 1), 7, np.uint8), {"kind": "image"}),
+        "noise rgb": (rng.integers(0, 256, (512, 512, 3), dtype=np.uint8), {"kind": "image"}),
+        "float voids": (np.where(noisy < 0.3, np.nan, noisy).astype(np.float32), {}),
+        "volume": (
+            rng.integers(0, 256, (48, 64, 40, 1), dtype=np.uint8),
+            {"kind": "volume", "target_psnr": 60},
+        ),  # fmt: skip
+        "lossless": (rng.integers(0, 256, (256, 256, 1), dtype=np.uint8), {"lossless": True}),
+    }
+
+
+@pytest.mark.parametrize("name", list(_cases()))
+def test_decode_memory_covers_the_measured_peak(tmp_path: Path, name: str):
+    """decode_memory >= tracemalloc's peak of the decode (numpy reports its allocations),
+    and not wildly above it, at the finest level and the one below."""
+    import tracemalloc
+
+    import wavetex
+    from wavetex.encoder.decoder import SMALL_BYTES, decode, decode_memory
+
+    data, options = _cases()[name]
+    wavetex.encode(data, tmp_path / "x.wct", **options)
+    for level in (None, -1):
+        container = wavetex.open(tmp_path / "x.wct")
+        m = container.manifest
+        lv = m.levels if level is None else m.levels - 1
+        tracemalloc.start()
+        try:
+            decode(container, lv)
+            _, peak = tracemalloc.get_traced_memory()
+        finally:
+            tracemalloc.stop()
+        need = decode_memory(m, lv)
+        assert peak <= need <= 3 * peak + SMALL_BYTES, (name, lv, peak, need)

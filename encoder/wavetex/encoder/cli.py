@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import sys
 from collections.abc import Callable, Iterator, Sequence
@@ -348,34 +349,79 @@ def info_main(argv: Sequence[str]) -> int:
     return run_command(body)
 
 
+BYTE_UNITS = {"": 1, "K": 1 << 10, "M": 1 << 20, "G": 1 << 30, "T": 1 << 40}
+
+
+def parse_bytes(text: str) -> int:
+    """``"512M"`` -> ``536870912``: a positive byte count, with an optional binary unit
+    K, M, G or T (KiB, MiB, ...; ``B``, ``iB`` accepted after it)."""
+    raw = text.strip().upper().removesuffix("B").removesuffix("I")
+    unit = raw[-1:] if raw[-1:] in BYTE_UNITS else ""
+    number = raw[: len(raw) - len(unit)].strip()
+    try:
+        value = float(number) * BYTE_UNITS[unit]
+    except ValueError:
+        value = float("nan")
+    if not (value >= 1 and value < 2.0**63):
+        raise InputError(f"--max-memory {text!r} is not a byte count (e.g. 512M, 4G, 1000000)")
+    return int(value)
+
+
 def decode_main(argv: Sequence[str]) -> int:
     """``wavetex decode FILE.wct|URL -o OUT.(npy|png|exr|tif) [--level L] [--window LO,HI]
-    [--exposure E]``: a PNG of data other than 8/16-bit unsigned (or with --window or
-    --exposure) is 8-bit through the display mapping (``output.png_display``)."""
+    [--exposure E] [--max-memory BYTES]``: a PNG of data other than 8/16-bit unsigned (or
+    with --window or --exposure) is 8-bit through the display mapping
+    (``output.png_display``). The memory the decode and the write need is computed from
+    the manifest first; beyond ``--max-memory`` (default: half the physical memory) the
+    decode is refused in one line naming a coarser level that fits."""
     p = CommandParser(prog="wavetex decode", description="Decode a .wct container")
     p.add_argument("file", help="a .wct file, or a dataset URL http://HOST/v1/datasets/ID")
     p.add_argument("-o", "--output", required=True, type=Path, help=".npy, .png, .exr or .tif")
     p.add_argument("--level", type=int, help="level to decode (default: finest)")
     p.add_argument("--window", metavar="LO,HI", help="8-bit .png: data values shown black..white")
     p.add_argument("--exposure", type=float, help="8-bit .png of float images: radiance scale")
+    p.add_argument(
+        "--max-memory",
+        metavar="BYTES",
+        help="refuse a decode needing more memory (e.g. 512M, 4G; default: half the RAM)",
+    )
     args = p.parse_args(argv)
 
     def body() -> int:
         import numpy as np
 
-        from wavetex.encoder.decoder import decode
+        from wavetex.encoder.decoder import check_memory, decode, decode_memory, memory_limit
         from wavetex.encoder.display import parse_exposure, parse_window
-        from wavetex.encoder.output import check_output, png_display, write_array
+        from wavetex.encoder.output import (
+            check_output,
+            png_display,
+            png_uses_display,
+            write_array,
+            write_memory,
+        )
 
         check_output(args.output, (".npy", ".png", ".exr", ".tif", ".tiff"))
         window, exposure = parse_window(args.window), parse_exposure(args.exposure)
+        limit = memory_limit() if args.max_memory is None else parse_bytes(args.max_memory)
         container = open_container(args.file)
         try:
             m = container.manifest
             if args.level is not None and not 0 <= args.level <= m.levels:
                 raise InputError(f"--level {args.level} outside 0..{m.levels}")
+            level = m.levels if args.level is None else args.level
+            dtype = np.dtype(m.source_dtype)
+            uses_display = m.dims == 2 and png_uses_display(args.output, dtype, window, exposure)
+
+            def need_at(lv: int) -> int:  # decoding, then writing what it made
+                out = (*m.level_shape(lv), m.data_channels)
+                written = math.prod(out) * 4
+                written += write_memory(args.output, out, dtype, uses_display)
+                return max(decode_memory(m, lv), written)
+
+            # before any fetch or work: a small file may declare a huge shape
+            check_memory(m, level, limit, path=args.file, need_at=need_at)
             container.require(m.levels)  # a URL: fetch all (the decoder checks every child word)
-            data = decode(container, args.level)
+            data = decode(container, level, max_memory=limit)
         finally:
             close_container(container)
         display = png_display(args.output, m, data, window, exposure)

@@ -21,7 +21,10 @@ filtering blends the ``2**n`` texels around ``u * s / 2**(h-L) - 0.5`` with edge
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+import math
+import os
+import resource
+from collections.abc import Callable, Iterator
 from functools import cached_property
 
 import numpy as np
@@ -29,12 +32,15 @@ from numpy.typing import NDArray
 
 from wavetex.encoder.color import from_opponent
 from wavetex.encoder.container import QUANT_DTYPE, BlobSource, ContainerError, Manifest
+from wavetex.encoder.errors import MemoryLimitError
 from wavetex.encoder.haar import child_offsets, child_positions, inverse_level, sign_matrix
 from wavetex.encoder.quantization import dequantize
 from wavetex.encoder.transform import inverse
 from wavetex.encoder.tree import WORD_BITS, word_count
 from wavetex.encoder.vocabulary import Filter
 from wavetex.encoder.walk import walk_texels
+
+SMALL_BYTES = 1 << 20  # what decode_memory does not itemize: small arrays, the base levels
 
 
 class TreeReader:
@@ -168,7 +174,7 @@ def iter_bands(
     order = np.argsort(pos // stride, kind="stable")
     pos, coeffs = pos[order], coeffs[order]
     node_rows = pos // stride
-    band = max(1, (1 << 18) // max(stride * m.channels, 1))
+    band = _band_rows(stride, m.channels)
     for lo in range(0, shape[0], band):
         hi = min(lo + band, shape[0])
         a, b = np.searchsorted(node_rows, [lo, hi])
@@ -181,14 +187,121 @@ def iter_bands(
         yield 2 * lo, to_output(m, out)
 
 
-def decode(source: BlobSource | TreeReader, level: int | None = None) -> NDArray[np.float32]:
+def decode_memory(m: Manifest, level: int | None = None) -> int:
+    """Bytes :func:`decode` holds at its peak for ``level`` (default: finest), from the
+    manifest alone, so that a small file declaring a huge shape is refused before any work.
+
+    The terms, as the code allocates them (``T(L)`` texels of level ``L``, ``C`` stored
+    channels, ``K`` coefficients per node, ``N`` nodes)::
+
+        output         T(level) * data_channels * 4     float32, the answer
+        walk           (T(level - 1) * C                dense averages of the coarser level,
+                        + T(level - 2) * (C + K)) * 4   the details and averages before it
+        bands          B * (K + 2 * 2**n * C) * 4       a band of B coarse texels: its details,
+                                                        the finer band and its output form
+        nodes          N * (K * (4 + q) + 32)           stored (q bytes) and dequantized
+                       + 2 * N' * (4K + 16)             coefficients, child pointers, ranks
+                                                        and positions (int64); the N' nodes
+                                                        of the coarser level, picked, sorted
+
+    tests/encoder/test_input_bounds.py checks it against tracemalloc's peak."""
+    level = m.levels if level is None else level
+    texels = math.prod(m.level_shape(level))
+    output = texels * m.data_channels * 4
+    if level <= m.base_levels:  # the base levels are read whole, a copy to_output'ed
+        return SMALL_BYTES + output + 3 * texels * m.channels * 4
+    shape = m.level_shape(level - 1)
+    coarse = math.prod(shape)
+    before = math.prod(m.level_shape(level - 2)) if level >= 2 else 0
+    walk = (coarse * m.channels + before * (m.channels + m.coefficients)) * 4
+    stride = coarse // shape[0]
+    band = min(shape[0], _band_rows(stride, m.channels)) * stride  # coarse texels
+    bands = band * (m.coefficients + 2 * (1 << m.dims) * m.channels) * 4
+    itemsize = np.dtype(QUANT_DTYPE[m.quant]).itemsize
+    start, end = m.level_nodes[level - 1 - m.base_levels]
+    nodes = m.node_count * (m.coefficients * (4 + itemsize) + 32)
+    nodes += 2 * (end - start) * (m.coefficients * 4 + 16)
+    return SMALL_BYTES + output + walk + bands + nodes
+
+
+def _band_rows(stride: int, channels: int) -> int:
+    """Rows of the coarser level that :func:`iter_bands` makes dense at once: about 2**18
+    values, at least one row of ``stride`` texels."""
+    return max(1, (1 << 18) // max(stride * channels, 1))
+
+
+def memory_limit() -> int:
+    """The default bound on a decode's memory: half the physical memory, or what the
+    address-space limit (``RLIMIT_AS``, e.g. a server's job limit) leaves this process
+    when that is less."""
+    page = os.sysconf("SC_PAGE_SIZE")
+    bound = page * os.sysconf("SC_PHYS_PAGES") // 2
+    soft, _ = resource.getrlimit(resource.RLIMIT_AS)
+    if soft != resource.RLIM_INFINITY:
+        try:  # Linux: the address space in use, pages
+            with open("/proc/self/statm") as f:
+                used = int(f.read().split()[0]) * page
+        except (OSError, ValueError, IndexError):
+            used = 0
+        bound = min(bound, max(soft - used, 0))
+    return bound
+
+
+def format_bytes(n: int) -> str:
+    """``1536`` -> ``1.5 KiB``: binary units, three significant digits."""
+    value, unit = float(n), "bytes"
+    for name in ("KiB", "MiB", "GiB", "TiB", "PiB"):
+        if value < 1024:
+            break
+        value, unit = value / 1024, name
+    return f"{n} bytes" if unit == "bytes" else f"{value:.3g} {unit}"
+
+
+def check_memory(
+    m: Manifest,
+    level: int,
+    limit: int,
+    need: int | None = None,
+    path: object = "<container>",
+    need_at: Callable[[int], int] | None = None,
+) -> None:
+    """Refuse a decode of ``level`` whose memory ``need`` (default :func:`decode_memory`;
+    ``need_at(level)`` for another level) exceeds ``limit`` bytes: one line naming the need,
+    the finest coarser level that fits, and the bound to raise."""
+    need_at = need_at or (lambda lv: decode_memory(m, lv))
+    need = need_at(level) if need is None else need
+    if need <= limit:
+        return
+    shape = "x".join(map(str, m.level_shape(level)))
+    fits = next((lv for lv in range(level - 1, -1, -1) if need_at(lv) <= limit), None)
+    coarser = (
+        f"decode a coarser level (--level {fits}: about {format_bytes(need_at(fits))}) or "
+        if fits is not None
+        else ""
+    )
+    raise MemoryLimitError(
+        f"{path}: decoding level {level} of {m.levels} ({shape} x{m.data_channels}) needs about "
+        f"{format_bytes(need)} of memory, over the bound of {format_bytes(limit)}; {coarser}"
+        "raise the bound with --max-memory (Python: level=, max_memory=)"
+    )
+
+
+def decode(
+    source: BlobSource | TreeReader, level: int | None = None, max_memory: int | None = None
+) -> NDArray[np.float32]:
     """The dataset at ``level`` (default: finest) as ``(*S[level], C)`` float32.
 
     Stopping at level ``L`` gives the box-filtered level ``L`` (edge-replicated per level,
-    see :mod:`wavetex.encoder.haar`).
+    see :mod:`wavetex.encoder.haar`). A decode whose :func:`decode_memory` exceeds
+    ``max_memory`` bytes (default :func:`memory_limit`) is refused before any work
+    (:class:`~wavetex.encoder.errors.MemoryLimitError`).
     """
     r = _reader(source)
     level = r.m.levels if level is None else level
+    if not 0 <= level <= r.m.levels:
+        raise ValueError(f"level {level} outside 0..{r.m.levels}")
+    limit = memory_limit() if max_memory is None else max_memory
+    check_memory(r.m, level, limit, path=r.container.path)
     out: NDArray[np.float32] | None = None
     for first, band in iter_bands(r, level):
         if out is None:

@@ -7,8 +7,10 @@ builtin it most resembles, so callers can catch either::
      ├── InputError(ValueError)        unreadable, unsupported or invalid input data / options
      │    └── NonFiniteError            NaN or Inf in the input
      ├── TargetError(ValueError)       an impossible compression target
-     └── ContainerError(ValueError)    a .wct file that is truncated, corrupt or of unknown version
-          └── UnsupportedVersion        a .wct format version this build does not read
+     ├── ContainerError(ValueError)    a .wct file that is truncated, corrupt or of unknown version
+     │    └── UnsupportedVersion        a .wct format version this build does not read
+     └── MemoryLimitError(MemoryError) work that would need more memory than allowed, refused
+                                        before it starts (a decode of a huge declared shape)
 
 The CLI prints ``str(error)`` on one line and exits with status 2.
 """
@@ -40,9 +42,14 @@ class UnsupportedVersion(ContainerError):
     """A .wct container written in a format version this build does not read."""
 
 
+class MemoryLimitError(WavetexError, MemoryError):
+    """Work whose memory need, known before it starts, exceeds the allowed bound."""
+
+
 __all__ = [
     "ContainerError",
     "InputError",
+    "MemoryLimitError",
     "NonFiniteError",
     "TargetError",
     "UnsupportedVersion",

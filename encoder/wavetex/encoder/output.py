@@ -7,6 +7,7 @@ at all (:func:`atomic_write`: a temporary name beside it, then a rename).
 
 from __future__ import annotations
 
+import math
 import os
 import tempfile
 from collections.abc import Callable
@@ -31,8 +32,10 @@ __all__ = [
     "check_output",
     "png_display",
     "png_keeps_values",
+    "png_uses_display",
     "write_array",
     "write_image",
+    "write_memory",
 ]
 
 
@@ -89,6 +92,39 @@ def png_keeps_values(source_dtype: np.dtype) -> bool:
     return np.dtype(source_dtype) in (np.dtype(np.uint8), np.dtype(np.uint16))
 
 
+def png_uses_display(
+    path: Path,
+    source_dtype: np.dtype,
+    window: tuple[float, float] | None = None,
+    exposure: float | None = None,
+) -> bool:
+    """Whether :func:`write_array` writes 2D data to ``path`` through the display mapping:
+    a .png of data a PNG does not hold as it is, or with a ``window`` or ``exposure``."""
+    keep = window is None and exposure is None and png_keeps_values(source_dtype)
+    return path.suffix.lower() == ".png" and not keep
+
+
+# bytes per texel the display mapping (to_pixels' float32 temporaries) holds; measured at
+# most 81 for 1 to 4 channels, uint8 to float32 (tests/encoder/test_input_bounds.py)
+DISPLAY_BYTES_PER_TEXEL = 96
+
+
+def write_memory(path: Path, shape: tuple[int, ...], source_dtype: np.dtype, display: bool) -> int:
+    """Bytes :func:`write_array` holds besides the decoded data ``shape`` ``(*spatial, C)``
+    float32 it writes: .npy and float images none (the data is written as it is), integer
+    images one float32 copy and the result (``4 + itemsize`` per sample), a PNG through the
+    display mapping (``display``) :data:`DISPLAY_BYTES_PER_TEXEL` per texel."""
+    samples = math.prod(shape)
+    texels = samples // max(shape[-1], 1)
+    dtype = np.dtype(source_dtype)
+    if display:
+        return texels * DISPLAY_BYTES_PER_TEXEL
+    suffix = path.suffix.lower()
+    if suffix not in (".npy", ".exr") and np.issubdtype(dtype, np.integer) and dtype.itemsize <= 2:
+        return samples * (4 + dtype.itemsize)
+    return 0
+
+
 def png_display(
     path: Path,
     manifest: Any,
@@ -101,8 +137,7 @@ def png_display(
     (:func:`png_keeps_values`), or with a ``window`` or ``exposure``, the container's
     display mapping (:func:`wavetex.encoder.display.display_for`; void samples: NaN or the
     nodata value); else ``(None, None)``: the values kept."""
-    keep = window is None and exposure is None and png_keeps_values(manifest.source_dtype)
-    if path.suffix.lower() != ".png" or keep or data.ndim != 3:
+    if not png_uses_display(path, manifest.source_dtype, window, exposure) or data.ndim != 3:
         return None, None
     _, nodata = manifest_nodata(manifest)
     valid = valid_samples(data, nodata)
@@ -129,7 +164,7 @@ def write_array(
     suffix = path.suffix.lower()
     if suffix == ".npy":
         array = data[..., 0] if data.shape[-1] == 1 else data
-        atomic_write(path, lambda tmp: np.save(tmp, array.astype(np.float32)))
+        atomic_write(path, lambda tmp: np.save(tmp, array.astype(np.float32, copy=False)))
         return
     if data.ndim != 3:
         raise InputError(f"{path}: {data.ndim - 1}D data can be decoded to .npy only")
@@ -143,11 +178,12 @@ def write_array(
         raise InputError(
             f"{path}: PNG holds 8/16-bit integers; decode {source_dtype} data to .exr, .tif or .npy"
         )
-    if suffix == ".exr":
-        pixels = data.astype(np.float32)
-    elif np.issubdtype(source_dtype, np.integer) and source_dtype.itemsize <= 2:
+    if suffix != ".exr" and np.issubdtype(source_dtype, np.integer) and source_dtype.itemsize <= 2:
         info = np.iinfo(source_dtype)
-        pixels = np.clip(np.rint(data), info.min, info.max).astype(source_dtype)
+        rounded = np.rint(data)  # one float32 copy, clipped in place (write_memory)
+        np.clip(rounded, info.min, info.max, out=rounded)
+        pixels = rounded.astype(source_dtype)
+        del rounded
     else:
-        pixels = data.astype(np.float32)
+        pixels = data.astype(np.float32, copy=False)
     atomic_write(path, lambda tmp: write_image(tmp, pixels))
