@@ -1,12 +1,15 @@
 """The render client against a server it must not trust: a tampering proxy on 127.0.0.1
-in front of a real ``wavetex serve`` rewrites plans (D10) and answers blob requests with
-bodies that are too long or inflate far beyond what was asked for (D1)."""
+in front of a real ``wavetex serve`` rewrites plans (D10), answers blob requests with
+bodies that are too long or inflate far beyond what was asked for (D1), and changes blob
+bytes, with or without a manifest forged to match them (D2: nothing unverified enters
+the cache, and the cache entry is keyed by what was verified)."""
 
 from __future__ import annotations
 
 import hashlib
 import http.server
 import json
+import struct
 import threading
 import tracemalloc
 import zlib
@@ -21,6 +24,8 @@ import pytest
 from tests.encoder.strategies import make_data
 from tests.server.conftest import Server, encode_file, start_server
 from wavetex.client.remote import RemoteContainer
+from wavetex.encoder.cli import main as wavetex_main
+from wavetex.encoder.container import HEADER, Container, manifest_sha256, page_digests
 from wavetex.encoder.encoding import EncodeOptions, encode
 from wavetex.encoder.errors import ContainerError, InputError
 from wavetex.encoder.plan import View
@@ -40,8 +45,8 @@ class Proxy(http.server.ThreadingHTTPServer):
         self.plan_edit: Any = None
         self.served = 0  # body bytes written by the tampering answers
         self.bomb = b""
-        self.children = b""
-        self.children_sha = ""
+        self.forged: dict[str, bytes] = {}  # mode "forge": blob -> bytes served instead
+        self.claim: str | None = None  # a manifest sha256 the dataset answer claims
 
     @property
     def url(self) -> str:
@@ -66,38 +71,52 @@ class Handler(http.server.BaseHTTPRequestHandler):
             plan = up.json()
             proxy.plan_edit(plan)
             body = json.dumps(plan).encode()
-        if proxy.mode == "bad-tree":
-            body = self._bad_tree(proxy, up, body)
+        etag = up.headers.get("etag")
+        if proxy.mode == "forge":
+            body, etag = self._forged(proxy, body, etag)
+        if proxy.mode == "flip" and "/blobs/" in self.path and body:
+            body = bytes([body[0] ^ 1]) + body[1:]  # one bit of every blob answer
         if proxy.mode == "endless-json" and "/blobs/" not in self.path:
             self._tampered(proxy, up.headers.get("etag", '""'), up.status_code)
             return
-        if "/blobs/" in self.path and proxy.mode not in ("pass", "bad-tree"):
+        if "/blobs/" in self.path and proxy.mode not in ("pass", "forge", "flip"):
             self._tampered(proxy, up.headers["etag"], up.status_code)
             return
         self.send_response(up.status_code)
-        for key in ("content-type", "etag", "content-range"):
+        for key in ("content-type", "content-range"):
             if key in up.headers:
-                value = up.headers[key]
-                if key == "etag" and proxy.mode == "bad-tree" and "/blobs/children" in self.path:
-                    value = f'"{proxy.children_sha}"'
-                self.send_header(key, value)
+                self.send_header(key, up.headers[key])
+        if etag is not None:
+            self.send_header("ETag", etag)
+        if proxy.claim is not None and "/blobs/" not in self.path:
+            self.send_header("X-Wavetex-Manifest-Sha256", proxy.claim)
         self.send_header("Content-Length", str(len(body)))
         self.end_headers()
         self.wfile.write(body)
 
-    def _bad_tree(self, proxy: Proxy, up: httpx.Response, body: bytes) -> bytes:
-        """Child words with shifted ranks, their sha256 in the manifest: consistent hashes,
-        a wrong tree."""
-        if "/blobs/children" in self.path:
+    def _forged(self, proxy: Proxy, body: bytes, etag: str | None) -> tuple[bytes, str | None]:
+        """The forged blobs' bytes (a prefix or a Range of them) under their own sha256,
+        and a manifest naming their sha256 and page digests: consistent hashes, other
+        data."""
+        name = self.path.split("/blobs/")[1].split("?")[0] if "/blobs/" in self.path else None
+        if name in proxy.forged:
+            forged = proxy.forged[name]
+            sha = hashlib.sha256(forged).hexdigest()
             if "Range" in self.headers:
                 a, b = self.headers["Range"].removeprefix("bytes=").split("-")
-                return proxy.children[int(a) : int(b) + 1]
-            return proxy.children[: len(body)]
-        if "/blobs/" in self.path or "/plan" in self.path:
-            return body
+                body = forged[int(a) : int(b) + 1]
+            else:
+                body = forged[: len(body)]
+            return body, f'"{sha}{(etag or chr(34))[65:]}'
+        if name is not None or "/plan" in self.path:
+            return body, etag
         raw = json.loads(body)
-        raw["manifest"]["blobs"]["children"]["sha256"] = proxy.children_sha
-        return json.dumps(raw).encode()
+        m = raw["manifest"]
+        for blob, forged in proxy.forged.items():
+            spec = m["blobs"][blob]
+            spec["sha256"] = hashlib.sha256(forged).hexdigest()
+            spec["pages"] = page_digests(forged, m["page_size"])
+        return json.dumps(raw).encode(), etag
 
     def _tampered(self, proxy: Proxy, etag: str, status: int) -> None:
         self.send_response(status)
@@ -181,8 +200,9 @@ def test_an_endless_json_answer_is_refused(proxy, upstream, tmp_path, monkeypatc
 
 
 def test_a_served_tree_with_wrong_ranks_is_refused(proxy, upstream, tmp_path):
-    """D7 for the render client: once the child words are whole (sha256 matching the
-    manifest the server sent), their structure is checked as every reader checks it."""
+    """D7 for the render client: once the child words are whole (sha256 and page digests
+    matching the manifest the server sent), their structure is checked as every reader
+    checks it."""
     base = f"{upstream[0].url}/v1/datasets/{upstream[1]}"
     manifest = httpx.get(base).json()["manifest"]
     words = np.frombuffer(
@@ -193,9 +213,8 @@ def test_a_served_tree_with_wrong_ranks_is_refused(proxy, upstream, tmp_path):
     assert n >= 2
     bad = words.copy()
     bad[1:n, 1] += 3
-    proxy.children = bad.tobytes()
-    proxy.children_sha = hashlib.sha256(proxy.children).hexdigest()
-    proxy.mode = "bad-tree"
+    proxy.forged = {"children": bad.tobytes()}
+    proxy.mode = "forge"
     c = _open(proxy, upstream, tmp_path)
     try:
         with pytest.raises(ContainerError, match="ranks") as info:
@@ -272,6 +291,209 @@ def test_a_blob_answer_past_the_expected_length_is_refused(proxy, upstream, tmp_
     if mode == "endless":
         assert proxy.served < 64 << 20  # it stopped reading (the rest never left)
     assert np.isfinite(peak)
+
+
+def _legacy(raw: bytes) -> bytes:
+    """A version 3 file of the same blobs: the manifest without page size and digests
+    (space-padded to its length), the header's version and manifest hash rewritten."""
+    size = struct.unpack_from("<Q", raw, 24)[0]
+    m = json.loads(raw[HEADER.size : HEADER.size + size])
+    m = {k: v for k, v in m.items() if k != "page_size"} | {"version": 3}
+    for spec in m["blobs"].values():
+        del spec["pages"]
+    text = json.dumps(m, separators=(",", ":")).encode()
+    text += b" " * (size - len(text))
+    out = bytearray(raw)
+    out[HEADER.size : HEADER.size + size] = text
+    struct.pack_into("<I", out, 8, 3)
+    out[32:64] = hashlib.sha256(text).digest()
+    return bytes(out)
+
+
+@pytest.fixture(scope="module")
+def legacy(upstream: tuple[Server, str], tmp_path_factory: pytest.TempPathFactory) -> str:
+    """The upstream photo as a version 3 dataset (no page digests) on the same server."""
+    server, dataset = upstream
+    with server.client() as client:
+        return encode_file(client, _legacy(_stored(upstream).path.read_bytes()), "v3.wct")
+
+
+def _stored(upstream: tuple[Server, str], dataset: str | None = None) -> Container:
+    server, photo = upstream
+    sha = httpx.get(f"{server.url}/v1/datasets/{dataset or photo}").json()["sha256"]
+    return Container.open(server.data / "containers" / sha[:2] / f"{sha}.wct")
+
+
+def _decode(url: str, cache: Path, out: Path, monkeypatch, capsys) -> tuple[int, str]:
+    """``wavetex decode URL -o OUT.npy`` with ``cache`` as the cache dir: (rc, stderr)."""
+    monkeypatch.setenv("WAVETEX_CACHE_DIR", str(cache))
+    capsys.readouterr()
+    rc = wavetex_main(["decode", url, "-o", str(out)])
+    return rc, capsys.readouterr().err
+
+
+def _recorded(cache: Path) -> list:
+    """Every range the cache's indexes record."""
+    return [r for p in cache.rglob("*.json") for r in json.loads(p.read_text())]
+
+
+def test_changed_blob_bytes_are_refused_and_never_cached(
+    proxy, upstream, tmp_path, monkeypatch, capsys
+):
+    """D2, the audit's scenario: a decode through a proxy that changes a bit of every blob
+    answer fails with one line naming the page, and records nothing; then the legitimate
+    server with the same cache dir fetches what it needs, and the result equals a
+    fresh-cache result exactly."""
+    server, dataset = upstream
+    cache = tmp_path / "cache"
+    proxy.mode = "flip"
+    rc, err = _decode(
+        f"{proxy.url}/v1/datasets/{dataset}", cache, tmp_path / "p.npy", monkeypatch, capsys
+    )
+    assert rc == 2 and err.count("\n") == 1, err
+    assert "does not match its digest" in err and "page 0" in err and proxy.url in err, err
+    assert _recorded(cache) == []
+    legit = f"{server.url}/v1/datasets/{dataset}"
+    c = RemoteContainer.open(legit, cache)
+    try:
+        c.require(c.manifest.levels)
+        assert c.stats.requests > 0 and c.stats.cached_bytes == 0
+    finally:
+        c.close()
+    rc, err = _decode(legit, cache, tmp_path / "a.npy", monkeypatch, capsys)
+    assert rc == 0, err
+    rc, err = _decode(legit, tmp_path / "fresh", tmp_path / "b.npy", monkeypatch, capsys)
+    assert rc == 0, err
+    assert np.array_equal(np.load(tmp_path / "a.npy"), np.load(tmp_path / "b.npy"))
+
+
+def test_a_region_fetch_checks_every_page(proxy, upstream, tmp_path):
+    """D2 for Range requests: a view's ranges are widened to whole pages, each checked on
+    arrival; what the legitimate server then sends equals the file's bytes."""
+    server, dataset = upstream
+    proxy.mode = "flip"
+    c = _open(proxy, upstream, tmp_path)
+    try:
+        with pytest.raises(ContainerError, match="blob .* page .* does not match") as info:
+            c.require(c.manifest.levels, REGION)
+        assert "\n" not in str(info.value)
+    finally:
+        c.close()
+    assert _recorded(tmp_path) == []
+    stored = _stored(upstream)
+    c = RemoteContainer.open(f"{server.url}/v1/datasets/{dataset}", tmp_path)
+    try:
+        c.require(c.manifest.levels, REGION)
+        assert c.stats.requests > 0
+        ps = c.manifest.page_size
+        for name, cache in c.blobs.items():
+            for a, b in cache.have():
+                assert a % ps == 0 and (b % ps == 0 or b == cache.spec.nbytes)
+                assert bytes(cache.view()[a:b]) == bytes(stored.blob_bytes(name)[a:b])
+    finally:
+        c.close()
+
+
+def test_a_forged_manifest_lands_in_another_cache_entry(
+    proxy, upstream, tmp_path, monkeypatch, capsys
+):
+    """D2: a proxy serving other bytes under a manifest forged to match them (sha256 and
+    page digests) cannot poison the entry of the legitimate blob: the cache is keyed by
+    what was verified. A pinned manifest sha256 refuses the forgery at once."""
+    server, dataset = upstream
+    stored = _stored(upstream)
+    rng = np.random.default_rng(5)
+    proxy.forged = {
+        name: rng.integers(0, 256, stored.manifest.blobs[name].nbytes, np.uint8).tobytes()
+        for name in stored.manifest.blobs
+        if name.startswith("coeffs")
+    }
+    proxy.mode = "forge"
+    cache = tmp_path / "cache"
+    rc, err = _decode(
+        f"{proxy.url}/v1/datasets/{dataset}", cache, tmp_path / "p.npy", monkeypatch, capsys
+    )
+    assert rc == 0, err  # consistent hashes: nothing tells this client the data is wrong
+    legit = f"{server.url}/v1/datasets/{dataset}"
+    c = RemoteContainer.open(legit, cache)
+    try:
+        assert c.manifest_sha256 == manifest_sha256(stored.manifest.to_json())
+        c.require(c.manifest.levels)
+        fetched = {name for name in proxy.forged if c.blobs[name].have()}
+        assert c.stats.requests >= len(proxy.forged) and fetched == set(proxy.forged)
+        pinned = c.manifest_sha256
+    finally:
+        c.close()
+    rc, err = _decode(legit, cache, tmp_path / "a.npy", monkeypatch, capsys)
+    assert rc == 0, err
+    rc, err = _decode(legit, tmp_path / "fresh", tmp_path / "b.npy", monkeypatch, capsys)
+    assert np.array_equal(np.load(tmp_path / "a.npy"), np.load(tmp_path / "b.npy"))
+    assert not np.array_equal(np.load(tmp_path / "p.npy"), np.load(tmp_path / "b.npy"))
+    with pytest.raises(ContainerError, match="the pinned manifest sha256") as info:
+        RemoteContainer.open(f"{proxy.url}/v1/datasets/{dataset}", cache, manifest_sha256=pinned)
+    assert "\n" not in str(info.value)
+
+
+def test_a_server_claim_of_the_manifest_sha256_is_checked(proxy, upstream, tmp_path):
+    """The manifest answer's claim of its sha256 (X-Wavetex-Manifest-Sha256) must be the
+    sha256 of the manifest it carries."""
+    proxy.claim = "0" * 64
+    with pytest.raises(ContainerError, match="server's manifest sha256"):
+        _open(proxy, upstream, tmp_path)
+    proxy.claim = manifest_sha256(_stored(upstream).manifest.to_json())
+    _open(proxy, upstream, tmp_path).close()
+
+
+def test_a_page_damaged_in_the_cache_is_fetched_again(upstream, tmp_path):
+    """A cached page is checked again when a process first reads it: one changed on the
+    local disk is dropped from the index and fetched again, the result the file's bytes."""
+    server, dataset = upstream
+    url = f"{server.url}/v1/datasets/{dataset}"
+    stored = _stored(upstream)
+    c = RemoteContainer.open(url, tmp_path)
+    try:
+        c.require(c.manifest.levels)
+        cache = c.blobs["coeffs0"]
+        path = cache.path
+    finally:
+        c.close()
+    raw = bytearray(path.read_bytes())
+    raw[len(raw) // 2] ^= 0x40
+    path.write_bytes(bytes(raw))
+    c = RemoteContainer.open(url, tmp_path)
+    try:
+        c.require(c.manifest.levels)
+        assert c.stats.requests == 1  # the damaged page, nothing else
+        assert c.stats.fetched_bytes <= c.manifest.page_size
+        assert bytes(c.blob_bytes("coeffs0")) == bytes(stored.blob_bytes("coeffs0"))
+    finally:
+        c.close()
+
+
+def test_a_version_3_dataset_caches_only_whole_verified_blobs(proxy, upstream, legacy, tmp_path):
+    """Without page digests (version 3) no partial bytes enter the shared cache: the blobs
+    a view needs are fetched whole and checked against their sha256 before they are kept."""
+    server, _ = upstream
+    proxy.mode = "flip"
+    c = RemoteContainer.open(f"{proxy.url}/v1/datasets/{legacy}", tmp_path)
+    try:
+        assert c.manifest.version == 3
+        with pytest.raises(ContainerError, match="does not match its sha256") as info:
+            c.require(c.manifest.levels, REGION)
+        assert "\n" not in str(info.value)
+    finally:
+        c.close()
+    assert _recorded(tmp_path) == []
+    c = RemoteContainer.open(f"{server.url}/v1/datasets/{legacy}", tmp_path)
+    try:
+        c.require(c.manifest.levels, REGION)
+        for name, cache in c.blobs.items():
+            assert cache.have() in ([], [(0, cache.spec.nbytes)]), name
+        assert c.stats.fetched_bytes == sum(
+            cache.spec.nbytes for cache in c.blobs.values() if cache.have()
+        )
+    finally:
+        c.close()
 
 
 class ListHandler(http.server.BaseHTTPRequestHandler):

@@ -1,19 +1,32 @@
 """Rendering from a wavetex server: a container whose bytes arrive as the views need them.
 
-:meth:`RemoteContainer.open` reads the dataset (``GET {url}``: its manifest) and keeps each
-blob as a sparse file in the cache directory, ``CACHE/<sha256[:2]>/<sha256>`` (the blob's
-bytes at their own offsets, holes where nothing was fetched), beside ``<sha256>.json``, the
-ranges present. Blobs are immutable and named by their sha256, which is also their ETag,
-so a cached range never goes stale and two datasets with the same blob share it. A blob
-whose every byte is present is checked against its sha256 before use; a partial one cannot
-be, and relies on each response carrying the blob's ETag.
+The client trusts no server. :meth:`RemoteContainer.open` reads the dataset (``GET {url}``:
+its manifest), checks it (:func:`~wavetex.encoder.container.parse_manifest`) and binds it
+by :attr:`RemoteContainer.manifest_sha256`, the sha256 of its canonical JSON: a server's
+claim (the ``X-Wavetex-Manifest-Sha256`` header or a ``manifest_sha256`` field) and a
+caller's pin (``manifest_sha256=``) must equal it. Each blob is kept as a sparse file in
+the cache directory, ``CACHE/<key[:2]>/<key>`` (the blob's bytes at their own offsets,
+holes where nothing was fetched), beside ``<key>.json``, the ranges present. The key is
+:func:`blob_identity`, the sha256 over what the bytes are verified by (the blob's sha256,
+size, page size and page digests), never a name the server chooses: a manifest that
+changes any digest lands in another entry, and two datasets with the same blob share one.
+
+Version 4 containers carry a digest per page (``page_size`` bytes, docs/format.md): every
+range is widened to whole pages and each page is checked against its digest on arrival,
+before it is written; a bad page is a :class:`ContainerError` naming the server, the blob
+and the page, and nothing of that fetch is recorded. A page read back from the cache is
+checked again the first time this process uses it, and one damaged on disk is dropped
+from the index and fetched again. Version 2 and 3 containers have no page digests: their
+blobs are fetched whole and checked against their sha256 before anything is kept, so no
+unverifiable byte enters the shared cache.
 
 :meth:`RemoteContainer.require` (called by :func:`wavetex.client.textures.upload`) gets the
 ranges a frame needs: without a view the level prefix (computed here from the manifest),
 with one the server's plan (``GET {url}/plan``: only the nodes under the view's region). It
 fetches what the cache lacks: a blob's whole level prefix in one ``GET ?levels=L``
-(compressed where the server offers it), anything else as ``Range`` requests, a few at a
-time. Everything not fetched reads as zeros and is never reached by the frame's samples.
+(compressed where the server offers it; the rest of its last page by Range), anything
+else as ``Range`` requests of whole pages, a few at a time. Everything not fetched reads
+as zeros and is never reached by the frame's samples.
 
 The cache directory is ``$WAVETEX_CACHE_DIR``, else ``$XDG_CACHE_HOME/wavetex``, else
 ``~/.cache/wavetex``. Needs the ``remote`` extra (httpx).
@@ -39,12 +52,15 @@ import numpy as np
 from numpy.typing import NDArray
 
 from wavetex.encoder.container import (
+    MAX_MANIFEST_BYTES,
     BlobSpec,
     Container,
     Manifest,
     check_children,
+    page_span,
     parse_manifest,
 )
+from wavetex.encoder.container import manifest_sha256 as manifest_digest
 from wavetex.encoder.errors import ContainerError, InputError
 from wavetex.encoder.plan import (
     FULL_REGION,
@@ -67,21 +83,43 @@ def cache_dir() -> Path:
     return Path(base) / "wavetex"
 
 
-class BlobCache:
-    """One blob's sparse cache file and the ranges it holds (module docstring)."""
+def blob_identity(spec: BlobSpec, page_size: int) -> str:
+    """The cache key of a blob: the sha256 over what the client verifies its bytes by
+    (sha256, size, page size and page digests; the last two empty before version 4), so
+    a manifest that names another digest for any page lands in another cache entry."""
+    text = f"wavetex blob\0{spec.sha256}\0{spec.nbytes}\0{page_size}\0{spec.pages}"
+    return hashlib.sha256(text.encode()).hexdigest()
 
-    def __init__(self, root: Path, spec: BlobSpec) -> None:
-        self.spec = spec
-        folder = root / spec.sha256[:2]
+
+class BlobCache:
+    """One blob's sparse cache file and the ranges it holds (module docstring): whole
+    pages, each checked against its digest when it arrived, and again when this process
+    first reads it from the file; before version 4 (no page digests), only the whole blob,
+    checked against its sha256."""
+
+    def __init__(self, root: Path, spec: BlobSpec, page_size: int = 0) -> None:
+        self.spec, self.page_size = spec, page_size
+        self.key = blob_identity(spec, page_size)
+        folder = root / self.key[:2]
         folder.mkdir(parents=True, exist_ok=True)
-        self.path = folder / spec.sha256
-        self.index = folder / f"{spec.sha256}.json"
-        self.lock = folder / f"{spec.sha256}.lock"
+        self.path = folder / self.key
+        self.index = folder / f"{self.key}.json"
+        self.lock = folder / f"{self.key}.lock"
         with open(self.path, "ab") as f:
             if os.fstat(f.fileno()).st_size != spec.nbytes:
                 f.truncate(spec.nbytes)
         self._map: mmap.mmap | None = None
         self.verified = False
+        self.good: set[int] = set()  # pages checked by this process (version 4)
+
+    @property
+    def paged(self) -> bool:
+        """Whether the blob has page digests (version 4): partial bytes are verifiable."""
+        return self.page_size > 0
+
+    def pages(self, start: int, end: int) -> range:
+        """The pages that hold bytes ``[start, end)``."""
+        return range(start // self.page_size, -(-end // self.page_size))
 
     def have(self) -> Ranges:
         try:
@@ -90,6 +128,55 @@ class BlobCache:
         except (OSError, ValueError, TypeError):
             return []
         return merge_ranges([(max(a, 0), min(b, self.spec.nbytes)) for a, b in ranges])
+
+    def usable(self, need: Ranges) -> Ranges:
+        """The ranges held, after checking the pages of ``need`` this process has not
+        checked yet against their digests (a blob without page digests: its sha256, once
+        it is whole). Bytes that fail (damaged on this disk) are dropped from the index, so
+        they are fetched again."""
+        have = self.have()
+        if not have:
+            return have
+        if not self.paged:
+            if have != [(0, self.spec.nbytes)]:  # never recorded by this build: fetch again
+                return []
+            if not self.verified:
+                digest = hashlib.sha256()
+                for _lo, data in self._read(0, self.spec.nbytes):
+                    digest.update(data)
+                if digest.hexdigest() != self.spec.sha256:
+                    self.forget()
+                    return []
+                self.verified = True
+            return have
+        ps = self.page_size
+        bad: Ranges = []
+        for s, e in merge_ranges([(a, b) for a, b in _intersect(need, have)]):
+            for lo, data in self._read(s - s % ps, min(-(-e // ps) * ps, self.spec.nbytes)):
+                for i, page in enumerate(self.pages(lo, lo + len(data))):
+                    if page in self.good:
+                        continue
+                    chunk = data[i * ps : (i + 1) * ps]
+                    if self.spec.check_pages(page, chunk, ps) is None:
+                        self.good.add(page)
+                    else:
+                        bad.append((page * ps, min((page + 1) * ps, self.spec.nbytes)))
+        if bad:
+            with self.locked():
+                kept = subtract_ranges(self.have(), merge_ranges(bad))
+                self._write_index(kept)
+            return kept
+        return have
+
+    def _read(self, start: int, end: int) -> Iterator[tuple[int, bytes]]:
+        """The cache file's bytes ``[start, end)`` in page-aligned chunks of about 4 MiB."""
+        step = max(self.page_size, 1) * max(1, (4 << 20) // max(self.page_size, 1))
+        fd = os.open(self.path, os.O_RDONLY)
+        try:
+            for lo in range(start, end, step):
+                yield lo, os.pread(fd, min(step, end - lo), lo)
+        finally:
+            os.close(fd)
 
     @contextmanager
     def locked(self) -> Iterator[None]:
@@ -109,8 +196,10 @@ class BlobCache:
             os.close(fd)
 
     def record(self, added: Ranges) -> None:
-        """Add ``added`` to the index (after their bytes were written), atomically."""
-        ranges = merge_ranges(self.have() + added)
+        """Add ``added`` to the index (after their bytes were written and verified)."""
+        self._write_index(merge_ranges(self.have() + added))
+
+    def _write_index(self, ranges: Ranges) -> None:
         tmp = self.index.with_suffix(f".{os.getpid()}.tmp")
         tmp.write_text(json.dumps(ranges))
         os.replace(tmp, self.index)
@@ -134,6 +223,35 @@ class BlobCache:
 
     def forget(self) -> None:
         self.index.unlink(missing_ok=True)
+        self.good.clear()
+
+
+def _intersect(a: Ranges, b: Ranges) -> Ranges:
+    """The bytes in both ``a`` and ``b`` (each ascending and disjoint)."""
+    out: Ranges = []
+    i = j = 0
+    while i < len(a) and j < len(b):
+        lo, hi = max(a[i][0], b[j][0]), min(a[i][1], b[j][1])
+        if lo < hi:
+            out.append((lo, hi))
+        if a[i][1] < b[j][1]:
+            i += 1
+        else:
+            j += 1
+    return out
+
+
+@dataclass(frozen=True)
+class Fetch:
+    """One verification unit of blob ``name``: bytes ``[start, end)`` (whole pages, or
+    the whole blob before version 4), fetched as a level prefix (``levels``, the prefix
+    ``prefix`` bytes long, and the rest of its last page by Range) or one Range request."""
+
+    name: str
+    start: int
+    end: int
+    levels: int | None = None
+    prefix: int = 0
 
 
 @dataclass
@@ -152,18 +270,46 @@ class RemoteContainer(Container):
     """A container served by ``wavetex serve`` at ``url`` (``.../v1/datasets/ID``); a
     :class:`~wavetex.encoder.container.BlobSource` whose bytes arrive in ``require``."""
 
-    def __init__(self, url: str, raw: dict[str, Any], http: Any, cache: Path) -> None:
+    def __init__(
+        self,
+        url: str,
+        raw: dict[str, Any],
+        http: Any,
+        cache: Path,
+        manifest_sha256: str | None = None,
+        claimed: str | None = None,
+    ) -> None:
+        if not isinstance(raw.get("manifest"), dict):
+            raise InputError(f"{url}: not a wavetex dataset")
+        try:
+            digest = manifest_digest(raw["manifest"])
+        except ValueError:  # a NaN or infinity: parse_manifest names where
+            digest = ""
         manifest = parse_manifest(raw["manifest"], url)
+        for what, expected in (("the pinned", manifest_sha256), ("the server's", claimed)):
+            if expected is not None and expected.strip().strip('"').lower() != digest:
+                raise ContainerError(
+                    f"{url}: the manifest's sha256 is {digest}, not {expected[:70]!r}"
+                    f" ({what} manifest sha256)"
+                )
         super().__init__(manifest, b"", url)
+        self.manifest_sha256 = digest  # what the manifest is bound by (module docstring)
         self.url, self.http = url.rstrip("/"), http
         self.file_bytes = int(raw.get("file_bytes", 0))
-        self.blobs = {name: BlobCache(cache, spec) for name, spec in manifest.blobs.items()}
+        self.blobs = {
+            name: BlobCache(cache, spec, manifest.page_size)
+            for name, spec in manifest.blobs.items()
+        }
         self.stats = FetchStats()
         self._lock = threading.Lock()
         self._tree_checked = False
 
     @classmethod
-    def open(cls, url: str, cache: Path | None = None) -> RemoteContainer:  # type: ignore[override]
+    def open(  # type: ignore[override]
+        cls, url: str, cache: Path | None = None, manifest_sha256: str | None = None
+    ) -> RemoteContainer:
+        """Read the dataset at ``url``; ``manifest_sha256`` (hex, optional) pins its
+        manifest (:func:`~wavetex.encoder.container.manifest_sha256` of the file's)."""
         try:
             import httpx
         except ImportError:
@@ -172,10 +318,14 @@ class RemoteContainer(Container):
             ) from None
         http = httpx.Client(timeout=TIMEOUT, follow_redirects=True)
         try:
-            raw = _json(http, url)
+            raw, headers = _json_answer(http, url)
             if "manifest" not in raw:
                 raise InputError(f"{url}: not a wavetex dataset")
-            return cls(url, raw, http, cache or cache_dir())
+            claimed = headers.get(MANIFEST_HEADER) or raw.get("manifest_sha256")
+            claim = claimed if isinstance(claimed, str) else None
+            if claimed is not None and claim is None:
+                raise InputError(f"{url}: malformed manifest_sha256 {str(claimed)[:40]}")
+            return cls(url, raw, http, cache or cache_dir(), manifest_sha256, claim)
         except BaseException:
             http.close()  # nothing else holds it: a failed open leaks no connection
             raise
@@ -209,27 +359,34 @@ class RemoteContainer(Container):
             need = plan_ranges(m, level, plan, f"{self.url}/plan")
             self.stats.plans.append({k: v for k, v in plan.items() if k != "blobs"})
             whole = set()
-        jobs: list[tuple[str, int, int, int | None]] = []
+        jobs: list[Fetch] = []
         for name, ranges in need.items():
             cache = self.blobs[name]
-            have = cache.have()
+            have = cache.usable(ranges)
             missing = subtract_ranges(ranges, have)
             self.stats.cached_bytes += sum(e - s for s, e in ranges) - sum(
                 e - s for s, e in missing
             )
-            if missing and name in whole and not have:  # a whole prefix: one compressible GET
-                jobs.append((name, 0, ranges[0][1], level))
+            n = cache.spec.nbytes
+            if not missing:
+                continue
+            if not cache.paged:  # no page digests: the whole blob, checked by its sha256
+                jobs.append(Fetch(name, 0, n))
+            elif name in whole and not have:  # a whole prefix: one compressible GET
+                end = page_span(0, ranges[0][1], cache.page_size, n)[1]
+                jobs.append(Fetch(name, 0, end, level, ranges[0][1]))
             else:
-                jobs.extend((name, s, e, None) for s, e in missing)
+                spans = merge_ranges([page_span(s, e, cache.page_size, n) for s, e in missing])
+                jobs.extend(Fetch(name, s, e) for s, e in spans)
         if not jobs:
             self._check_tree()
             return
         with ThreadPoolExecutor(FETCH_WORKERS) as pool:
-            list(pool.map(lambda job: self._fetch(*job), jobs))
-        for name in {name for name, *_ in jobs}:
+            list(pool.map(self._fetch, jobs))  # each verified before it is written
+        for name in {job.name for job in jobs}:  # recorded only when every fetch passed
             cache = self.blobs[name]
             with cache.locked():
-                cache.record([(s, e) for n, s, e, _ in jobs if n == name])
+                cache.record([(job.start, job.end) for job in jobs if job.name == name])
         for name, ranges in need.items():  # a frame is never drawn with data missing
             if subtract_ranges(ranges, self.blobs[name].have()):
                 raise InputError(f"{self.url}: blob {name} lacks bytes the frame needs")
@@ -244,16 +401,61 @@ class RemoteContainer(Container):
             check_children(self.manifest, words, self.url)
             self._tree_checked = True
 
-    def _fetch(self, name: str, start: int, end: int, level: int | None) -> None:
-        """Fetch ``[start, end)`` of blob ``name`` into its cache file (a whole level
-        prefix when ``level`` is given, else one Range request)."""
-        spec = self.manifest.blobs[name]
+    def _fetch(self, job: Fetch) -> None:
+        """Fetch ``job``'s bytes, check them (each page against its digest; a blob without
+        page digests against its sha256) and write them into the cache file; a bad page
+        raises :class:`ContainerError` and nothing of it is written."""
+        name, start, end = job.name, job.start, job.end
+        cache = self.blobs[name]
+        spec = cache.spec
         url = f"{self.url}/blobs/{name}"
+        if job.levels is not None:
+            data, wire = self._get(url, spec, 0, job.prefix, job.levels)
+            if job.prefix < end:  # the rest of the prefix's last page
+                tail, more = self._get(url, spec, job.prefix, end, None)
+                data, wire = data + tail, wire + more
+        else:
+            data, wire = self._get(url, spec, start, end, None, whole=not cache.paged)
+        if cache.paged:
+            bad = spec.check_pages(start // cache.page_size, data, cache.page_size)
+            if bad is not None:
+                lo = bad * cache.page_size
+                hi = min(lo + cache.page_size, spec.nbytes)
+                raise ContainerError(
+                    f"{self.url}: blob {name} page {bad} (bytes {lo}-{hi - 1}) does not match"
+                    " its digest in the manifest; nothing of it was cached"
+                )
+        elif hashlib.sha256(data).hexdigest() != spec.sha256:
+            raise ContainerError(
+                f"{self.url}: blob {name} does not match its sha256; nothing of it was cached"
+            )
+        cache.write(start, data)
+        with self._lock:
+            if cache.paged:
+                cache.good.update(cache.pages(start, end))
+            else:
+                cache.verified = True
+            self.stats.requests += 1 + (job.levels is not None and job.prefix < end)
+            self.stats.fetched_bytes += len(data)
+            self.stats.wire_bytes += wire
+
+    def _get(
+        self,
+        url: str,
+        spec: BlobSpec,
+        start: int,
+        end: int,
+        level: int | None,
+        whole: bool = False,
+    ) -> tuple[bytes, int]:
+        """Bytes ``[start, end)`` of a blob: its level prefix (``level``), the whole blob
+        (``whole``) or one Range request; each read under a cap (:func:`_read_capped`)."""
         import httpx
 
-        if level is not None:
-            request = self.http.build_request(  # gzip only: inflated under a cap here
-                "GET", url, params={"levels": level}, headers={"Accept-Encoding": "gzip"}
+        if level is not None or whole:  # gzip only: inflated under a cap here
+            params = {"levels": level} if level is not None else None
+            request = self.http.build_request(
+                "GET", url, params=params, headers={"Accept-Encoding": "gzip"}
             )
             status = 200
         else:
@@ -264,18 +466,13 @@ class RemoteContainer(Container):
         try:
             response = self.http.send(request, stream=True)
             try:
-                data, wire = _read_capped(response, url, status, spec.sha256, end - start)
+                return _read_capped(response, url, status, spec.sha256, end - start)
             finally:
                 response.close()
         except httpx.TransportError as exc:
             raise InputError(f"{url}: cannot reach the server ({exc})") from None
         except httpx.DecodingError as exc:
             raise InputError(f"{url}: the answer does not decompress ({exc})") from None
-        self.blobs[name].write(start, data)
-        with self._lock:
-            self.stats.requests += 1
-            self.stats.fetched_bytes += len(data)
-            self.stats.wire_bytes += wire
 
 
 def _read_capped(
@@ -386,11 +583,19 @@ def _message(response: Any) -> str:
         return response.reason_phrase or ""
 
 
-MAX_JSON_BYTES = 64 << 20  # a dataset's or plan's answer (manifests may carry extras)
+MAX_JSON_BYTES = MAX_MANIFEST_BYTES + (4 << 20)  # a dataset's (its manifest) or plan's answer
+MANIFEST_HEADER = "x-wavetex-manifest-sha256"  # a server's claim, checked where present
 
 
 def _json(http: Any, url: str, params: dict[str, Any] | None = None) -> dict[str, Any]:
     """A JSON object from ``url``, read streaming, uncompressed, at most MAX_JSON_BYTES."""
+    return _json_answer(http, url, params)[0]
+
+
+def _json_answer(
+    http: Any, url: str, params: dict[str, Any] | None = None
+) -> tuple[dict[str, Any], dict[str, str]]:
+    """As :func:`_json`, with the answer's headers (lower-case names)."""
     import httpx
 
     try:
@@ -404,6 +609,7 @@ def _json(http: Any, url: str, params: dict[str, Any] | None = None) -> dict[str
                 raise InputError(f"{url}: HTTP {r.status_code} {message}")
             if r.headers.get("content-encoding", "identity").strip().lower() != "identity":
                 raise InputError(f"{url}: unasked-for content encoding")
+            headers = {k.lower(): v for k, v in r.headers.items()}
             body = bytearray()
             for chunk in r.iter_raw():
                 body += chunk
@@ -417,4 +623,4 @@ def _json(http: Any, url: str, params: dict[str, Any] | None = None) -> dict[str
         raise InputError(f"{url}: the answer is not JSON") from None
     if not isinstance(out, dict):
         raise InputError(f"{url}: unexpected answer")
-    return out
+    return out, headers
