@@ -1,19 +1,25 @@
-"""Limits of a real server on the work one request may cause: plans (audit D8)."""
+"""Limits of a real server on the work and the resources requests may take: plans (audit
+D8), stalled connections (slowloris), the disk budget of uploads, multipart streamed
+straight into the upload folder."""
 
 from __future__ import annotations
 
+import contextlib
+import hashlib
+import json
+import os
 import selectors
 import socket
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import httpx
 import numpy as np
 import pytest
 
-from tests.server.conftest import Server, encode_file, npy_bytes, start_server
+from tests.server.conftest import Server, encode_file, follow_job, npy_bytes, start_server
 from wavetex.encoder.container import Container
 from wavetex.encoder.plan import level_prefix
 
@@ -186,4 +192,147 @@ def test_stalled_headers_and_bodies_are_closed_in_time(tmp_path: Path):
     finally:
         for s in socks:
             s.close()
+        server.stop()
+
+
+DISK_BUDGET = 1_000_000  # WAVETEX_MAX_UPLOAD_DISK_BYTES of the budget test's server
+SEEN_TIMEOUT = 30.0  # seconds to wait for the server to show it received an upload's start
+
+
+def _wait_for(seen: Callable[[], bool], what: str) -> None:
+    """Poll ``seen`` (a state on disk or in /proc) until it holds, for a bounded time."""
+    deadline = time.monotonic() + SEEN_TIMEOUT
+    while not seen():
+        assert time.monotonic() < deadline, f"the server did not show {what}"
+        time.sleep(0.01)
+
+
+def _http_answer(sock: socket.socket) -> tuple[int, bytes]:
+    """The status and body of one HTTP/1.1 answer read from ``sock`` (Content-Length)."""
+    data = b""
+    while b"\r\n\r\n" not in data:
+        chunk = sock.recv(65536)
+        assert chunk, f"connection closed mid-answer: {data[:200]!r}"
+        data += chunk
+    head, _, body = data.partition(b"\r\n\r\n")
+    lines = head.decode("latin-1").split("\r\n")
+    fields = dict(line.lower().split(": ", 1) for line in lines[1:])
+    while len(body) < int(fields["content-length"]):
+        chunk = sock.recv(65536)
+        assert chunk, "connection closed mid-answer"
+        body += chunk
+    return int(lines[0].split()[1]), body
+
+
+def test_uploads_beyond_the_disk_budget_are_refused_before_they_are_stored(tmp_path: Path):
+    server = start_server(
+        tmp_path / "data",
+        max_upload_bytes="10000000",
+        max_upload_disk_bytes=str(DISK_BUDGET),
+        access_log="false",
+    )
+    uploads = server.data / "uploads"
+    body = npy_bytes(np.zeros((375, 400), np.float32))  # 600128 bytes: two pass the budget
+    try:
+        with server.client() as c:
+            big = c.post("/v1/datasets", params={"filename": "a.npy"}, content=body * 2)
+            assert big.status_code == 413, big.text
+            assert "WAVETEX_MAX_UPLOAD_DISK_BYTES" in big.json()["error"]["message"]
+            assert not any(uploads.iterdir())
+
+            def chunked() -> Iterator[bytes]:  # no Content-Length: counted as it arrives
+                for _ in range(4):
+                    yield body[:400_000]
+
+            r = c.post("/v1/datasets", params={"filename": "a.npy"}, content=chunked())
+            assert r.status_code == 413 and "WAVETEX_MAX_UPLOAD_DISK_BYTES" in r.text
+            assert not any(uploads.iterdir())
+
+            # a slow upload holds its declared bytes: a second one does not fit meanwhile
+            with socket.create_connection(("127.0.0.1", server.port)) as slow:
+                slow.sendall(
+                    f"POST /v1/datasets?filename=a.npy HTTP/1.1\r\nHost: 127.0.0.1:{server.port}"
+                    f"\r\nContent-Length: {len(body)}\r\n\r\n".encode()
+                    + body[:1000]
+                )
+                _wait_for(lambda: any(uploads.iterdir()), "the slow upload's folder")
+                second = c.post("/v1/datasets", params={"filename": "b.npy"}, content=body)
+                assert second.status_code == 413, second.text
+                slow.sendall(body[1000:])
+                status, answer = _http_answer(slow)
+                assert status == 202, answer[:200]
+                job_id = json.loads(answer)["id"]
+            follow_job(c, job_id)  # its upload folder and budget are given back at the end
+            assert (
+                c.post("/v1/datasets", params={"filename": "b.npy"}, content=body).status_code
+                == 202
+            )
+    finally:
+        server.stop()
+
+
+def _files_under(pid: int, folder: Path) -> list[str]:
+    """The files process ``pid`` has open under ``folder`` (also unnamed, O_TMPFILE, ones)."""
+    out = []
+    fds = Path(f"/proc/{pid}/fd")
+    for fd in fds.iterdir():
+        with contextlib.suppress(OSError):
+            target = os.readlink(fd)
+            if target.startswith(str(folder)):
+                out.append(target)
+    return out
+
+
+@pytest.mark.skipif(not Path("/proc/self/fd").is_dir(), reason="needs /proc")
+def test_multipart_uploads_stream_into_the_upload_folder(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+):
+    tmpdir = tmp_path / "tmp"
+    tmpdir.mkdir()
+    monkeypatch.setenv("TMPDIR", str(tmpdir))
+    server = start_server(tmp_path / "data", max_upload_bytes=str(64 << 20), access_log="false")
+    try:
+        with server.client() as c:
+            dataset = encode_file(c, npy_bytes(_image(1024)), "noise.npy", lossless="true")
+            sha = c.get(f"/v1/datasets/{dataset}").json()["sha256"]
+        wct = (server.data / "containers" / sha[:2] / f"{sha}.wct").read_bytes()
+        assert len(wct) > 3 << 20  # past Starlette's 1 MB spool
+        assert server.process is not None
+        pid, uploads = server.process.pid, server.data / "uploads"
+        boundary = "wavetex-test-boundary"
+        head = (
+            f'--{boundary}\r\nContent-Disposition: form-data; name="note"\r\n\r\nhello\r\n'
+            f'--{boundary}\r\nContent-Disposition: form-data; name="file";'
+            f' filename="copy.wct"\r\nContent-Type: application/octet-stream\r\n\r\n'
+        ).encode()
+        half = len(wct) // 2
+
+        def body() -> Iterator[bytes]:
+            yield head
+            for lo in range(0, half, 1 << 16):
+                yield wct[lo : min(lo + (1 << 16), half)]
+
+            def received() -> bool:
+                files = list(uploads.glob("*/copy.wct"))
+                return bool(files) and files[0].stat().st_size >= half - (1 << 17)
+
+            _wait_for(received, "the first half of the file in the upload folder")
+            assert _files_under(pid, tmpdir) == []  # nothing spooled to the temp dir
+            yield wct[half:]
+            yield f"\r\n--{boundary}--\r\n".encode()
+
+        with server.client() as c:
+            r = c.post(
+                "/v1/datasets",
+                content=body(),
+                headers={"Content-Type": f"multipart/form-data; boundary={boundary}"},
+            )
+            assert r.status_code == 202, r.text
+            job, _ = follow_job(c, r.json()["id"])
+            assert job["state"] == "done", job
+            assert job["filename"] == "copy.wct"
+            info = c.get(f"/v1/datasets/{job['dataset_id']}").json()
+            assert info["sha256"] == hashlib.sha256(wct).hexdigest()  # the bytes, unchanged
+        assert _files_under(pid, tmpdir) == []
+    finally:
         server.stop()

@@ -20,6 +20,7 @@ from typing import Any
 from wavetex.server.catalog import INTERRUPTED, Catalog
 from wavetex.server.settings import Settings
 from wavetex.server.storage import Store
+from wavetex.server.uploads import DiskBudget, Upload
 
 _CONTEXT = multiprocessing.get_context("forkserver")
 _CONTEXT.set_forkserver_preload(["wavetex.server.worker"])
@@ -64,6 +65,7 @@ class JobRunner:
         self._tasks: set[asyncio.Task[None]] = set()
         self._processes: dict[str, BaseProcess] = {}
         self._reserved = 0  # jobs reserved by reserve(): being uploaded, queued or running
+        self.disk = DiskBudget(settings.max_upload_disk_bytes)  # their upload folders
 
     def reserve(self) -> bool:
         """Take one of the ``max_queued_jobs`` places for a job about to be uploaded, or
@@ -95,12 +97,19 @@ class JobRunner:
 
         await asyncio.to_thread(forkserver.ensure_running)
 
-    def submit(self, job_id: str, upload: Path, filename: str) -> None:
-        """Queue a job in the place :meth:`reserve` took for it (released when it ends)."""
+    def new_upload(self) -> Upload:
+        """An upload that takes its bytes from :attr:`disk` (given back by
+        :meth:`submit`'s job when it ends, or by the caller's ``release`` on failure)."""
+        return Upload(self.disk)
+
+    def submit(self, job_id: str, upload: Path, filename: str, held: Upload) -> None:
+        """Queue a job in the place :meth:`reserve` took for it, with its upload (the
+        place and the upload's disk budget ``held`` are released when it ends)."""
         task = asyncio.get_running_loop().create_task(self._run(job_id, upload, filename))
         self._tasks.add(task)
         task.add_done_callback(self._tasks.discard)
         task.add_done_callback(lambda _: self.release())
+        task.add_done_callback(lambda _: held.release())
 
     async def _run(self, job_id: str, upload: Path, filename: str) -> None:
         assert self._slots is not None, "JobRunner.start() was not awaited"

@@ -253,14 +253,18 @@ def add_dataset_routes(router: APIRouter, deps: Dependencies, settings: Settings
             )
         job_id = new_id()
         folder = runner.upload_dir(job_id)
+        held = runner.new_upload()
         try:
-            upload = await receive_upload(request, folder, filename, settings.max_upload_bytes)
+            upload = await receive_upload(
+                request, folder, filename, settings.max_upload_bytes, held
+            )
             job = await asyncio.to_thread(catalog.create_job, job_id, upload.name, params.to_json())
         except BaseException:
             runner.release()
             runner.discard_upload(folder)
+            held.release()
             raise
-        runner.submit(job_id, upload, upload.name)
+        runner.submit(job_id, upload, upload.name, held)
         return JSONResponse(job_json(job), 202, headers={"Location": f"/v1/jobs/{job_id}"})
 
     @router.get("/datasets", responses=error_responses())

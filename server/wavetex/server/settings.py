@@ -2,23 +2,24 @@
 
 Variables::
 
-    WAVETEX_DATA_DIR             containers, SQLite catalog, uploads (default ./wavetex-data)
-    WAVETEX_HOST / WAVETEX_PORT  where ``wavetex serve`` binds (127.0.0.1:8000)
-    WAVETEX_TOKEN                bearer token for writes; unset: writes only on loopback
-    WAVETEX_MAX_UPLOAD_BYTES     largest accepted upload body (413 beyond)
-    WAVETEX_MAX_CONCURRENT_JOBS  encoder processes running at once
-    WAVETEX_MAX_QUEUED_JOBS      jobs queued or running at once (an upload beyond: 422)
-    WAVETEX_MAX_AXIS             largest accepted size of one spatial axis
-    WAVETEX_MAX_SAMPLES          largest accepted texel count (product of the shape)
-    WAVETEX_JOB_MEMORY_BYTES     address-space limit of each encoder process (none)
-    WAVETEX_MAX_PLANS            plans computed at once (a plan beyond: 503, Retry-After)
-    WAVETEX_MAX_PLAN_NODES       nodes a region plan may walk (beyond: the level prefix)
-    WAVETEX_HEADER_TIMEOUT_S     seconds a request's headers may take (then 408, closed; 10)
-    WAVETEX_BODY_TIMEOUT_S       seconds between two chunks of a request body (then 408; 30)
-    WAVETEX_KEEP_ALIVE_S         seconds an idle keep-alive connection stays open (5)
-    WAVETEX_MAX_CONNECTIONS      connections and requests at once (uvicorn: 503 beyond; 1000)
-    WAVETEX_THREADS              threads for the blocking work of requests (Python's default)
-    WAVETEX_ACCESS_LOG           log every request (true)
+    WAVETEX_DATA_DIR               containers, SQLite catalog, uploads (default ./wavetex-data)
+    WAVETEX_HOST / WAVETEX_PORT    where ``wavetex serve`` binds (127.0.0.1:8000)
+    WAVETEX_TOKEN                  bearer token for writes; unset: writes only on loopback
+    WAVETEX_MAX_UPLOAD_BYTES       largest accepted upload body (413 beyond)
+    WAVETEX_MAX_UPLOAD_DISK_BYTES  disk bytes of uploads in progress and queued (413 beyond)
+    WAVETEX_MAX_CONCURRENT_JOBS    encoder processes running at once
+    WAVETEX_MAX_QUEUED_JOBS        jobs queued or running at once (an upload beyond: 422)
+    WAVETEX_MAX_AXIS               largest accepted size of one spatial axis
+    WAVETEX_MAX_SAMPLES            largest accepted texel count (product of the shape)
+    WAVETEX_JOB_MEMORY_BYTES       address-space limit of each encoder process (none)
+    WAVETEX_MAX_PLANS              plans computed at once (a plan beyond: 503, Retry-After)
+    WAVETEX_MAX_PLAN_NODES         nodes a region plan may walk (beyond: the level prefix)
+    WAVETEX_HEADER_TIMEOUT_S       seconds a request's headers may take (then 408, closed; 10)
+    WAVETEX_BODY_TIMEOUT_S         seconds between two chunks of a request body (then 408; 30)
+    WAVETEX_KEEP_ALIVE_S           seconds an idle keep-alive connection stays open (5)
+    WAVETEX_MAX_CONNECTIONS        connections and requests at once (uvicorn: 503 beyond; 1000)
+    WAVETEX_THREADS                threads for blocking work of requests (Python's default)
+    WAVETEX_ACCESS_LOG             log every request (true)
 """
 
 from __future__ import annotations
@@ -39,6 +40,7 @@ class Settings(BaseSettings):
     port: Annotated[int, Field(ge=0, le=65535)] = 8000
     token: SecretStr | None = None
     max_upload_bytes: Annotated[int, Field(ge=1)] = 1 << 30
+    max_upload_disk_bytes: Annotated[int, Field(ge=1)] = 8 << 30
     max_concurrent_jobs: Annotated[int, Field(ge=1, le=64)] = 2
     max_queued_jobs: Annotated[int, Field(ge=1)] = 64
     max_axis: Annotated[int, Field(ge=1)] = 1 << 16
