@@ -60,7 +60,8 @@ def _toml_list(values: list[str]) -> str:
 
 def config_text(datasets: list[str], doomed: list[str], jobs: list[str], blobs: list[str]) -> str:
     """The schemathesis.toml of the run: dictionaries of real ids, bound to the path
-    parameters with probability 0.5; DELETE draws from datasets no other operation uses."""
+    parameters with probability 0.5; DELETE draws from datasets no other operation uses;
+    an upload too large for this server's settings may be refused."""
     return f"""
 [dictionaries.datasets]
 values = {_toml_list(datasets)}
@@ -79,6 +80,12 @@ values = {_toml_list(blobs)}
 [[operations]]
 include-method = "DELETE"
 parameters = {{ "path.dataset_id" = {{ dictionary = "doomed", probability = 0.5 }} }}
+
+# An upload may be refused as too large for this server (413): its byte and shape limits
+# are settings (WAVETEX_MAX_UPLOAD_BYTES, _MAX_AXIS, _MAX_SAMPLES), not the schema's.
+[[operations]]
+include-name = "POST /v1/datasets"
+checks.positive_data_acceptance.expected-statuses = ["2xx", "401", "403", "413"]
 """
 
 
@@ -161,8 +168,7 @@ def _section(output: str, operation: str) -> str:
     return ""
 
 
-# Queries of a few encode options, near the edges of their rules. ``dtype`` only from valid
-# names: which strings numpy takes is the one rule the schema does not state.
+# Queries of a few encode options, near the edges of their rules.
 NUMBERS = st.sampled_from([-1.0, 0.0, 0.5, 6.0, 30.0])
 QUERY_VALUES: dict[str, st.SearchStrategy[Any]] = {
     "threshold": NUMBERS,
@@ -171,7 +177,7 @@ QUERY_VALUES: dict[str, st.SearchStrategy[Any]] = {
     "lossless": st.booleans(),
     "max_width": st.sampled_from([0, 1, 3, 1000, 1024, 65536, 65537]),
     "shape": st.sampled_from(["4,4", "4x5x2", "0,4", "4,", "4;4", "99999,2", "1,2,3,4,5,6"]),
-    "dtype": st.sampled_from(["uint8", "float32", ">i2"]),
+    "dtype": st.sampled_from(["uint8", "float32", ">i2", "@", "complex64"]),
     "quant": st.sampled_from(["auto", "u8", "u4"]),
     "base_levels": st.sampled_from(["auto", "3", "many", "-1"]),
 }
@@ -202,3 +208,22 @@ def test_the_schema_checker_can_fail():
     for refused in ({"lossless": True, "target_ratio": 4.0}, {"shape": "4,4"}, {"max_width": 3}):
         assert not validator.is_valid(refused) and not server_accepts(refused), refused
     assert validator.is_valid({"lossless": True}) and server_accepts({"lossless": True})
+
+
+def test_the_dtype_rule_is_the_readers_set():
+    """A raw dtype the schema allows is one the readers take (in native byte order), and
+    each they take has a name and a code the schema allows."""
+    import re
+
+    from wavetex.encoder.readers import ALLOWED_DTYPES
+    from wavetex.server.options import DTYPE_PATTERN
+
+    codes = [a + str(b) for a in "uifcbUS" for b in (1, 2, 4, 8, 16)]
+    names = [n + str(b) for n in ("int", "uint", "float", "complex") for b in (8, 16, 32, 64)]
+    candidates = [order + c for order in ("", "<", ">", "=", "|") for c in codes] + names
+    allowed = [c for c in candidates if re.fullmatch(DTYPE_PATTERN, c)]
+    for text in allowed:
+        assert np.dtype(text).newbyteorder("=") in ALLOWED_DTYPES, text
+    for dtype in ALLOWED_DTYPES:
+        spelled = {np.dtype(c).newbyteorder("=") for c in allowed if c[0] not in "<>=|"}
+        assert dtype in spelled and dtype.name in allowed, dtype

@@ -33,7 +33,7 @@ from wavetex.encoder.options import (
     check_exclusive,
 )
 from wavetex.encoder.vocabulary import DEFAULT_MAX_WIDTH, KINDS, Quant
-from wavetex.server.errors import ParameterError
+from wavetex.server.errors import ParameterError, PayloadTooLarge
 
 if TYPE_CHECKING:
     from wavetex.encoder.encoding import EncodeOptions
@@ -112,6 +112,9 @@ class _QueryBase(BaseModel):
 # What the table does not state of an option, as pydantic Field keywords (so both the
 # schema and the query's validation state it): the rules EncodeRequest.check enforces too
 SHAPE_PATTERN = r"^[1-9][0-9]{0,4}([,xX][1-9][0-9]{0,4}){0,4}$"  # positive axes, at most 5
+# the raw dtypes the readers take (wavetex.encoder.readers.ALLOWED_DTYPES, a test holds the
+# two equal), by name or by code with a byte order
+DTYPE_PATTERN = r"^([<>=|]?([ui][124]|f[48])|u?int(8|16|32)|float(32|64))$"
 POSITIVE = {"gt": 0, "allow_inf_nan": False}
 SCHEMA_RULES: dict[str, dict[str, Any]] = {
     "threshold": {"ge": 0, "allow_inf_nan": False},
@@ -122,6 +125,7 @@ SCHEMA_RULES: dict[str, dict[str, Any]] = {
         "json_schema_extra": {"enum": [1 << i for i in range(MAX_TEXTURE_WIDTH.bit_length())]}
     },
     "shape": {"pattern": SHAPE_PATTERN},
+    "dtype": {"pattern": DTYPE_PATTERN},
 }
 TOGETHER = ("shape", "dtype")  # raw input needs both
 
@@ -226,13 +230,15 @@ def encode_request(query: Annotated[EncodeQuery, Query()]) -> EncodeRequest:  # 
 
 
 def check_limits(shape: tuple[int, ...], max_axis: int, max_samples: int) -> None:
-    """Refuse a spatial ``shape`` beyond the server's limits (``WAVETEX_MAX_*``)."""
+    """Refuse a spatial ``shape`` beyond the server's limits (``WAVETEX_MAX_*``): too large
+    for this server (:class:`PayloadTooLarge`, 413, as a body beyond its byte limit), not a
+    bad option; an empty axis is one (:class:`InputError`)."""
     if not shape or any(s < 1 for s in shape):
         raise InputError(f"shape {shape} has an empty axis")
     if max(shape) > max_axis:
-        raise InputError(f"shape {shape}: an axis exceeds this server's limit of {max_axis}")
+        raise PayloadTooLarge(f"shape {shape}: an axis exceeds this server's limit of {max_axis}")
     samples = 1
     for s in shape:
         samples *= s
     if samples > max_samples:
-        raise InputError(f"shape {shape}: {samples} texels exceed this server's {max_samples}")
+        raise PayloadTooLarge(f"shape {shape}: {samples} texels exceed this server's {max_samples}")
