@@ -287,3 +287,31 @@ def test_a_reader_that_leaves_early_is_no_error(args):
         err = proc.stderr.read().decode()
     assert proc.wait(timeout=60) == 0, err
     assert "Traceback" not in err and "Error" not in err
+
+
+def test_info_of_a_container_with_mistyped_stats_is_no_traceback(tmp_path):
+    """Nothing checks the stats on read: a crafted file's strings, lists and objects where
+    numbers belong print as ``?`` (null in --json), one line, exit 0."""
+    import dataclasses
+
+    from wavetex import encode
+
+    encoded = encode(np.arange(64, dtype=np.float32).reshape(8, 8, 1))
+    stats = {"ratio": "lots", "psnr": "high", "metric": "psnr-type-max", "peak": [1],
+             "range": "ab", "window": [0, 1, 2], "max_abs_error": {}, "encode_seconds": None,
+             "gpu_bytes": 1.5, "note": 7, "valid_samples": True, "default_target": "x"}  # fmt: skip
+    crafted = dataclasses.replace(encoded.manifest, stats=stats)
+    dataclasses.replace(encoded, manifest=crafted).write(str(tmp_path / "crafted.wct"))
+    r = wavetex("info", "crafted.wct", cwd=tmp_path)
+    assert r.returncode == 0 and r.stderr == "", r.stderr
+    assert r.stdout == (
+        "crafted.wct: array 8x8 x1 float32, "
+        f"{crafted.levels} levels (base {crafted.base_levels}), {crafted.quant}, "
+        f"{crafted.node_count} nodes, 1.5 GPU bytes, ratio ?, PSNR ? against the type "
+        "maximum ?, max error ?, ? s\n"
+    )
+    record = json.loads(wavetex("info", "crafted.wct", "--json", cwd=tmp_path).stdout)
+    assert record["ratio"] is None and record["psnr"] is None and record["peak"] is None
+    assert record["range"] is None and record["window"] is None and record["note"] is None
+    assert record["metric"] == "psnr-type-max" and record["gpu_bytes"] == 1.5
+    assert record["valid_samples"] is None and record["default_target"] is None  # a bool: no count

@@ -276,8 +276,35 @@ METRIC_WORDS = {
 }
 
 
+TEXT_STATS = frozenset({"metric", "note"})
+PAIR_STATS = frozenset({"range", "window"})
+OBJECT_STATS = frozenset({"default_target"})
+
+
+def _number(value: Any) -> int | float | None:
+    """``value`` when it is a finite number (not a bool), else None."""
+    number = isinstance(value, int | float) and not isinstance(value, bool)
+    return value if number and math.isfinite(value) else None
+
+
+def _stat(key: str, value: Any) -> Any:
+    """A manifest stat as ``info`` shows it, None where a (crafted) file gives something
+    of the wrong type: the stats are what the encoder measured, nothing checks them on
+    read, and a string where a number belongs must not end ``info`` in a traceback."""
+    if key in TEXT_STATS:
+        return value if isinstance(value, str) else None
+    if key in OBJECT_STATS:
+        return value if isinstance(value, dict) else None
+    if key in PAIR_STATS:
+        ok = isinstance(value, list | tuple) and len(value) == 2
+        pair = [_number(v) for v in value] if ok else [None]
+        return None if None in pair else pair
+    return _number(value)
+
+
 def info_record(m: dict[str, Any]) -> dict[str, Any]:
-    """The flat record ``wavetex info --json`` prints, from a manifest's JSON form."""
+    """The flat record ``wavetex info --json`` prints, from a manifest's JSON form (stats
+    of the wrong type: null)."""
     stats = m.get("stats", {})
     return {
         "kind": m["kind"],
@@ -290,7 +317,7 @@ def info_record(m: dict[str, Any]) -> dict[str, Any]:
         "quant": m["quant"],
         "node_count": m["node_count"],
         "texture_width": m["texture_width"],
-        **{k: stats.get(k) for k in INFO_STATS},
+        **{k: _stat(k, stats.get(k)) for k in INFO_STATS},
         "transform": m.get("transform", {"type": "none"}),
         "nodata": m.get("nodata"),
         "selection": m.get("selection", {}),
@@ -301,18 +328,26 @@ def info_record(m: dict[str, Any]) -> dict[str, Any]:
 def _psnr_words(r: dict[str, Any]) -> str:
     """``PSNR 52.10 dB against the valid range 605..3175`` (a container of format version 2,
     which does not name its metric: ``PSNR 52.10 dB``)."""
-    psnr = "exact" if r["psnr"] is None else f"{r['psnr']:.2f} dB"
+    if r["psnr"] is not None:
+        psnr = f"{r['psnr']:.2f} dB"
+    else:  # no PSNR: exact when the largest error is 0 (lossless), else not known
+        psnr = "exact" if r["max_abs_error"] == 0 else "?"
     words = METRIC_WORDS.get(r["metric"] or "")
     if words is None:
         return f"PSNR {psnr}"
     if r["metric"] == "psnr-type-max":
-        return f"PSNR {psnr} {words} {r['peak']:.6g}"
+        return f"PSNR {psnr} {words} {_shown(r['peak'], '.6g')}"
     lo, hi = r["range"] or (None, None)
     span = f" {lo:.6g}..{hi:.6g}" if lo is not None else ""
     text = f"PSNR {psnr} {words}{span}"
     if r["median_rel_error"] is not None:
         text += f", median relative error {r['median_rel_error']:.2g}"
     return text
+
+
+def _shown(value: float | None, spec: str) -> str:
+    """``value`` formatted by ``spec``, ``?`` where it is not known."""
+    return "?" if value is None else format(value, spec)
 
 
 def _summary(m: dict[str, Any], path: object) -> str:
@@ -325,8 +360,9 @@ def _summary(m: dict[str, Any], path: object) -> str:
     return (
         f"{path}: {r['kind']} {'x'.join(map(str, r['shape']))} {channels} {r['dtype']}, "
         f"{r['levels']} levels (base {r['base_levels']}), {r['quant']}, {r['node_count']} nodes, "
-        f"{r['gpu_bytes']} GPU bytes, ratio {r['ratio']:.2f}, {_psnr_words(r)}, "
-        f"max error {r['max_abs_error']:.4g}{voids}, {r['encode_seconds']:.2f} s{note}"
+        f"{_shown(r['gpu_bytes'], '')} GPU bytes, ratio {_shown(r['ratio'], '.2f')}, "
+        f"{_psnr_words(r)}, max error {_shown(r['max_abs_error'], '.4g')}{voids}, "
+        f"{_shown(r['encode_seconds'], '.2f')} s{note}"
     )
 
 
