@@ -141,12 +141,116 @@ def test_a_blob_corrupted_on_disk_is_refused_with_a_500(
         flipped = bytes(b ^ 0xFF for b in f.read(64))
         f.seek(at)
         f.write(flipped)
-    for headers in ({}, {"Range": "bytes=0-99"}, {"Accept-Encoding": "gzip"}):
+    middle = at - spec["offset"]  # a Range over the flipped bytes
+    for headers in ({}, {"Range": f"bytes={middle}-{middle + 99}"}, {"Accept-Encoding": "gzip"}):
         r = fclient.get(url, headers=headers)
         assert is_json_error(r, 500, 600), (r.status_code, r.headers.get("etag"))
         assert flipped not in r.content
     assert fclient.get("/v1/health").status_code == 200
+    assert f"blob {name} page" in faulty.log.read_text(errors="replace")
+
+
+def _pages_of_largest_blob(client: httpx.Client, dataset_id: str) -> tuple[str, dict, int]:
+    m = client.get(f"/v1/datasets/{dataset_id}").json()["manifest"]
+    name = max(m["blobs"], key=lambda n: m["blobs"][n]["nbytes"])
+    return name, m["blobs"][name], m["page_size"]
+
+
+def test_a_corrupt_page_refuses_the_requests_that_cover_it_only(
+    faulty: Server, fclient: httpx.Client, tmp_path: Path
+):
+    """D6 per page (format version 4): one byte changed on disk in page k of a blob; a
+    request covering page k is a 500 JSON (the byte never sent, one log line however many
+    requests), one covering only other pages is a 206 whose bytes match their digests."""
+    from wavetex.encoder.container import BlobSpec
+
+    dataset_id = new_dataset(fclient, tmp_path, 5)
+    name, spec, ps = _pages_of_largest_blob(fclient, dataset_id)
+    pages = -(-spec["nbytes"] // ps)
+    assert pages >= 3, (spec["nbytes"], ps)
+    url = f"/v1/datasets/{dataset_id}/blobs/{name}"
+    k = pages // 2
+    path = stored(faulty, fclient, dataset_id)
+    with open(path, "r+b") as f:
+        f.seek(spec["offset"] + k * ps + 7)
+        byte = f.read(1)
+        f.seek(spec["offset"] + k * ps + 7)
+        f.write(bytes([byte[0] ^ 0x5A]))
+    covering = [
+        {"Range": f"bytes={k * ps}-{k * ps + 10}"},
+        {"Range": f"bytes={(k - 1) * ps}-{k * ps}"},  # ends on page k's first byte
+        {},
+        {"Accept-Encoding": "gzip"},
+    ]
+    for headers in covering * 2:
+        r = fclient.get(url, headers=headers)
+        assert is_json_error(r, 500, 600), (headers, r.status_code)
+    check = BlobSpec(**{**spec, "level_ranges": ()})
+    for first, last in ((0, k), (k + 1, pages)):  # every page but k, as two ranges
+        lo, hi = first * ps, min(last * ps, spec["nbytes"])
+        r = fclient.get(url, headers={"Range": f"bytes={lo}-{hi - 1}"})
+        assert r.status_code == 206 and len(r.content) == hi - lo, (first, r.status_code)
+        assert check.check_pages(first, r.content, ps) is None
+    log = faulty.log.read_text(errors="replace")
+    assert log.count(f"blob {name} page {k} is corrupt") == 1, log[-2000:]
+    assert fclient.get("/v1/health").status_code == 200
+
+
+def test_a_version_3_blob_is_still_checked_whole(
+    faulty: Server, fclient: httpx.Client, tmp_path: Path
+):
+    """Without page digests (version 3) a blob is checked against its sha256 before its
+    first byte is served: a Range far from the damage is refused too."""
+    from tests.client.test_untrusted_server import _legacy
+
+    dataset_id = new_dataset(fclient, tmp_path, 6)
+    raw = stored(faulty, fclient, dataset_id).read_bytes()
+    legacy_id = encode_file(fclient, _legacy(raw), "v3.wct")
+    info = fclient.get(f"/v1/datasets/{legacy_id}").json()["manifest"]
+    assert info["version"] == 3 and "page_size" not in info
+    name = max(info["blobs"], key=lambda n: info["blobs"][n]["nbytes"])
+    spec = info["blobs"][name]
+    path = stored(faulty, fclient, legacy_id)
+    with open(path, "r+b") as f:
+        f.seek(spec["offset"] + spec["nbytes"] - 1)
+        byte = f.read(1)
+        f.seek(spec["offset"] + spec["nbytes"] - 1)
+        f.write(bytes([byte[0] ^ 1]))
+    r = fclient.get(f"/v1/datasets/{legacy_id}/blobs/{name}", headers={"Range": "bytes=0-9"})
+    assert is_json_error(r, 500, 600), r.status_code
     assert "sha256 mismatch" in faulty.log.read_text(errors="replace")
+
+
+def test_the_fast_path_never_reads_to_check(tmp_path: Path):
+    """The event loop's answers (answer_blob with check=False) are made only from bytes
+    already checked: a cold page raises NotVerified (the route then checks it in a worker
+    thread), a checked one is answered."""
+    import mmap
+
+    from tests.encoder.strategies import make_data
+    from wavetex.encoder.container import Container
+    from wavetex.encoder.encoding import EncodeOptions, encode
+    from wavetex.server.blobs import BlobRequest, NotVerified, Served, answer_blob, file_identity
+
+    path = tmp_path / "x.wct"
+    encode(make_data((64, 64), 3, "uint8", "noise", 3), EncodeOptions(quant="u8")).write(path)
+    f = open(path, "rb")
+    try:
+        served = Served(
+            Container.from_buffer(mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ), path),
+            f,
+            file_identity(f),
+        )
+        name = max(served.manifest.blobs, key=lambda n: served.manifest.blobs[n].nbytes)
+        ranged = BlobRequest(range="bytes=0-99")
+        with pytest.raises(NotVerified):
+            answer_blob(served, name, ranged, check=False)
+        assert answer_blob(served, name, ranged).status == 206  # checks page 0
+        assert answer_blob(served, name, ranged, check=False).status == 206
+        with pytest.raises(NotVerified):  # the rest of the blob is still cold
+            answer_blob(served, name, BlobRequest(), check=False)
+    finally:
+        f.close()
 
 
 def test_head_answers_every_get_route_with_the_get_headers_and_no_body(

@@ -8,6 +8,15 @@ Range requests apply within it.
 
 **Compression**: a whole representation (no Range) goes zstd- or gzip-compressed where
 ``Accept-Encoding`` allows, with its own ETag (``...+zstd"``) and ``Vary: Accept-Encoding``.
+
+**Verification**: no byte is served unchecked. A version 4 container carries a digest per
+page (docs/format.md): before an answer is made, the pages it covers that were not checked
+yet for this identity of the file are read and checked, and remembered
+(:meth:`Served.verify`); a page that fails is refused with a 500 for every request that
+covers it (one log line when found), while requests for other pages are served. A version
+2 or 3 file is checked whole against the blob's sha256 on the first read of the blob. The
+fast path (:mod:`wavetex.server.fastpath`) never checks: an answer that would need a check
+goes to the route, which runs in a worker thread, so the event loop never hashes.
 """
 
 from __future__ import annotations
@@ -154,9 +163,9 @@ class Served:
     """A stored dataset, open for reads: its container (memory-mapped; for plans), the
     open file (blob bytes are read from it with ``os.pread``, never from the map, so a
     file that shrinks under the server gives an error, not SIGBUS) and the file's
-    identity when it was opened. Each blob is checked against its sha256 before its
-    first byte is served (:meth:`verify`); a file whose identity changed is opened and
-    checked again (:meth:`ServedCache.get`)."""
+    identity when it was opened. The bytes of an answer are checked before it is made
+    (:meth:`verify`: the pages it covers, or a whole version 2/3 blob); a file whose
+    identity changed is opened and checked again (:meth:`ServedCache.get`)."""
 
     container: Container
     file: BinaryIO
@@ -164,6 +173,8 @@ class Served:
     memo: dict[tuple[str, int | None], tuple[BlobSpec, int, str]] = field(default_factory=dict)
     verified: set[str] = field(default_factory=set)  # blobs that passed their sha256
     bad: dict[str, str] = field(default_factory=dict)  # blob name -> why it is refused
+    pages_ok: dict[str, bytearray] = field(default_factory=dict)  # per page: 1 when checked
+    bad_pages: dict[tuple[str, int], str] = field(default_factory=dict)  # -> why refused
 
     @property
     def manifest(self) -> Manifest:
@@ -186,12 +197,57 @@ class Served:
             known = self.memo[key] = (spec, size, blob_etag(spec.sha256, levels))
         return known
 
-    def verify(self, name: str, spec: BlobSpec) -> None:
-        """Check blob ``name`` against its sha256 once (read with pread; cached for this
-        identity of the file); :class:`ContainerError` (500) for a blob that fails."""
+    def _pages(self, name: str, spec: BlobSpec, start: int, end: int) -> tuple[bytearray, range]:
+        ps = self.manifest.page_size
+        ok = self.pages_ok.get(name)
+        if ok is None:
+            ok = self.pages_ok.setdefault(name, bytearray(-(-spec.nbytes // ps)))
+        return ok, range(start // ps, -(-end // ps))
+
+    def is_verified(self, name: str, spec: BlobSpec, start: int, end: int) -> bool:
+        """Whether bytes ``[start, end)`` of blob ``name`` were checked (for this identity
+        of the file), so that an answer can be made without reading them first."""
+        if not self.manifest.page_size:
+            return name in self.verified
+        ok, pages = self._pages(name, spec, start, end)
+        return all(ok[pages.start : pages.stop])
+
+    def verify(self, name: str, spec: BlobSpec, start: int = 0, end: int | None = None) -> None:
+        """Check bytes ``[start, end)`` (default: all) of blob ``name`` before they are
+        served: in a version 4 container each page they touch against its digest, once
+        per identity of the file; in a version 2/3 one the whole blob against its sha256.
+        :class:`ContainerError` (a 500) when one fails, logged once."""
+        end = spec.nbytes if end is None else end
         if name in self.bad:
             raise ContainerError(self.bad[name])
-        if name in self.verified:
+        ps = self.manifest.page_size
+        if ps and start < end:
+            ok, pages = self._pages(name, spec, start, end)
+            for page in pages:
+                if (name, page) in self.bad_pages:
+                    raise ContainerError(self.bad_pages[name, page])
+            todo = [p for p in pages if not ok[p]]
+            step = max(1, CHUNK // ps)  # pages per read
+            i = 0
+            while i < len(todo):
+                j = i + 1  # a run of consecutive pages, at most ``step`` long
+                while j < len(todo) and todo[j] == todo[j - 1] + 1 and j - i < step:
+                    j += 1
+                lo, hi = todo[i] * ps, min((todo[j - 1] + 1) * ps, spec.nbytes)
+                data = self.read(spec.offset + lo, spec.offset + hi)
+                failed = spec.check_pages(todo[i], data, ps)
+                if failed is not None:
+                    message = (
+                        f"{self.container.path}: blob {name} page {failed} is corrupt"
+                        " (it does not match its digest)"
+                    )
+                    log.error("refusing to serve %s", message)
+                    self.bad_pages[name, failed] = message
+                    raise ContainerError(message)
+                ok[todo[i] : todo[j - 1] + 1] = b"\1" * (j - i)
+                i = j
+            return
+        if name in self.verified or ps:
             return
         digest = hashlib.sha256()
         for chunk in self.chunks(spec.offset, spec.offset + spec.nbytes):
@@ -227,6 +283,13 @@ class ServedCache:
         self.catalog, self.store, self.size = catalog, store, size
         self._entries: OrderedDict[str, Served] = OrderedDict()
         self._lock = threading.Lock()
+
+    def peek(self, dataset_id: str) -> Served | None:
+        """The open dataset, when it is open and its file unchanged; else None (then
+        :meth:`get` opens it, reading and checking: not a thing for the event loop)."""
+        with self._lock:
+            served = self._entries.get(dataset_id)
+        return served if served is not None and not served.changed() else None
 
     def get(self, dataset_id: str) -> Served:
         with self._lock:
@@ -296,12 +359,22 @@ class BlobRequest:
         )
 
 
+class NotVerified(Exception):
+    """:func:`answer_blob` with ``check=False``: the answer needs bytes not checked yet."""
+
+
 def answer_blob(
-    served: Served, name: str, request: BlobRequest, whole_limit: int = 4 * CHUNK
+    served: Served,
+    name: str,
+    request: BlobRequest,
+    whole_limit: int = 4 * CHUNK,
+    check: bool = True,
 ) -> Answer:
     """The answer to ``GET .../blobs/NAME[?levels=d]`` for ``request`` (module docstring);
     identity bodies up to ``whole_limit`` bytes come whole, larger ones and compressed
-    ones as streams."""
+    ones as streams. The bytes it covers are checked first (:meth:`Served.verify`); with
+    ``check=False`` (the event loop's fast path) :class:`NotVerified` is raised instead
+    when that would need reading them."""
     levels, range_, if_range = request.levels, request.range, request.if_range
     if_none_match, accept_encoding = request.if_none_match, request.accept_encoding
     spec, size, etag = served.representation(name, levels)
@@ -317,8 +390,10 @@ def answer_blob(
     }
     if etag_matches(if_none_match, etag):
         return Answer(304, headers, b"")
-    served.verify(name, spec)  # a blob that fails its sha256 is never served
     start, end = span or (0, size)
+    if not check and not served.is_verified(name, spec, start, end):
+        raise NotVerified(name)
+    served.verify(name, spec, start, end)  # bytes that fail their digest are never served
     lo, hi = spec.offset + start, spec.offset + end
     body: bytes | Iterator[bytes]
     if coding is not None:

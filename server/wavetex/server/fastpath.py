@@ -4,9 +4,12 @@
 send by the thousand (one per range of a plan). This layer answers it straight from the
 :class:`~wavetex.server.blobs.ServedCache` with :func:`~wavetex.server.blobs.answer_blob`,
 the same function the FastAPI route calls, whenever the answer is a whole body (ranges,
-conditional answers, small identity responses). Anything else (an error, a compressed
-or large stream, any other query parameter, any other request) goes on to the app
-unchanged, so the route stays the one definition of the endpoint and its documentation.
+conditional answers, small identity responses) of bytes already checked. Anything else
+(an error, a compressed or large stream, any other query parameter, any other request, a
+dataset not open yet, bytes not checked yet) goes on to the app unchanged, so the route
+stays the one definition of the endpoint and its documentation, and opening a container
+and checking its pages (reading and hashing) happen in the route's worker thread, never
+on the event loop.
 """
 
 from __future__ import annotations
@@ -47,9 +50,12 @@ def _answer(scope: Scope, served: ServedCache) -> Answer | None:
         if key in WANTED
     }
     request = BlobRequest.from_headers(headers, levels)
+    dataset = served.peek(found[1])
+    if dataset is None:  # not open (or changed): the route opens it, off the event loop
+        return None
     try:
-        answer = answer_blob(served.get(found[1]), found[2], request)
-    except Exception:  # every error answer comes from the app's handlers
+        answer = answer_blob(dataset, found[2], request, check=False)
+    except Exception:  # NotVerified, and every error answer, come from the app's route
         return None
     return answer if isinstance(answer.body, bytes) else None
 
