@@ -545,14 +545,19 @@ def _pack(
         source_dtype=r.source_dtype,
         transform=r.transform,
         nodata=r.nodata,
-        # threshold null: no group below the base is stored
-        selection={
-            "mode": r.mode,
-            "target": r.value,
-            "chroma_cut": plan.chroma_cut,
-            "threshold": plan.threshold if math.isfinite(plan.threshold) else None,
-        },
+        selection=selection_record(r, plan),
     )
+
+
+def selection_record(r: _Resolved, plan: _Plan) -> dict[str, Any]:
+    """The manifest's ``selection``: the mode, its target, the plan's chroma cut and
+    threshold (null: no group below the base is stored)."""
+    return {
+        "mode": r.mode,
+        "target": r.value,
+        "chroma_cut": plan.chroma_cut,
+        "threshold": plan.threshold if math.isfinite(plan.threshold) else None,
+    }
 
 
 def _search(
@@ -562,9 +567,13 @@ def _search(
     meta: _Meta,
     max_width: int,
     report: Progress,
+    pack: Callable[[_Plan], tuple[Manifest, dict[str, NDArray]]] | None = None,
 ) -> tuple[_Plan, Manifest, dict[str, NDArray], dict[str, Any]]:
     """Steps 3 to 5: choose a plan, pack it and measure it by decoding; for a PSNR target,
-    again with less dropped while quantization pushed the measured PSNR below it."""
+    again with less dropped while quantization pushed the measured PSNR below it.
+
+    ``pack``: plan -> manifest and blobs, when the planner's pyramid holds only the top of
+    the tree (:mod:`wavetex.encoder.tiled`); ``r.source`` is then read in bands."""
     pyr, selectors = planner.pyr, planner.selectors
     samples = r.values.get("valid_samples", math.prod(r.source.shape[:-1])) * r.source.shape[-1]
     target_sq = (r.peak / 10 ** (r.value / 20)) ** 2 * samples if r.mode == "psnr" else 0.0
@@ -572,9 +581,12 @@ def _search(
     for attempt in range(8):
         plan = _choose(planner, r.mode, r.value, allowed, bases)
         report(0.5, "pack")
-        manifest, blobs = _pack(pyr, selectors[plan.chroma_cut], plan, r, meta, max_width)
+        if pack is not None:
+            manifest, blobs = pack(plan)
+        else:
+            manifest, blobs = _pack(pyr, selectors[plan.chroma_cut], plan, r, meta, max_width)
         report(0.7, "measure")
-        if r.mode != "psnr":  # no second attempt: free the transform before decoding
+        if r.mode != "psnr" and pack is None:  # no second attempt: free the transform
             pyr.details.clear()
             pyr.averages.clear()
             selectors.clear()
@@ -621,7 +633,7 @@ def _size_stats(
         "ratio": source_bytes / gpu,
         "bits_per_texel": 8 * gpu / math.prod(source.shape[:-1]),
         # the cut alone, before quantization (in the coded domain with a value transform)
-        "predicted_rms": math.sqrt(plan.dropped / source.size),
+        "predicted_rms": math.sqrt(plan.dropped / math.prod(source.shape)),
         **r.values,
     }
     if r.default_class is not None:

@@ -9,7 +9,7 @@ from the container alone, with none of this module's state.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from numpy.typing import NDArray
@@ -32,6 +32,60 @@ class Tree:
     has_children: NDArray[np.bool_]
 
 
+@dataclass(frozen=True, kw_only=True)
+class Cut:
+    """The nodes of levels ``first .. first + len(coeffs) - 1`` of a cut, in tree order.
+
+    coeffs : per level, (n_l, K) float32 (zero for a padding child)
+    stored : per level but the finest node level, (n_l,) bool: the node's group is stored
+    counts : per level, (roots,) int64: nodes of the level under each starting node
+    below  : flat positions at the level after the last (-1: a padding child), in order
+    """
+
+    coeffs: list[NDArray[np.float32]]
+    stored: list[NDArray[np.bool_]]
+    counts: list[NDArray[np.int64]]
+    below: NDArray[np.int64]
+
+
+def cut_levels(
+    pyr: Pyramid,
+    key: list[NDArray[np.float32]],
+    levels: range,
+    positions: NDArray[np.int64],
+    threshold: float,
+    finest: int | None = None,
+) -> Cut:
+    """Walk the cut by ``threshold`` down node ``levels`` of ``pyr`` from the nodes at flat
+    ``positions`` of the first level (row-major roots, or a tile's place in its parent's
+    order): children follow their parents, so each level comes out in tree order. The
+    finest node level (``pyr.levels - 1``, or ``finest`` when ``pyr`` is the top of a
+    deeper tree) has no stored flags."""
+    dims = pyr.dims
+    h = pyr.levels if finest is None else finest + 1
+    k_count = ((1 << dims) - 1) * pyr.channels
+    t = keep_threshold(threshold)
+    out = Cut(coeffs=[], stored=[], counts=[], below=np.zeros(0, np.int64))
+    pos = positions
+    root = np.arange(pos.size, dtype=np.int64)
+    for level in levels:
+        valid = pos >= 0
+        flat = np.where(valid, pos, 0)
+        c = pyr.details[level].reshape(-1, k_count)[flat]
+        c[~valid] = 0
+        out.coeffs.append(c)
+        out.counts.append(np.bincount(root, minlength=positions.size))
+        if level == h - 1:
+            return out
+        g = key[level].reshape(-1)[flat]
+        stored = valid & (g >= t) & (g > 0)
+        out.stored.append(stored)
+        shape = pyr.level_shape(level)
+        pos = child_positions(pos[stored], shape, pyr.level_shape(level + 1)).reshape(-1)
+        root = np.repeat(root[stored], 1 << dims)
+    return replace(out, below=pos)
+
+
 def pack_tree(
     pyr: Pyramid, selector: Selector, base_levels: int, threshold: float, max_width: int
 ) -> Tree:
@@ -39,30 +93,30 @@ def pack_tree(
     dims, h = pyr.dims, pyr.levels
     z = 1 << dims
     k_count = ((1 << dims) - 1) * pyr.channels
-    t = keep_threshold(threshold)
-
-    coeff_parts = [np.zeros((z, k_count), np.float32)]
-    child_parts = [np.zeros(z, bool)]
-    groups: list[int] = []
-    pos = np.arange(math.prod(pyr.level_shape(base_levels)), dtype=np.int64)
-    for level in range(base_levels, h):
-        valid = pos >= 0
-        flat = np.where(valid, pos, 0)
-        c = pyr.details[level].reshape(-1, k_count)[flat]
-        c[~valid] = 0
-        coeff_parts.append(c)
-        if level == h - 1:
-            break
-        g = selector.key[level].reshape(-1)[flat]
-        stored = valid & (g >= t) & (g > 0)
-        groups.append(int(stored.sum()))
-        child_parts.append(stored)
-        shape = pyr.level_shape(level)
-        pos = child_positions(pos[stored], shape, pyr.level_shape(level + 1)).reshape(-1)
-
     roots = math.prod(pyr.level_shape(base_levels)) if base_levels < h else 0
-    layout = plan_layout(dims, roots, groups, max_width)
-    coeffs = np.concatenate(coeff_parts)
-    has_children = np.concatenate(child_parts)[: layout.inner_node_count]
-    assert coeffs.shape[0] == layout.node_count
-    return Tree(layout=layout, coeffs=coeffs, has_children=has_children)
+    cut = cut_levels(
+        pyr, selector.key, range(base_levels, h), np.arange(roots, dtype=np.int64), threshold
+    )
+    return tree_from_parts(
+        dims,
+        roots,
+        [np.zeros((z, k_count), np.float32), *cut.coeffs],
+        [np.zeros(z, bool), *cut.stored],
+        max_width,
+    )
+
+
+def tree_from_parts(
+    dims: int,
+    roots: int,
+    coeffs: list[NDArray[np.float32]],
+    stored: list[NDArray[np.bool_]],
+    max_width: int,
+) -> Tree:
+    """The :class:`Tree` of the zero group and the node levels in order (``coeffs``), with
+    the stored flags of the zero group and of every level but the finest (``stored``)."""
+    layout = plan_layout(dims, roots, [int(s.sum()) for s in stored[1:]], max_width)
+    has_children = np.concatenate(stored)[: layout.inner_node_count]
+    tree_coeffs = np.concatenate(coeffs)
+    assert tree_coeffs.shape[0] == layout.node_count
+    return Tree(layout=layout, coeffs=tree_coeffs, has_children=has_children)

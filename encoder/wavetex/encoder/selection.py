@@ -40,7 +40,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from wavetex.encoder.haar import forward_level, level_count, level_shape
+from wavetex.encoder.haar import child_offsets, forward_level, level_count, level_shape
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -77,11 +77,16 @@ def build_pyramid(
     data: NDArray,
     convert: Callable[[NDArray], NDArray[np.float32]],
     progress: Callable[[float], None] | None = None,
+    levels: int | None = None,
 ) -> Pyramid:
     """Transform ``data`` ``(*shape, C)`` down to one texel per axis; ``convert`` maps bands
-    of ``data`` to the float32 values to transform, so no float32 copy of it is made."""
+    of ``data`` to the float32 values to transform, so no float32 copy of it is made.
+
+    ``levels``: at least :func:`level_count` of the shape (the default); more levels keep
+    halving, edge-replicated, down to one texel: the subtree of a tile of ``2**levels``
+    texels per axis cut short by the data's edge (:mod:`wavetex.encoder.tiled`)."""
     shape = data.shape[:-1]
-    levels = level_count(shape)
+    levels = level_count(shape) if levels is None else levels
     averages: list[NDArray] = [data]
     details: list[NDArray[np.float32]] = []
     for step in range(levels):
@@ -151,10 +156,19 @@ class Norms:
 
 
 def measure_norms(
-    pyr: Pyramid, weights: Sequence[float], short_channels: Sequence[int] = ()
+    pyr: Pyramid,
+    weights: Sequence[float],
+    short_channels: Sequence[int] = (),
+    *,
+    extent: tuple[tuple[int, ...], int] | None = None,
 ) -> Norms:
     """Node norms ``sqrt(sum_k w_c(k) * d_k**2 * V)`` over the full and the short channels,
-    summed in float64 over bands of axis-0 rows (no float64 copy of a level)."""
+    summed in float64 over bands of axis-0 rows (no float64 copy of a level).
+
+    ``extent``: ``(shape, levels)`` of the tree whose top ``pyr`` is, when ``pyr`` is the
+    pyramid of coarser averages (the top levels of a tiled encode): ``V`` counts the
+    finest samples of that tree."""
+    finest, top = extent if extent is not None else (pyr.shape, pyr.levels)
     d_per = (1 << pyr.dims) - 1
     w = np.asarray(weights, np.float64)
     short = np.zeros(pyr.channels, bool)
@@ -163,9 +177,9 @@ def measure_norms(
     for level in range(pyr.levels):
         d = pyr.details[level]
         shape = d.shape[:-1]
-        size = 1 << (pyr.levels - level)
+        size = 1 << (top - level)
         counts = []  # valid finest samples per node along each axis
-        for s, n in zip(pyr.shape, shape, strict=True):
+        for s, n in zip(finest, shape, strict=True):
             lo = np.arange(n, dtype=np.int64) * size
             counts.append((np.minimum(lo + size, s) - lo).astype(np.float64))
         full = np.empty(shape, np.float32)
@@ -196,6 +210,20 @@ def _blocks(x: NDArray, dims: int) -> NDArray:
     return x.transpose(*range(0, 2 * dims, 2), *range(1, 2 * dims, 2))
 
 
+def _block_sum(x: NDArray[np.float32], dims: int) -> NDArray[np.float32]:
+    """Sum each 2x..x2 block of ``x`` ``(*S)`` (zero-padded to even), its entries added in
+    child order: a fixed order, so a block sums the same in a tile as in the whole level
+    (numpy's reductions order their additions by the array's layout)."""
+    widths = [(0, s & 1) for s in x.shape]
+    x = np.pad(x, widths) if any(w for _, w in widths) else x
+    total = None
+    for offsets in child_offsets(dims):
+        part = x[tuple(slice(int(o), None, 2) for o in offsets)]
+        total = part.copy() if total is None else np.add(total, part, out=total)
+    assert total is not None
+    return total
+
+
 def group_weights(norms: NDArray[np.float32], dims: int) -> NDArray[np.float32]:
     """Per 2x..x2 block of node ``norms`` ``(*S)``: the group weight ``sqrt(sum n**2 / 2**dims)``
     (zero-padded to even), positive wherever the block holds a positive norm.
@@ -211,7 +239,7 @@ def group_weights(norms: NDArray[np.float32], dims: int) -> NDArray[np.float32]:
     shift = 60 - math.frexp(top)[1]
     sq = np.ldexp(norms, shift)
     np.square(sq, out=sq)
-    own = np.ldexp(np.sqrt(_block_reduce(sq, dims, np.sum) / z), -shift).astype(np.float32)
+    own = np.ldexp(np.sqrt(_block_sum(sq, dims) / z), -shift).astype(np.float32)
     suspect = own < np.float32(math.ldexp(top, -120))
     if np.count_nonzero(sq) == np.count_nonzero(norms):
         suspect &= own > 0  # no square vanished: zero weights are zero blocks
@@ -236,13 +264,34 @@ def _sum_squares(x: NDArray[np.float32]) -> float:
     return total
 
 
+BIN_SHIFT = 15  # histogram bins of the keys: float32 bit patterns >> BIN_SHIFT
+BINS = (0x7F800000 >> BIN_SHIFT) + 1  # positive finite float32 bit patterns
+
+
+def level_histogram(
+    key: NDArray[np.float32], weight: NDArray[np.float32], dims: int
+) -> tuple[NDArray, NDArray, NDArray]:
+    """The histogram of one parent level's positive ``key`` s, sparse: ``(bins, counts,
+    energies)`` of the bins that hold keys (bin = float32 bits >> :data:`BIN_SHIFT`), the
+    energy of a group ``2**dims * weight**2``. Histograms of separate parts of a tree (the
+    tiles of a tiled encode) add up."""
+    k = key.reshape(-1)
+    positive = k > 0
+    bins = k[positive].view(np.uint32) >> BIN_SHIFT
+    e = np.square(weight.reshape(-1)[positive], dtype=np.float64) * (1 << dims)
+    counts = np.bincount(bins, minlength=BINS)
+    energies = np.bincount(bins, weights=e, minlength=BINS)
+    used = np.flatnonzero(counts)
+    return used, counts[used], energies[used]
+
+
 class Selector:
     """Keys, group counts and dropped energy for any (base level, threshold) at one chroma
     cut. Thresholds are searched over ``candidates``, the lower edges of the histogram bins
     that hold keys; a query costs O(levels) after one O(n) pass, with no sorted copy."""
 
-    BIN_SHIFT = 15
-    BINS = (0x7F800000 >> BIN_SHIFT) + 1  # positive finite float32 bit patterns
+    BIN_SHIFT = BIN_SHIFT
+    BINS = BINS
 
     def __init__(
         self,
@@ -250,29 +299,38 @@ class Selector:
         dims: int,
         chroma_cut: int = 0,
         forced: Sequence[NDArray[np.bool_]] | None = None,
+        *,
+        levels: int | None = None,
+        below: NDArray[np.float32] | None = None,
     ) -> None:
-        """``forced``: per parent level, groups kept at every threshold (module docstring)."""
-        h = len(norms.full)
+        """``forced``: per parent level, groups kept at every threshold (module docstring).
+
+        ``levels`` and ``below`` select the top of a tree (a tiled encode): ``norms`` hold
+        node levels ``0 .. n-1`` of a tree of ``levels`` levels (default: ``n``), and
+        ``below`` ``(*S[n-1])`` the keys of level ``n - 1``, computed in its tiles; the
+        histograms then cover parent levels ``0 .. n-2``."""
+        n = len(norms.full)
+        h = n if levels is None else levels
         z = 1 << dims
         self.levels, self.dims, self.chroma_cut = h, dims, chroma_cut
         # chroma energy dropped whatever the cut, per level (the details beyond the extent)
         self.lost = [
-            _sum_squares(norms.short[lv]) if lv >= h - chroma_cut else 0.0 for lv in range(h)
+            _sum_squares(norms.short[lv]) if lv >= h - chroma_cut else 0.0 for lv in range(n)
         ]
         # the heaviest node's chroma dropped by the cut, in group-weight units
         self.lost_weight = max(
             (
                 float(norms.short[lv].max()) / math.sqrt(z)
-                for lv in range(max(h - chroma_cut, 0), h)
+                for lv in range(max(h - chroma_cut, 0), n)
                 if norms.short[lv].size
             ),
             default=0.0,
         )
-        self.key: list[NDArray[np.float32]] = [np.zeros(0, np.float32)] * h
+        self.key: list[NDArray[np.float32]] = [np.zeros(0, np.float32)] * n
         # per parent level, each group's own weight sqrt(E / Z) (its energy: Z * weight**2)
-        weight: list[NDArray[np.float32]] = [np.zeros(0, np.float32)] * h
-        below: NDArray[np.float32] | None = None
-        for lv in range(h - 2, -1, -1):
+        weight: list[NDArray[np.float32]] = [np.zeros(0, np.float32)] * n
+        last = below  # the keys of level n - 1 (None: the finest node level, keys 0)
+        for lv in range(n - 2, -1, -1):
             child = norms.full[lv + 1]
             if lv + 1 < h - chroma_cut:
                 child = np.hypot(child, norms.short[lv + 1])
@@ -284,28 +342,28 @@ class Selector:
                 own if below is None else np.maximum(own, _block_reduce(below, dims, np.max))
             )
             below = self.key[lv]
-        if h:
-            self.key[h - 1] = np.zeros(norms.full[h - 1].shape, np.float32)
+        if n:
+            self.key[n - 1] = (
+                np.zeros(norms.full[n - 1].shape, np.float32) if last is None else last
+            )
         self.weight = weight
-        # Histograms over the bit patterns of the float32 keys (monotone for positive
-        # floats): bin = bits >> BIN_SHIFT, a relative resolution of 2**-8. A threshold
-        # at a bin's lowest float stores exactly the keys of that bin and above, so counts
-        # are exact; histograms of separate parts of a tree simply add up.
-        counts, energies_hist = [], []
-        for lv in range(h - 1):
-            k = self.key[lv].reshape(-1)
-            positive = k > 0
-            bins = k[positive].view(np.uint32) >> self.BIN_SHIFT
-            e = np.square(weight[lv].reshape(-1)[positive], dtype=np.float64) * z
-            counts.append(np.bincount(bins, minlength=self.BINS))
-            energies_hist.append(np.bincount(bins, weights=e, minlength=self.BINS))
+        self.histograms = [level_histogram(self.key[lv], weight[lv], dims) for lv in range(n - 1)]
+        self._cumulate(self.histograms)
+
+    def _cumulate(self, histograms: Sequence[tuple[NDArray, NDArray, NDArray]]) -> None:
+        """Candidates and, per level, stored groups and dropped energy at each of them, from
+        per-level sparse histograms ``(bins, counts, energies)`` (:func:`level_histogram`)."""
+        counts = [np.bincount(b, weights=c, minlength=self.BINS) for b, c, _ in histograms]
+        energies_hist = [np.bincount(b, weights=e, minlength=self.BINS) for b, _, e in histograms]
         used = np.flatnonzero(np.any(counts, axis=0)) if counts else np.zeros(0, np.int64)
         self.candidates: NDArray[np.float32] = (used.astype(np.uint32) << self.BIN_SHIFT).view(
             np.float32
         )
         # per level, threshold candidates[i] (i = 0..E, E meaning inf): stored groups and
         # dropped energy (groups of key 0 have no energy)
-        self.stored_at = [np.concatenate([np.cumsum(c[::-1])[::-1][used], [0]]) for c in counts]
+        self.stored_at = [
+            np.concatenate([np.cumsum(c[::-1])[::-1][used], [0]]).astype(np.int64) for c in counts
+        ]
         self.dropped_at = [
             np.concatenate([[0.0], np.cumsum(eh)])[np.concatenate([used, [self.BINS]])]
             for eh in energies_hist

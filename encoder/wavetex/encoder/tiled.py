@@ -1,0 +1,744 @@
+"""The tiled encoder: the tree as subtrees of tiles, encoded apart on Dask, then merged.
+
+A tile of ``2**k`` texels per axis (its first texel a multiple of ``2**k``) owns the whole
+subtree of one node of level ``r = h - k``: its Haar pyramid, computed from the tile alone
+with the format's per-level edge replication, equals the whole array's there, bit for bit
+(:func:`~wavetex.encoder.selection.build_pyramid` with ``levels=k``: a tile cut short by
+the data's edge keeps halving to one texel). The tile grid is the shape of level ``r``::
+
+    level 0 .. r-1      the top: the pyramid of the tiles' root averages (level r)
+    level r .. h-1      the tiles' subtrees, one root node per tile
+
+Order of the node rows (docs/format.md: roots row-major at the base level b, each level's
+groups in the order of their parents). Each tile's nodes of a level are one contiguous
+run when ``b <= r``: the level's order is the order of the tiles' roots at level r (the
+cut of the top, walked down from the base, so row-major of the base level's nodes, then
+Z-order below them), and a level is the tiles' runs concatenated in that order. When
+``b > r`` the roots at level b (row-major across the whole level) interleave the tiles:
+a tile then holds ``2**(b - r)`` roots per axis, reports each level's nodes per local root,
+and the merge gathers those runs in the global row-major order of the roots.
+
+Selection stays global. Pass 1 (survey): each tile computes its pyramid, node norms, keys
+and the sparse histograms of its keys per chroma cut (:func:`~wavetex.encoder.selection.
+level_histogram`), plus the exact stored counts and dropped energy at a fixed threshold;
+the top keys follow from the tiles' root norms and root keys (a stored node keeps all its
+ancestors: a parent's key is the largest of its children's). The reduced histograms give
+the same plan as the whole-array encode (:class:`_MergedSelector`). Pass 2 (pack): the
+tiles under stored nodes recompute their subtree and cut it at the chosen threshold.
+Both passes read the tile's own slice only.
+
+Equal to :func:`wavetex.encoder.encoding.encode` (held by tests/encoder/test_tiled.py):
+every blob byte for byte and the manifest but its ``stats`` for a threshold (and for
+lossless); the stats to float64 rounding (sums over tiles in another order); targets
+choose the same plan unless a sum so rounded sits exactly on a decision edge.
+
+Not yet: nodata (voids, NaN/Inf) and the asinh value transform (its default scale is a
+global median) are refused in one line; the error is measured by decoding the merged
+container in bands against the source, read in bands (not tile by tile).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import mmap
+import os
+import time
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass, field, replace
+from typing import Any, Protocol
+
+import numpy as np
+from numpy.typing import NDArray
+
+from wavetex.encoder.color import OPPONENT_WEIGHTS, to_opponent
+from wavetex.encoder.container import QUANTS, Kind, Manifest, finalize_manifest
+from wavetex.encoder.encoding import (
+    CHROMA_CUTS,
+    DEFAULT_PSNR,
+    Encoded,
+    EncodeOptions,
+    Progress,
+    _assemble,
+    _candidate_bases,
+    _Meta,
+    _Plan,
+    _Planner,
+    _Resolved,
+    _search,
+    _size_stats,
+    default_class,
+    selection_record,
+)
+from wavetex.encoder.errors import InputError
+from wavetex.encoder.haar import MAX_CHANNELS, check_range, check_shape, level_count
+from wavetex.encoder.metrics import (
+    WINDOW_PERCENTILES,
+    WINDOW_SAMPLES,
+    metric_name,
+    peak_from_range,
+)
+from wavetex.encoder.packing import Cut, cut_levels, tree_from_parts
+from wavetex.encoder.selection import (
+    Norms,
+    Pyramid,
+    Selector,
+    _sum_squares,
+    build_pyramid,
+    measure_norms,
+)
+from wavetex.encoder.transform import IDENTITY
+
+TILE_ELEMENTS = 1 << 22  # default tile: the largest 2**k per axis within this many values
+Histogram = tuple[NDArray, NDArray, NDArray]  # (bins, counts, energies) of one level
+
+
+class ArraySource(Protocol):
+    """What a tile reads from: ``shape``, ``dtype`` and ``[slices]`` giving an array."""
+
+    @property
+    def shape(self) -> tuple[int, ...]: ...
+
+    @property
+    def dtype(self) -> Any: ...
+
+    def __getitem__(self, index: Any, /) -> Any: ...
+
+
+@dataclass(frozen=True, kw_only=True)
+class _MemmapReader:
+    """A C-ordered memory map by name, reopened where the tile runs (a process or another
+    machine with the same file): pickling it does not copy the data."""
+
+    filename: str
+    dtype: str
+    shape: tuple[int, ...]
+    offset: int
+
+    def read(self, index: tuple[slice, ...]) -> NDArray:
+        mm = np.memmap(self.filename, self.dtype, "r", self.offset, self.shape)
+        return np.array(mm[index])
+
+
+@dataclass(frozen=True)
+class _ArrayReader:
+    """Any array-like with sliced reads (numpy, zarr, h5py, dask): the tile's slice only."""
+
+    array: Any
+
+    def read(self, index: tuple[slice, ...]) -> NDArray:
+        return np.asarray(self.array[index])
+
+
+def _reader(data: Any) -> _MemmapReader | _ArrayReader:
+    if (
+        isinstance(data, np.memmap)
+        and isinstance(data.base, mmap.mmap)
+        and data.flags.c_contiguous
+        and data.filename
+    ):
+        return _MemmapReader(
+            filename=os.fspath(data.filename),
+            dtype=data.dtype.str,
+            shape=tuple(data.shape),
+            offset=int(data.offset),
+        )
+    return _ArrayReader(data)
+
+
+@dataclass(frozen=True, kw_only=True)
+class _Tile:
+    """One tile: its place in the tile grid (level r), its slice of the data."""
+
+    index: int  # row-major in the grid
+    coords: tuple[int, ...]
+    slices: tuple[slice, ...]
+
+    @property
+    def extent(self) -> tuple[int, ...]:
+        return tuple(s.stop - s.start for s in self.slices)
+
+
+@dataclass(frozen=True, kw_only=True)
+class _Job:
+    """What every tile needs to know, the same for all."""
+
+    dims: int
+    k: int  # tile levels: 2**k texels per axis
+    r: int  # the level of the tiles' roots, h - k
+    color: str
+    weights: tuple[float, ...]
+    short: tuple[int, ...]
+    cuts: tuple[int, ...]
+    threshold: float | None  # exact counts at this threshold (threshold/lossless modes)
+
+
+def _tile_pyramid(reader: Any, tile: _Tile, job: _Job) -> tuple[NDArray, Pyramid, Norms]:
+    data = reader.read(tile.slices)
+    if data.dtype == np.bool_:
+        data = data.astype(np.uint8)
+
+    def convert(band: NDArray) -> NDArray[np.float32]:
+        band = band.astype(np.float32)
+        return to_opponent(band) if job.color == "opponent" else band
+
+    pyr = build_pyramid(data, convert, levels=job.k)
+    return data, pyr, measure_norms(pyr, job.weights, job.short)
+
+
+@dataclass(frozen=True, kw_only=True)
+class _CutSurvey:
+    """A tile's part of one chroma cut's selector: its root key, per local level its
+    histogram and lost chroma, and the exact counts at the job's threshold."""
+
+    root_key: float
+    histograms: list[Histogram]
+    lost: list[float]
+    lost_weight: float
+    exact_groups: list[int] = field(default_factory=list)
+    exact_dropped: list[float] = field(default_factory=list)
+
+
+@dataclass(frozen=True, kw_only=True)
+class _Survey:
+    index: int
+    lo: float
+    hi: float
+    finite: bool
+    window: NDArray
+    average: NDArray[np.float32]  # (C,) the root average (level r)
+    norm_full: float
+    norm_short: float
+    cuts: dict[int, _CutSurvey]
+
+
+def _exact(sel: Selector, levels: range, threshold: float) -> tuple[list[int], list[float]]:
+    """Stored groups and dropped energy per parent level at ``threshold`` (not a bin edge)."""
+    groups, dropped = [], []
+    z = 1 << sel.dims
+    for lv in levels:
+        stored = sel._stored_mask(lv, threshold)
+        groups.append(int(stored.sum()))
+        dropped.append(z * _sum_squares(sel.weight[lv][~stored]))
+    return groups, dropped
+
+
+def _survey_tile(reader: Any, tile: _Tile, job: _Job, picks: NDArray[np.int64] | None) -> _Survey:
+    """Pass 1 for one tile (module docstring); ``picks`` ``(m, n)``: the local positions of
+    the samples the value window is taken from (None: all of them)."""
+    data, pyr, norms = _tile_pyramid(reader, tile, job)
+    if data.dtype.kind == "f":
+        lo, hi = float(np.min(data)), float(np.max(data))
+        finite = math.isfinite(lo) and math.isfinite(hi)
+    else:
+        lo, hi, finite = float(np.min(data)), float(np.max(data)), True
+    window = data.reshape(-1) if picks is None else data[tuple(picks.T)].reshape(-1)
+    cuts = {}
+    for cut in job.cuts:
+        sel = Selector(norms, job.dims, cut)
+        exact_groups: list[int] = []
+        exact_dropped: list[float] = []
+        if job.threshold is not None:
+            exact_groups, exact_dropped = _exact(sel, range(job.k - 1), job.threshold)
+        cuts[cut] = _CutSurvey(
+            root_key=float(sel.key[0].reshape(-1)[0]),
+            histograms=sel.histograms,
+            lost=sel.lost,
+            lost_weight=sel.lost_weight,
+            exact_groups=exact_groups,
+            exact_dropped=exact_dropped,
+        )
+    return _Survey(
+        index=tile.index,
+        lo=lo,
+        hi=hi,
+        finite=finite,
+        window=np.array(window),
+        average=pyr.average(0).reshape(-1).copy(),
+        norm_full=float(norms.full[0].reshape(-1)[0]),
+        norm_short=float(norms.short[0].reshape(-1)[0]),
+        cuts=cuts,
+    )
+
+
+@dataclass(frozen=True, kw_only=True)
+class _Packed:
+    index: int
+    cut: Cut
+    averages: list[NDArray[np.float32]]  # local levels 1 .. b - r, when b > r
+
+
+def _pack_tile(
+    reader: Any, tile: _Tile, job: _Job, chroma_cut: int, base_levels: int, threshold: float
+) -> _Packed:
+    """Pass 2 for one tile: its nodes from the merge level ``max(b, r)`` down, cut at
+    ``threshold``, per level and local root; with ``b > r`` its averages down to b."""
+    _, pyr, norms = _tile_pyramid(reader, tile, job)
+    sel = Selector(norms, job.dims, chroma_cut)
+    first = max(base_levels - job.r, 0)  # the local level of the tile's roots
+    roots = np.arange(math.prod(pyr.level_shape(first)), dtype=np.int64)
+    cut = cut_levels(pyr, sel.key, range(first, job.k), roots, threshold)
+    averages = [pyr.average(lv).copy() for lv in range(1, first + 1)]
+    return _Packed(index=tile.index, cut=cut, averages=averages)
+
+
+def default_tile(dims: int, channels: int) -> int:
+    """Texels per axis of the default tile: the largest power of two whose tile holds at
+    most :data:`TILE_ELEMENTS` values."""
+    k = 1
+    while ((2 << k) ** dims) * channels <= TILE_ELEMENTS:
+        k += 1
+    return 1 << k
+
+
+@contextlib.contextmanager
+def _dask_client(scheduler: str | None, processes: bool, workers: int | None) -> Iterator[Any]:
+    try:
+        from dask.distributed import Client, LocalCluster
+    except ImportError:
+        raise InputError(
+            "the tiled encoder runs on Dask: pip install 'wavetex[dask]' (dask[distributed])"
+        ) from None
+    if scheduler is not None:
+        try:
+            client = Client(scheduler, timeout="10s")
+        except OSError as exc:
+            raise InputError(f"no Dask scheduler at {scheduler}: {exc}") from None
+        with client:
+            yield client
+        return
+    n = workers or os.cpu_count() or 1
+    if processes:
+        cluster = LocalCluster(
+            n_workers=n, threads_per_worker=1, processes=True, dashboard_address=":0"
+        )
+    else:
+        cluster = LocalCluster(
+            n_workers=1, threads_per_worker=n, processes=False, dashboard_address=":0"
+        )
+    with cluster, Client(cluster) as client:
+        yield client
+
+
+def _grid(shape: tuple[int, ...], k: int) -> list[_Tile]:
+    grid = tuple(-(-s // (1 << k)) for s in shape)
+    tiles = []
+    for index, coords in enumerate(np.ndindex(*grid)):
+        slices = tuple(
+            slice(c << k, min((c + 1) << k, s)) for c, s in zip(coords, shape, strict=True)
+        )
+        tiles.append(_Tile(index=index, coords=tuple(int(c) for c in coords), slices=slices))
+    return tiles
+
+
+def _window_picks(
+    shape: tuple[int, ...], k: int, tiles: list[_Tile]
+) -> list[NDArray[np.int64] | None]:
+    """Per tile, the local positions of the samples of
+    :func:`~wavetex.encoder.metrics.describe_values`' window (the same fixed-seed draw);
+    None: every sample (at most :data:`WINDOW_SAMPLES` in all)."""
+    total = math.prod(shape)
+    if total <= WINDOW_SAMPLES:
+        return [None] * len(tiles)
+    rng = np.random.default_rng(0)
+    where = np.sort(rng.integers(0, total, WINDOW_SAMPLES))
+    coords = np.stack(np.unravel_index(where, shape), axis=1).astype(np.int64)
+    grid = tuple(-(-s // (1 << k)) for s in shape)
+    owner = np.ravel_multi_index(tuple((coords >> k).T), grid)
+    order = np.argsort(owner, kind="stable")
+    bounds = np.searchsorted(owner[order], np.arange(len(tiles) + 1))
+    return [
+        coords[order[bounds[t.index] : bounds[t.index + 1]]] - (np.array(t.coords) << k)
+        for t in tiles
+    ]
+
+
+def _place(
+    level_shape: tuple[int, ...],
+    channels: int,
+    parts: dict[int, NDArray],
+    tiles: list[_Tile],
+    scale: int,
+) -> NDArray[np.float32]:
+    """Assemble a global level from the tiles' parts, tile ``t`` at ``coords * scale``."""
+    out = np.zeros((*level_shape, channels), np.float32)
+    for t in tiles:
+        if t.index in parts:
+            part = parts[t.index]
+            at = tuple(
+                slice(c * scale, c * scale + n)
+                for c, n in zip(t.coords, part.shape[:-1], strict=True)
+            )
+            out[at] = part
+    return out
+
+
+class _MergedSelector(Selector):
+    """A :class:`Selector` from the reduced parts of a tiled encode: its histograms and
+    lost chroma per level, and the exact counts at one threshold that is no bin edge."""
+
+    def __init__(
+        self,
+        *,
+        levels: int,
+        dims: int,
+        chroma_cut: int,
+        lost: list[float],
+        lost_weight: float,
+        histograms: list[Histogram],
+        exact: tuple[float, list[int], list[float]] | None,
+    ) -> None:
+        self.levels, self.dims, self.chroma_cut = levels, dims, chroma_cut
+        self.lost, self.lost_weight = lost, lost_weight
+        self.histograms = histograms
+        self.exact = exact
+        self._cumulate(histograms)
+
+    def _exact_at(self, threshold: float) -> tuple[list[int], list[float]]:
+        if self.exact is None or self.exact[0] != threshold:
+            raise AssertionError(f"no exact counts at threshold {threshold}")
+        return self.exact[1], self.exact[2]
+
+    def groups(self, base_levels: int, threshold: float) -> list[int]:
+        if self._edge(threshold) is not None:
+            return super().groups(base_levels, threshold)
+        return self._exact_at(threshold)[0][base_levels : self.levels - 1]
+
+    def dropped(self, base_levels: int, threshold: float) -> float:
+        if self._edge(threshold) is not None:
+            return super().dropped(base_levels, threshold)
+        total = sum(self.lost[base_levels:])
+        for d in self._exact_at(threshold)[1][base_levels : self.levels - 1]:
+            total += d
+        return total
+
+
+def _merge_histograms(parts: Sequence[Histogram]) -> Histogram:
+    if len(parts) == 1:
+        return parts[0]
+    bins = np.concatenate([p[0] for p in parts])
+    used, inverse = np.unique(bins, return_inverse=True)
+    counts = np.bincount(inverse, weights=np.concatenate([p[1] for p in parts]))
+    energies = np.bincount(inverse, weights=np.concatenate([p[2] for p in parts]))
+    return used, counts.astype(np.int64), energies
+
+
+def _gather(
+    runs: list[NDArray], counts: list[NDArray[np.int64]], order: NDArray[np.int64], pad: int
+) -> NDArray[np.int64]:
+    """Row indices into the concatenated ``runs`` (tiles in list order, each run by local
+    root) taking the roots' runs in ``order`` (indices into the concatenated roots; -1: a
+    padding node, ``pad`` rows of the appended zero row)."""
+    sizes = np.concatenate(counts) if counts else np.zeros(0, np.int64)
+    starts = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64)
+    total = int(sizes.sum())
+    valid = order >= 0
+    start = np.where(valid, starts[np.where(valid, order, 0)] if sizes.size else 0, total)
+    length = np.where(valid, sizes[np.where(valid, order, 0)] if sizes.size else 0, pad)
+    offs = np.concatenate([[0], np.cumsum(length)[:-1]]).astype(np.int64)
+    return np.repeat(start - offs, length) + np.arange(int(length.sum()), dtype=np.int64)
+
+
+def encode_tiled(
+    data: ArraySource,
+    options: EncodeOptions | None = None,
+    *,
+    tile: int | None = None,
+    scheduler: str | None = None,
+    processes: bool = False,
+    workers: int | None = None,
+    kind: Kind = "array",
+    name: str = "array",
+    axes: tuple[str, ...] | None = None,
+    channel_names: tuple[str, ...] | None = None,
+    extra: dict[str, Any] | None = None,
+    progress: Progress | None = None,
+) -> Encoded:
+    """Encode ``data`` ``(*shape, C)`` tile by tile on Dask; the result equals
+    :func:`wavetex.encoder.encoding.encode`'s (module docstring).
+
+    data      : any array-like with sliced reads (numpy array or memory map, zarr array):
+                each tile reads its own slice only
+    tile      : texels per axis of a tile, a power of two (default :func:`default_tile`)
+    scheduler : address of a running ``dask.distributed`` scheduler (``tcp://HOST:PORT``);
+                None: a local cluster of ``workers`` (default: the CPU count) threads, or
+                processes with ``processes=True``
+    """
+    started = time.perf_counter()
+    options = options or EncodeOptions()
+    report = progress or (lambda fraction, stage: None)
+    shape = tuple(int(s) for s in data.shape[:-1])
+    if len(data.shape) < 2:
+        raise InputError(f"array of shape {tuple(data.shape)}: expected (*spatial, channels)")
+    check_shape(shape)
+    channels = int(data.shape[-1])
+    if not 1 <= channels <= MAX_CHANNELS:
+        raise InputError(f"{channels} channels: wavetex takes 1 to {MAX_CHANNELS}")
+    dtype = np.dtype(data.dtype)
+    if not (np.issubdtype(dtype, np.number) or dtype == np.bool_) or dtype.kind == "c":
+        raise InputError(f"unsupported dtype {dtype}")
+    if options.nodata is not None:
+        raise InputError("the tiled encoder does not take nodata yet: encode without tiles")
+    mode, value = options.mode()
+    defaulted = mode == "psnr" and options.target_psnr is None
+    quant = options.quant
+    if quant == "auto":
+        quant = "u8" if dtype.kind in "biu" else "f16"
+    if mode == "lossless":
+        quant = "f32"
+    if quant not in QUANTS:
+        raise InputError(f"unknown quantization {quant!r}: use f32, f16 or u8")
+    color = options.color
+    if color == "auto":
+        color = "opponent" if channels >= 3 and mode != "lossless" else "none"
+    if color == "opponent" and channels < 3:
+        raise InputError(
+            f"the opponent color transform needs 3 or 4 channels, the data has {channels}"
+        )
+    chosen = options.transform
+    if chosen == "auto":
+        chosen = "asinh" if kind == "brdf" or (kind == "image" and dtype.kind == "f") else "none"
+    if chosen != "none":
+        raise InputError(
+            f"the tiled encoder codes values as they are: transform {chosen} is not "
+            "supported yet (pass transform='none' or encode without tiles)"
+        )
+    source_dtype = np.dtype(np.uint8) if dtype == np.bool_ else dtype
+
+    h = level_count(shape)
+    if tile is not None and (tile < 2 or tile & (tile - 1)):
+        raise InputError(f"tile {tile}: texels per axis must be a power of two, at least 2")
+    k = (tile or default_tile(len(shape), channels)).bit_length() - 1
+    k = max(min(k, h), 1) if h else 0
+    r = h - k
+    dims = len(shape)
+    weights = OPPONENT_WEIGHTS[:channels] if color == "opponent" else (1.0,) * channels
+    short = (1, 2) if color == "opponent" else ()
+    cuts = tuple(c for c in (CHROMA_CUTS if color == "opponent" else (0,)) if c <= h)
+    fixed = value if mode in ("threshold", "lossless") else None
+    job = _Job(
+        dims=dims,
+        k=k,
+        r=r,
+        color=color,
+        weights=tuple(float(w) for w in weights),
+        short=short,
+        cuts=cuts,
+        threshold=fixed,
+    )
+    tiles = _grid(shape, k)
+    grid = tuple(-(-s // (1 << k)) for s in shape)
+    reader = _reader(data)
+    report(0.0, "transform")
+
+    with _dask_client(scheduler, processes, workers) as client:
+        src = reader
+        if isinstance(reader, _ArrayReader) and isinstance(reader.array, np.ndarray):
+            src = client.scatter(reader, broadcast=True, hash=False)
+        picks = _window_picks(shape, k, tiles)
+        futures = [
+            client.submit(_survey_tile, src, t, job, p, pure=False)
+            for t, p in zip(tiles, picks, strict=True)
+        ]
+        surveys: dict[int, _Survey] = {}
+        from dask.distributed import as_completed
+
+        for done in as_completed(futures):
+            s = done.result()
+            surveys[s.index] = s
+            report(0.35 * len(surveys) / len(tiles), "transform")
+        del futures
+
+        # the values: the same statistics describe_values gives the whole array
+        if not all(s.finite for s in surveys.values()):
+            raise InputError(
+                "NaN or Inf in the data: the tiled encoder does not take voids yet "
+                "(encode without tiles, or replace them)"
+            )
+        lo = min(s.lo for s in surveys.values())
+        hi = max(s.hi for s in surveys.values())
+        if dtype.kind == "f":
+            check_range(lo, hi)
+        picked = np.concatenate([surveys[t.index].window for t in tiles])
+        window = [float(v) for v in np.percentile(picked, WINDOW_PERCENTILES)]
+        total = math.prod(shape)
+        values = {"range": [lo, hi], "window": window, "valid_samples": total, "void_samples": 0}
+        transform = dict(IDENTITY)
+        peak = peak_from_range(kind, source_dtype, lo, hi, transform)
+        metric = metric_name(kind, source_dtype, hi, transform)
+        cls = default_class(kind, metric) if defaulted else None
+        if cls is not None:
+            value = DEFAULT_PSNR[cls]
+        res = _Resolved(
+            mode=mode,
+            value=value,
+            quant=quant,
+            color=color,
+            source=data,  # type: ignore[arg-type]  # read in bands by the measurement
+            source_dtype=source_dtype,
+            peak=peak,
+            notes={},
+            metric=metric,
+            values=values,
+            default_class=cls,
+            valid=None,
+            transform=transform,
+            nodata=None,
+        )
+
+        # the top: the pyramid of the root averages, its norms and keys (per cut)
+        ident: Callable[[NDArray], NDArray[np.float32]] = lambda a: a  # noqa: E731
+        top_avg = np.stack([surveys[t.index].average for t in tiles]).reshape(*grid, channels)
+        top = build_pyramid(top_avg.astype(np.float32), ident, levels=r)
+        top_norms = measure_norms(top, job.weights, short, extent=(shape, h))
+        root_full = np.array([surveys[t.index].norm_full for t in tiles], np.float32)
+        root_short = np.array([surveys[t.index].norm_short for t in tiles], np.float32)
+        norms = Norms(
+            full=[*top_norms.full, root_full.reshape(grid)],
+            short=[*top_norms.short, root_short.reshape(grid)],
+        )
+        top_selectors: dict[int, Selector] = {}
+        selectors: dict[int, Selector] = {}
+        for cut in cuts:
+            keys = np.array([surveys[t.index].cuts[cut].root_key for t in tiles], np.float32)
+            tsel = Selector(norms, dims, cut, levels=h, below=keys.reshape(grid))
+            top_selectors[cut] = tsel
+            parts = [surveys[t.index].cuts[cut] for t in tiles]
+            lost = list(tsel.lost[:r])
+            for lv in range(k):
+                lost.append(sum(p.lost[lv] for p in parts))
+            histograms = list(tsel.histograms)
+            for lv in range(k - 1):
+                histograms.append(_merge_histograms([p.histograms[lv] for p in parts]))
+            exact = None
+            if fixed is not None:
+                g_top, d_top = _exact(tsel, range(r), fixed)
+                g = g_top + [sum(p.exact_groups[lv] for p in parts) for lv in range(k - 1)]
+                d = d_top + [sum(p.exact_dropped[lv] for p in parts) for lv in range(k - 1)]
+                exact = (fixed, g, d)
+            selectors[cut] = _MergedSelector(
+                levels=h,
+                dims=dims,
+                chroma_cut=cut,
+                lost=lost,
+                lost_weight=max([tsel.lost_weight] + [p.lost_weight for p in parts]),
+                histograms=histograms,
+                exact=exact,
+            )
+        del surveys
+        report(0.4, "select")
+
+        outline = Pyramid(
+            shape=shape, channels=channels, levels=h, averages=[], details=[], convert=ident
+        )
+        source_bytes = total * channels * source_dtype.itemsize
+        planner = _Planner(outline, selectors, replace(options, quant=quant), color, source_bytes)
+        bases = _candidate_bases(outline, options)
+        meta = _Meta(
+            kind=kind,
+            name=name,
+            axes=tuple(axes) if axes else tuple(f"a{i}" for i in range(dims)),
+            channel_names=tuple(channel_names)
+            if channel_names
+            else tuple(f"c{i}" for i in range(channels)),
+            extra=dict(extra or {}),
+        )
+        pack_job = replace(job, threshold=None)
+
+        def pack(plan: _Plan) -> tuple[Manifest, dict[str, NDArray]]:
+            b, t = plan.base_levels, plan.threshold
+            tsel = top_selectors[plan.chroma_cut]
+            z = 1 << dims
+            kc = ((1 << dims) - 1) * channels
+            coeffs: list[NDArray[np.float32]] = [np.zeros((z, kc), np.float32)]
+            stored: list[NDArray[np.bool_]] = [np.zeros(z, bool)]
+            if b < r:  # the top's cut, walked from the base's roots to the tiles' roots
+                top_cut = cut_levels(
+                    top,
+                    tsel.key,
+                    range(b, r),
+                    np.arange(math.prod(top.level_shape(b)), dtype=np.int64),
+                    t,
+                    finest=h - 1,
+                )
+                coeffs += top_cut.coeffs
+                stored += top_cut.stored
+                order = top_cut.below  # tile index per root at level r, tree order
+                wanted = [tiles[i] for i in np.unique(order[order >= 0])]
+            else:
+                wanted = tiles
+            m = max(b, r)
+            packed: dict[int, _Packed] = {}
+            if m < h or b > r:
+                futs = [
+                    client.submit(_pack_tile, src, tl, pack_job, plan.chroma_cut, b, t, pure=False)
+                    for tl in wanted
+                ]
+                for done in as_completed(futs):
+                    p = done.result()
+                    packed[p.index] = p
+                del futs
+            present = wanted
+            slot = {tl.index: i for i, tl in enumerate(present)}
+            if m < h:
+                if b < r:
+                    roots_order = np.array(
+                        [slot[int(i)] if i >= 0 else -1 for i in order], np.int64
+                    )
+                else:  # the roots of level b, row-major, each in its tile's local order
+                    lshape = outline.level_shape(b)
+                    g = np.stack(np.unravel_index(np.arange(math.prod(lshape)), lshape), axis=1)
+                    d = b - r
+                    tcoord = g >> d
+                    tid = np.ravel_multi_index(tuple(tcoord.T), grid)
+                    local = g - (tcoord << d)
+                    ext = np.array([tiles[i].extent for i in range(len(tiles))], np.int64)
+                    lsh = -(-ext[tid] // (1 << (k - d)))
+                    lflat = np.zeros(len(tid), np.int64)
+                    for ax in range(dims):
+                        lflat = lflat * lsh[:, ax] + local[:, ax]
+                    nroots = np.array(
+                        [packed[tl.index].cut.counts[0].size for tl in present], np.int64
+                    )
+                    base = np.concatenate([[0], np.cumsum(nroots)[:-1]])
+                    roots_order = base[np.array([slot[int(i)] for i in tid])] + lflat
+                for j, level in enumerate(range(m, h)):
+                    runs_c = [packed[tl.index].cut.coeffs[j] for tl in present]
+                    counts = [packed[tl.index].cut.counts[j] for tl in present]
+                    index = _gather(runs_c, counts, roots_order, 1 if j == 0 else 0)
+                    allc = np.concatenate([*runs_c, np.zeros((1, kc), np.float32)])
+                    coeffs.append(allc[index])
+                    if level < h - 1:
+                        runs_s = [packed[tl.index].cut.stored[j] for tl in present]
+                        alls = np.concatenate([*runs_s, np.zeros(1, bool)])
+                        stored.append(alls[index])
+            roots = math.prod(outline.level_shape(b)) if b < h else 0
+            tree = tree_from_parts(dims, roots, coeffs, stored, options.max_width)
+            averages: list[NDArray] = [top.averages[lv] for lv in range(min(b, r) + 1)]
+            for lv in range(r + 1, b + 1):
+                parts = {i: p.averages[lv - r - 1] for i, p in packed.items()}
+                averages.append(
+                    _place(outline.level_shape(lv), channels, parts, tiles, 1 << (lv - r))
+                )
+            whole = replace(outline, averages=averages + [np.zeros(0)] * (h - b))
+            return _assemble(
+                whole,
+                tree,
+                plan,
+                quant,
+                color,
+                meta=meta,
+                source_dtype=source_dtype,
+                transform=transform,
+                nodata=None,
+                selection=selection_record(res, plan),
+            )
+
+        plan, manifest, blobs, stats = _search(
+            res, planner, bases, meta, options.max_width, report, pack=pack
+        )
+    stats.update(_size_stats(blobs, plan, res, source_bytes))
+    stats["encode_seconds"] = time.perf_counter() - started
+    manifest, _ = finalize_manifest(replace(manifest, stats=stats), blobs)
+    report(1.0, "done")
+    return Encoded(manifest, blobs)

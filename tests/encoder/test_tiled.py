@@ -1,0 +1,217 @@
+"""The tiled encoder (issue 14, item 1): tiles encoded apart on Dask, then merged, give the
+container of the whole-array encode (``wavetex.encode``).
+
+Equal means: every blob byte for byte, the manifest field for field but ``stats``, and the
+stats to float64 rounding (``encode_seconds`` aside). Shapes are odd on purpose (edge
+replication at every level), tiles small so that there are many of them, and the base
+level is put above, at and below the tiles' root level (where the base's row-major roots
+interleave the tiles).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterator
+from typing import Any, ClassVar
+
+import numpy as np
+import pytest
+
+import wavetex
+from wavetex.encoder.encoding import Encoded, EncodeOptions
+from wavetex.encoder.errors import InputError
+
+distributed = pytest.importorskip("distributed")
+
+from wavetex.encoder.tiled import encode_tiled  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def scheduler() -> Iterator[str]:
+    """One in-process Dask cluster for the module, passed by address (the existing
+    scheduler path of ``encode_tiled``)."""
+    with distributed.LocalCluster(
+        n_workers=1, threads_per_worker=2, processes=False, dashboard_address=":0"
+    ) as cluster:
+        yield cluster.scheduler_address
+
+
+def _photo(shape: tuple[int, ...], channels: int, dtype: Any = np.uint8) -> np.ndarray:
+    """Smooth data with texture, so that thresholds cut somewhere in the middle."""
+    rng = np.random.default_rng(7)
+    grids = np.meshgrid(*(np.linspace(0, 3, s) for s in shape), indexing="ij")
+    base = sum(np.sin((i + 1) * g) for i, g in enumerate(grids))
+    out = np.stack([base * (c + 1) for c in range(channels)], axis=-1)
+    out = 100 + 40 * out + rng.normal(0, 6, out.shape)
+    if np.dtype(dtype).kind == "f":
+        return out.astype(dtype)
+    info = np.iinfo(dtype)
+    return np.clip(out, info.min, info.max).astype(dtype)
+
+
+def _stats(e: Encoded) -> dict[str, Any]:
+    stats = dict(e.manifest.stats)
+    stats.pop("encode_seconds")
+    return stats
+
+
+def assert_same(whole: Encoded, tiled: Encoded) -> None:
+    assert list(whole.blobs) == list(tiled.blobs)
+    for name, blob in whole.blobs.items():
+        a = np.ascontiguousarray(blob).view(np.uint8).reshape(-1)
+        b = np.ascontiguousarray(tiled.blobs[name]).view(np.uint8).reshape(-1)
+        assert a.size == b.size and np.array_equal(a, b), f"blob {name} differs"
+    mw, mt = whole.manifest.to_json(), tiled.manifest.to_json()
+    mw.pop("stats"), mt.pop("stats")
+    assert mw == mt
+    sw, st = _stats(whole), _stats(tiled)
+    assert sw.keys() == st.keys()
+    for key, value in sw.items():
+        if isinstance(value, float):
+            assert math.isclose(value, st[key], rel_tol=1e-12, abs_tol=1e-300), key
+        else:
+            assert value == st[key], key
+
+
+def test_assert_same_can_fail(scheduler: str) -> None:
+    data = _photo((21, 18), 3)
+    whole = wavetex.encode(data, threshold=2.0)
+    other = encode_tiled(data, EncodeOptions(threshold=4.0), tile=8, scheduler=scheduler)
+    with pytest.raises(AssertionError):
+        assert_same(whole, other)
+
+
+CASES = [
+    # (shape, channels, dtype, options, tile)
+    ((70, 45), 3, np.uint8, {"threshold": 3.0}, 16),  # RGB, odd, opponent colour
+    ((37, 50), 1, np.uint8, {"threshold": 1.5}, 8),  # grey
+    ((33, 64), 1, np.uint16, {"threshold": 40.0, "quant": "f16"}, 4),
+    ((40, 29), 4, np.uint8, {"threshold": 2.0}, 8),  # RGBA: alpha a channel class
+    ((20, 33, 17), 1, np.uint16, {"threshold": 30.0}, 8),  # a volume
+    ((64, 64), 3, np.float32, {"threshold": 0.5, "quant": "f32"}, 16),  # power of two
+    ((70, 45), 3, np.uint8, {"lossless": True}, 16),
+]
+
+
+@pytest.mark.parametrize(("shape", "channels", "dtype", "options", "tile"), CASES)
+def test_threshold_equal(
+    scheduler: str,
+    shape: tuple[int, ...],
+    channels: int,
+    dtype: Any,
+    options: dict[str, Any],
+    tile: int,
+) -> None:
+    data = _photo(shape, channels, dtype)
+    whole = wavetex.encode(data, **options)
+    tiled = encode_tiled(data, EncodeOptions(**options), tile=tile, scheduler=scheduler)
+    assert_same(whole, tiled)
+
+
+@pytest.mark.parametrize("base_levels", [0, 2, 3, 5, 7])
+def test_base_above_at_and_below_the_tiles(scheduler: str, base_levels: int) -> None:
+    """h = 7, tiles of 16 (roots at level 3): base 0, 2 (the top's cut orders the tiles),
+    3, 5 (row-major base roots interleave the tiles) and 7 (all in the base)."""
+    data = _photo((70, 45), 3)
+    opts: dict[str, Any] = {"threshold": 2.0, "base_levels": base_levels}
+    whole = wavetex.encode(data, **opts)
+    tiled = encode_tiled(data, EncodeOptions(**opts), tile=16, scheduler=scheduler)
+    assert tiled.manifest.base_levels == base_levels
+    assert_same(whole, tiled)
+
+
+@pytest.mark.parametrize("tile", [2, 4, 32, 128, 1024])
+def test_tile_sizes(scheduler: str, tile: int) -> None:
+    """From 2-texel tiles (a root per 4 texels) to one tile larger than the data."""
+    data = _photo((45, 38), 3)
+    whole = wavetex.encode(data, threshold=2.5)
+    tiled = encode_tiled(data, EncodeOptions(threshold=2.5), tile=tile, scheduler=scheduler)
+    assert_same(whole, tiled)
+
+
+@pytest.mark.parametrize(
+    ("options", "tile"),
+    [({"target_ratio": 6.0}, 16), ({"target_psnr": 40.0}, 8), ({}, 8)],
+)
+def test_targets(scheduler: str, options: dict[str, Any], tile: int) -> None:
+    """One threshold over all tiles from the reduced histograms: the target is met, and on
+    this data the plan (and so the container) is the whole-array encode's."""
+    data = _photo((90, 77), 3)
+    whole = wavetex.encode(data, **options)
+    tiled = encode_tiled(data, EncodeOptions(**options), tile=tile, scheduler=scheduler)
+    stats = tiled.manifest.stats
+    if "target_ratio" in options:
+        assert stats["ratio"] >= options["target_ratio"]
+    else:
+        target = options.get("target_psnr") or stats["default_target"]["psnr"]
+        assert stats["psnr"] >= target
+    assert tiled.manifest.selection == whole.manifest.selection
+    assert_same(whole, tiled)
+
+
+def test_volume_target(scheduler: str) -> None:
+    data = _photo((24, 19, 31), 1, np.uint16)
+    whole = wavetex.encode(data, target_psnr=48.0)
+    tiled = encode_tiled(data, EncodeOptions(target_psnr=48.0), tile=4, scheduler=scheduler)
+    assert tiled.manifest.stats["psnr"] >= 48.0
+    assert_same(whole, tiled)
+
+
+class SlicedOnly:
+    """An array-like that serves sliced reads only and records them (a stand-in for zarr):
+    ``tiles`` the sizes of the reads by a tuple of slices (the tiles'), ``bands`` those by
+    one slice of rows (the measurement's). The records are the class's: Dask pickles a
+    task's arguments even on in-process workers."""
+
+    tiles: ClassVar[list[int]] = []
+    bands: ClassVar[list[int]] = []
+
+    def __init__(self, data: np.ndarray) -> None:
+        self.data, self.shape, self.dtype = data, data.shape, data.dtype
+
+    def __getitem__(self, index: Any) -> np.ndarray:
+        part = self.data[index]
+        (self.tiles if isinstance(index, tuple) else self.bands).append(part.size)
+        return part
+
+    def __array__(self, *args: Any, **kwargs: Any) -> np.ndarray:
+        raise AssertionError("read whole")
+
+
+def test_tiles_read_their_slice(scheduler: str) -> None:
+    data = _photo((70, 45), 3)
+    SlicedOnly.tiles.clear()
+    SlicedOnly.bands.clear()
+    source = SlicedOnly(data)
+    tiled = encode_tiled(source, EncodeOptions(threshold=3.0), tile=16, scheduler=scheduler)
+    assert_same(wavetex.encode(data, threshold=3.0), tiled)
+    assert max(source.tiles) <= 16 * 16 * 3
+    assert len(source.tiles) >= 2 * 15  # 5 x 3 tiles, surveyed and packed
+    assert sum(source.bands) == data.size  # the measurement: each row once
+
+
+def test_memmap_on_processes(tmp_path: Any) -> None:
+    """A memory-mapped .npy on a local cluster of two worker processes (the default client
+    path): tiles reopen the file by name, and the result is the same."""
+    data = _photo((50, 61), 3)
+    np.save(tmp_path / "a.npy", data)
+    mm = np.load(tmp_path / "a.npy", mmap_mode="r")
+    tiled = encode_tiled(mm, EncodeOptions(target_ratio=5.0), tile=16, processes=True, workers=2)
+    assert_same(wavetex.encode(data, target_ratio=5.0), tiled)
+
+
+@pytest.mark.parametrize(
+    ("data", "options", "kind", "tile", "message"),
+    [
+        (np.ones((8, 8, 1), np.float32), {"nodata": 0.0}, "array", 4, "nodata"),
+        (np.ones((8, 8, 3), np.float32), {}, "image", 4, "transform asinh"),
+        (np.full((8, 8, 1), np.nan, np.float32), {"threshold": 1.0}, "array", 4, "NaN"),
+        (np.ones((8, 8, 1), np.uint8), {"threshold": 1.0}, "array", 6, "power of two"),
+    ],
+)
+def test_refused_in_one_line(
+    scheduler: str, data: np.ndarray, options: dict[str, Any], kind: Any, tile: int, message: str
+) -> None:
+    with pytest.raises(InputError, match=message) as err:
+        encode_tiled(data, EncodeOptions(**options), tile=tile, kind=kind, scheduler=scheduler)
+    assert "\n" not in str(err.value)
