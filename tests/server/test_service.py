@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import hashlib
+import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
@@ -11,6 +12,7 @@ import numpy as np
 import pytest
 
 from tests.server.conftest import (
+    JOB_TIMEOUT,
     Server,
     encode_file,
     follow_job,
@@ -258,11 +260,17 @@ def test_writes_need_the_token_when_one_is_configured(tmp_path: Path):
     s = start_server(tmp_path / "data", token=TOKEN)
     try:
         content = npy_bytes(np.ones((4, 4), np.uint8))
-        with s.client() as anon, s.client("wrong") as wrong, s.client(TOKEN) as owner:
+        wrong_token = "not-the-s3cret"
+        with s.client() as anon, s.client(wrong_token) as wrong, s.client(TOKEN) as owner:
+            messages = []
             for c in (anon, wrong):
                 r = c.post("/v1/datasets", params={"filename": "a.npy"}, content=content)
                 assert r.status_code == 401 and r.headers["www-authenticate"] == "Bearer"
                 assert r.json()["error"]["type"] == "Unauthorized"
+                assert wrong_token not in r.text and TOKEN not in r.text
+                messages.append(r.json()["error"]["message"])
+            assert "Bearer TOKEN" in messages[0] and "no Authorization" in messages[0]
+            assert messages[1] == "the bearer token is wrong"
             dataset = encode_file(owner, content, "a.npy")
             assert anon.get(f"/v1/datasets/{dataset}").status_code == 200  # reads are public
             assert anon.get(f"/v1/datasets/{dataset}/blobs/base").status_code == 200
@@ -271,6 +279,17 @@ def test_writes_need_the_token_when_one_is_configured(tmp_path: Path):
     finally:
         s.stop()
     assert "writes need 'Authorization: Bearer" in s.log.read_text()
+
+
+def test_a_failed_job_is_logged_by_the_server(server: Server, client: httpx.Client):
+    job, _ = follow_job(client, upload(client, b"not an image at all", "junk.png")["id"])
+    assert job["state"] == "failed" and job["error"]
+    reason = " ".join(job["error"].split())
+    line = f"job {job['id']} (junk.png) failed: {reason}"
+    deadline = time.monotonic() + JOB_TIMEOUT  # the log line follows the catalog's state
+    while line not in server.log.read_text(errors="replace"):
+        assert time.monotonic() < deadline, f"no log line {line!r}"
+        time.sleep(0.05)
 
 
 def test_concurrent_uploads_and_reads_lose_nothing(client: httpx.Client, image_id: str):

@@ -15,6 +15,7 @@ HTTP API (JSON unless noted; errors are ``{"error": {"type": ..., "message": ...
     GET    /v1/datasets/{id}                                        -> row, manifest, stats
     DELETE /v1/datasets/{id}                                        -> 204          [write]
     GET    /v1/datasets/{id}/blobs/{name}[?levels=d]                -> bytes (ETag, Range)
+    GET    /v1/datasets/{id}/plan?level=L[&region=&leading=&full=&gap=] -> ranges per blob
     GET    /v1/jobs/{id}                                            -> job
     GET    /v1/jobs/{id}/events                                     -> text/event-stream
 
@@ -25,7 +26,9 @@ Blobs are immutable: strong ETag (the blob's sha256), ``Cache-Control: public,
 max-age=31536000, immutable``, ``If-None-Match`` (304), one ``Range`` (206 / 416) and
 ``If-Range``; ``?levels=d`` is the prefix for levels ``0..d`` (:mod:`wavetex.server.blobs`).
 ``[write]``: ``Authorization: Bearer $WAVETEX_TOKEN`` when a token is set; with none, only
-a server bound to loopback accepts writes.
+a server bound to loopback accepts writes. Limits (:mod:`wavetex.server.settings`): upload
+size and disk budget, queued and running jobs, plans in flight and nodes walked per plan,
+header and body timeouts, connections.
 """
 
 from __future__ import annotations

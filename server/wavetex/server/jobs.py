@@ -5,12 +5,13 @@ milliseconds, and no process is forked from the threaded server itself).
 The server never blocks its event loop on a job: each job is an asyncio task that waits for
 a slot, starts the process and waits for it to exit on the loop (its sentinel), holding no
 thread. A process that dies without recording an outcome (killed, out of memory) fails its
-job here.
+job here. Every failed job is logged (one line: its id, file name and reason).
 """
 
 from __future__ import annotations
 
 import asyncio
+import logging
 import multiprocessing
 import shutil
 from multiprocessing.process import BaseProcess
@@ -22,6 +23,7 @@ from wavetex.server.settings import Settings
 from wavetex.server.storage import Store
 from wavetex.server.uploads import DiskBudget, Upload
 
+log = logging.getLogger("wavetex.server")
 _CONTEXT = multiprocessing.get_context("forkserver")
 _CONTEXT.set_forkserver_preload(["wavetex.server.worker"])
 
@@ -131,6 +133,10 @@ class JobRunner:
                     await asyncio.to_thread(
                         self.catalog.fail_job, job_id, f"the encoder process died ({how})"
                     )
+            job = await asyncio.to_thread(self.catalog.job, job_id)
+            if job["state"] == "failed":
+                reason = " ".join(str(job["error"]).split())  # one line
+                log.error("job %s (%s) failed: %s", job_id, filename, reason)
         finally:
             self._processes.pop(job_id, None)
             self.discard_upload(upload.parent)

@@ -115,7 +115,9 @@ def same_machine(request: Request) -> bool:
 
 
 def bearer_auth(settings: Settings) -> Callable[..., None]:
-    """Writes need ``Authorization: Bearer TOKEN`` when a token is configured; without one
+    """Writes need ``Authorization: Bearer TOKEN`` when a token is configured (401: a
+    missing or non-bearer header and a wrong token get different messages; the token given
+    is never echoed); without one
     they are open on a loopback-bound server, to requests addressed to it from this machine
     (:func:`same_machine`), and refused on any other."""
     token = settings.token.get_secret_value().encode() if settings.token else None
@@ -136,8 +138,11 @@ def bearer_auth(settings: Settings) -> Callable[..., None]:
                 )
             return
         scheme, _, given = (authorization or "").partition(" ")
-        if scheme.lower() != "bearer" or not hmac.compare_digest(given.strip().encode(), token):
-            raise Unauthorized("this endpoint needs 'Authorization: Bearer TOKEN'")
+        if scheme.lower() != "bearer" or not given.strip():
+            what = "no Authorization header" if authorization is None else "not a bearer token"
+            raise Unauthorized(f"this endpoint needs 'Authorization: Bearer TOKEN' ({what})")
+        if not hmac.compare_digest(given.strip().encode(), token):
+            raise Unauthorized("the bearer token is wrong")  # never echoed
 
     return authorize
 
