@@ -37,6 +37,8 @@ from tests.server.conftest import (
 )
 from tests.server.test_read_faults import is_json_error, new_dataset, stored
 
+pytestmark = pytest.mark.faults
+
 WAIT = 30.0  # seconds: the most any awaited state may take on a loaded host
 POLL = 0.02
 
@@ -268,11 +270,14 @@ def test_damaged_files_fail_their_dataset_only(tmp_path: Path):
 
 @pytest.fixture
 def small_disk(tmp_path: Path) -> Iterator[Path]:
-    """A 24 MiB tmpfs (a disk that fills), mounted for the test; needs root (CI is)."""
+    """A 24 MiB tmpfs (a disk that fills), mounted for the test; needs root (CI is). Where
+    it cannot be mounted the test is skipped, with the reason, unless
+    ``WAVETEX_TEST_REQUIRE_TMPFS`` is set (CI sets it): then it fails."""
+    refuse = pytest.fail if os.environ.get("WAVETEX_TEST_REQUIRE_TMPFS") else pytest.skip
     if os.geteuid() != 0:
-        pytest.skip("a size-limited tmpfs needs root to mount (CI runs as root)")
+        refuse("a size-limited tmpfs needs root to mount (CI runs as root)")
     if shutil.which("mount") is None:
-        pytest.skip("no mount command")
+        refuse("no mount command (util-linux)")
     disk = tmp_path / "disk"
     disk.mkdir()
     done = subprocess.run(
@@ -282,7 +287,7 @@ def small_disk(tmp_path: Path) -> Iterator[Path]:
         check=False,
     )
     if done.returncode != 0:
-        pytest.skip(f"the kernel refused a tmpfs mount: {done.stderr.strip()}")
+        refuse(f"the kernel refused a tmpfs mount: {done.stderr.strip()}")
     try:
         yield disk
     finally:

@@ -27,6 +27,7 @@ from wavetex.encoder.errors import WavetexError
 from wavetex.server.options import EncodeQuery, encode_query_schema, request_from_query
 
 pytest.importorskip("schemathesis")
+pytestmark = pytest.mark.fuzz
 jsonschema_rs = pytest.importorskip("jsonschema_rs")  # schemathesis's validator
 
 MAX_EXAMPLES = 40  # per operation and phase: about 20 s for the whole run on 2 cores
