@@ -293,3 +293,62 @@ def test_decode_memory_covers_the_measured_peak(tmp_path: Path, name: str):
             tracemalloc.stop()
         need = decode_memory(m, lv)
         assert peak <= need <= 3 * peak + SMALL_BYTES, (name, lv, peak, need)
+
+
+# --- the least memory an encode needs, from the input's header ---------------------------------
+
+
+def test_an_encode_beyond_max_memory_is_refused_from_the_header(tmp_path: Path):
+    """A 4096x4096 constant PNG (a few KB) declares 2**24 samples: at least 128 MiB to
+    encode. With --max-memory 64M it is refused before its pixels are read; 1G encodes."""
+    from wavetex.encoder.cli import ENCODE_BYTES_PER_SAMPLE
+
+    write_image(tmp_path / "flat.png", np.full((BIG, BIG, 1), 3, np.uint8), oiio.UINT8)
+    assert (tmp_path / "flat.png").stat().st_size < 1 << 20
+    assert BIG * BIG * ENCODE_BYTES_PER_SAMPLE > 64 << 20  # the checker can fail
+    r = wavetex("encode", "flat.png", "-o", "flat.wct", "--max-memory", "64M", cwd=tmp_path)
+    assert r.returncode == 2, r
+    assert r.stderr == (
+        f"wavetex: error: flat.png: declares {BIG * BIG} samples, whose encode needs at least "
+        "128 MiB of memory, over the bound of 64 MiB; raise the bound with --max-memory\n"
+    )
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["flat.png"]
+    ok = wavetex("encode", "flat.png", "-o", "flat.wct", "--max-memory", "1G", cwd=tmp_path)
+    assert ok.returncode == 0, ok
+
+
+def test_the_encode_bound_is_a_lower_bound(tmp_path: Path):
+    """ENCODE_BYTES_PER_SAMPLE is never more than an encode holds: tracemalloc's peak per
+    sample for a constant image (the sparsest tree) is above it."""
+    import tracemalloc
+
+    from wavetex.encoder.cli import ENCODE_BYTES_PER_SAMPLE
+    from wavetex.encoder.encoding import EncodeOptions, encode_dataset
+
+    write_image(tmp_path / "flat.png", np.full((1024, 1024, 1), 3, np.uint8), oiio.UINT8)
+    tracemalloc.start()
+    try:
+        encode_dataset(read_dataset(tmp_path / "flat.png"), EncodeOptions())
+        _, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    assert peak >= 1024 * 1024 * ENCODE_BYTES_PER_SAMPLE, peak
+
+
+@pytest.mark.parametrize(
+    ("name", "options", "samples"),
+    [("a.png", {}, 20 * 30 * 3), ("a.npy", {"channels_last": True}, 20 * 30 * 3),
+     ("a.npy", {}, 20 * 30 * 3), ("a.raw", {"shape": (20, 30, 3)}, 20 * 30 * 3)],
+)  # fmt: skip
+def test_declared_samples_count_the_channels(tmp_path: Path, name, options, samples):
+    from wavetex.encoder.readers import declared_samples
+
+    pixels = np.zeros((20, 30, 3), np.uint8)
+    path = tmp_path / name
+    if name.endswith(".png"):
+        write_image(path, pixels, oiio.UINT8)
+    elif name.endswith(".npy"):
+        np.save(path, pixels)
+    else:
+        path.write_bytes(pixels.tobytes())
+    assert declared_samples(path, **options) == samples

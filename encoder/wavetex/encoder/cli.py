@@ -211,6 +211,27 @@ def _progress_bar() -> tuple[Callable[[float, str], None], Callable[[], None]]:
 
 
 INPUT_HELP = "image, volume, .npy, raw, MERL .binary, BRDF zip[#NAME], or analytic:NAME[:RES]"
+# the least an encode holds per input sample: its RSS for a constant 16384x16384 uint8
+# image, the sparsest tree there is (2.3 GB, 8.6 bytes per sample; tracemalloc's peak is
+# 16 or more per sample for any data, tests/encoder/test_input_bounds.py)
+ENCODE_BYTES_PER_SAMPLE = 8
+MAX_MEMORY_HELP = "refuse work needing more memory (e.g. 512M, 4G; default: half the RAM)"
+
+
+def check_encode_memory(path: str, samples: int | None, limit: int) -> None:
+    """Refuse, before reading it, an input whose declared ``samples`` need at least
+    ``samples * ENCODE_BYTES_PER_SAMPLE`` bytes to encode, more than ``limit`` (a small
+    file declaring a huge shape: a decompression bomb)."""
+    from wavetex.encoder.decoder import format_bytes
+    from wavetex.encoder.errors import MemoryLimitError
+
+    if samples is None or samples * ENCODE_BYTES_PER_SAMPLE <= limit:
+        return
+    raise MemoryLimitError(
+        f"{path}: declares {samples} samples, whose encode needs at least "
+        f"{format_bytes(samples * ENCODE_BYTES_PER_SAMPLE)} of memory, over the bound of "
+        f"{format_bytes(limit)}; raise the bound with --max-memory"
+    )
 
 
 def encode_main(argv: Sequence[str]) -> int:
@@ -219,18 +240,23 @@ def encode_main(argv: Sequence[str]) -> int:
     p.add_argument("input", help=INPUT_HELP)
     p.add_argument("-o", "--output", required=True, type=Path, help="output .wct file")
     add_encode_arguments(p)
+    p.add_argument("--max-memory", metavar="BYTES", help=MAX_MEMORY_HELP)
     args = p.parse_args(argv)
 
     def body() -> int:
+        from wavetex.encoder.decoder import memory_limit
         from wavetex.encoder.encoding import EncodeOptions, encode_dataset
         from wavetex.encoder.output import check_output
-        from wavetex.encoder.readers import read_dataset
+        from wavetex.encoder.readers import declared_samples, read_dataset
 
         check_output(args.output, (".wct",))
         reader, given = option_values(args)
         width = given["max_width"]
         if width < 1 or width & (width - 1):
             raise InputError(f"--max-width {width} is not a power of two")
+        limit = memory_limit() if args.max_memory is None else parse_bytes(args.max_memory)
+        header = {k: reader[k] for k in ("kind", "shape", "channels_last")}
+        check_encode_memory(args.input, declared_samples(args.input, **header), limit)
         ds = read_dataset(args.input, **reader)
         options = EncodeOptions(**given)
         update, close = _progress_bar()
@@ -416,11 +442,7 @@ def decode_main(argv: Sequence[str]) -> int:
     p.add_argument("--level", type=int, help="level to decode (default: finest)")
     p.add_argument("--window", metavar="LO,HI", help="8-bit .png: data values shown black..white")
     p.add_argument("--exposure", type=float, help="8-bit .png of float images: radiance scale")
-    p.add_argument(
-        "--max-memory",
-        metavar="BYTES",
-        help="refuse a decode needing more memory (e.g. 512M, 4G; default: half the RAM)",
-    )
+    p.add_argument("--max-memory", metavar="BYTES", help=MAX_MEMORY_HELP)
     args = p.parse_args(argv)
 
     def body() -> int:

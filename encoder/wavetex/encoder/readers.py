@@ -232,11 +232,35 @@ def declared_shape(
     small file that would decode to a huge array (a decompression bomb) can be refused
     first; None where the format declares none up front or the header is unreadable
     (:func:`read_dataset` then says what is wrong). Image axes: (height, width) as stored."""
-    text = os.fspath(path)
+    declared = _declared(os.fspath(path), kind, shape, channels_last)
+    return None if declared is None else declared[0]
+
+
+def declared_samples(
+    path: str | os.PathLike,
+    *,
+    kind: str | None = None,
+    shape: Sequence[int] | None = None,
+    channels_last: bool = False,
+) -> int | None:
+    """The samples (texels times channels) ``path`` declares in its header, read as
+    :func:`declared_shape` reads it; None where it declares none."""
+    declared = _declared(os.fspath(path), kind, shape, channels_last)
+    return None if declared is None else math.prod(declared[0]) * declared[1]
+
+
+def _declared(
+    text: str, kind: str | None, shape: Sequence[int] | None, channels_last: bool
+) -> tuple[tuple[int, ...], int] | None:
+    """``(spatial shape, channels)`` from the header (:func:`declared_shape`)."""
     suffix = _suffix(text)
+
+    def split(dims: tuple[int, ...]) -> tuple[tuple[int, ...], int] | None:
+        spatial, channels = (dims[:-1], dims[-1]) if channels_last and dims else (dims, 1)
+        return (spatial, channels) if spatial else None
+
     if shape is not None or suffix in RAW_SUFFIXES:
-        dims = tuple(int(n) for n in shape or ())
-        return (dims[:-1] if channels_last else dims) or None
+        return split(tuple(int(n) for n in shape or ()))
     try:
         if suffix == ".npy":
             with open(text, "rb") as f:
@@ -245,21 +269,21 @@ def declared_shape(
                     dims, _, _ = np.lib.format.read_array_header_1_0(f)
                 else:
                     dims, _, _ = np.lib.format.read_array_header_2_0(f)
-            dims = tuple(int(n) for n in dims)
-            return (dims[:-1] if channels_last else dims) or None
+            return split(tuple(int(n) for n in dims))
         if suffix in VOLUME_SUFFIXES:
             img: Any = nibabel.load(text)  # the header only: the data stays on disk
             dims = tuple(int(n) for n in img.header.get_data_shape())
-            return dims[:3] if len(dims) == 4 and dims[3] == 1 else dims
+            return (dims[:3] if len(dims) == 4 and dims[3] == 1 else dims), 1
         if text.startswith("analytic:") or suffix in (".zip", ".binary", ".hgt"):
             return None
         if suffix in _image_suffixes() or kind == "image":
             inp = oiio.ImageInput.open(text)
             if inp is None:
+                oiio.geterror()  # read_dataset reports it
                 return None
             try:
                 spec = inp.spec()
-                return (int(spec.height), int(spec.width))
+                return (int(spec.height), int(spec.width)), int(spec.nchannels)
             finally:
                 inp.close()
     except (ImageFileError, OSError, ValueError, EOFError, zlib.error):
