@@ -352,3 +352,37 @@ def test_declared_samples_count_the_channels(tmp_path: Path, name, options, samp
     else:
         path.write_bytes(pixels.tobytes())
     assert declared_samples(path, **options) == samples
+
+
+@pytest.mark.parametrize(
+    ("suffix", "dtype", "channels"),
+    [(".png", "float32", 4), (".png", "int16", 1), (".png", "uint8", 3), (".tif", "uint16", 3),
+     (".tif", "float32", 1), (".exr", "float32", 3), (".npy", "uint8", 2)],
+)  # fmt: skip
+def test_write_memory_covers_the_measured_peak(tmp_path: Path, suffix, dtype, channels):
+    """write_memory >= tracemalloc's peak of png_display + write_array beyond the data."""
+    import tracemalloc
+    from types import SimpleNamespace
+
+    from wavetex.encoder.output import png_display, png_uses_display, write_array, write_memory
+
+    data = np.random.default_rng(5).random((256, 320, channels), np.float32) * 200
+    manifest = SimpleNamespace(kind="image", source_dtype=dtype, stats={},
+                               transform={"type": "none"}, nodata=None)  # fmt: skip
+    path = tmp_path / f"out{suffix}"
+    tracemalloc.start()
+    try:
+        write_array(path, data, np.dtype(dtype), *png_display(path, manifest, data))
+        _, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    display = png_uses_display(path, np.dtype(dtype))
+    assert peak <= write_memory(path, data.shape, np.dtype(dtype), display) + (64 << 10), peak
+    assert path.stat().st_size > 0
+
+
+def test_a_bound_below_every_level_names_no_level(big_constant: Path, tmp_path: Path):
+    r = wavetex("decode", big_constant, "-o", tmp_path / "a.npy", "--max-memory", "1K",
+                cwd=tmp_path)  # fmt: skip
+    assert r.returncode == 2 and "over the bound of 1 KiB; raise the bound" in r.stderr, r
+    assert "--level" not in r.stderr
