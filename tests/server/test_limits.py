@@ -262,7 +262,9 @@ def test_uploads_beyond_the_disk_budget_are_refused_before_they_are_stored(tmp_p
                 status, answer = _http_answer(slow)
                 assert status == 202, answer[:200]
                 job_id = json.loads(answer)["id"]
-            follow_job(c, job_id)  # its upload folder and budget are given back at the end
+            follow_job(c, job_id)
+            # when the job ends, its folder is removed and its bytes given back in one step
+            _wait_for(lambda: not any(uploads.iterdir()), "the finished job's folder removed")
             assert (
                 c.post("/v1/datasets", params={"filename": "b.npy"}, content=body).status_code
                 == 202

@@ -107,13 +107,13 @@ class JobRunner:
     def submit(self, job_id: str, upload: Path, filename: str, held: Upload) -> None:
         """Queue a job in the place :meth:`reserve` took for it, with its upload (the
         place and the upload's disk budget ``held`` are released when it ends)."""
-        task = asyncio.get_running_loop().create_task(self._run(job_id, upload, filename))
+        task = asyncio.get_running_loop().create_task(self._run(job_id, upload, filename, held))
         self._tasks.add(task)
         task.add_done_callback(self._tasks.discard)
         task.add_done_callback(lambda _: self.release())
-        task.add_done_callback(lambda _: held.release())
+        task.add_done_callback(lambda _: held.release())  # also if cancelled before it ran
 
-    async def _run(self, job_id: str, upload: Path, filename: str) -> None:
+    async def _run(self, job_id: str, upload: Path, filename: str, held: Upload) -> None:
         assert self._slots is not None, "JobRunner.start() was not awaited"
         s = self.settings
         try:
@@ -140,6 +140,7 @@ class JobRunner:
         finally:
             self._processes.pop(job_id, None)
             self.discard_upload(upload.parent)
+            held.release()  # in the same step: once the folder is gone, so are its bytes
 
     async def stop(self) -> None:
         """Stop every running encoder process; their and the queued jobs fail (interrupted)."""
