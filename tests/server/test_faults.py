@@ -353,3 +353,79 @@ def test_the_orphan_check_finds_an_orphan_and_a_missing_file(tmp_path: Path):
     (data / "uploads" / "half").write_bytes(b"x")
     with pytest.raises(AssertionError):
         assert_no_orphans(data)
+
+
+class Crash(BaseException):
+    """The process dies here (kill -9): nothing after it runs, the open transaction is lost."""
+
+
+class CrashingStore:
+    """The data dir's store, whose ``put`` or ``delete`` does its work and then dies: the
+    state a kill -9 right after the file operation leaves."""
+
+    def __init__(self, data: Path, when: str) -> None:
+        from wavetex.server.storage import LocalStore
+
+        self.store, self.when = LocalStore(data), when
+
+    def put(self, source: Path) -> str:
+        key = self.store.put(source)
+        if self.when == "put":
+            raise Crash
+        return key
+
+    def delete(self, key: str) -> None:
+        self.store.delete(key)
+        if self.when == "delete":
+            raise Crash
+
+    def open(self, key: str) -> Any:
+        return self.store.open(key)
+
+    def exists(self, key: str) -> bool:
+        return self.store.exists(key)
+
+
+def crashed_data_dir(tmp_path: Path, when: str) -> tuple[Path, list[str]]:
+    """A data dir with two datasets, then a crash in the middle of a commit (``put``: a
+    new container moved into the store, its dataset row not committed) or of a delete
+    (``delete``: the second dataset's file removed, the row's deletion not committed)."""
+    from wavetex.server.catalog import Catalog
+
+    data = tmp_path / "data"
+    with start_server(data) as server, server.client() as c:  # type: ignore[attr-defined]
+        ids = [
+            encode_file(c, npy_bytes(rng_array(50 + i, (32, 40))), f"d{i}.npy") for i in range(2)
+        ]
+    catalog, store = Catalog(data / "catalog.sqlite3"), CrashingStore(data, when)
+    with pytest.raises(Crash):
+        if when == "put":
+            job_id = "f" * 32
+            catalog.create_job(job_id, "new.npy", {})
+            assert catalog.start_job(job_id, os.getpid())
+            (data / "tmp" / "new.wct").write_bytes(b"a container, written and verified")
+            catalog.commit_dataset(job_id, store, data / "tmp" / "new.wct", {"name": "new"})
+        else:
+            catalog.delete_dataset(ids[1], store)
+    return data, ids
+
+
+@pytest.mark.xfail(strict=True, reason="requests-D R4a: no sweep of unreferenced containers")
+def test_a_crash_between_storing_a_container_and_its_commit_leaves_no_orphan(tmp_path: Path):
+    data, ids = crashed_data_dir(tmp_path, "put")
+    with start_server(data) as server, server.client() as c:  # type: ignore[attr-defined]
+        assert sorted(item["id"] for item in c.get("/v1/datasets").json()["items"]) == sorted(ids)
+        for dataset_id in ids:
+            verify_served(c, dataset_id)
+    assert_no_orphans(data)
+
+
+@pytest.mark.xfail(strict=True, reason="requests-D R4b: the file goes before the row commits")
+def test_a_crash_in_a_delete_leaves_no_dataset_without_its_file(tmp_path: Path):
+    data, ids = crashed_data_dir(tmp_path, "delete")
+    with start_server(data) as server, server.client() as c:  # type: ignore[attr-defined]
+        listed = [item["id"] for item in c.get("/v1/datasets").json()["items"]]
+        assert ids[0] in listed
+        for dataset_id in listed:  # the deleted one is gone or whole, never listed and lost
+            verify_served(c, dataset_id)
+    assert_no_orphans(data)
