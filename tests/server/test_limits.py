@@ -195,6 +195,24 @@ def test_stalled_headers_and_bodies_are_closed_in_time(tmp_path: Path):
         server.stop()
 
 
+def test_oversized_headers_are_refused(tmp_path: Path):
+    server = start_server(tmp_path / "data", access_log="false")
+    try:
+        with socket.create_connection(("127.0.0.1", server.port)) as s:
+            s.sendall(f"GET /v1/health HTTP/1.1\r\nHost: 127.0.0.1:{server.port}\r\n".encode())
+            line = b"X-Big: " + b"a" * 1000 + b"\r\n"
+            with contextlib.suppress(OSError):  # the server may close while this sends
+                for _ in range(2000):  # 2 MB of headers, no end
+                    s.sendall(line)
+            closed = _read_until_closed([s], time.monotonic() + CLOSE_SLACK)
+            assert s in closed, "the connection is still open"
+            assert closed[s].startswith(b"HTTP/1.1 431"), closed[s][:200]
+        with server.client() as c:
+            assert c.get("/v1/health").status_code == 200
+    finally:
+        server.stop()
+
+
 DISK_BUDGET = 1_000_000  # WAVETEX_MAX_UPLOAD_DISK_BYTES of the budget test's server
 SEEN_TIMEOUT = 30.0  # seconds to wait for the server to show it received an upload's start
 

@@ -9,7 +9,9 @@ folder each, for as long as it likes. Two guards close that:
 - :func:`header_guarded` subclasses uvicorn's HTTP protocol: from the moment a
   connection opens, or the first bytes of a next request arrive, the request's headers
   must be complete within ``header_timeout`` seconds, else the server answers 408 and
-  closes the connection (no task was started for it).
+  closes the connection (no task was started for it); beyond :data:`MAX_HEADER_BYTES`
+  of them it answers 431 and closes it (uvicorn's httptools protocol would buffer any
+  amount: 100 MB of headers sent within the timeout took 113 MB).
 - :class:`BodyTimeout`, an ASGI middleware, wraps ``receive``: each next chunk of a
   request body must arrive within ``body_timeout`` seconds of the last, else the request
   fails with 408 and ``Connection: close`` (an upload in progress is discarded by its
@@ -32,6 +34,15 @@ HEADER_TIMEOUT_ANSWER = (
     b"HTTP/1.1 408 Request Timeout\r\ncontent-type: application/json\r\n"
     b"connection: close\r\ncontent-length: %d\r\n\r\n%s" % (len(_TIMEOUT_BODY), _TIMEOUT_BODY)
 )
+MAX_HEADER_BYTES = 64 << 10  # a request line and headers (nginx's default: 4 x 8 KiB)
+_LARGE_BODY = (
+    b'{"error": {"type": "HeadersTooLarge", "message": "the request line and headers'
+    b' exceed %d bytes"}}' % MAX_HEADER_BYTES
+)
+HEADERS_TOO_LARGE_ANSWER = (
+    b"HTTP/1.1 431 Request Header Fields Too Large\r\ncontent-type: application/json\r\n"
+    b"connection: close\r\ncontent-length: %d\r\n\r\n%s" % (len(_LARGE_BODY), _LARGE_BODY)
+)
 
 
 def header_guarded(base: type[Any], header_timeout: float) -> type[Any]:
@@ -46,6 +57,7 @@ def header_guarded(base: type[Any], header_timeout: float) -> type[Any]:
 
     class HeaderGuarded(base):
         _header_timer: asyncio.TimerHandle | None = None
+        _header_bytes = 0  # received since the timer was armed, the headers incomplete
 
         def connection_made(self, transport: Any) -> None:
             super().connection_made(transport)
@@ -58,6 +70,13 @@ def header_guarded(base: type[Any], header_timeout: float) -> type[Any]:
             super().data_received(data)
             if self.cycle is not seen:
                 self._cancel_header_timer()
+                self._header_bytes = 0
+            elif self._header_timer is not None:  # still in the headers: bounded
+                self._header_bytes += len(data)
+                if self._header_bytes > MAX_HEADER_BYTES and not self.transport.is_closing():
+                    self._cancel_header_timer()
+                    self.transport.write(HEADERS_TOO_LARGE_ANSWER)
+                    self.transport.close()
 
         def connection_lost(self, exc: Exception | None) -> None:
             self._cancel_header_timer()
@@ -65,6 +84,7 @@ def header_guarded(base: type[Any], header_timeout: float) -> type[Any]:
 
         def _arm_header_timer(self) -> None:
             self._cancel_header_timer()
+            self._header_bytes = 0
             self._header_timer = self.loop.call_later(
                 header_timeout, self._header_timed_out, self.cycle
             )
