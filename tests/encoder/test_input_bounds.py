@@ -5,6 +5,7 @@ with grey and only warns), and containers whose decode needs more memory than al
 from __future__ import annotations
 
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -386,3 +387,54 @@ def test_a_bound_below_every_level_names_no_level(big_constant: Path, tmp_path: 
                 cwd=tmp_path)  # fmt: skip
     assert r.returncode == 2 and "over the bound of 1 KiB; raise the bound" in r.stderr, r
     assert "--level" not in r.stderr
+
+
+# --- fixed-size formats and zip members: refused by their size, before they are read ------------
+
+
+@pytest.mark.parametrize(
+    ("name", "options", "message"),
+    [("huge.hgt", {}, "bytes is not an SRTM tile"),
+     ("huge.binary", {}, "a MERL table has 34992012"),
+     ("huge.raw", {"shape": (8, 8), "dtype": "uint8"}, "but shape (8, 8) of uint8 needs 64")],
+)  # fmt: skip
+def test_a_huge_file_of_a_fixed_size_format_is_refused_unread(tmp_path: Path, name, options,
+                                                              message):  # fmt: skip
+    """A sparse 256 MiB file (no disk used): refused from its size, holding none of it."""
+    import tracemalloc
+
+    path = tmp_path / name
+    with open(path, "wb") as f:
+        f.truncate(256 << 20)
+    tracemalloc.start()
+    try:
+        with pytest.raises(InputError, match=re.escape(message)):
+            read_dataset(path, **options)
+        _, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    assert peak < 16 << 20, peak
+
+
+def test_a_zip_bomb_member_is_refused_without_inflating_it(tmp_path: Path):
+    import tracemalloc
+    import zipfile
+
+    from wavetex.encoder.readers import MAX_MODEL_BYTES
+
+    path = tmp_path / "bomb_nbrdf.zip"
+    zeros = bytes(1 << 20)
+    with zipfile.ZipFile(path, "w", zipfile.ZIP_DEFLATED) as archive:
+        with archive.open("gold.h5", "w", force_zip64=True) as member:
+            for _ in range(MAX_MODEL_BYTES // len(zeros) + 48):
+                member.write(zeros)
+        archive.writestr("gold.json", "{}")
+    assert path.stat().st_size < 1 << 20  # a small file that inflates to 64 MiB
+    tracemalloc.start()
+    try:
+        with pytest.raises(InputError, match=r"gold\.h5 inflates to more than 16777216 bytes"):
+            read_dataset(path)
+        _, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    assert peak < 3 * MAX_MODEL_BYTES, peak  # zipfile joins its chunks: about twice the cap

@@ -52,6 +52,7 @@ SRTM_VOID = -32768
 MERL_DIMS = (90, 90, 180)
 MERL_SCALE = np.array([1.0 / 1500, 1.15 / 1500, 1.66 / 1500])
 NBRDF_ACTIVATIONS = ["relu", "relu", "linear"]
+MAX_MODEL_BYTES = 1 << 24  # a member of a neural BRDF zip (the MERL fits: 19 KB at most)
 # name -> (BRDF function, grid description from RES, default RES, largest RES, parameters)
 ANALYTIC: dict[
     str, tuple[brdf.BrdfFunction, Callable[[int], dict], int, int, Mapping[str, object]]
@@ -108,8 +109,13 @@ def _image_suffixes() -> frozenset[str]:
     return frozenset(suffixes)
 
 
-def _read_bytes(path: str) -> bytes:
+def _read_bytes(path: str, sizes: Callable[[int], str | None] | None = None) -> bytes:
+    """The file's bytes; ``sizes(n)``, when given, says what is wrong with a file of ``n``
+    bytes (None: nothing), asked before reading, so that a huge file of a fixed-size
+    format is refused without reading it into memory."""
     try:
+        if sizes is not None and (problem := sizes(os.stat(path).st_size)):
+            raise _error(path, problem)
         return Path(path).read_bytes()
     except OSError as err:
         raise _error(path, f"cannot read file ({err.strerror or err})") from err
@@ -456,10 +462,16 @@ def _read_raw(
         raise _error(path, f"bad raw shape {shape!r} or dtype {dtype!r} ({err})") from err
     if any(d <= 0 for d in dims):
         raise _error(path, f"raw shape {dims} has non-positive sizes")
-    raw = _read_bytes(path)
     expected = math.prod(dims) * dt.itemsize
-    if len(raw) != expected:
-        raise _error(path, f"file has {len(raw)} bytes but shape {dims} of {dt} needs {expected}")
+
+    def sizes(n: int) -> str | None:
+        return (
+            None
+            if n == expected
+            else f"file has {n} bytes but shape {dims} of {dt} needs {expected}"
+        )
+
+    raw = _read_bytes(path, sizes)
     data = np.frombuffer(raw, dtype=dt).reshape(dims)
     spatial = len(dims) - channels_last
     return _from_array(path, data, kind, channels_last, "volume" if spatial == 3 else "array")
@@ -467,10 +479,13 @@ def _read_raw(
 
 def _read_hgt(path: str) -> Dataset:
     """SRTM tile: square big-endian int16 metres, row 0 = north edge, voids = -32768 (kept)."""
-    raw = _read_bytes(path)
-    n = SRTM_SIZES.get(len(raw))
-    if n is None:
-        raise _error(path, f"{len(raw)} bytes is not an SRTM tile (1201^2 or 3601^2 int16 samples)")
+
+    def sizes(n: int) -> str | None:
+        known = n in SRTM_SIZES
+        return None if known else f"{n} bytes is not an SRTM tile (1201^2 or 3601^2 int16 samples)"
+
+    raw = _read_bytes(path, sizes)
+    n = SRTM_SIZES[len(raw)]
     data = np.frombuffer(raw, ">i2").reshape(n, n)
     extra = {
         "source": Path(path).name,
@@ -490,7 +505,12 @@ def _read_merl(path: str) -> Dataset:
     Negative (missing) samples become 0; extra["missing_count"] counts the grid cells with at
     least one negative channel.
     """
-    raw = _read_bytes(path)
+    table = 12 + 24 * math.prod(MERL_DIMS)
+
+    def sizes(n: int) -> str | None:  # a shorter file is read: its header says more
+        return None if n <= table else f"file has {n} bytes, a MERL table has {table}"
+
+    raw = _read_bytes(path, sizes)
     dims = tuple(int(d) for d in np.frombuffer(raw[:12], "<i4")) if len(raw) >= 12 else ()
     if dims != MERL_DIMS:
         raise _error(path, f"MERL header dims {dims} are not {MERL_DIMS}")
@@ -514,6 +534,16 @@ def _brdf_dataset(path: str, data: NDArray, name: str, extra: dict) -> Dataset:
     return _dataset(path, data, "brdf", axes, name=name, channel_names=("R", "G", "B"), extra=extra)
 
 
+def _read_member(path: str, archive: zipfile.ZipFile, name: str) -> bytes:
+    """A zip member's bytes, at most :data:`MAX_MODEL_BYTES` inflated (a zip bomb, or a
+    directory that understates a member's size, is refused without inflating it all)."""
+    with archive.open(name) as member:
+        data = member.read(MAX_MODEL_BYTES + 1)
+    if len(data) > MAX_MODEL_BYTES:
+        raise _error(path, f"{name} inflates to more than {MAX_MODEL_BYTES} bytes")
+    return data
+
+
 def _read_neural_brdf(path: str, material: str | None) -> Dataset:
     """A material of a Neural-BRDF zip (NAME.h5 Keras weights + NAME.json), on the MERL grid."""
     try:
@@ -525,8 +555,8 @@ def _read_neural_brdf(path: str, material: str | None) -> Dataset:
             if name not in models:
                 known = ", ".join(sorted(models)[:5])
                 raise _error(path, f"unknown material {name!r} ({len(models)} available: {known})")
-            weights_file = archive.read(models[name])
-            description = archive.read(models[name][:-3] + ".json")
+            weights_file = _read_member(path, archive, models[name])
+            description = _read_member(path, archive, models[name][:-3] + ".json")
     except (OSError, zipfile.BadZipFile, KeyError) as err:
         raise _error(path, f"cannot read neural BRDF zip ({err})") from err
     weights = _read_keras_weights(f"{path}#{name}", weights_file, description)
