@@ -333,12 +333,18 @@ class _HeldStderr:
         self._saved: int | None = None
         self._file = tempfile.TemporaryFile()
         self._release = False
-        try:
-            sys.stderr.flush()
-            self._saved = os.dup(2)
-            os.dup2(self._file.fileno(), 2)
+        try:  # what Python buffered goes out before fd 2 moves
+            if sys.stderr is not None:
+                sys.stderr.flush()
+            saved = os.dup(2)
         except (OSError, ValueError):
-            self._saved = None
+            return self
+        try:
+            os.dup2(self._file.fileno(), 2)
+        except OSError:
+            os.close(saved)
+            return self
+        self._saved = saved
         return self
 
     def release(self) -> None:
