@@ -230,7 +230,14 @@ def test_the_fast_path_never_reads_to_check(tmp_path: Path):
     from tests.encoder.strategies import make_data
     from wavetex.encoder.container import Container
     from wavetex.encoder.encoding import EncodeOptions, encode
-    from wavetex.server.blobs import BlobRequest, NotVerified, Served, answer_blob, file_identity
+    from wavetex.server.blobs import (
+        BlobRequest,
+        CompressedAnswers,
+        NotVerified,
+        Served,
+        answer_blob,
+        file_identity,
+    )
 
     path = tmp_path / "x.wct"
     encode(make_data((64, 64), 3, "uint8", "noise", 3), EncodeOptions(quant="u8")).write(path)
@@ -240,6 +247,7 @@ def test_the_fast_path_never_reads_to_check(tmp_path: Path):
             Container.from_buffer(mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ), path),
             f,
             file_identity(f),
+            compressed=CompressedAnswers(),
         )
         name = max(served.manifest.blobs, key=lambda n: served.manifest.blobs[n].nbytes)
         ranged = BlobRequest(range="bytes=0-99")
@@ -249,6 +257,12 @@ def test_the_fast_path_never_reads_to_check(tmp_path: Path):
         assert answer_blob(served, name, ranged, check=False).status == 206
         with pytest.raises(NotVerified):  # the rest of the blob is still cold
             answer_blob(served, name, BlobRequest(), check=False)
+        zipped = BlobRequest(accept_encoding="gzip")
+        assert answer_blob(served, name, BlobRequest()).status == 200  # checks every page
+        with pytest.raises(NotVerified):  # checked, but not compressed yet
+            answer_blob(served, name, zipped, check=False)
+        assert isinstance(answer_blob(served, name, zipped).body, bytes)  # compressed, kept
+        assert isinstance(answer_blob(served, name, zipped, check=False).body, bytes)
     finally:
         f.close()
 

@@ -8,6 +8,10 @@ Range requests apply within it.
 
 **Compression**: a whole representation (no Range) goes zstd- or gzip-compressed where
 ``Accept-Encoding`` allows, with its own ETag (``...+zstd"``) and ``Vary: Accept-Encoding``.
+A compressed representation of at most :data:`COMPRESS_WHOLE` bytes is made once and kept
+(:class:`CompressedAnswers`: per file identity, blob, prefix and coding, least recently
+used first out within a byte budget), so it is not compressed again per request and the
+fast path can send it; larger ones are compressed as they stream.
 
 **Verification**: no byte is served unchecked. A version 4 container carries a digest per
 page (docs/format.md): before an answer is made, the pages it covers that were not checked
@@ -29,7 +33,7 @@ import re
 import threading
 import zlib
 from collections import OrderedDict
-from collections.abc import Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
 from typing import Any, BinaryIO
 
@@ -47,6 +51,8 @@ ZSTD_LEVEL = 3
 GZIP_LEVEL = 6
 MAX_LEVELS = 64  # the largest ``levels`` a request may name (a tree has fewer)
 DIGITS = re.compile(r"[0-9]{1,18}")  # a number in a request: ASCII digits, < 2**63
+COMPRESSED_BUDGET = 256 << 20  # bytes of compressed answers kept (CompressedAnswers)
+COMPRESS_WHOLE = 32 << 20  # representations up to this size are compressed once and kept
 
 log = logging.getLogger("wavetex.server")
 
@@ -151,6 +157,55 @@ def iter_compressed(chunks: Iterator[bytes], coding: str) -> Iterator[bytes]:
     yield compressor.flush()
 
 
+class CompressedAnswers:
+    """Compressed representations, made once: a thread-safe LRU of ``budget`` bytes keyed
+    by (file identity, blob, prefix, coding). A file that changes has another identity, so
+    its old entries are never served and age out. Concurrent requests for one missing
+    entry compress it once (the others wait for it)."""
+
+    def __init__(self, budget: int = COMPRESSED_BUDGET) -> None:
+        self.budget, self.size = budget, 0
+        self._entries: OrderedDict[tuple[Any, ...], bytes] = OrderedDict()
+        self._making: dict[tuple[Any, ...], threading.Lock] = {}
+        self._lock = threading.Lock()
+
+    def get(self, key: tuple[Any, ...]) -> bytes | None:
+        with self._lock:
+            body = self._entries.get(key)
+            if body is not None:
+                self._entries.move_to_end(key)
+            return body
+
+    def get_or_make(self, key: tuple[Any, ...], make: Callable[[], bytes]) -> bytes:
+        """The entry ``key``, made by ``make()`` (once, whoever asks meanwhile) if missing."""
+        body = self.get(key)
+        if body is not None:
+            return body
+        with self._lock:
+            making = self._making.setdefault(key, threading.Lock())
+        try:
+            with making:
+                body = self.get(key)
+                if body is None:
+                    body = make()
+                    self._put(key, body)
+        finally:
+            with self._lock:
+                self._making.pop(key, None)
+        return body
+
+    def _put(self, key: tuple[Any, ...], body: bytes) -> None:
+        if len(body) > self.budget:
+            return
+        with self._lock:
+            old = self._entries.pop(key, None)
+            self.size += len(body) - (len(old) if old is not None else 0)
+            self._entries[key] = body
+            while self.size > self.budget:
+                _, dropped = self._entries.popitem(last=False)
+                self.size -= len(dropped)
+
+
 def file_identity(f: BinaryIO) -> tuple[int, int, int, int]:
     """What tells an open file's bytes apart from the ones a reader checked: device,
     inode, size and modification time (os.fstat)."""
@@ -175,6 +230,7 @@ class Served:
     bad: dict[str, str] = field(default_factory=dict)  # blob name -> why it is refused
     pages_ok: dict[str, bytearray] = field(default_factory=dict)  # per page: 1 when checked
     bad_pages: dict[tuple[str, int], str] = field(default_factory=dict)  # -> why refused
+    compressed: CompressedAnswers | None = None  # shared by the datasets of a ServedCache
 
     @property
     def manifest(self) -> Manifest:
@@ -279,8 +335,15 @@ class ServedCache:
     its file changes on disk (each :meth:`get` compares the file's identity; a changed
     file is logged and opened again, so its damage is found and answered with a 500)."""
 
-    def __init__(self, catalog: Catalog, store: Store, size: int = SERVED_DATASETS) -> None:
+    def __init__(
+        self,
+        catalog: Catalog,
+        store: Store,
+        size: int = SERVED_DATASETS,
+        compressed_budget: int = COMPRESSED_BUDGET,
+    ) -> None:
         self.catalog, self.store, self.size = catalog, store, size
+        self.compressed = CompressedAnswers(compressed_budget)
         self._entries: OrderedDict[str, Served] = OrderedDict()
         self._lock = threading.Lock()
 
@@ -315,7 +378,7 @@ class ServedCache:
             if isinstance(exc, ContainerError):
                 raise
             raise ContainerError(f"dataset {dataset_id}: cannot read its container") from None
-        served = Served(container, f, identity)
+        served = Served(container, f, identity, compressed=self.compressed)
         with self._lock:
             self._entries[dataset_id] = served
             while len(self._entries) > self.size:
@@ -360,7 +423,8 @@ class BlobRequest:
 
 
 class NotVerified(Exception):
-    """:func:`answer_blob` with ``check=False``: the answer needs bytes not checked yet."""
+    """:func:`answer_blob` with ``check=False``: the answer needs bytes not checked yet,
+    or compressing: work for a worker thread, not the event loop."""
 
 
 def answer_blob(
@@ -372,9 +436,10 @@ def answer_blob(
 ) -> Answer:
     """The answer to ``GET .../blobs/NAME[?levels=d]`` for ``request`` (module docstring);
     identity bodies up to ``whole_limit`` bytes come whole, larger ones and compressed
-    ones as streams. The bytes it covers are checked first (:meth:`Served.verify`); with
-    ``check=False`` (the event loop's fast path) :class:`NotVerified` is raised instead
-    when that would need reading them."""
+    ones as streams (compressed ones up to :data:`COMPRESS_WHOLE` bytes come whole, made
+    once: :class:`CompressedAnswers`). The bytes it covers are checked first
+    (:meth:`Served.verify`); with ``check=False`` (the event loop's fast path)
+    :class:`NotVerified` is raised instead when that, or compressing, would be needed."""
     levels, range_, if_range = request.levels, request.range, request.if_range
     if_none_match, accept_encoding = request.if_none_match, request.accept_encoding
     spec, size, etag = served.representation(name, levels)
@@ -398,7 +463,18 @@ def answer_blob(
     body: bytes | Iterator[bytes]
     if coding is not None:
         headers["Content-Encoding"] = coding
-        body = iter_compressed(served.chunks(lo, hi), coding)
+        cache = served.compressed
+        if cache is not None and size <= COMPRESS_WHOLE:
+            key = (served.identity, name, levels, coding)
+            known = cache.get(key)
+            if known is None and not check:
+                raise NotVerified(name)  # compressing: the route's worker thread does it
+            body = known or cache.get_or_make(
+                key, lambda: b"".join(iter_compressed(served.chunks(lo, hi), coding))
+            )
+            headers["Content-Length"] = str(len(body))
+        else:
+            body = iter_compressed(served.chunks(lo, hi), coding)
     else:
         headers["Content-Length"] = str(end - start)
         body = served.read(lo, hi) if end - start <= whole_limit else served.chunks(lo, hi)

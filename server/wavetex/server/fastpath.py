@@ -4,7 +4,8 @@
 send by the thousand (one per range of a plan). This layer answers it straight from the
 :class:`~wavetex.server.blobs.ServedCache` with :func:`~wavetex.server.blobs.answer_blob`,
 the same function the FastAPI route calls, whenever the answer is a whole body (ranges,
-conditional answers, small identity responses) of bytes already checked. Anything else
+conditional answers, small identity responses, compressed answers already made and kept)
+of bytes already checked. Anything else
 (an error, a compressed or large stream, any other query parameter, any other request, a
 dataset not open yet, bytes not checked yet) goes on to the app unchanged, so the route
 stays the one definition of the endpoint and its documentation, and opening a container
