@@ -23,6 +23,7 @@ from wavetex.encoder.errors import InputError
 
 distributed = pytest.importorskip("distributed")
 
+from wavetex.encoder import tiled  # noqa: E402
 from wavetex.encoder.tiled import encode_tiled  # noqa: E402
 
 
@@ -90,6 +91,8 @@ CASES = [
     ((20, 33, 17), 1, np.uint16, {"threshold": 30.0}, 8),  # a volume
     ((64, 64), 3, np.float32, {"threshold": 0.5, "quant": "f32"}, 16),  # power of two
     ((70, 45), 3, np.uint8, {"lossless": True}, 16),
+    ((300,), 2, np.int16, {"threshold": 3.0}, 32),  # 1-D
+    ((6, 9, 5, 7), 1, np.uint8, {"threshold": 2.0}, 4),  # 4-D
 ]
 
 
@@ -176,6 +179,24 @@ class SlicedOnly:
 
     def __array__(self, *args: Any, **kwargs: Any) -> np.ndarray:
         raise AssertionError("read whole")
+
+
+def test_bool_and_one_texel(scheduler: str) -> None:
+    rng = np.random.default_rng(3)
+    mask = rng.random((29, 35, 1)) < 0.3
+    whole = wavetex.encode(mask, threshold=0.05)
+    assert_same(
+        whole, encode_tiled(mask, EncodeOptions(threshold=0.05), tile=8, scheduler=scheduler)
+    )
+    one = np.array([[[7.0]]], np.float32)
+    assert_same(wavetex.encode(one, threshold=0.0), encode_tiled(one, EncodeOptions(threshold=0.0)))
+
+
+def test_no_scheduler_there(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(tiled, "CONNECT_TIMEOUT", "1s")
+    with pytest.raises(InputError, match="no Dask scheduler at tcp://127.0.0.1:9") as err:
+        encode_tiled(np.ones((8, 8, 1), np.uint8), scheduler="tcp://127.0.0.1:9")
+    assert "\n" not in str(err.value)
 
 
 def test_tiles_read_their_slice(scheduler: str) -> None:

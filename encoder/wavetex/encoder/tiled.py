@@ -68,6 +68,7 @@ from wavetex.encoder.encoding import (
     _search,
     _size_stats,
     default_class,
+    encode,
     selection_record,
 )
 from wavetex.encoder.errors import InputError
@@ -89,6 +90,7 @@ from wavetex.encoder.selection import (
 )
 from wavetex.encoder.transform import IDENTITY
 
+CONNECT_TIMEOUT = "10s"  # to reach a named scheduler
 TILE_ELEMENTS = 1 << 22  # default tile: the largest 2**k per axis within this many values
 Histogram = tuple[NDArray, NDArray, NDArray]  # (bins, counts, energies) of one level
 
@@ -301,7 +303,7 @@ def _dask_client(scheduler: str | None, processes: bool, workers: int | None) ->
         ) from None
     if scheduler is not None:
         try:
-            client = Client(scheduler, timeout="10s")
+            client = Client(scheduler, timeout=CONNECT_TIMEOUT)
         except OSError as exc:
             raise InputError(f"no Dask scheduler at {scheduler}: {exc}") from None
         with client:
@@ -508,8 +510,18 @@ def encode_tiled(
     h = level_count(shape)
     if tile is not None and (tile < 2 or tile & (tile - 1)):
         raise InputError(f"tile {tile}: texels per axis must be a power of two, at least 2")
-    k = (tile or default_tile(len(shape), channels)).bit_length() - 1
-    k = max(min(k, h), 1) if h else 0
+    if h == 0:  # one texel: nothing to tile
+        return encode(
+            np.asarray(data[...]),
+            options,
+            kind=kind,
+            name=name,
+            axes=axes,
+            channel_names=channel_names,
+            extra=extra,
+            progress=progress,
+        )
+    k = min((tile or default_tile(len(shape), channels)).bit_length() - 1, h)
     r = h - k
     dims = len(shape)
     weights = OPPONENT_WEIGHTS[:channels] if color == "opponent" else (1.0,) * channels
@@ -532,6 +544,8 @@ def encode_tiled(
     report(0.0, "transform")
 
     with _dask_client(scheduler, processes, workers) as client:
+        from dask.distributed import as_completed
+
         src = reader
         if isinstance(reader, _ArrayReader) and isinstance(reader.array, np.ndarray):
             src = client.scatter(reader, broadcast=True, hash=False)
@@ -541,8 +555,6 @@ def encode_tiled(
             for t, p in zip(tiles, picks, strict=True)
         ]
         surveys: dict[int, _Survey] = {}
-        from dask.distributed import as_completed
-
         for done in as_completed(futures):
             s = done.result()
             surveys[s.index] = s
