@@ -125,13 +125,24 @@ def _container(source: Any) -> Container:
     return open(source)
 
 
-def decode(source: Any, level: int | None = None) -> NDArray[np.float32]:
-    """The dataset at ``level`` (default: the finest) as ``(*shape, C)`` float32."""
+def decode(
+    source: Any, level: int | None = None, max_memory: int | None = None
+) -> NDArray[np.float32]:
+    """The dataset at ``level`` (default: the finest) as ``(*shape, C)`` float32. A decode
+    needing more than ``max_memory`` bytes (default: half the physical memory, or what
+    ``RLIMIT_AS`` leaves) is refused before anything is fetched or decoded, with
+    :class:`~wavetex.encoder.errors.MemoryLimitError` (a ``MemoryError``)."""
+    from wavetex.encoder.decoder import check_memory, memory_limit
     from wavetex.encoder.decoder import decode as decode_container
 
     container = _container(source)
-    container.require(container.manifest.levels)  # a URL: fetch (the decoder checks it all)
-    return decode_container(container, level)
+    m = container.manifest
+    level = m.levels if level is None else level
+    limit = memory_limit() if max_memory is None else max_memory
+    if 0 <= level <= m.levels:  # out of range: the decoder says so
+        check_memory(m, level, limit, path=container.path)
+    container.require(m.levels)  # a URL: fetch (the decoder checks it all)
+    return decode_container(container, level, max_memory=limit)
 
 
 def sample(

@@ -14,6 +14,7 @@ import numpy as np
 import OpenImageIO as oiio
 import pytest
 
+import wavetex as wavetex_api
 from tests.server.conftest import follow_job, start_server, upload
 from wavetex.encoder.errors import InputError
 from wavetex.encoder.readers import read_dataset
@@ -187,11 +188,25 @@ def test_the_python_decode_refuses_with_the_same_message(big_constant: Path, tmp
     with pytest.raises(MemoryLimitError) as caught:
         decode(Container.open(big_constant), max_memory=BOUND)
     assert isinstance(caught.value, MemoryError)  # callers can catch the builtin
+    with pytest.raises(MemoryLimitError) as public:  # the public API checks before require
+        wavetex_api.decode(big_constant, max_memory=BOUND)
+    assert str(public.value) == str(caught.value)
     work = tmp_path / "work"
     work.mkdir()
     (work / "big.wct").write_bytes(big_constant.read_bytes())
     cli = wavetex("decode", "big.wct", "-o", "out.npy", "--max-memory", str(BOUND), cwd=work)
     assert str(caught.value) == f"{big_constant}: " + cli.stderr.strip().split(": ", 3)[-1]
+
+
+def test_a_job_refused_for_memory_says_what_it_needed():
+    """The server's job message keeps a refusal's numbers (a MemoryLimitError is also a
+    MemoryError, which alone reads "out of memory")."""
+    from wavetex.encoder.errors import MemoryLimitError
+    from wavetex.server.worker import one_line
+
+    refusal = MemoryLimitError("/up/x.png: declares 9 samples, whose encode needs at least 72 B")
+    assert one_line(refusal, Path("/up/x.png"), "x.png").startswith("x.png: declares 9 samples")
+    assert one_line(MemoryError(), Path("/up/x.png"), "x.png").startswith("out of memory")
 
 
 def test_a_png_write_counts_in_the_need(big_constant: Path, tmp_path: Path):

@@ -218,10 +218,12 @@ ENCODE_BYTES_PER_SAMPLE = 8
 MAX_MEMORY_HELP = "refuse work needing more memory (e.g. 512M, 4G; default: half the RAM)"
 
 
-def check_encode_memory(path: str, samples: int | None, limit: int) -> None:
+def check_encode_memory(
+    path: str, samples: int | None, limit: int, remedy: str = "raise the bound with --max-memory"
+) -> None:
     """Refuse, before reading it, an input whose declared ``samples`` need at least
     ``samples * ENCODE_BYTES_PER_SAMPLE`` bytes to encode, more than ``limit`` (a small
-    file declaring a huge shape: a decompression bomb)."""
+    file declaring a huge shape: a decompression bomb); the message ends with ``remedy``."""
     from wavetex.encoder.decoder import format_bytes
     from wavetex.encoder.errors import MemoryLimitError
 
@@ -230,7 +232,7 @@ def check_encode_memory(path: str, samples: int | None, limit: int) -> None:
     raise MemoryLimitError(
         f"{path}: declares {samples} samples, whose encode needs at least "
         f"{format_bytes(samples * ENCODE_BYTES_PER_SAMPLE)} of memory, over the bound of "
-        f"{format_bytes(limit)}; raise the bound with --max-memory"
+        f"{format_bytes(limit)}; {remedy}"
     )
 
 

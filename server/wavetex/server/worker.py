@@ -23,15 +23,18 @@ import traceback
 from pathlib import Path
 from typing import Any
 
+from wavetex.encoder.cli import check_encode_memory
 from wavetex.encoder.container import MAGIC, Container
+from wavetex.encoder.decoder import memory_limit
 from wavetex.encoder.encoding import encode_dataset
 from wavetex.encoder.errors import WavetexError
-from wavetex.encoder.readers import declared_shape, read_dataset
+from wavetex.encoder.readers import declared_samples, declared_shape, read_dataset
 from wavetex.server.catalog import Catalog
 from wavetex.server.options import EncodeRequest, check_limits
 from wavetex.server.storage import Store
 
 PROGRESS_INTERVAL = 0.25  # seconds between progress writes
+JOB_MEMORY_REMEDY = "this server's encoder processes have less (WAVETEX_JOB_MEMORY_BYTES)"
 
 
 def _watch_parent() -> None:
@@ -52,10 +55,10 @@ def _watch_parent() -> None:
 
 def one_line(exc: BaseException, upload: Path, filename: str) -> str:
     """The job's error message: one line, naming the upload by its client-side name."""
-    if isinstance(exc, MemoryError):
-        text = "out of memory (the dataset is too large for this server)"
-    elif isinstance(exc, WavetexError):
+    if isinstance(exc, WavetexError):  # a refusal names its need (MemoryLimitError too)
         text = str(exc)
+    elif isinstance(exc, MemoryError):
+        text = "out of memory (the dataset is too large for this server)"
     else:
         text = f"internal error ({type(exc).__name__}: {exc})"
     return " ".join(text.replace(str(upload), filename).split())
@@ -114,6 +117,10 @@ def run_job(
         )
         if declared is not None:  # before decoding: a small file may declare a huge shape
             check_limits(declared, *limits)
+        samples = declared_samples(
+            upload, kind=request.kind, shape=request.shape, channels_last=request.channels_last
+        )
+        check_encode_memory(filename, samples, memory_limit(), JOB_MEMORY_REMEDY)
         ds = read_dataset(
             upload,
             kind=request.kind,
