@@ -79,7 +79,7 @@ from wavetex.encoder.metrics import (
     metric_name,
     peak_from_range,
 )
-from wavetex.encoder.packing import Cut, cut_levels, tree_from_parts
+from wavetex.encoder.packing import Cut, Tree, cut_levels
 from wavetex.encoder.selection import (
     Norms,
     Pyramid,
@@ -89,6 +89,7 @@ from wavetex.encoder.selection import (
     measure_norms,
 )
 from wavetex.encoder.transform import IDENTITY
+from wavetex.encoder.tree import plan_layout
 
 CONNECT_TIMEOUT = "10s"  # to reach a named scheduler
 TILE_ELEMENTS = 1 << 22  # default tile: the largest 2**k per axis within this many values
@@ -425,20 +426,61 @@ def _merge_histograms(parts: Sequence[Histogram]) -> Histogram:
     return used, counts.astype(np.int64), energies
 
 
-def _gather(
-    runs: list[NDArray], counts: list[NDArray[np.int64]], order: NDArray[np.int64], pad: int
-) -> NDArray[np.int64]:
-    """Row indices into the concatenated ``runs`` (tiles in list order, each run by local
-    root) taking the roots' runs in ``order`` (indices into the concatenated roots; -1: a
-    padding node, ``pad`` rows of the appended zero row)."""
-    sizes = np.concatenate(counts) if counts else np.zeros(0, np.int64)
-    starts = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64)
-    total = int(sizes.sum())
+def _merge_tree(
+    dims: int,
+    roots: int,
+    head_coeffs: list[NDArray[np.float32]],
+    head_stored: list[NDArray[np.bool_]],
+    cuts: list[Cut],
+    order: NDArray[np.int64],
+    levels: int,
+    max_width: int,
+) -> Tree:
+    """The tree of the zero group and the top's levels (``head_*``), then ``levels`` node
+    levels from the tiles' ``cuts``: each level the tiles' runs per local root, taken in
+    ``order`` (per root of the first tile level in tree order: its index in the tiles'
+    roots, concatenated; -1 a padding node). Written into one array, each tile's runs
+    freed once placed; the finest node level has no stored flags."""
+    kc = head_coeffs[0].shape[1]
+    nroots = np.array([c.counts[0].size if c.counts else 0 for c in cuts], np.int64)
+    root_base = np.concatenate([[0], np.cumsum(nroots)]).astype(np.int64)
     valid = order >= 0
-    start = np.where(valid, starts[np.where(valid, order, 0)] if sizes.size else 0, total)
-    length = np.where(valid, sizes[np.where(valid, order, 0)] if sizes.size else 0, pad)
-    offs = np.concatenate([[0], np.cumsum(length)[:-1]]).astype(np.int64)
-    return np.repeat(start - offs, length) + np.arange(int(length.sum()), dtype=np.int64)
+    entry = np.zeros(int(root_base[-1]), np.int64)
+    entry[order[valid]] = np.flatnonzero(valid)
+    sizes = []
+    for j in range(levels):
+        per_root = np.concatenate([np.zeros(0, np.int64)] + [c.counts[j] for c in cuts])
+        sizes.append(np.where(valid, per_root[np.where(valid, order, 0)], 1 if j == 0 else 0))
+    head_rows = sum(len(c) for c in head_coeffs)
+    total = head_rows + sum(int(n.sum()) for n in sizes)
+    out = np.zeros((total, kc), np.float32)
+    has = np.zeros(total, bool)
+    pos = 0
+    for c, st in zip(head_coeffs, head_stored, strict=True):
+        out[pos : pos + len(c)] = c
+        has[pos : pos + len(c)] = st
+        pos += len(c)
+    groups = [int(st.sum()) for st in head_stored[1:]]
+    inner = levels - 1  # levels with stored flags: all but the finest node level
+    for j in range(levels):
+        lens = sizes[j]
+        dst = pos + np.concatenate([[0], np.cumsum(lens)[:-1]]).astype(np.int64)
+        for i, cut in enumerate(cuts):
+            count = cut.counts[j]
+            starts = dst[entry[root_base[i] : root_base[i + 1]]]
+            seg = np.concatenate([[0], np.cumsum(count)[:-1]]).astype(np.int64)
+            rows = np.repeat(starts - seg, count) + np.arange(int(count.sum()), dtype=np.int64)
+            out[rows] = cut.coeffs[j]
+            cut.coeffs[j] = out[:0]  # placed: free the tile's run
+            if j < inner:
+                has[rows] = cut.stored[j]
+        level_rows = int(lens.sum())
+        if j < inner:
+            groups.append(int(has[pos : pos + level_rows].sum()))
+        pos += level_rows
+    layout = plan_layout(dims, roots, groups, max_width)
+    assert layout.node_count == total and pos == total
+    return Tree(layout=layout, coeffs=out, has_children=has[: layout.inner_node_count])
 
 
 def encode_tiled(
@@ -691,12 +733,11 @@ def encode_tiled(
                     packed[p.index] = p
                 del futs
             present = wanted
-            slot = {tl.index: i for i, tl in enumerate(present)}
+            slot = np.full(len(tiles), -1, np.int64)  # tile index -> place in present
+            slot[[tl.index for tl in present]] = np.arange(len(present))
             if m < h:
                 if b < r:
-                    roots_order = np.array(
-                        [slot[int(i)] if i >= 0 else -1 for i in order], np.int64
-                    )
+                    roots_order = np.where(order >= 0, slot[np.maximum(order, 0)], -1)
                 else:  # the roots of level b, row-major, each in its tile's local order
                     lshape = outline.level_shape(b)
                     g = np.stack(np.unravel_index(np.arange(math.prod(lshape)), lshape), axis=1)
@@ -713,19 +754,20 @@ def encode_tiled(
                         [packed[tl.index].cut.counts[0].size for tl in present], np.int64
                     )
                     base = np.concatenate([[0], np.cumsum(nroots)[:-1]])
-                    roots_order = base[np.array([slot[int(i)] for i in tid])] + lflat
-                for j, level in enumerate(range(m, h)):
-                    runs_c = [packed[tl.index].cut.coeffs[j] for tl in present]
-                    counts = [packed[tl.index].cut.counts[j] for tl in present]
-                    index = _gather(runs_c, counts, roots_order, 1 if j == 0 else 0)
-                    allc = np.concatenate([*runs_c, np.zeros((1, kc), np.float32)])
-                    coeffs.append(allc[index])
-                    if level < h - 1:
-                        runs_s = [packed[tl.index].cut.stored[j] for tl in present]
-                        alls = np.concatenate([*runs_s, np.zeros(1, bool)])
-                        stored.append(alls[index])
+                    roots_order = base[slot[tid]] + lflat
+            else:
+                roots_order = np.zeros(0, np.int64)
             roots = math.prod(outline.level_shape(b)) if b < h else 0
-            tree = tree_from_parts(dims, roots, coeffs, stored, options.max_width)
+            tree = _merge_tree(
+                dims,
+                roots,
+                coeffs,
+                stored,
+                [packed[tl.index].cut for tl in present],
+                roots_order,
+                h - m,
+                options.max_width,
+            )
             averages: list[NDArray] = [top.averages[lv] for lv in range(min(b, r) + 1)]
             for lv in range(r + 1, b + 1):
                 parts = {i: p.averages[lv - r - 1] for i, p in packed.items()}
