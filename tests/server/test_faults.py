@@ -307,24 +307,34 @@ def fill(disk: Path, leave: int) -> Path:
     return ballast
 
 
-@pytest.mark.parametrize("form", ["raw", "multipart"])
-def test_a_full_disk_fails_the_upload_with_a_507_and_leaves_nothing(small_disk: Path, form: str):
+@pytest.mark.parametrize(
+    "form, spare",
+    [("raw", -3 << 20), ("multipart", -3 << 20), ("raw", 8 << 10)],
+    ids=["raw-body", "multipart-body", "catalog"],  # catalog: the body fits, its job does not
+)
+def test_a_full_disk_fails_the_upload_with_a_507_and_leaves_nothing(
+    small_disk: Path, form: str, spare: int
+):
+    """``spare``: the bytes free beyond the upload's size."""
     data = small_disk / "data"
-    log = small_disk.with_name(f"serve-{form}.log")  # off the full disk
+    log = small_disk.with_name(f"serve-{form}-{spare}.log")  # off the full disk
     server = Server(data, log=log, max_upload_bytes="60000000").start(WAIT)
     assert isinstance(server, Server) and server.process is not None
     try:
         with server.client() as c:
             earlier = encode_file(c, npy_bytes(rng_array(40, (40, 40))), "earlier.npy")
             body = npy_bytes(rng_array(41, (1024, 1024)))  # 4 MiB
-            ballast = fill(small_disk, 1 << 20)
+            ballast = fill(small_disk, len(body) + spare)
             if form == "raw":
                 r = c.post("/v1/datasets", params={"filename": "full.npy"}, content=body)
             else:
                 r = c.post("/v1/datasets", files={"file": ("full.npy", body)})
             assert is_json_error(r, 507, 508), (r.status_code, r.text[:300])
             assert r.json()["error"]["type"] == "InsufficientStorage"
-            assert "disk is full" in r.json()["error"]["message"]
+            message = r.json()["error"]["message"]
+            assert message.startswith("the server") and "nothing was stored" in message
+            # the body may be half read: the connection is not reused for the next request
+            assert r.headers["connection"] == "close"
             assert not list((data / "uploads").rglob("*"))  # nothing half written
             assert server.process.poll() is None
             assert c.get("/v1/health").status_code == 200
@@ -334,7 +344,28 @@ def test_a_full_disk_fails_the_upload_with_a_507_and_leaves_nothing(small_disk: 
     finally:
         server.stop()
     assert_no_orphans(data)
-    assert "No space left on device" in server.log.read_text(errors="replace")
+    logged = server.log.read_text(errors="replace")
+    assert "No space left on device" in logged or "disk I/O error" in logged
+
+
+def test_a_full_disk_during_an_encode_fails_the_job_with_the_reason(small_disk: Path):
+    data = small_disk / "data"
+    server = Server(data, log=small_disk.with_name("serve-encode.log"), max_upload_bytes="60000000")
+    server.start(WAIT)
+    assert server.process is not None
+    try:
+        with server.client() as c:
+            body = npy_bytes(rng_array(42, (512, 512)))  # 1 MiB: its container does not fit
+            ballast = fill(small_disk, len(body) + (300 << 10))
+            last, _ = follow_job(c, upload(c, body, "full.npy", lossless="true")["id"])
+            assert last["state"] == "failed" and "No space left on device" in last["error"], last
+            assert not list((data / "tmp").iterdir())  # the half-written container is gone
+            assert server.process.poll() is None
+            ballast.unlink()
+            verify_served(c, encode_file(c, body, "after.npy", lossless="true"))
+    finally:
+        server.stop()
+    assert_no_orphans(data)
 
 
 def test_the_orphan_check_finds_an_orphan_and_a_missing_file(tmp_path: Path):

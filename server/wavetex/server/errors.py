@@ -19,9 +19,10 @@ Everything below the route layer raises these (or the encoder's errors), never
      ├── InputError, TargetError (ValueError)    422 (bad encode options)
      └── ContainerError(ValueError)              500 (a stored container is damaged)
 
-An ``OSError`` that reaches the routes (a full disk while an upload is written, an
-``sqlite3`` "database or disk is full") becomes :class:`InsufficientStorage` where it says
-the disk is full, else a 500 JSON answer: never a plain-text 500.
+An ``OSError`` that reaches the routes (a full disk while an upload is written) or an
+``sqlite3`` "database or disk is full" or "disk I/O error" becomes
+:class:`InsufficientStorage` (:func:`storage_error`), any other a 500 JSON answer: never a
+plain-text 500. A server error answering a request with a body closes the connection.
 """
 
 from __future__ import annotations
@@ -95,19 +96,25 @@ class InsufficientStorage(ServiceError, OSError):
 
 FULL_ERRNOS = frozenset({errno.ENOSPC, errno.EDQUOT, errno.EFBIG})
 SQLITE_FULL = 13  # sqlite3's result code for "database or disk is full"
+SQLITE_IOERR = 10  # "disk I/O error" (primary code): what a full disk gives in WAL mode
+FULL = "the server's disk is full: nothing was stored (free space in WAVETEX_DATA_DIR)"
 
 
 def storage_error(exc: BaseException) -> InsufficientStorage | None:
-    """The :class:`InsufficientStorage` that ``exc`` means (a full disk), or None."""
-    full = (isinstance(exc, OSError) and exc.errno in FULL_ERRNOS) or (
-        isinstance(exc, sqlite3.OperationalError)
-        and getattr(exc, "sqlite_errorcode", None) == SQLITE_FULL
-    )
-    if not full:
-        return None
-    return InsufficientStorage(
-        "the server's disk is full: nothing was stored (free space in WAVETEX_DATA_DIR)"
-    )
+    """The :class:`InsufficientStorage` that ``exc`` means, or None: an ``OSError`` of
+    ENOSPC/EDQUOT/EFBIG or an ``sqlite3`` SQLITE_FULL (a full disk), an SQLite I/O error
+    (growing its WAL or shared-memory file fails so on a full disk; or the disk fails)."""
+    if isinstance(exc, OSError) and exc.errno in FULL_ERRNOS:
+        return InsufficientStorage(FULL)
+    if isinstance(exc, sqlite3.OperationalError):
+        code = getattr(exc, "sqlite_errorcode", None) or 0
+        if code == SQLITE_FULL:
+            return InsufficientStorage(FULL)
+        if code & 0xFF == SQLITE_IOERR:
+            return InsufficientStorage(
+                "the server could not write to its disk (full, or failing): nothing was stored"
+            )
+    return None
 
 
 # The one table: most specific first (the first matching class decides), with what the
@@ -169,6 +176,15 @@ def error_headers(exc: BaseException) -> dict[str, str]:
     return {}
 
 
+def closing(request: Any, code: int) -> dict[str, str]:
+    """``Connection: close`` for a server error answering a request that has a body: the
+    error may have stopped its reading half way (a full disk), and bytes of it left on the
+    connection must not be read as the next request (RFC 9112, 9.6)."""
+    headers = request.headers
+    has_body = headers.get("content-length", "0") != "0" or "transfer-encoding" in headers
+    return {"Connection": "close"} if code >= 500 and has_body else {}
+
+
 def install_error_handlers(app: Any) -> None:
     """Install the handlers of :data:`ANSWERS`, request validation and routing errors."""
     from fastapi.exceptions import RequestValidationError
@@ -177,10 +193,9 @@ def install_error_handlers(app: Any) -> None:
 
     async def on_wavetex(request: Any, exc: Exception) -> JSONResponse:
         code = status_of(exc)
-        message = str(exc) if code < 500 else f"internal error: {exc}"
-        return JSONResponse(
-            error_body(type(exc).__name__, message), code, headers=error_headers(exc)
-        )
+        message = f"internal error: {exc}" if code == 500 else str(exc)
+        headers = {**error_headers(exc), **closing(request, code)}
+        return JSONResponse(error_body(type(exc).__name__, message), code, headers=headers)
 
     async def on_validation(request: Any, exc: Exception) -> JSONResponse:
         assert isinstance(exc, RequestValidationError)
@@ -201,7 +216,9 @@ def install_error_handlers(app: Any) -> None:
         full = storage_error(exc)
         if full is not None:
             return await on_wavetex(request, full)
-        return JSONResponse(error_body(type(exc).__name__, f"internal error: {exc}"), 500)
+        return JSONResponse(
+            error_body(type(exc).__name__, f"internal error: {exc}"), 500, closing(request, 500)
+        )
 
     app.add_exception_handler(WavetexError, on_wavetex)
     app.add_exception_handler(RequestValidationError, on_validation)
