@@ -149,18 +149,22 @@ class BlobCache:
                     return []
                 self.verified = True
             return have
-        ps = self.page_size
+        ps, n = self.page_size, self.spec.nbytes
+        todo = [  # pages of need held and not checked yet, as byte runs
+            (p * ps, min((p + 1) * ps, n))
+            for a, b in _intersect(need, have)
+            for p in self.pages(a, b)
+            if p not in self.good
+        ]
         bad: Ranges = []
-        for s, e in merge_ranges([(a, b) for a, b in _intersect(need, have)]):
-            for lo, data in self._read(s - s % ps, min(-(-e // ps) * ps, self.spec.nbytes)):
+        for s, e in merge_ranges(todo):
+            for lo, data in self._read(s, e):
                 for i, page in enumerate(self.pages(lo, lo + len(data))):
-                    if page in self.good:
-                        continue
                     chunk = data[i * ps : (i + 1) * ps]
                     if self.spec.check_pages(page, chunk, ps) is None:
                         self.good.add(page)
                     else:
-                        bad.append((page * ps, min((page + 1) * ps, self.spec.nbytes)))
+                        bad.append((page * ps, min((page + 1) * ps, n)))
         if bad:
             with self.locked():
                 kept = subtract_ranges(self.have(), merge_ranges(bad))
