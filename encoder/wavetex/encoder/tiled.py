@@ -33,8 +33,11 @@ lossless); the stats to float64 rounding (sums over tiles in another order); tar
 choose the same plan unless a sum so rounded sits exactly on a decision edge.
 
 Not yet: nodata (voids, NaN/Inf) and the asinh value transform (its default scale is a
-global median) are refused in one line; the error is measured by decoding the merged
-container in bands against the source, read in bands (not tile by tile).
+global median) are refused in one line. Memory is not yet bounded by the tile: the merged
+tree (float32) and the container are held whole, and the error is measured by decoding
+the merged container in bands (:func:`~wavetex.encoder.decoder.iter_bands`, dense at level
+h - 1) against the source, read in bands, not tile by tile; each attempt of a PSNR search
+packs the tiles again (pass 2 recomputes their pyramids rather than holding them).
 """
 
 from __future__ import annotations
