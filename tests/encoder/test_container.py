@@ -174,6 +174,18 @@ def test_page_digests_cover_every_blob(wct_bytes):
         assert other.check_pages(0, bad, small) == (len(data) - 1) // small
 
 
+def test_page_digests_that_do_not_match_the_bytes_are_refused(wct_bytes):
+    """A file whose sha256 is right but whose page digests are not (what a partial
+    reader would refuse) is refused on the blob's first access, as on upload."""
+    manifest = _manifest_json(wct_bytes)
+    pages = manifest["blobs"]["coeffs0"]["pages"]
+    wrong = ("1" if pages[0] == "0" else "0") + pages[1:]
+    blobs = {**manifest["blobs"], "coeffs0": {**manifest["blobs"]["coeffs0"], "pages": wrong}}
+    c = Container.from_buffer(_with_manifest(wct_bytes, {**manifest, "blobs": blobs}, 4))
+    with pytest.raises(ContainerError, match="blob coeffs0: its page digests do not match"):
+        c.blob_bytes("coeffs0")
+
+
 def test_page_fields_are_checked(wct_bytes):
     manifest = _manifest_json(wct_bytes)
     blobs = manifest["blobs"]

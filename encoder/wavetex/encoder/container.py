@@ -723,7 +723,8 @@ class Container:
         streams its bytes (the render client's remote container) fetches them here."""
 
     def blob_bytes(self, name: str) -> memoryview:
-        """The raw bytes of blob ``name``, sha256-checked on first access."""
+        """The raw bytes of blob ``name``, checked on first access against its sha256 and
+        (version 4) its page digests."""
         spec = self.manifest.blobs.get(name)
         if spec is None:
             raise KeyError(name)
@@ -731,6 +732,9 @@ class Container:
         if name not in self._verified:
             if hashlib.sha256(data).hexdigest() != spec.sha256:
                 raise _fail(self.path, f"blob {name} is corrupt (sha256 mismatch)")
+            ps = self.manifest.page_size
+            if ps and page_digests(data, ps) != spec.pages:  # so partial readers agree
+                raise _fail(self.path, f"blob {name}: its page digests do not match its bytes")
             self._verified.add(name)
         return data
 
