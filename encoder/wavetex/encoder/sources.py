@@ -33,6 +33,7 @@ import operator
 import os
 import re
 import threading
+import weakref
 import zlib
 from collections.abc import Sequence
 from pathlib import Path
@@ -209,20 +210,24 @@ class _Source:
 
     def _init_handles(self) -> None:
         self._local = threading.local()
-        self._opened: list[Any] = []
+        self._opened: list[Any] = []  # closed by close(), or when the source is collected
+        weakref.finalize(self, _close_all, self._opened)
 
     def close(self) -> None:
         """Close the files this process opened (they reopen on the next read)."""
-        opened, self._opened = self._opened, []
         self._local = threading.local()
-        for handle in opened:
-            handle.close()
+        _close_all(self._opened)
 
     def __enter__(self) -> _Source:
         return self
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def _close_all(handles: list[Any]) -> None:
+    while handles:
+        handles.pop().close()
 
 
 def _array_fields(
@@ -447,7 +452,7 @@ class TiffSource(_Source):
 
             tif = tifffile.TiffFile(self.path)
             store = tif.series[0].aszarr(level=0)
-            self._opened += [store, tif]
+            self._opened += [tif, store]  # closed store first
             array = self._local.array = zarr.open_array(store, mode="r")
         return array
 
