@@ -6,6 +6,7 @@ when it is absent)."""
 
 from __future__ import annotations
 
+import importlib.util
 import os
 import pickle
 import shutil
@@ -213,14 +214,61 @@ def test_zarr_big_endian_and_bool_become_native(tmp_path: Path) -> None:
     assert open_source(tmp_path / "b.zarr").dtype == np.uint8
 
 
-def test_zarr_group_and_s3_without_s3fs_say_so(tmp_path: Path) -> None:
+def test_zarr_group_says_so(tmp_path: Path) -> None:
     zarr.create_group(tmp_path / "group.zarr")
     with pytest.raises(InputError, match="cannot open Zarr array") as info:
         open_source(tmp_path / "group.zarr")
     assert "\n" not in str(info.value)
-    if __import__("importlib").util.find_spec("s3fs") is None:
-        with pytest.raises(InputError, match="needs s3fs"):
-            open_source("s3://bucket/array.zarr")
+
+
+def test_s3_without_s3fs_says_so(monkeypatch: pytest.MonkeyPatch) -> None:
+    real = importlib.util.find_spec
+    monkeypatch.setattr(
+        importlib.util, "find_spec", lambda name, *a: None if name == "s3fs" else real(name, *a)
+    )
+    with pytest.raises(InputError, match="needs s3fs: pip install s3fs"):
+        open_source("s3://bucket/array.zarr")
+
+
+@pytest.fixture(scope="module")
+def s3_options() -> Iterator[dict[str, Any]]:
+    """A real S3-compatible server (moto's, over HTTP on 127.0.0.1) with a bucket; the
+    fsspec storage options that reach it."""
+    pytest.importorskip("s3fs")
+    boto3 = pytest.importorskip("boto3")
+    server_module = pytest.importorskip("moto.server")
+    server = server_module.ThreadedMotoServer(ip_address="127.0.0.1", port=0, verbose=False)
+    server.start()
+    try:
+        host, port = server.get_host_and_port()
+        url = f"http://{host}:{port}"
+        keys = {"aws_access_key_id": "testing", "aws_secret_access_key": "testing"}
+        client = boto3.client("s3", endpoint_url=url, region_name="us-east-1", **keys)
+        client.create_bucket(Bucket="wavetex")
+        yield {
+            "key": "testing",
+            "secret": "testing",
+            "endpoint_url": url,
+            "client_kwargs": {"region_name": "us-east-1"},
+        }
+    finally:
+        server.stop()
+
+
+def test_zarr_on_s3(s3_options: dict[str, Any]) -> None:
+    data = _pattern((50, 40, 2), np.int16)
+    url = "s3://wavetex/a.zarr"
+    array = zarr.create_array(
+        url, shape=data.shape, chunks=(16, 16, 2), dtype=data.dtype, storage_options=s3_options
+    )
+    array[...] = data
+    source = open_source(url, channels_last=True, storage_options=s3_options)
+    assert source.chunks == (16, 16, 2)
+    assert_regions(source, data)
+    copy = pickle.loads(pickle.dumps(source))  # a worker reopens it with the same options
+    np.testing.assert_array_equal(copy[20:40, 3], data[20:40, 3])
+    with pytest.raises(InputError, match="cannot open Zarr array"):
+        open_source("s3://wavetex/missing.zarr", storage_options=s3_options)
 
 
 # --- .npy and raw ---------------------------------------------------------------------------

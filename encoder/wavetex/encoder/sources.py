@@ -511,20 +511,24 @@ class NiftiSource(_Source):
 
             img = self._local.img = nibabel.load(self.path)
         index = slices[:3] + ((slice(0, 1),) if self._frame else ())
-        data = np.asanyarray(img.dataobj[index])
-        if self._scaled:
-            data = data.astype(np.float32)
+        data = np.asanyarray(img.dataobj[index])  # read() casts a scaled read to float32
         return data.reshape(tuple(s.stop - s.start for s in slices[:3]))[..., None]
 
 
 class HgtMosaic(_Source):
     """SRTM ``.hgt`` tiles as one DEM (H, W, 1) int16 metres, north up (row 0 = the north
-    edge), west to east. A tile named ``N37W118`` has its south-west corner at 37 N, 118 W
-    and holds n x n samples (1201: 3 arc-seconds, 3601: 1) from its north-west corner; a
-    tile's edge rows and columns are its neighbours' too, so a row of N tiles is
-    N * (n - 1) + 1 samples. The mosaic spans the tiles' bounding box; a tile missing
-    from it reads -32768 (the SRTM void, :attr:`nodata`). Where tiles share an edge, the
-    later tile (south, then east) gives it (the edges of real neighbours are equal)."""
+    edge), west to east, each tile's samples as readers.py reads the tile alone (big-endian
+    int16 made native, voids -32768 kept: :attr:`nodata`). A tile named ``N37W118`` has
+    its south-west corner at 37 N, 118 W and holds n x n samples (1201: 3 arc-seconds,
+    3601: 1) from its north-west corner; its edge rows and columns lie on its neighbours'
+    too, so a row of N tiles is N * (n - 1) + 1 samples. The mosaic spans the tiles'
+    bounding box; a tile missing from it reads -32768 (the SRTM void).
+
+    A sample on a shared edge comes from the southernmost, then easternmost tile that
+    holds it: a tile gives all its samples but its south row and east column where a
+    neighbour lies there. (Neighbours' shared edges are meant to be equal; in the
+    Viewfinder Panoramas tiles of ../shared/data they differ by 1 m in 3 to 14 % of an
+    edge's samples.) ``extra`` has no ``void_count`` (counting needs a whole read)."""
 
     def __init__(self, path: str, files: Sequence[str]) -> None:
         self.path = path
