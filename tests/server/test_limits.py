@@ -275,7 +275,10 @@ def test_uploads_beyond_the_disk_budget_are_refused_before_they_are_stored(tmp_p
                 )
                 _wait_for(lambda: any(uploads.iterdir()), "the slow upload's folder")
                 second = c.post("/v1/datasets", params={"filename": "b.npy"}, content=body)
-                assert second.status_code == 413, second.text
+                # the budget is taken (507, transient), not the upload too large (413)
+                assert second.status_code == 507, second.text
+                assert second.json()["error"]["type"] == "UploadBudgetFull"
+                assert "try again later" in second.json()["error"]["message"]
                 slow.sendall(body[1000:])
                 status, answer = _http_answer(slow)
                 assert status == 202, answer[:200]

@@ -108,7 +108,7 @@ def test_a_killed_encoder_fails_its_job_and_leaves_nothing(tmp_path: Path):
     assert len(list((data / "containers").rglob("*.wct"))) == 1
 
 
-def test_uploads_beyond_the_job_limit_are_422_and_lose_nothing(tmp_path: Path):
+def test_uploads_beyond_the_job_limit_are_503_and_lose_nothing(tmp_path: Path):
     data = tmp_path / "data"
     server = start_server(
         data, max_upload_bytes="50000000", max_concurrent_jobs="1", max_queued_jobs="1"
@@ -118,9 +118,10 @@ def test_uploads_beyond_the_job_limit_are_422_and_lose_nothing(tmp_path: Path):
             big = np.random.default_rng(5).random((2000, 2000), np.float32)
             job = upload(c, npy_bytes(big), "big.npy")
             r = c.post("/v1/datasets", params={"filename": "x.npy"}, content=npy_bytes(big))
-            assert (
-                r.status_code == 422 and "WAVETEX_MAX_QUEUED_JOBS" in r.json()["error"]["message"]
-            )
+            assert r.status_code == 503, r.text  # busy: the same request may succeed later
+            assert r.json()["error"]["type"] == "ServiceBusy"
+            assert "WAVETEX_MAX_QUEUED_JOBS" in r.json()["error"]["message"]
+            assert r.headers["retry-after"] == "5"
             deadline = time.monotonic() + 60
             while c.get(f"/v1/jobs/{job['id']}").json()["state"] not in ("done", "failed"):
                 assert time.monotonic() < deadline

@@ -217,7 +217,7 @@ def test_the_openapi_schema_describes_every_answer(tmp_path):
     schema = create_app(Settings(data_dir=tmp_path)).openapi()
     paths = schema["paths"]
     expected = {
-        ("/v1/datasets", "post"): {"202", "401", "403", "413", "422"},
+        ("/v1/datasets", "post"): {"202", "401", "403", "413", "422", "503", "507"},
         ("/v1/datasets", "get"): {"200", "422"},
         ("/v1/datasets/{dataset_id}", "get"): {"200", "404", "422"},
         ("/v1/datasets/{dataset_id}", "delete"): {"204", "401", "403", "404", "422"},
@@ -229,17 +229,35 @@ def test_the_openapi_schema_describes_every_answer(tmp_path):
             "416",
             "422",
         },
-        ("/v1/datasets/{dataset_id}/plan", "get"): {"200", "404", "422"},
+        ("/v1/datasets/{dataset_id}/plan", "get"): {"200", "404", "422", "503"},
         ("/v1/jobs/{job_id}", "get"): {"200", "404", "422"},
         ("/v1/jobs/{job_id}/events", "get"): {"200", "404", "422"},
     }
     for (path, method), codes in expected.items():
         responses = paths[path][method]["responses"]
         assert set(responses) == codes, (path, method)
-        for code in codes & {"401", "403", "404", "413", "416"}:
+        for code in codes & {"401", "403", "404", "413", "416", "503", "507"}:
             ref = responses[code]["content"]["application/json"]["schema"]["$ref"]
             assert ref.endswith("/ErrorBody"), (path, method, code)
     assert (
         "text/event-stream"
         in paths["/v1/jobs/{job_id}/events"]["get"]["responses"]["200"]["content"]
     )
+    for path, method in (("/v1/datasets", "post"), ("/v1/datasets/{dataset_id}/plan", "get")):
+        assert "Retry-After" in paths[path][method]["responses"]["503"]["headers"], path
+
+
+def test_busy_and_full_answers_have_their_own_status_and_headers():
+    from wavetex.server.errors import PayloadTooLarge, ServiceBusy, error_headers
+    from wavetex.server.uploads import DiskBudget, UploadBudgetFull
+
+    busy = ServiceBusy("every place is taken", 7)
+    assert status_of(busy) == 503 and error_headers(busy) == {"Retry-After": "7"}
+    budget = DiskBudget(100)
+    budget.take(60)
+    with pytest.raises(UploadBudgetFull) as taken:  # fits once others end: 507
+        budget.take(50)
+    assert status_of(taken.value) == 507 and budget.held == 60
+    with pytest.raises(PayloadTooLarge) as alone:  # never fits: 413
+        budget.take(80, own=30)
+    assert status_of(alone.value) == 413 and budget.held == 60

@@ -120,11 +120,11 @@ def test_concurrent_slow_uploads_cannot_overrun_the_queue_limit(tmp_path: Path):
             go.set()
             results = [a.result(60) for a in answers]
         statuses = sorted(status for status, _ in results)
-        assert statuses == [202] * 2 + [422] * (n - 2), results
+        assert statuses == [202] * 2 + [503] * (n - 2), results
         assert all(
             "WAVETEX_MAX_QUEUED_JOBS" in body["error"]["message"]
             for status, body in results
-            if status == 422
+            if status == 503
         )
         with server.client() as c:
             for _, body in (r for r in results if r[0] == 202):
@@ -135,6 +135,45 @@ def test_concurrent_slow_uploads_cannot_overrun_the_queue_limit(tmp_path: Path):
     finally:
         server.stop()
     assert not list((data / "uploads").iterdir())
+
+
+def test_wavetex_upload_to_a_full_queue_says_busy_in_one_line(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+):
+    """A full queue is 503 with Retry-After (a load refusal: the same upload may succeed
+    later), and ``wavetex upload`` prints it as one line, even with a body it never read."""
+    from wavetex.client.api import upload_main
+
+    server = start_server(tmp_path / "data", max_concurrent_jobs="1", max_queued_jobs="1")
+    path = tmp_path / "big.npy"
+    path.write_bytes(npy_bytes(np.zeros((1024, 1024), np.float32)))  # 4 MiB
+    monkeypatch.delenv("WAVETEX_TOKEN", raising=False)
+    try:
+        head = (
+            f"POST /v1/datasets?filename=held.npy HTTP/1.1\r\nHost: 127.0.0.1:{server.port}\r\n"
+            f"Content-Length: {len(BODY)}\r\nConnection: close\r\n\r\n"
+        ).encode()
+        with socket.create_connection(("127.0.0.1", server.port), timeout=30) as held:
+            held.sendall(head + BODY[:10])  # holds the one place, mid-body
+            with server.client() as c:
+                deadline = time.monotonic() + 30
+                while not any((server.data / "uploads").iterdir()):
+                    assert time.monotonic() < deadline, "the held upload never started"
+                    time.sleep(0.02)
+                r = c.post("/v1/datasets", params={"filename": "x.npy"}, content=BODY)
+                assert r.status_code == 503 and r.headers["retry-after"] == "5", r.text
+                assert r.json()["error"]["type"] == "ServiceBusy"
+            capsys.readouterr()
+            assert upload_main([str(path), "--quiet", "--server", server.url]) == 2
+            err = capsys.readouterr().err
+            assert err.count("\n") == 1 and "Traceback" not in err, err
+            assert "HTTP 503" in err and "WAVETEX_MAX_QUEUED_JOBS" in err, err
+            assert "retry after 5 s" in err, err  # its Retry-After
+            held.sendall(BODY[10:])
+            status = held.recv(65536).split(b" ", 2)[1]
+            assert status == b"202"
+    finally:
+        server.stop()
 
 
 def _png_declaring(width: int, height: int) -> bytes:

@@ -121,6 +121,11 @@ def _check(response: Any) -> dict[str, Any]:
         message = response.reason_phrase
         if isinstance(body, dict) and isinstance(body.get("error"), dict):
             message = body["error"].get("message", message)
+        wait = response.headers.get("retry-after", "")
+        if (
+            response.status_code in (429, 503) and wait.isascii() and wait.isdigit()
+        ):  # busy: say when to retry
+            message = f"{message} (the server asks to retry after {int(wait)} s)"
         raise InputError(f"{response.request.url}: HTTP {response.status_code}: {message}")
     if not isinstance(body, dict):
         raise InputError(f"{response.request.url}: the answer is not a JSON object")

@@ -15,7 +15,10 @@ Everything below the route layer raises these (or the encoder's errors), never
      │    ├── PayloadTooLarge(ValueError)        413
      │    ├── RangeNotSatisfiable(ValueError)    416
      │    ├── ParameterError(ValueError)         422
-     │    └── InsufficientStorage(OSError)       507 (the data dir's disk is full)
+     │    ├── ServiceBusy                        503 + Retry-After (a limit of work in
+     │    │                                          flight: queued jobs, plans)
+     │    └── InsufficientStorage(OSError)       507 (the data dir's disk is full, or the
+     │                                               disk budget of uploads is taken)
      ├── InputError, TargetError (ValueError)    422 (bad encode options)
      └── ContainerError(ValueError)              500 (a stored container is damaged)
 
@@ -90,8 +93,19 @@ class ParameterError(ServiceError, ValueError):
     """A request parameter that is well-formed but not acceptable."""
 
 
+class ServiceBusy(ServiceError):
+    """A well-formed request refused for load (every place of a limit of work in flight is
+    taken): 503 with ``Retry-After: retry_after`` (seconds); the same request may succeed
+    later."""
+
+    def __init__(self, message: str, retry_after: int = 1) -> None:
+        super().__init__(message)
+        self.retry_after = retry_after
+
+
 class InsufficientStorage(ServiceError, OSError):
-    """The disk of the data dir is full (or over quota): nothing was stored."""
+    """The disk of the data dir is full (or over quota), or what the server keeps for
+    uploads is taken: nothing was stored."""
 
 
 FULL_ERRNOS = frozenset({errno.ENOSPC, errno.EDQUOT, errno.EFBIG})
@@ -126,7 +140,12 @@ ANSWERS: tuple[tuple[type[Exception], int, str], ...] = (
     (PayloadTooLarge, 413, "the upload exceeds the server's limit"),
     (RangeNotSatisfiable, 416, "the range lies outside the representation"),
     (ParameterError, 422, "a bad parameter"),
-    (InsufficientStorage, 507, "the server's disk is full"),
+    (ServiceBusy, 503, "the server is busy (a limit of work in flight): retry after Retry-After"),
+    (
+        InsufficientStorage,
+        507,
+        "the server's disk is full, or the disk budget of uploads in progress is taken",
+    ),
     (InputError, 422, "a bad encode option or input"),
     (TargetError, 422, "an unreachable compression target"),
     (ContainerError, 500, "a stored container is damaged"),
@@ -157,6 +176,13 @@ def error_responses(*codes: int) -> dict[int | str, dict[str, Any]]:
         if not texts:
             raise KeyError(f"no error of the status table answers {code}")
         out[code] = {"model": ErrorBody, "description": "; ".join(texts)}
+        if code == 503:
+            out[code]["headers"] = {
+                "Retry-After": {
+                    "description": "seconds to wait before the same request",
+                    "schema": {"type": "integer", "minimum": 0},
+                }
+            }
     return out
 
 
@@ -173,6 +199,8 @@ def error_headers(exc: BaseException) -> dict[str, str]:
         return {"WWW-Authenticate": "Bearer"}
     if isinstance(exc, RangeNotSatisfiable):
         return {"Content-Range": f"bytes */{exc.size}"}
+    if isinstance(exc, ServiceBusy):
+        return {"Retry-After": str(exc.retry_after)}
     return {}
 
 

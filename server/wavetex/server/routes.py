@@ -28,7 +28,12 @@ from pydantic import BeforeValidator
 from wavetex.encoder.plan import DEFAULT_GAP
 from wavetex.server.blobs import MAX_LEVELS, BlobRequest, ServedCache, answer_blob, parse_levels
 from wavetex.server.catalog import TERMINAL, Catalog, new_id
-from wavetex.server.errors import ParameterError, Unauthorized, WritesDisabled, error_responses
+from wavetex.server.errors import (
+    ServiceBusy,
+    Unauthorized,
+    WritesDisabled,
+    error_responses,
+)
 from wavetex.server.jobs import JobRunner
 from wavetex.server.options import EncodeRequest, encode_request
 from wavetex.server.planning import PlanSlots, plan_for, plan_json
@@ -42,6 +47,7 @@ MEDIA = "application/octet-stream"
 EVENT_INTERVAL = 0.2  # seconds between job polls of an event stream
 KEEPALIVE = 15.0  # seconds between comment lines of an idle event stream
 PLAN_RETRY_S = 1  # Retry-After of a plan refused because every plan slot is taken
+QUEUE_RETRY_S = 5  # Retry-After of an upload refused because every job place is taken
 MAX_OFFSET = 1 << 53  # list offsets (SQLite integers end at 2**63 - 1)
 
 
@@ -239,7 +245,7 @@ def add_dataset_routes(router: APIRouter, deps: Dependencies, settings: Settings
         "/datasets",
         status_code=202,
         dependencies=writer,
-        responses=error_responses(401, 403, 413),
+        responses=error_responses(401, 403, 413, 503, 507),
     )
     async def upload_dataset(
         request: Request,
@@ -252,9 +258,10 @@ def add_dataset_routes(router: APIRouter, deps: Dependencies, settings: Settings
         with the options of ``wavetex encode`` (query parameters, names with underscores)."""
         await asyncio.to_thread(params.check, settings.max_axis, settings.max_samples)
         if not runner.reserve():  # before the body is read: a slow upload holds a place
-            raise ParameterError(
+            raise ServiceBusy(
                 f"{settings.max_queued_jobs} jobs are queued or running, this server's limit"
-                " (WAVETEX_MAX_QUEUED_JOBS): try again later"
+                " (WAVETEX_MAX_QUEUED_JOBS): try again later",
+                QUEUE_RETRY_S,
             )
         job_id = new_id()
         folder = runner.upload_dir(job_id)
@@ -348,7 +355,7 @@ def add_blob_routes(router: APIRouter, deps: Dependencies, settings: Settings) -
             return Response(answer.body, answer.status, answer.headers, MEDIA)
         return StreamingResponse(answer.body, answer.status, answer.headers, MEDIA)
 
-    @router.get("/datasets/{dataset_id}/plan", responses=error_responses(404))
+    @router.get("/datasets/{dataset_id}/plan", responses=error_responses(404, 503))
     def get_plan(
         dataset_id: DatasetId,
         served: ServedDep,
@@ -366,11 +373,10 @@ def add_blob_routes(router: APIRouter, deps: Dependencies, settings: Settings) -
         gets the whole level prefix (``full_level`` = ``level``); with
         ``WAVETEX_MAX_PLANS`` plans in flight, 503 and ``Retry-After``."""
         if not slots.acquire():
-            raise HTTPException(
-                503,
+            raise ServiceBusy(
                 f"{slots.size} plans are being computed, this server's limit"
                 " (WAVETEX_MAX_PLANS): try again shortly",
-                headers={"Retry-After": str(PLAN_RETRY_S)},
+                PLAN_RETRY_S,
             )
         with slots.held():
             dataset = served.get(dataset_id)

@@ -8,8 +8,8 @@ directory and copied). Either way at most ``limit`` bytes are read
 (:class:`PayloadTooLarge` beyond, before reading at all when ``Content-Length`` says so),
 the body is never held whole in memory, and every byte received is first taken from a
 :class:`DiskBudget`, the bytes that uploads in progress and queued jobs may hold on disk
-together (:class:`UploadBudgetFull` beyond, before the body is stored when
-``Content-Length`` says so).
+together (:class:`UploadBudgetFull`, 507, beyond, before the body is stored when
+``Content-Length`` says so; :class:`PayloadTooLarge` for an upload larger than all of it).
 """
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ from python_multipart.exceptions import FormParserError
 from python_multipart.multipart import MultipartParser, parse_options_header
 from starlette.requests import Request
 
-from wavetex.server.errors import ParameterError, PayloadTooLarge
+from wavetex.server.errors import InsufficientStorage, ParameterError, PayloadTooLarge
 
 SAFE_NAME = re.compile(r"[^A-Za-z0-9._-]+")
 MAX_NAME = 128
@@ -38,8 +38,10 @@ MAX_FIELD_BYTES = 4096  # a multipart field other than the file (ignored)
 MAX_PARTS = 16
 
 
-class UploadBudgetFull(PayloadTooLarge):
-    """An upload that does not fit in what is left of the disk budget for uploads."""
+class UploadBudgetFull(InsufficientStorage):
+    """An upload that does not fit in what is left of the disk budget for uploads (507:
+    the same upload fits once uploads in progress and queued jobs end; an upload larger
+    than the whole budget, which never fits, is :class:`PayloadTooLarge`)."""
 
 
 class DiskBudget:
@@ -51,8 +53,15 @@ class DiskBudget:
         self.size = size
         self.held = 0
 
-    def take(self, n: int) -> None:
-        """Count ``n`` more bytes, or raise :class:`UploadBudgetFull` (nothing counted)."""
+    def take(self, n: int, own: int = 0) -> None:
+        """Count ``n`` more bytes of an upload that holds ``own`` already, or raise
+        (nothing counted): :class:`PayloadTooLarge` when the upload alone exceeds the whole
+        budget, :class:`UploadBudgetFull` when others hold what it needs."""
+        if own + n > self.size:
+            raise PayloadTooLarge(
+                f"the upload exceeds the {self.size} bytes this server keeps for uploads"
+                " (WAVETEX_MAX_UPLOAD_DISK_BYTES)"
+            )
         if self.held + n > self.size:
             raise UploadBudgetFull(
                 f"uploads in progress and queued hold {self.held} of the {self.size} bytes"
@@ -75,7 +84,7 @@ class Upload:
         self.path: Path | None = None
 
     def take(self, n: int) -> None:
-        self.budget.take(n)
+        self.budget.take(n, self.held)
         self.held += n
 
     def release(self) -> None:
