@@ -217,8 +217,9 @@ def test_memmap_on_processes(tmp_path: Any) -> None:
     data = _photo((50, 61), 3)
     np.save(tmp_path / "a.npy", data)
     mm = np.load(tmp_path / "a.npy", mmap_mode="r")
-    tiled = encode_tiled(mm, EncodeOptions(target_ratio=5.0), tile=16, processes=True, workers=2)
-    assert_same(wavetex.encode(data, target_ratio=5.0), tiled)
+    assert isinstance(tiled._reader(mm), tiled._MemmapReader)  # by name, never pickled
+    result = encode_tiled(mm, EncodeOptions(target_ratio=5.0), tile=16, processes=True, workers=2)
+    assert_same(wavetex.encode(data, target_ratio=5.0), result)
 
 
 @pytest.mark.parametrize(
