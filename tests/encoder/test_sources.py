@@ -214,11 +214,23 @@ def test_zarr_big_endian_and_bool_become_native(tmp_path: Path) -> None:
     assert open_source(tmp_path / "b.zarr").dtype == np.uint8
 
 
-def test_zarr_group_says_so(tmp_path: Path) -> None:
-    zarr.create_group(tmp_path / "group.zarr")
-    with pytest.raises(InputError, match="cannot open Zarr array") as info:
+def test_zarr_group_names_its_arrays_and_sharded_arrays_read(tmp_path: Path) -> None:
+    group = zarr.create_group(tmp_path / "group.zarr")
+    group.create_array("elevation", shape=(4, 4), dtype="u1")
+    with pytest.raises(InputError, match=r"a Zarr group, not an array: .* \(elevation\)") as info:
         open_source(tmp_path / "group.zarr")
     assert "\n" not in str(info.value)
+    assert open_source(tmp_path / "group.zarr" / "elevation").shape == (4, 4, 1)
+    with pytest.raises(InputError, match="cannot open Zarr array"):
+        open_source(tmp_path / "missing.zarr")
+    data = _pattern((100, 80), np.uint8)
+    sharded = zarr.create_array(
+        tmp_path / "s.zarr", shape=data.shape, chunks=(10, 10), shards=(50, 40), dtype="u1"
+    )
+    sharded[...] = data
+    source = open_source(tmp_path / "s.zarr")
+    assert source.chunks == (50, 40, 1)
+    assert_regions(source, data[..., None])
 
 
 def test_s3_without_s3fs_says_so(monkeypatch: pytest.MonkeyPatch) -> None:

@@ -350,7 +350,7 @@ class ZarrSource(_Source):
         _array_fields(self, path, tuple(array.shape), kind, channels_last, "array")
         self._stored = np.dtype(array.dtype)
         self._dtype = _native_dtype(self._stored, path)
-        chunks = tuple(int(c) for c in array.chunks)
+        chunks = tuple(int(c) for c in array.shards or array.chunks)  # a shard: one object
         self.chunks = chunks if channels_last else (*chunks, 1)
         self.extra["zarr_format"] = int(array.metadata.zarr_format)
 
@@ -368,16 +368,20 @@ class ZarrSource(_Source):
         options = self._storage_options if is_url else None
         try:
             array = zarr.open_array(store=self.path, mode="r", storage_options=options)
-        except (OSError, ValueError, KeyError, TypeError) as err:
-            raise _error(
-                self.path, f"cannot open Zarr array ({type(err).__name__}: {err})"
-            ) from err
-        except Exception as err:  # zarr's own errors (a group, no metadata) have no common base
-            raise _error(
-                self.path, f"cannot open Zarr array ({type(err).__name__}: {err})"
-            ) from err
+        except Exception as err:  # zarr's errors (a group, no metadata) share no base
+            raise _error(self.path, self._open_problem(zarr, err, options)) from err
         self._local.array = array
         return array
+
+    def _open_problem(self, zarr: Any, err: Exception, options: Any) -> str:
+        """Why the array did not open: a group names its arrays."""
+        try:
+            group = zarr.open_group(store=self.path, mode="r", storage_options=options)
+            names = sorted(group.array_keys())
+        except Exception:
+            return f"cannot open Zarr array ({type(err).__name__}: {err})"
+        listed = ", ".join(names[:5]) + (", ..." if len(names) > 5 else "")
+        return f"a Zarr group, not an array: name one of its arrays ({listed or 'none'})"
 
     def _region(self, slices: tuple[slice, ...]) -> NDArray:
         array = self._array()
