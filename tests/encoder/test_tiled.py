@@ -163,7 +163,7 @@ def test_volume_target(scheduler: str) -> None:
 class SlicedOnly:
     """An array-like that serves sliced reads only and records them (a stand-in for zarr):
     ``tiles`` the sizes of the reads by a tuple of slices (the tiles'), ``bands`` those by
-    one slice of rows (the measurement's). The records are the class's: Dask pickles a
+    one slice of rows (there should be none). The records are the class's: Dask pickles a
     task's arguments even on in-process workers."""
 
     tiles: ClassVar[list[int]] = []
@@ -207,8 +207,8 @@ def test_tiles_read_their_slice(scheduler: str) -> None:
     tiled = encode_tiled(source, EncodeOptions(threshold=3.0), tile=16, scheduler=scheduler)
     assert_same(wavetex.encode(data, threshold=3.0), tiled)
     assert max(source.tiles) <= 16 * 16 * 3
-    assert len(source.tiles) >= 2 * 15  # 5 x 3 tiles, surveyed and packed
-    assert sum(source.bands) == data.size  # the measurement: each row once
+    assert len(source.tiles) >= 3 * 15  # 5 x 3 tiles: surveyed, packed and measured
+    assert not source.bands
 
 
 def test_memmap_on_processes(tmp_path: Any) -> None:

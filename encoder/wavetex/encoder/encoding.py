@@ -568,12 +568,14 @@ def _search(
     max_width: int,
     report: Progress,
     pack: Callable[[_Plan], tuple[Manifest, dict[str, NDArray]]] | None = None,
+    measure: Callable[[Container], dict[str, Any]] | None = None,
 ) -> tuple[_Plan, Manifest, dict[str, NDArray], dict[str, Any]]:
     """Steps 3 to 5: choose a plan, pack it and measure it by decoding; for a PSNR target,
     again with less dropped while quantization pushed the measured PSNR below it.
 
     ``pack``: plan -> manifest and blobs, when the planner's pyramid holds only the top of
-    the tree (:mod:`wavetex.encoder.tiled`); ``r.source`` is then read in bands."""
+    the tree (:mod:`wavetex.encoder.tiled`); ``measure``: container -> the errors of
+    :func:`~wavetex.encoder.metrics.measure_error` (default: over ``r.source`` in bands)."""
     pyr, selectors = planner.pyr, planner.selectors
     samples = r.values.get("valid_samples", math.prod(r.source.shape[:-1])) * r.source.shape[-1]
     target_sq = (r.peak / 10 ** (r.value / 20)) ** 2 * samples if r.mode == "psnr" else 0.0
@@ -590,14 +592,17 @@ def _search(
             pyr.details.clear()
             pyr.averages.clear()
             selectors.clear()
-        stats = measure_error(
-            r.source,
-            iter_bands(container_from_blobs(manifest, blobs)),
-            r.peak,
-            valid=r.valid,
-            transform=r.transform,
-            metric=r.metric,
-        )
+        if measure is not None:
+            stats = measure(container_from_blobs(manifest, blobs))
+        else:
+            stats = measure_error(
+                r.source,
+                iter_bands(container_from_blobs(manifest, blobs)),
+                r.peak,
+                valid=r.valid,
+                transform=r.transform,
+                metric=r.metric,
+            )
         if r.mode != "psnr" or stats["psnr"] is None or stats["psnr"] >= r.value:
             break
         # Quantization added error on top of what was dropped: drop less, by measurement;

@@ -32,12 +32,16 @@ every blob byte for byte and the manifest but its ``stats`` for a threshold (and
 lossless); the stats to float64 rounding (sums over tiles in another order); targets
 choose the same plan unless a sum so rounded sits exactly on a decision edge.
 
+The error is measured tile by tile (:class:`_TileDecoder`: the tile's region decoded from
+the merged container with the float32 operations of
+:func:`~wavetex.encoder.decoder.iter_bands`, so every sample's error is the same; only
+the sums run in another order).
+
 Not yet: nodata (voids, NaN/Inf) and the asinh value transform (its default scale is a
 global median) are refused in one line. Memory is not yet bounded by the tile: the merged
-tree (float32) and the container are held whole, and the error is measured by decoding
-the merged container in bands (:func:`~wavetex.encoder.decoder.iter_bands`, dense at level
-h - 1) against the source, read in bands, not tile by tile; each attempt of a PSNR search
-packs the tiles again (pass 2 recomputes their pyramids rather than holding them).
+tree (float32) and the container are held whole in the client; each attempt of a PSNR
+search packs the tiles again (pass 2 recomputes their pyramids rather than holding them);
+the measurement runs in the client, one tile after another.
 """
 
 from __future__ import annotations
@@ -55,7 +59,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from wavetex.encoder.color import OPPONENT_WEIGHTS, to_opponent
-from wavetex.encoder.container import QUANTS, Kind, Manifest, finalize_manifest
+from wavetex.encoder.container import QUANTS, Container, Kind, Manifest, finalize_manifest
+from wavetex.encoder.decoder import to_output
 from wavetex.encoder.encoding import (
     CHROMA_CUTS,
     DEFAULT_PSNR,
@@ -75,12 +80,19 @@ from wavetex.encoder.encoding import (
     selection_record,
 )
 from wavetex.encoder.errors import InputError
-from wavetex.encoder.haar import MAX_CHANNELS, check_range, check_shape, level_count
+from wavetex.encoder.haar import (
+    MAX_CHANNELS,
+    check_range,
+    check_shape,
+    inverse_level,
+    level_count,
+)
 from wavetex.encoder.metrics import (
     WINDOW_PERCENTILES,
     WINDOW_SAMPLES,
     metric_name,
     peak_from_range,
+    psnr_db,
 )
 from wavetex.encoder.packing import Cut, Tree, cut_levels
 from wavetex.encoder.selection import (
@@ -427,6 +439,127 @@ def _merge_histograms(parts: Sequence[Histogram]) -> Histogram:
     counts = np.bincount(inverse, weights=np.concatenate([p[1] for p in parts]))
     energies = np.bincount(inverse, weights=np.concatenate([p[2] for p in parts]))
     return used, counts.astype(np.int64), energies
+
+
+class _TileDecoder:
+    """Decodes one tile's region of a container at the finest level, as
+    :func:`~wavetex.encoder.decoder.iter_bands` does (the same float32 operations per
+    texel: :func:`~wavetex.encoder.haar.inverse_level` node by node), reading and
+    dequantizing only the node rows of the tile's subtree."""
+
+    def __init__(self, container: Container) -> None:
+        self.c, self.m = container, container.manifest
+        m = self.m
+        self.z = m.zero_nodes
+        self.scales = m.scale_array()
+        self.words = container.blob("children").reshape(-1, 2)
+        self.textures = [
+            (container.blob(t.blob).reshape(-1, t.components), t) for t in m.coeff_textures
+        ]
+
+    def coeffs(self, rows: NDArray[np.int64], level: int) -> NDArray[np.float32]:
+        """``(len(rows), K)`` dequantized coefficients of node rows of ``level``."""
+        m = self.m
+        out = np.zeros((rows.size, m.coefficients), np.float32)
+        i = level - m.base_levels
+        for texels, t in self.textures:
+            if i < t.levels:
+                part = texels[rows].astype(np.float32)
+                out[:, t.first : t.first + t.components] = (
+                    part * self.scales[i, t.first : t.first + t.components]
+                )
+        return out
+
+    def first_child(self, rows: NDArray[np.int64]) -> NDArray[np.int64]:
+        """The first child row of inner node rows (0: none), from the masks and ranks."""
+        w = self.words[rows >> 5]
+        mask = w[:, 0].astype(np.uint32)
+        bit = (rows & 31).astype(np.uint32)
+        has = (mask >> bit) & 1
+        below = mask & ((np.uint32(1) << bit) - np.uint32(1))
+        rank = w[:, 1].astype(np.int64) + np.bitwise_count(below).astype(np.int64)
+        return np.where(has == 1, self.m.first_group + self.z * rank, 0)
+
+    def decode(self, tile: _Tile, r: int) -> NDArray[np.float32]:
+        """The tile's texels at the finest level, ``(*extent, C)`` coded values."""
+        m = self.m
+        dims, h, b, z = m.dims, m.levels, m.base_levels, self.z
+        extent = tile.extent
+        coords = np.array(tile.coords, np.int64)
+        base = self.c.base_level(b)
+        if b >= r:  # the tile's roots: its region of the base level
+            d = b - r
+            lo = coords << d
+            local = tuple(-(-e // (1 << (h - b))) for e in extent)
+            averages = base[
+                tuple(slice(int(a), int(a) + n) for a, n in zip(lo, local, strict=True))
+            ]
+            grid = np.indices(local).reshape(dims, -1).T + lo
+            rows = z + np.ravel_multi_index(tuple(grid.T), m.level_shape(b))
+            if b == h:
+                return np.array(averages, np.float32)
+            rows = rows.reshape(local)
+        else:  # walk from the base texel down to the tile's root, one node per level
+            p = coords >> (r - b)
+            averages = base[tuple(slice(int(a), int(a) + 1) for a in p)]
+            row = np.array([z + int(np.ravel_multi_index(tuple(p), m.level_shape(b)))])
+            for level in range(b, r):
+                shape = m.level_shape(level + 1)
+                crop = tuple(min(2, s - 2 * int(a)) for s, a in zip(shape, p, strict=True))
+                details = self.coeffs(row, level).reshape((1,) * dims + (-1,))
+                children = inverse_level(averages, details, crop)
+                o = (coords >> (r - level - 1)) & 1
+                averages = children[tuple(slice(int(a), int(a) + 1) for a in o)]
+                q = int(sum(int(a) << (dims - 1 - i) for i, a in enumerate(o)))
+                row = self.first_child(row) + q
+                p = 2 * p + o
+            rows = row.reshape((1,) * dims)
+        for level in range(max(b, r), h):
+            local = rows.shape
+            details = self.coeffs(rows.reshape(-1), level).reshape(*local, -1)
+            finer = tuple(-(-e // (1 << (h - level - 1))) for e in extent)
+            averages = inverse_level(averages, details, finer)
+            if level < h - 1:
+                first = self.first_child(rows.reshape(-1)).reshape(local)
+                kids = first[..., None] + np.arange(z)
+                kids = kids.reshape(*local, *(2,) * dims)
+                order = [ax for i in range(dims) for ax in (i, dims + i)]
+                kids = kids.transpose(order).reshape([2 * n for n in local])
+                rows = kids[tuple(slice(0, n) for n in finer)]
+        return averages
+
+
+def _measure_tiles(
+    container: Container,
+    reader: Any,
+    tiles: list[_Tile],
+    r: int,
+    peak: float,
+    metric: str,
+) -> dict[str, Any]:
+    """:func:`~wavetex.encoder.metrics.measure_error`'s errors (no nodata, no value
+    transform), measured tile by tile: the same per-sample errors, summed over tiles."""
+    dec = _TileDecoder(container)
+    m = container.manifest
+    sq, worst, n = 0.0, 0.0, 0
+    for t in tiles:
+        decoded = to_output(m, dec.decode(t, r))
+        src = reader.read(t.slices)
+        diff = np.subtract(
+            decoded.reshape(-1), np.asarray(src, np.float64).reshape(-1), dtype=np.float64
+        )
+        sq += float(np.dot(diff, diff))
+        worst = max(worst, float(np.abs(diff).max(initial=0.0)))
+        n += diff.size
+    rms = math.sqrt(sq / max(n, 1))
+    return {
+        "rms": rms,
+        "max_abs_error": worst,
+        "peak": peak,
+        "metric": metric,
+        "valid_samples": n // m.channels,
+        "psnr": psnr_db(peak, rms),
+    }
 
 
 def _merge_tree(
@@ -792,7 +925,14 @@ def encode_tiled(
             )
 
         plan, manifest, blobs, stats = _search(
-            res, planner, bases, meta, options.max_width, report, pack=pack
+            res,
+            planner,
+            bases,
+            meta,
+            options.max_width,
+            report,
+            pack=pack,
+            measure=lambda c: _measure_tiles(c, reader, tiles, r, peak, metric),
         )
     stats.update(_size_stats(blobs, plan, res, source_bytes))
     stats["encode_seconds"] = time.perf_counter() - started
