@@ -370,12 +370,29 @@ def test_real_volumes_equal_the_whole_read(name: str) -> None:
         np.testing.assert_array_equal(source[index], whole.data[index])
 
 
+@needs_volume
+def test_gzipped_nifti_region_holds_only_the_region() -> None:
+    """The CT phantom (512 x 512 x 140 uint16, 70 MiB inflated): its last slab's corner
+    is inflated through, not held: the read's traced peak stays under 4 MiB."""
+    source = open_source(VOLUME / "philips_ct_head_phantom.nii.gz")
+    assert source.shape == (512, 512, 140, 1) and source.nbytes == 512 * 512 * 140 * 2
+    tracemalloc.start()
+    try:
+        part = source[:64, :64, -8:]
+        _, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    assert part.shape == (64, 64, 8, 1)
+    assert peak < 4 << 20, peak
+
+
 def test_nifti_stack_is_refused(tmp_path: Path) -> None:
     nibabel.save(
         nibabel.Nifti1Image(np.zeros((4, 4, 4, 2), np.uint8), np.eye(4)), tmp_path / "t.nii"
     )
-    with pytest.raises(InputError, match="4D with one frame"):
+    with pytest.raises(InputError, match="4D with one frame") as info:
         open_source(tmp_path / "t.nii")
+    assert str(info.value).count("t.nii") == 1  # one line, the path once
 
 
 # --- SRTM .hgt mosaics ----------------------------------------------------------------------
@@ -515,6 +532,21 @@ def test_unchunked_input_says_so_with_its_memory_need(tmp_path: Path) -> None:
     assert "\n" not in message and message.startswith(str(path))
     with pytest.raises(InputError, match="no such file"):
         open_source(tmp_path / "missing.png")
+
+
+def test_kind_and_nodata_options_as_read_dataset_takes_them(tmp_path: Path) -> None:
+    np.save(tmp_path / "a.npy", _pattern((10, 12, 14), np.uint8))
+    for options in ({}, {"kind": "volume", "nodata": 3}):
+        whole = readers.read_dataset(tmp_path / "a.npy", **options)
+        source = open_source(tmp_path / "a.npy", **options)
+        assert (source.kind, source.axes, source.nodata) == (whole.kind, whole.axes, whole.nodata)
+    with pytest.raises(InputError, match="not a finite number"):
+        open_source(tmp_path / "a.npy", nodata=float("nan"))
+    with pytest.raises(InputError, match="holds kind 'volume', not 'image'"):
+        nibabel.save(
+            nibabel.Nifti1Image(np.zeros((4, 4, 4), np.uint8), np.eye(4)), tmp_path / "v.nii"
+        )
+        open_source(tmp_path / "v.nii", kind="image")
 
 
 def test_index_forms(tmp_path: Path) -> None:

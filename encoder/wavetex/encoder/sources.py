@@ -191,7 +191,9 @@ class _Source:
         return self.read(index)
 
     def __array__(self, dtype: Any = None, copy: bool | None = None) -> NDArray:
-        """The whole array (np.asarray(source)): an explicit whole read."""
+        """The whole array (np.asarray(source)): an explicit whole read, always a copy."""
+        if copy is False:
+            raise ValueError("a chunked source has no array to view: its reads are copies")
         data = self.read(...)
         return data if dtype is None else data.astype(dtype)
 
@@ -428,14 +430,17 @@ class TiffSource(_Source):
         if not 1 <= self._shape[-1] <= 4:
             raise _error(path, f"{self._shape[-1]} channels; 1 to 4 are supported")
         self._dtype = _native_dtype(stored, path)
-        chunk_bytes = math.prod(chunk) * stored.itemsize
+        stored_chunks = tuple(int(n) for n in self._array().chunks)  # what one read decodes
+        chunk_bytes = math.prod(stored_chunks) * stored.itemsize
         if chunk_bytes > max_chunk_bytes:
+            self.close()
             raise _error(
                 path,
                 f"one strip or tile of this TIFF ({chunk}) decodes to {chunk_bytes} bytes, "
                 f"over {max_chunk_bytes}: it cannot be read in chunks (rewrite it tiled)",
             )
-        self.chunks = tuple(chunk[:2]) + (self._shape[-1],) if len(chunk) >= 2 else None
+        per_axis = dict(zip(axes, stored_chunks, strict=True))
+        self.chunks = (per_axis["Y"], per_axis["X"], per_axis.get("S", 1))
         self.kind, self.axes, self.name = "image", ("y", "x"), _stem(path)
         self.channel_names = TIFF_CHANNEL_NAMES[self._shape[-1]]
         self.extra = {"source": Path(path).name, "pixel_format": self._dtype.name}
@@ -443,9 +448,8 @@ class TiffSource(_Source):
             self.extra["color"] = "linear"
         try:  # a compression tifffile cannot decode says so now, not in a tile
             self.read((slice(0, 1), slice(0, 1)))
-        except InputError:
-            raise
         except Exception as err:
+            self.close()
             raise _error(path, f"cannot decode TIFF ({type(err).__name__}: {err})") from err
 
     def _array(self) -> Any:
@@ -486,16 +490,16 @@ class NiftiSource(_Source):
         try:
             img: Any = nibabel.load(path)
             dims = tuple(int(n) for n in img.dataobj.shape)
-            if len(dims) == 4 and dims[3] == 1:
-                self._frame = True
-            elif len(dims) == 3:
-                self._frame = False
-            else:
-                raise _error(path, f"expected a 3D volume (or 4D with one frame), got shape {dims}")
+            if len(dims) not in (3, 4) or dims[3:] not in ((), (1,)):
+                problem = f"expected a 3D volume (or 4D with one frame), got shape {dims}"
+                raise _error(path, problem)
             # the dtype nibabel gives (scaled or not) from one voxel, not the data
             probe = np.asanyarray(img.dataobj[(slice(0, 1),) * len(dims)])
+        except InputError:
+            raise
         except (ImageFileError, OSError, ValueError, EOFError, zlib.error) as err:
             raise _error(path, f"cannot read volume ({err})") from err
+        self._frame = len(dims) == 4
         self._scaled = probe.dtype != img.get_data_dtype()
         self._dtype = np.dtype(np.float32) if self._scaled else _native_dtype(probe.dtype, path)
         self._shape = (*dims[:3], 1)
@@ -659,18 +663,22 @@ def open_source(
     channels_last: bool = False,
     storage_options: dict[str, Any] | None = None,
     max_chunk_bytes: int = MAX_CHUNK_BYTES,
+    nodata: float | None = None,
 ) -> _Source:
     """Open ``path_or_url`` as a :class:`ChunkedSource` (module docstring), reading its
     header only; ``kind``, ``shape``, ``dtype``, ``channels_last`` as
     :func:`wavetex.encoder.readers.read_dataset` takes them; ``storage_options`` for an
     fsspec URL (s3://: key, secret, endpoint_url, ...); ``max_chunk_bytes``: the most one
-    stored TIFF strip or tile may decode to. An input that cannot be read in chunks raises
+    stored TIFF strip or tile may decode to; ``nodata`` (finite) replaces the input's own
+    (SRTM: -32768), as read_dataset's does. An input that cannot be read in chunks raises
     :class:`InputError` saying so and what reading it whole needs."""
     text = os.fspath(path_or_url)
     if kind is not None and kind not in KINDS:
         raise _error(text, f"unknown kind {kind!r} (expected one of {', '.join(KINDS)})")
     if (shape is None) != (dtype is None):
         raise _error(text, "raw input needs both shape and dtype")
+    if nodata is not None and not math.isfinite(nodata):
+        raise _error(text, f"nodata {nodata} is not a finite number (NaN/Inf are nodata anyway)")
     suffix = _suffix(text)
     array_like = shape is not None or suffix in readers.RAW_SUFFIXES or suffix == ".npy"
     if channels_last and not (array_like or _is_zarr(text)):
@@ -696,6 +704,8 @@ def open_source(
         raise _unchunked(text, kind)
     if kind not in (None, source.kind):
         raise _error(text, f"this input holds kind {source.kind!r}, not {kind!r}")
+    if nodata is not None:
+        source.nodata = float(nodata)
     return source
 
 
