@@ -542,10 +542,9 @@ def test_kind_and_nodata_options_as_read_dataset_takes_them(tmp_path: Path) -> N
         assert (source.kind, source.axes, source.nodata) == (whole.kind, whole.axes, whole.nodata)
     with pytest.raises(InputError, match="not a finite number"):
         open_source(tmp_path / "a.npy", nodata=float("nan"))
+    volume = nibabel.Nifti1Image(np.zeros((4, 4, 4), np.uint8), np.eye(4))
+    nibabel.save(volume, tmp_path / "v.nii")
     with pytest.raises(InputError, match="holds kind 'volume', not 'image'"):
-        nibabel.save(
-            nibabel.Nifti1Image(np.zeros((4, 4, 4), np.uint8), np.eye(4)), tmp_path / "v.nii"
-        )
         open_source(tmp_path / "v.nii", kind="image")
 
 
