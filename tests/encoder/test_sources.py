@@ -156,15 +156,24 @@ def test_tiff_one_huge_strip_is_refused_with_its_size(tmp_path: Path) -> None:
     assert open_source(path).shape == (300, 500, 3)  # within the default bound
 
 
-def test_tiff_stacks_and_orientations_are_refused(tmp_path: Path) -> None:
+def test_tiff_stacks_are_refused(tmp_path: Path) -> None:
     stack = tmp_path / "stack.tif"
     tifffile.imwrite(stack, np.zeros((3, 40, 50), np.uint8), photometric="minisblack")
     with pytest.raises(InputError, match="only 2-D images"):
         open_source(stack)
-    turned = tmp_path / "turned.tif"
-    tifffile.imwrite(turned, np.zeros((40, 50), np.uint8), extratags=[(274, 3, 1, 6, True)])
-    with pytest.raises(InputError, match="orientation 6"):
-        open_source(turned)
+
+
+@pytest.mark.parametrize("orientation", range(1, 9))
+def test_tiff_orientation_is_undone_as_readers_undo_it(tmp_path: Path, orientation: int) -> None:
+    path = tmp_path / "turned.tif"
+    data = _pattern((70, 150, 3), np.uint8)
+    tifffile.imwrite(path, data, tile=(16, 32), extratags=[(274, 3, 1, orientation, True)])
+    whole = readers.read_dataset(path)
+    source = open_source(path)
+    assert_regions(source, whole.data)
+    assert source.extra.get("orientation") == whole.extra.get("orientation")
+    turned = orientation >= 5
+    assert source.chunks == ((32, 16, 3) if turned else (16, 32, 3))
 
 
 # --- Zarr ---------------------------------------------------------------------------------

@@ -50,6 +50,18 @@ TIFF_SUFFIXES = (".tif", ".tiff", ".btf", ".tf8", ".tf2")
 ZARR_MARKERS = ("zarr.json", ".zarray")
 MAX_CHUNK_BYTES = 1 << 28  # one stored chunk (a TIFF strip or tile) decoded, at most
 HGT_NAME = re.compile(r"^([NS])(\d{2})([EW])(\d{3})$", re.IGNORECASE)
+# EXIF orientation -> (flip rows, flip columns, then transpose) taking the stored image
+# to the displayed one, as readers.reorient does
+ORIENTATIONS = {
+    1: (False, False, False),
+    2: (False, True, False),
+    3: (True, True, False),
+    4: (True, False, False),
+    5: (False, False, True),
+    6: (True, False, True),
+    7: (True, True, True),
+    8: (False, True, True),
+}
 TIFF_CHANNEL_NAMES = {1: ("Y",), 2: ("Y", "A"), 3: ("R", "G", "B"), 4: ("R", "G", "B", "A")}
 
 
@@ -395,7 +407,8 @@ class ZarrSource(_Source):
 class TiffSource(_Source):
     """A tiled or striped TIFF / BigTIFF image (series 0, full resolution) through
     tifffile's zarr store: a region decodes only the tiles or strips it touches. Axes as
-    readers.py gives images: (height, width, C), row 0 = top."""
+    readers.py gives images: (height, width, C) as displayed, row 0 = top: the EXIF
+    orientation (tag 274, 2-8) undone as :func:`readers.reorient` undoes it."""
 
     def __init__(self, path: str, *, max_chunk_bytes: int = MAX_CHUNK_BYTES) -> None:
         self.path = path
@@ -418,15 +431,14 @@ class TiffSource(_Source):
             raise _error(
                 path, f"TIFF axes {axes} {dims}: only 2-D images (YX, YXS, SYX) are read in chunks"
             )
-        if orientation != 1:
-            raise _error(
-                path, f"TIFF orientation {orientation}: only 1 (row 0 = top) is read in chunks"
-            )
+        self._orient = ORIENTATIONS.get(int(orientation), (False, False, False))
         if photometric == 3:
             raise _error(path, "palette TIFF: only direct colour is read in chunks")
         self._axes = axes
         sizes = {a: n for a, n in zip(axes, dims, strict=True) if a in "YXS"}
-        self._shape = (sizes["Y"], sizes["X"], sizes.get("S", 1))
+        self._stored_shape = (sizes["Y"], sizes["X"], sizes.get("S", 1))
+        turned = self._orient[2]
+        self._shape = (sizes["X"], sizes["Y"], sizes.get("S", 1)) if turned else self._stored_shape
         if not 1 <= self._shape[-1] <= 4:
             raise _error(path, f"{self._shape[-1]} channels; 1 to 4 are supported")
         self._dtype = _native_dtype(stored, path)
@@ -440,12 +452,17 @@ class TiffSource(_Source):
                 f"over {max_chunk_bytes}: it cannot be read in chunks (rewrite it tiled)",
             )
         per_axis = dict(zip(axes, stored_chunks, strict=True))
-        self.chunks = (per_axis["Y"], per_axis["X"], per_axis.get("S", 1))
+        rows, cols = per_axis["Y"], per_axis["X"]
+        self.chunks = (
+            (cols, rows, per_axis.get("S", 1)) if turned else (rows, cols, per_axis.get("S", 1))
+        )
         self.kind, self.axes, self.name = "image", ("y", "x"), _stem(path)
         self.channel_names = TIFF_CHANNEL_NAMES[self._shape[-1]]
         self.extra = {"source": Path(path).name, "pixel_format": self._dtype.name}
         if self._dtype.kind == "f":  # readers' _mark_linear
             self.extra["color"] = "linear"
+        if orientation != 1:  # undone, as readers.reorient undoes it
+            self.extra["orientation"] = int(orientation)
         try:  # a compression tifffile cannot decode says so now, not in a tile
             self.read((slice(0, 1), slice(0, 1)))
         except Exception as err:
@@ -465,6 +482,24 @@ class TiffSource(_Source):
         return array
 
     def _region(self, slices: tuple[slice, ...]) -> NDArray:
+        """The displayed region: the stored one under it, flipped and turned."""
+        flip_rows, flip_cols, turned = self._orient
+        rows, cols, channels = slices
+        if turned:
+            rows, cols = cols, rows
+        height, width, _ = self._stored_shape
+        if flip_rows:
+            rows = slice(height - rows.stop, height - rows.start)
+        if flip_cols:
+            cols = slice(width - cols.stop, width - cols.start)
+        data = self._stored_region((rows, cols, channels))
+        if flip_rows:
+            data = data[::-1]
+        if flip_cols:
+            data = data[:, ::-1]
+        return data.transpose(1, 0, 2) if turned else data
+
+    def _stored_region(self, slices: tuple[slice, ...]) -> NDArray:
         where = dict(zip("YXS", slices, strict=True))
         array = self._array()
         # axes other than Y, X, S have one sample (the constructor checked): dropped
