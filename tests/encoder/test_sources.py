@@ -592,6 +592,19 @@ def every_kind(tmp_path: Path) -> Iterator[list[Any]]:
         s.close()
 
 
+def test_concurrent_reads_from_threads(every_kind: list[Any]) -> None:
+    """A Dask worker's threads share a source: each thread reads through its own handle."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    for source in every_kind:
+        whole = np.asarray(source)
+        rows = [slice(i, i + 7) for i in range(0, source.shape[0] - 7, 3)]
+        with ThreadPoolExecutor(4) as pool:
+            parts = list(pool.map(source.read, rows))
+        for index, part in zip(rows, parts, strict=True):
+            np.testing.assert_array_equal(part, whole[index])
+
+
 def test_sources_pickle_as_their_parameters(every_kind: list[Any]) -> None:
     """A Dask worker process gets the path and reopens the file: the pickle is small."""
     for source in every_kind:

@@ -148,9 +148,11 @@ def _regions(index: Any, shape: tuple[int, ...]) -> tuple[tuple[slice, ...], tup
     return tuple(slices), tuple(dropped)
 
 
-class _Source:
-    """What every source shares: metadata as :class:`readers.Dataset` carries it, indexing
-    to regions, pickling as its parameters (open handles are per process and thread)."""
+class FileSource:
+    """A :class:`ChunkedSource` read from a file, with the fields of
+    :class:`readers.Dataset` but its data (kind, name, axes, channel_names, extra,
+    nodata): what every reader shares, indexing to regions, pickling as its parameters
+    (open handles are per process and thread, closed by :meth:`close` or collection)."""
 
     path: str
     kind: str
@@ -232,7 +234,7 @@ class _Source:
         self._local = threading.local()
         _close_all(self._opened)
 
-    def __enter__(self) -> _Source:
+    def __enter__(self) -> FileSource:
         return self
 
     def __exit__(self, *exc: object) -> None:
@@ -245,7 +247,7 @@ def _close_all(handles: list[Any]) -> None:
 
 
 def _array_fields(
-    source: _Source, path: str, dims: tuple[int, ...], kind: str | None, channels_last: bool,
+    source: FileSource, path: str, dims: tuple[int, ...], kind: str | None, channels_last: bool,
     default_kind: str,
 ) -> None:  # fmt: skip
     """Shape and metadata of an array read as readers.py reads .npy and raw (its
@@ -274,7 +276,7 @@ def _array_fields(
     source.extra = {"source": Path(path.rstrip("/")).name}
 
 
-class MemmapSource(_Source):
+class MemmapSource(FileSource):
     """A .npy file or a raw file (``shape`` and ``dtype``, C order) through a memory map:
     a region maps and copies only its own pages."""
 
@@ -345,7 +347,7 @@ def _open_raw(
     )  # fmt: skip
 
 
-class ZarrSource(_Source):
+class ZarrSource(FileSource):
     """A Zarr array (v3, or v2), local or at an fsspec URL (``s3://``): a region reads the
     chunks it touches."""
 
@@ -404,7 +406,7 @@ class ZarrSource(_Source):
         return data.reshape(tuple(s.stop - s.start for s in slices))
 
 
-class TiffSource(_Source):
+class TiffSource(FileSource):
     """A tiled or striped TIFF / BigTIFF image (series 0, full resolution) through
     tifffile's zarr store: a region decodes only the tiles or strips it touches. Axes as
     readers.py gives images: (height, width, C) as displayed, row 0 = top: the EXIF
@@ -511,7 +513,7 @@ class TiffSource(_Source):
         return np.moveaxis(data, kept.index("S"), -1)
 
 
-class NiftiSource(_Source):
+class NiftiSource(FileSource):
     """A NIfTI / MGH volume through nibabel's array proxy: (X, Y, Z, 1), the array as
     stored (no reorientation), scaling applied and then float32 where nibabel scales, as
     readers.py's ``_read_volume`` gives it."""
@@ -558,7 +560,7 @@ class NiftiSource(_Source):
         return data.reshape(tuple(s.stop - s.start for s in slices[:3]))[..., None]
 
 
-class HgtMosaic(_Source):
+class HgtMosaic(FileSource):
     """SRTM ``.hgt`` tiles as one DEM (H, W, 1) int16 metres, north up (row 0 = the north
     edge), west to east, each tile's samples as readers.py reads the tile alone (big-endian
     int16 made native, voids -32768 kept: :attr:`nodata`). A tile named ``N37W118`` has
@@ -699,7 +701,7 @@ def open_source(
     storage_options: dict[str, Any] | None = None,
     max_chunk_bytes: int = MAX_CHUNK_BYTES,
     nodata: float | None = None,
-) -> _Source:
+) -> FileSource:
     """Open ``path_or_url`` as a :class:`ChunkedSource` (module docstring), reading its
     header only; ``kind``, ``shape``, ``dtype``, ``channels_last`` as
     :func:`wavetex.encoder.readers.read_dataset` takes them; ``storage_options`` for an
@@ -718,7 +720,7 @@ def open_source(
     array_like = shape is not None or suffix in readers.RAW_SUFFIXES or suffix == ".npy"
     if channels_last and not (array_like or _is_zarr(text)):
         raise _error(text, "channels_last only applies to .npy, raw and Zarr inputs")
-    source: _Source
+    source: FileSource
     if shape is not None or suffix in readers.RAW_SUFFIXES:
         if shape is None or dtype is None:
             raise _error(text, "raw files need shape and dtype")
@@ -767,6 +769,7 @@ def _unchunked(text: str, kind: str | None) -> InputError:
 
 __all__ = [
     "ChunkedSource",
+    "FileSource",
     "HgtMosaic",
     "MemmapSource",
     "NiftiSource",
