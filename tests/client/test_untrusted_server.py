@@ -324,11 +324,14 @@ def _stored(upstream: tuple[Server, str], dataset: str | None = None) -> Contain
     return Container.open(server.data / "containers" / sha[:2] / f"{sha}.wct")
 
 
-def _decode(url: str, cache: Path, out: Path, monkeypatch, capsys) -> tuple[int, str]:
-    """``wavetex decode URL -o OUT.npy`` with ``cache`` as the cache dir: (rc, stderr)."""
+def _decode(
+    url: str, cache: Path, out: Path, monkeypatch, capsys, *options: str
+) -> tuple[int, str]:
+    """``wavetex decode URL -o OUT.npy [options]`` with ``cache`` as the cache dir: (rc,
+    stderr)."""
     monkeypatch.setenv("WAVETEX_CACHE_DIR", str(cache))
     capsys.readouterr()
-    rc = wavetex_main(["decode", url, "-o", str(out)])
+    rc = wavetex_main(["decode", url, "-o", str(out), *options])
     return rc, capsys.readouterr().err
 
 
@@ -432,6 +435,14 @@ def test_a_forged_manifest_lands_in_another_cache_entry(
     with pytest.raises(ContainerError, match="the pinned manifest sha256") as info:
         RemoteContainer.open(f"{proxy.url}/v1/datasets/{dataset}", cache, manifest_sha256=pinned)
     assert "\n" not in str(info.value)
+    forged = f"{proxy.url}/v1/datasets/{dataset}"  # the command line's pin: the same refusal
+    rc, err = _decode(forged, cache, tmp_path / "q.npy", monkeypatch, capsys,
+                      "--manifest-sha256", pinned)  # fmt: skip
+    assert rc == 2 and "the pinned manifest sha256" in err and err.count("\n") == 1
+    assert not (tmp_path / "q.npy").exists()
+    rc, err = _decode(legit, cache, tmp_path / "c.npy", monkeypatch, capsys,
+                      "--manifest-sha256", pinned.upper())  # fmt: skip
+    assert rc == 0, err
 
 
 def test_a_server_claim_of_the_manifest_sha256_is_checked(proxy, upstream, tmp_path):

@@ -92,6 +92,14 @@ def test_encode_info_decode_png(tmp_path, png):
     assert record["psnr"] >= 38
 
     assert wavetex("decode", "photo.wct", "-o", "back.png", cwd=tmp_path).returncode == 0
+    pin = record["manifest_sha256"]  # what a user pins a served copy of this file to
+    assert f"manifest sha256 {pin}" in wavetex("info", "photo.wct", cwd=tmp_path).stdout
+    wrong = wavetex("decode", "photo.wct", "-o", "x.npy", "--manifest-sha256", "0" * 64,
+                    cwd=tmp_path)  # fmt: skip
+    assert wrong.returncode == 2 and "(the pinned manifest sha256)" in wrong.stderr
+    assert wrong.stderr.count("\n") == 1 and not (tmp_path / "x.npy").exists()
+    pinned = wavetex("info", "photo.wct", "--manifest-sha256", pin, cwd=tmp_path)
+    assert pinned.returncode == 0, pinned.stderr
     back = read_image(tmp_path / "back.png")
     assert back.dtype == np.uint8 and back.shape == pixels.shape
     # the PNG is the float decode rounded to uint8: its PSNR is the reported one, +- rounding
@@ -304,7 +312,7 @@ def test_info_of_a_container_with_mistyped_stats_is_no_traceback(tmp_path):
     dataclasses.replace(encoded, manifest=crafted).write(str(tmp_path / "crafted.wct"))
     r = wavetex("info", "crafted.wct", cwd=tmp_path)
     assert r.returncode == 0 and r.stderr == "", r.stderr
-    assert r.stdout == (
+    assert r.stdout.splitlines()[0] + "\n" == (
         "crafted.wct: array 8x8 x1 float32, "
         f"{crafted.levels} levels (base {crafted.base_levels}), {crafted.quant}, "
         f"{crafted.node_count} nodes, 1.5 GPU bytes, ratio ?, PSNR ? against the type "

@@ -55,7 +55,13 @@ from numpy.typing import NDArray
 
 from wavetex.client.remote import RemoteContainer
 from wavetex.client.streaming import quad_level, texel_size
-from wavetex.encoder.cli import CommandParser, close_container, open_container, run_command
+from wavetex.encoder.cli import (
+    PIN_HELP,
+    CommandParser,
+    close_container,
+    open_container,
+    run_command,
+)
 from wavetex.encoder.container import Container, Manifest
 from wavetex.encoder.display import (
     Display,
@@ -253,9 +259,10 @@ def quad_pixels(
     return (rgba if keep_alpha else np.ascontiguousarray(rgba[..., :3])), display
 
 
-def open_input(text: str) -> Container:
-    """A local ``.wct`` file, or a dataset on a server (``http(s)://.../v1/datasets/ID``)."""
-    return open_container(text)
+def open_input(text: str, manifest_sha256: str | None = None) -> Container:
+    """A local ``.wct`` file, or a dataset on a server (``http(s)://.../v1/datasets/ID``);
+    ``manifest_sha256`` pins its manifest."""
+    return open_container(text, manifest_sha256)
 
 
 def render_record(
@@ -292,6 +299,7 @@ def render_main(argv: Sequence[str]) -> int:
     p = CommandParser(prog="wavetex render", description="Render a .wct container")
     p.add_argument("input", help="a .wct file, or a dataset URL http://HOST/v1/datasets/ID")
     p.add_argument("--scene", default="quad", help=f"{' | '.join(SCENES)} (default quad)")
+    p.add_argument("--manifest-sha256", metavar="HEX", help=PIN_HELP)
     p.add_argument("-o", "--output", required=True, type=Path, help="output .png")
     p.add_argument("--float", type=Path, metavar="OUT.npy", help="also the float32 readback")
     p.add_argument("--width", type=int, help="frame width in pixels (default: one texel per pixel)")
@@ -346,7 +354,7 @@ def render_main(argv: Sequence[str]) -> int:
         check_output(args.output, (".png",))
         if args.float is not None:
             check_output(args.float, (".npy",))
-        container = open_input(args.input)
+        container = open_input(args.input, args.manifest_sha256)
         m = container.manifest
         render = _render_quad if args.scene == "quad" else _render_scene
         try:

@@ -162,19 +162,34 @@ def url_scheme(text: str) -> str | None:
     return scheme.lower() if sep and scheme.isalpha() else None
 
 
-def open_container(path_or_url: str | Path) -> Container:
+PIN_HELP = (
+    "refuse any manifest but the one with this sha256 (what 'wavetex info' prints for the"
+    " file you uploaded)"
+)
+
+
+def open_container(path_or_url: str | Path, manifest_sha256: str | None = None) -> Container:
     """A local ``.wct`` file, or a container by URL (``http(s)://HOST/v1/datasets/ID``).
 
     A URL is opened by the entry point of its scheme in the group ``wavetex.openers``
     (the client registers :class:`wavetex.client.remote.RemoteContainer` for http and
     https), loaded only for a URL. A remote container fetches what ``require(level)``
-    asks for; the caller closes it with :func:`close_container`."""
+    asks for; the caller closes it with :func:`close_container`. ``manifest_sha256``
+    (hex) pins the manifest: any other is refused."""
     text = str(path_or_url)
     scheme = url_scheme(text)
     if scheme is None:
         from wavetex.encoder.container import Container
+        from wavetex.encoder.container import manifest_sha256 as digest
 
-        return Container.open(Path(text))
+        local = Container.open(Path(text))
+        actual = digest(local.manifest.to_json())
+        if manifest_sha256 is not None and actual != manifest_sha256.strip().lower():
+            raise InputError(
+                f"{text}: the manifest's sha256 is {actual}, not {manifest_sha256[:70]!r}"
+                " (the pinned manifest sha256)"
+            )
+        return local
     found = entry_points(group=OPENERS, name=scheme)
     if not found:
         raise InputError(f"{text}: wavetex reads no {scheme}:// URLs")
@@ -184,7 +199,8 @@ def open_container(path_or_url: str | Path) -> Container:
         raise InputError(
             f"{text}: reading a URL needs the remote extra: pip install 'wavetex[remote]' ({exc})"
         ) from None
-    container: Container = opener(text)
+    pin = {} if manifest_sha256 is None else {"manifest_sha256": manifest_sha256.strip().lower()}
+    container: Container = opener(text, **pin)
     return container
 
 
@@ -399,15 +415,22 @@ def info_main(argv: Sequence[str]) -> int:
     p = CommandParser(prog="wavetex info", description="Describe a .wct container")
     p.add_argument("file", help="a .wct file, or a dataset URL http://HOST/v1/datasets/ID")
     p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--manifest-sha256", metavar="HEX", help=PIN_HELP)
     args = p.parse_args(argv)
 
     def body() -> int:
-        container = open_container(args.file)
+        from wavetex.encoder.container import manifest_sha256
+
+        container = open_container(args.file, args.manifest_sha256)
         try:
             m = container.manifest.to_json()
         finally:
             close_container(container)
-        print(json.dumps(info_record(m), indent=2) if args.json else _summary(m, args.file))
+        pin = manifest_sha256(m)
+        if args.json:
+            print(json.dumps({**info_record(m), "manifest_sha256": pin}, indent=2))
+        else:
+            print(f"{_summary(m, args.file)}\nmanifest sha256 {pin}")
         return 0
 
     return run_command(body)
@@ -445,6 +468,7 @@ def decode_main(argv: Sequence[str]) -> int:
     p.add_argument("--window", metavar="LO,HI", help="8-bit .png: data values shown black..white")
     p.add_argument("--exposure", type=float, help="8-bit .png of float images: radiance scale")
     p.add_argument("--max-memory", metavar="BYTES", help=MAX_MEMORY_HELP)
+    p.add_argument("--manifest-sha256", metavar="HEX", help=PIN_HELP)
     args = p.parse_args(argv)
 
     def body() -> int:
@@ -463,7 +487,7 @@ def decode_main(argv: Sequence[str]) -> int:
         check_output(args.output, (".npy", ".png", ".exr", ".tif", ".tiff"))
         window, exposure = parse_window(args.window), parse_exposure(args.exposure)
         limit = memory_limit() if args.max_memory is None else parse_bytes(args.max_memory)
-        container = open_container(args.file)
+        container = open_container(args.file, args.manifest_sha256)
         try:
             m = container.manifest
             if args.level is not None and not 0 <= args.level <= m.levels:
