@@ -41,7 +41,7 @@ Not yet: nodata (voids, NaN/Inf) and the asinh value transform (its default scal
 global median) are refused in one line. Memory is not yet bounded by the tile: the merged
 tree (float32) and the container are held whole in the client; each attempt of a PSNR
 search packs the tiles again (pass 2 recomputes their pyramids rather than holding them);
-the measurement runs in the client, one tile after another.
+the measurement runs in the client (threads, one tile each).
 """
 
 from __future__ import annotations
@@ -52,6 +52,7 @@ import mmap
 import os
 import time
 from collections.abc import Callable, Iterator, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
 from typing import Any, Protocol
 
@@ -536,21 +537,28 @@ def _measure_tiles(
     r: int,
     peak: float,
     metric: str,
+    threads: int,
 ) -> dict[str, Any]:
     """:func:`~wavetex.encoder.metrics.measure_error`'s errors (no nodata, no value
-    transform), measured tile by tile: the same per-sample errors, summed over tiles."""
+    transform), measured tile by tile on ``threads`` threads of the client (which holds
+    the container): the same per-sample errors, summed over tiles in tile order."""
     dec = _TileDecoder(container)
     m = container.manifest
-    sq, worst, n = 0.0, 0.0, 0
-    for t in tiles:
+
+    def one(t: _Tile) -> tuple[float, float, int]:
         decoded = to_output(m, dec.decode(t, r))
         src = reader.read(t.slices)
         diff = np.subtract(
             decoded.reshape(-1), np.asarray(src, np.float64).reshape(-1), dtype=np.float64
         )
-        sq += float(np.dot(diff, diff))
-        worst = max(worst, float(np.abs(diff).max(initial=0.0)))
-        n += diff.size
+        return float(np.dot(diff, diff)), float(np.abs(diff).max(initial=0.0)), diff.size
+
+    sq, worst, n = 0.0, 0.0, 0
+    with ThreadPoolExecutor(max_workers=threads) as pool:
+        for part_sq, part_worst, part_n in pool.map(one, tiles):  # summed in tile order
+            sq += part_sq
+            worst = max(worst, part_worst)
+            n += part_n
     rms = math.sqrt(sq / max(n, 1))
     return {
         "rms": rms,
@@ -932,7 +940,9 @@ def encode_tiled(
             options.max_width,
             report,
             pack=pack,
-            measure=lambda c: _measure_tiles(c, reader, tiles, r, peak, metric),
+            measure=lambda c: _measure_tiles(
+                c, reader, tiles, r, peak, metric, workers or os.cpu_count() or 1
+            ),
         )
     stats.update(_size_stats(blobs, plan, res, source_bytes))
     stats["encode_seconds"] = time.perf_counter() - started
