@@ -17,7 +17,12 @@ from wavetex.encoder.options import (
 )
 from wavetex.server.app import create_app
 from wavetex.server.errors import ANSWERS, error_responses
-from wavetex.server.options import EncodeQuery, EncodeRequest, request_from_query
+from wavetex.server.options import (
+    EncodeQuery,
+    EncodeRequest,
+    encode_query_schema,
+    request_from_query,
+)
 from wavetex.server.settings import Settings
 
 ARGVS = [
@@ -68,12 +73,31 @@ def test_openapi_documents_each_option_and_error_from_the_tables(tmp_path):
     assert schema["info"]["version"] == wavetex.__version__
     upload = schema["paths"]["/v1/datasets"]["post"]
     params = {p["name"]: p for p in upload["parameters"] if p["in"] == "query"}
+    # the options: one exploded form object (its rules between options), no parameter each
+    assert sorted(params) == ["filename", "options"]
+    options = params["options"]
+    assert (options["style"], options["explode"]) == ("form", True)
+    assert options["schema"] == encode_query_schema()
     for spec in ENCODE_OPTIONS:
-        assert params[spec.name]["description"] == spec.help, spec.name
+        assert options["schema"]["properties"][spec.name]["description"] == spec.help, spec.name
+    body = upload["requestBody"]
+    assert body["required"] and body["content"]["application/octet-stream"]["schema"] == {
+        "type": "string",
+        "format": "binary",
+        "minLength": 1,
+    }
+    assert body["content"]["multipart/form-data"]["schema"]["required"] == ["file"]
+    # the write routes state their bearer token (and nothing else does)
+    assert schema["components"]["securitySchemes"]["HTTPBearer"]["scheme"] == "bearer"
+    secured = sorted(
+        f"{m} {p}" for p, ms in schema["paths"].items() for m, op in ms.items() if "security" in op
+    )
+    assert secured == ["delete /v1/datasets/{dataset_id}", "post /v1/datasets"]
     for code, text in ((404, "no such dataset"), (413, "exceeds"), (416, "outside")):
         assert text in next(t for _, c, t in ANSWERS if c == code)
-    described = error_responses(401, 413)
-    assert set(described) == {401, 413, 422}
-    assert upload["responses"]["413"]["description"] == described[413]["description"]
+    described = error_responses(401, 413, 507)
+    assert set(described) == {401, 413, 422, 507}
+    for code in (413, 507):
+        assert upload["responses"][str(code)]["description"] == described[code]["description"]
     with pytest.raises(KeyError):
         error_responses(418)

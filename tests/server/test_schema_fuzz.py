@@ -45,14 +45,20 @@ OPERATIONS = [
     "GET /v1/jobs/{job_id}",
     "GET /v1/jobs/{job_id}/events",
 ]
+# What the report names a failure of the stateful phase by (a chain of operations)
+STATEFUL = "Stateful tests"
 # Operations whose failures are known and filed (/tmp/wt/requests-D.md): strict, so that
 # the fix shows as an XPASS to be removed here.
 KNOWN = {
-    "GET /v1/datasets/{dataset_id}/blobs/{name}": "requests-D R1 (levels schema), R2 (levels"
-    " beyond the dataset's: 422)",
-    "GET /v1/datasets/{dataset_id}/plan": "requests-D R2 (level beyond the dataset's: 422)",
-    "POST /v1/datasets": "requests-D R3 (no request body in the schema; cross-option rules)",
+    "GET /v1/datasets/{dataset_id}/blobs/{name}": "requests-D R2 (levels beyond the dataset's:"
+    " 422; the clamp is blobs.py's, requests-G)",
 }
+
+
+# schemathesis's statuses of a rejected invalid request, and 413 (see config_text)
+NEGATIVE_UPLOAD = json.dumps(
+    ["400", "401", "403", "404", "405", "406", "409", "413", "415", "422", "428", "429", "5xx"]
+)
 
 
 def _toml_list(values: list[str]) -> str:
@@ -87,6 +93,17 @@ parameters = {{ "path.dataset_id" = {{ dictionary = "doomed", probability = 0.5 
 [[operations]]
 include-name = "POST /v1/datasets"
 checks.positive_data_acceptance.expected-statuses = ["2xx", "401", "403", "413"]
+# and those limits are checked before the body is read: a bad body with too large a shape
+# is refused as too large (413), a refusal too
+checks.negative_data_rejection.expected-statuses = {NEGATIVE_UPLOAD}
+
+# A plan's rules between its parameters, which no schema can state, may refuse a
+# schema-valid query (422): x0 <= x1 and y0 <= y1 in ``region``, ``leading`` for 3D/4D
+# data only, ``full`` and ``leading`` with a region only. (A ``level``/``full`` beyond the
+# dataset's height is clamped, not refused: test_service.py.)
+[[operations]]
+include-name = "GET /v1/datasets/{{dataset_id}}/plan"
+checks.positive_data_acceptance.expected-statuses = ["2xx", "404", "422", "5xx"]
 """
 
 
@@ -147,7 +164,7 @@ def test_schemathesis_tested_every_operation_without_errors(fuzzed: tuple[Server
         pytest.param(op, marks=pytest.mark.xfail(strict=True, reason=KNOWN[op]))
         if op in KNOWN
         else op
-        for op in OPERATIONS
+        for op in [*OPERATIONS, STATEFUL]
     ],
 )
 def test_schemathesis_finds_nothing_in(fuzzed: tuple[Server, Any], operation: str):
@@ -177,10 +194,13 @@ QUERY_VALUES: dict[str, st.SearchStrategy[Any]] = {
     "target_psnr": NUMBERS,
     "lossless": st.booleans(),
     "max_width": st.sampled_from([0, 1, 3, 1000, 1024, 65536, 65537]),
-    "shape": st.sampled_from(["4,4", "4x5x2", "0,4", "4,", "4;4", "99999,2", "1,2,3,4,5,6"]),
+    "shape": st.sampled_from(
+        ["4,4", "4x5x2", "0,4", "4,", "4;4", "99999,2", "1,2,3,4,5,6", "80", "4,3"]
+    ),
     "dtype": st.sampled_from(["uint8", "float32", ">i2", "@", "complex64"]),
     "quant": st.sampled_from(["auto", "u8", "u4"]),
     "base_levels": st.sampled_from(["auto", "3", "many", "-1"]),
+    "channels_last": st.booleans(),
 }
 UNLIMITED = (1 << 62, 1 << 62)  # the server's size limits are settings, not the schema's
 
@@ -206,9 +226,16 @@ def test_the_encode_query_schema_states_exactly_what_the_server_accepts(query: d
 
 def test_the_schema_checker_can_fail():
     validator = jsonschema_rs.Draft202012Validator(encode_query_schema())
-    for refused in ({"lossless": True, "target_ratio": 4.0}, {"shape": "4,4"}, {"max_width": 3}):
+    one_axis = {"shape": "80", "dtype": "uint8"}  # channels last: no spatial axis left
+    for refused in (
+        {"lossless": True, "target_ratio": 4.0},
+        {"shape": "4,4"},
+        {"max_width": 3},
+        {**one_axis, "channels_last": True},
+    ):
         assert not validator.is_valid(refused) and not server_accepts(refused), refused
-    assert validator.is_valid({"lossless": True}) and server_accepts({"lossless": True})
+    for accepted in ({"lossless": True}, one_axis, {**one_axis, "channels_last": False}):
+        assert validator.is_valid(accepted) and server_accepts(accepted), accepted
 
 
 def test_the_dtype_rule_is_the_readers_set():

@@ -261,3 +261,27 @@ def test_busy_and_full_answers_have_their_own_status_and_headers():
     with pytest.raises(PayloadTooLarge) as alone:  # never fits: 413
         budget.take(80, own=30)
     assert status_of(alone.value) == 413 and budget.held == 60
+
+
+def test_the_region_pattern_takes_what_clients_print_and_only_what_the_server_takes():
+    import re
+
+    from wavetex.server.planning import LEADING_PATTERN, REGION_PATTERN, parse_unit_numbers
+
+    rng = np.random.default_rng(3)
+    values = [0.0, -0.0, 1.0, 1e-05, 5e-324, 0.1 + 0.2, 0.00012345678901234568]
+    values += [float(v) for v in rng.random(200) ** 9] + [
+        float(np.float32(v)) for v in rng.random(50)
+    ]
+    for v in values:  # as the render client formats them (f"{x}")
+        text = f"{v},{v},1,1"
+        assert re.fullmatch(REGION_PATTERN, text), text
+        assert parse_unit_numbers(text, "region", 4)
+        assert re.fullmatch(LEADING_PATTERN, f"{v}") and re.fullmatch(LEADING_PATTERN, f"{v},{v}")
+    refused = ["1.5,0,1,1", "0,0,1", "0,0,1,1,", "10e-1,0,1,1", "1e1,0,1,1", "-0.5,0,1,1"]
+    refused += ["1e-0,0,1,1", "nan,0,1,1", " 0,0,1,1", "0,0,1.01,1"]
+    for text in refused:
+        assert not re.fullmatch(REGION_PATTERN, text), text
+    for text in ["00.5,0.,01.000,0.e-5", "9.99e-1,1e-400,-0.,-0"]:  # odd, yet taken by both
+        assert re.fullmatch(REGION_PATTERN, text), text
+        assert parse_unit_numbers(text, "region", 4)

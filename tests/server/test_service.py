@@ -235,10 +235,13 @@ def test_ids_and_names_are_validated(server: Server, client: httpx.Client, image
         f"/v1/datasets/{image_id}/blobs/%2e%2e",
         f"/v1/datasets/{image_id}/blobs/base.wct",
         "/v1/jobs/..%2Fx",
+        "/v1/datasets/null",  # a job's dataset_id before it is done, as a link follows it
     ):
-        r = client.get(path)
-        assert r.status_code in (404, 422), (path, r.status_code)
-        assert "error" in r.json()
+        r = client.get(path)  # an id or name of the wrong form names nothing: 404
+        assert r.status_code == 404, (path, r.status_code)
+        assert r.json()["error"]["type"] in ("NotFound", "HTTPError"), (path, r.text)
+    r = client.get("/v1/datasets/null")
+    assert r.json()["error"]["message"].startswith("nothing at /v1/datasets/null: "), r.text
     missing = "0" * 32
     for path, kind in (
         (f"/v1/datasets/{missing}", "DatasetNotFound"),
@@ -313,3 +316,22 @@ def test_concurrent_uploads_and_reads_lose_nothing(client: httpx.Client, image_i
     for i, job in enumerate(finals):
         info = client.get(f"/v1/datasets/{job['dataset_id']}").json()
         assert info["manifest"]["name"] == f"c{i}" and job["dataset_id"] in listed
+
+
+def test_plan_levels_beyond_the_tree_are_clamped_to_it(client: httpx.Client, image_id: str):
+    """``level`` (and ``full``) up to the document's 64 are schema-valid: beyond the
+    dataset's height the plan is that of its top level (every level), not a 422."""
+    url = f"/v1/datasets/{image_id}/plan"
+    top = client.get(f"/v1/datasets/{image_id}").json()["manifest"]["levels"]
+    assert top < 64
+    whole = client.get(url, params={"level": top})
+    assert whole.status_code == 200, whole.text
+    assert client.get(url, params={"level": 64}).json() == whole.json()
+    region = {"region": "0,0,0.5,0.5"}
+    clamped = client.get(url, params={"level": 64, "full": 64, **region})
+    assert clamped.status_code == 200, clamped.text
+    assert clamped.json() == client.get(url, params={"level": top, "full": top, **region}).json()
+    assert clamped.json()["full_level"] == top
+    # what the document refuses still is a 422: a region that is not four unit numbers
+    for bad in ("0,0,1", "0,0,2,1", "a,b,c,d", "0,0,1,1,"):
+        assert client.get(url, params={"level": 1, "region": bad}).status_code == 422, bad

@@ -22,6 +22,10 @@ Everything below the route layer raises these (or the encoder's errors), never
      ├── InputError, TargetError (ValueError)    422 (bad encode options)
      └── ContainerError(ValueError)              500 (a stored container is damaged)
 
+A path parameter of the wrong form (an id that is not 32 hex digits) is a 404
+``NotFound``, as an id that exists nowhere; any other parameter that does not validate, a
+422 ``ValidationError``.
+
 An ``OSError`` that reaches the routes (a full disk while an upload is written) or an
 ``sqlite3`` "database or disk is full" or "disk I/O error" becomes
 :class:`InsufficientStorage` (:func:`storage_error`), any other a 500 JSON answer: never a
@@ -134,7 +138,7 @@ def storage_error(exc: BaseException) -> InsufficientStorage | None:
 # The one table: most specific first (the first matching class decides), with what the
 # answer means for the API's documentation (error_responses).
 ANSWERS: tuple[tuple[type[Exception], int, str], ...] = (
-    (NotFound, 404, "no such dataset, job or blob"),
+    (NotFound, 404, "no such dataset, job or blob (or an id or name of the wrong form)"),
     (Unauthorized, 401, "no or a wrong bearer token"),
     (WritesDisabled, 403, "writes are disabled (no token: not on loopback, or cross-site)"),
     (PayloadTooLarge, 413, "the upload exceeds the server's limit"),
@@ -151,7 +155,7 @@ ANSWERS: tuple[tuple[type[Exception], int, str], ...] = (
     (ContainerError, 500, "a stored container is damaged"),
 )
 STATUS: tuple[tuple[type[Exception], int], ...] = tuple((c, code) for c, code, _ in ANSWERS)
-VALIDATION = "a query or path parameter of the wrong type or out of range"
+VALIDATION = "a query parameter of the wrong type or out of range"
 
 
 class ErrorDetail(BaseModel):
@@ -227,10 +231,16 @@ def install_error_handlers(app: Any) -> None:
 
     async def on_validation(request: Any, exc: Exception) -> JSONResponse:
         assert isinstance(exc, RequestValidationError)
+        errors = exc.errors()
         parts = [
             f"{'.'.join(str(p) for p in e.get('loc', ()))}: {e.get('msg', 'invalid')}"
-            for e in exc.errors()
+            for e in errors
         ]
+        if errors and all(tuple(e.get("loc", ()))[:1] == ("path",) for e in errors):
+            # an id or name of the wrong form names nothing: 404, as one that does not exist
+            path = request.url.path if len(request.url.path) <= 200 else "the path"
+            message = f"nothing at {path}: " + "; ".join(parts)
+            return JSONResponse(error_body("NotFound", message), 404)
         return JSONResponse(error_body("ValidationError", "; ".join(parts)), 422)
 
     async def on_http(request: Any, exc: Exception) -> JSONResponse:

@@ -18,11 +18,19 @@ Light on purpose (the encoder is imported on first use), so the server starts fa
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, fields
-from typing import TYPE_CHECKING, Annotated, Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
-from fastapi import Query
-from pydantic import BaseModel, ConfigDict, Field, create_model, model_validator
+from fastapi import Request
+from fastapi.exceptions import RequestValidationError
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationError,
+    create_model,
+    model_validator,
+)
 
 from wavetex.encoder.errors import InputError
 from wavetex.encoder.options import (
@@ -128,6 +136,8 @@ SCHEMA_RULES: dict[str, dict[str, Any]] = {
     "dtype": {"pattern": DTYPE_PATTERN},
 }
 TOGETHER = ("shape", "dtype")  # raw input needs both
+# with ``channels_last`` the last axis of ``shape`` is the channels: a spatial axis more
+SPATIAL_SHAPE_PATTERN = r"^[1-9][0-9]{0,4}([,xX][1-9][0-9]{0,4}){1,4}$"
 
 
 def _query_field(spec: OptionSpec) -> tuple[Any, Any]:
@@ -172,7 +182,8 @@ def encode_query_schema() -> dict[str, Any]:
     given; OpenAPI: one ``in: query`` parameter, ``style: form``, ``explode: true``), with
     the rules between options that separate parameters cannot state: at most one of
     :data:`~wavetex.encoder.options.EXCLUSIVE` given (``lossless``: given when true), and
-    :data:`TOGETHER` both or neither."""
+    :data:`TOGETHER` both or neither, and a ``shape`` with a spatial axis beside the
+    channels when ``channels_last``."""
     model = EncodeQuery.model_json_schema()
     properties = {
         name: {k: v for k, v in _given(prop).items() if k != "title"}
@@ -188,6 +199,18 @@ def encode_query_schema() -> dict[str, Any]:
         "type": "object",
         "properties": properties,
         "dependentRequired": {a: [b for b in TOGETHER if b != a] for a in TOGETHER},
+        # channels last: the shape has an axis beyond the channels (no channels_last, no
+        # shape, or such a shape)
+        "anyOf": [
+            {
+                "not": {
+                    "required": ["channels_last"],
+                    "properties": {"channels_last": given("channels_last")},
+                }
+            },
+            {"not": {"required": ["shape"]}},
+            {"properties": {"shape": {"pattern": SPATIAL_SHAPE_PATTERN}}},
+        ],
         "not": {
             "anyOf": [
                 {"required": [a, b], "properties": {a: given(a), b: given(b)}} for a, b in pairs
@@ -224,8 +247,17 @@ def request_from_query(query: BaseModel) -> EncodeRequest:
     return EncodeRequest(**values)
 
 
-def encode_request(query: Annotated[EncodeQuery, Query()]) -> EncodeRequest:  # type: ignore[valid-type]
-    """The route dependency: the upload's encode options from its query."""
+def encode_request(request: Request) -> EncodeRequest:
+    """The route dependency: the upload's encode options from its query, validated by
+    :data:`EncodeQuery` (a bad one: the 422 of any query parameter). It reads the query
+    itself, so FastAPI documents no parameter per option: the route documents them as one
+    object with the rules between them (:func:`encode_query_openapi`)."""
+    try:
+        query = EncodeQuery.model_validate(dict(request.query_params))
+    except ValidationError as exc:
+        raise RequestValidationError(
+            [{**e, "loc": ("query", *e.get("loc", ()))} for e in exc.errors()]
+        ) from None
     return request_from_query(query)
 
 

@@ -14,6 +14,11 @@ needs anyway), got without a walk, with ``full_level`` = ``level``. :class:`Plan
 bounds the plans computed at once (``WAVETEX_MAX_PLANS``; the route answers 503 with
 ``Retry-After`` when all are taken), and the last plan out hands the freed heap back to
 the system (:func:`release_heap`).
+
+**Levels beyond the tree.** The document bounds ``level`` and ``full`` by 64 (no tree is
+higher); the dataset's own height is known here only, so a larger ``level`` is clamped to
+it (levels ``0..d`` for ``d`` at or beyond the height: every level, the same answer), and
+``full`` to ``level`` (every level below it whole: the level prefix's ranges).
 """
 
 from __future__ import annotations
@@ -30,6 +35,14 @@ from wavetex.encoder.container import Manifest
 from wavetex.encoder.plan import Box, Plan, level_prefix, quad_box, region_plan
 from wavetex.server.blobs import Served, blob_etag
 from wavetex.server.errors import ParameterError
+
+# What the API's document says of ``region`` and ``leading`` (``leading``: one number or
+# two, 3D or 4D): numbers in [0, 1] as Python prints a float (a subset of what
+# parse_unit_numbers takes): decimals below 1, 1, a negative exponent of one digit's
+# mantissa (always below 1), and negative zero
+UNIT = r"(0*\.[0-9]+|0+\.?|0*1(\.0*)?|[0-9](\.[0-9]*)?[eE]-0*[1-9][0-9]{0,2}|-0+(\.0*)?)"
+REGION_PATTERN = rf"^{UNIT}(,{UNIT}){{3}}$"
+LEADING_PATTERN = rf"^{UNIT}(,{UNIT})?$"
 
 
 def parse_unit_numbers(text: str, what: str, count: int) -> list[float]:
@@ -75,8 +88,9 @@ def plan_for(
     bytes merged. A region whose walk would pass ``max_nodes`` nodes gets the whole
     prefix (module docstring)."""
     m = dataset.manifest
-    if level > m.levels or (full is not None and full > level):
-        raise ParameterError(f"need 0 <= full <= level <= {m.levels}")
+    level = min(level, m.levels)  # beyond the tree's height: every level (clamped)
+    if full is not None:
+        full = min(full, level)  # every level below ``level`` whole: the level prefix
     if region is None:
         if leading is not None or full is not None:
             raise ParameterError("leading and full need a region")

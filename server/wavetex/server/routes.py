@@ -23,7 +23,8 @@ from typing import Annotated, Any
 from fastapi import APIRouter, Depends, Header, HTTPException, Path, Query, Request, Response
 from fastapi.responses import JSONResponse, StreamingResponse
 from fastapi.routing import APIRoute
-from pydantic import BeforeValidator
+from fastapi.security import HTTPBearer
+from pydantic import BeforeValidator, Field
 
 from wavetex.encoder.plan import DEFAULT_GAP
 from wavetex.server.blobs import MAX_LEVELS, BlobRequest, ServedCache, answer_blob, parse_levels
@@ -35,8 +36,14 @@ from wavetex.server.errors import (
     error_responses,
 )
 from wavetex.server.jobs import JobRunner
-from wavetex.server.options import EncodeRequest, encode_request
-from wavetex.server.planning import PlanSlots, plan_for, plan_json
+from wavetex.server.options import EncodeRequest, encode_query_openapi, encode_request
+from wavetex.server.planning import (
+    LEADING_PATTERN,
+    REGION_PATTERN,
+    PlanSlots,
+    plan_for,
+    plan_json,
+)
 from wavetex.server.settings import Settings
 from wavetex.server.storage import Store
 from wavetex.server.uploads import receive_upload
@@ -56,8 +63,11 @@ def _levels(value: Any) -> Any:
 
 
 # ``levels`` of a blob read: an integer in the API's schema, parsed by parse_levels (as the
-# fast path parses it), so ``levels=٣`` or 5000 digits are the same 422 on both
-Levels = Annotated[int | None, BeforeValidator(_levels), Query(ge=0, le=MAX_LEVELS)]
+# fast path parses it), so ``levels=٣`` or 5000 digits are the same 422 on both; the bounds
+# on the integer branch, so that the document states them (beside an anyOf they are lost)
+Levels = Annotated[
+    Annotated[int, Field(ge=0, le=MAX_LEVELS)] | None, BeforeValidator(_levels), Query()
+]
 
 
 BYTES: dict[str, Any] = {"content": {"application/octet-stream": {}}}
@@ -66,6 +76,22 @@ BLOB_RESPONSES: dict[int | str, dict[str, Any]] = {
     206: {**BYTES, "description": "the requested range"},
     304: {"description": "not modified (If-None-Match)"},
     **error_responses(404, 416),
+}
+# The body of an upload (read by receive_upload, not by FastAPI): the file itself, or a
+# multipart form with the file in the field ``file``; never empty
+UPLOAD_BODY: dict[str, Any] = {
+    "required": True,
+    "description": "the file to encode: the raw body, or the multipart field ``file``",
+    "content": {
+        MEDIA: {"schema": {"type": "string", "format": "binary", "minLength": 1}},
+        "multipart/form-data": {
+            "schema": {
+                "type": "object",
+                "properties": {"file": {"type": "string", "format": "binary", "minLength": 1}},
+                "required": ["file"],
+            }
+        },
+    },
 }
 EVENTS: dict[int | str, dict[str, Any]] = {
     200: {"content": {"text/event-stream": {}}, "description": "progress, then done or failed"}
@@ -120,6 +146,11 @@ def same_machine(request: Request) -> bool:
     return _loopback_authority(rest, port, 443 if scheme.lower() == "https" else 80)
 
 
+# The document's security scheme of the write routes (``HTTPBearer``; the check and its
+# 401 answers stay bearer_auth's: it parses the header itself, to say what is wrong)
+BEARER = HTTPBearer(auto_error=False, description="WAVETEX_TOKEN, where the server has one")
+
+
 def bearer_auth(settings: Settings) -> Callable[..., None]:
     """Writes need ``Authorization: Bearer TOKEN`` when a token is configured (401: a
     missing or non-bearer header and a wrong token get different messages; the token given
@@ -129,7 +160,8 @@ def bearer_auth(settings: Settings) -> Callable[..., None]:
     token = settings.token.get_secret_value().encode() if settings.token else None
     host = settings.host
 
-    def authorize(request: Request, authorization: Annotated[str | None, Header()] = None) -> None:
+    def authorize(request: Request, _: Annotated[Any, Depends(BEARER)]) -> None:
+        authorization = request.headers.get("authorization")
         if token is None:
             if not settings.loopback:
                 raise WritesDisabled(
@@ -246,6 +278,7 @@ def add_dataset_routes(router: APIRouter, deps: Dependencies, settings: Settings
         status_code=202,
         dependencies=writer,
         responses=error_responses(401, 403, 413, 503, 507),
+        openapi_extra={"parameters": [encode_query_openapi()], "requestBody": UPLOAD_BODY},
     )
     async def upload_dataset(
         request: Request,
@@ -360,8 +393,8 @@ def add_blob_routes(router: APIRouter, deps: Dependencies, settings: Settings) -
         dataset_id: DatasetId,
         served: ServedDep,
         level: Annotated[int, Query(ge=0, le=64)],
-        region: Annotated[str | None, Query(max_length=128)] = None,
-        leading: Annotated[str | None, Query(max_length=128)] = None,
+        region: Annotated[str | None, Query(max_length=128, pattern=REGION_PATTERN)] = None,
+        leading: Annotated[str | None, Query(max_length=128, pattern=LEADING_PATTERN)] = None,
         full: Annotated[int | None, Query(ge=0, le=64)] = None,
         gap: Annotated[int, Query(ge=0, le=1 << 24)] = DEFAULT_GAP,
     ) -> dict[str, Any]:
