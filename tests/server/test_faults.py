@@ -441,7 +441,6 @@ def crashed_data_dir(tmp_path: Path, when: str) -> tuple[Path, list[str]]:
     return data, ids
 
 
-@pytest.mark.xfail(strict=True, reason="requests-D R4a: no sweep of unreferenced containers")
 def test_a_crash_between_storing_a_container_and_its_commit_leaves_no_orphan(tmp_path: Path):
     data, ids = crashed_data_dir(tmp_path, "put")
     with start_server(data) as server, server.client() as c:  # type: ignore[attr-defined]
@@ -451,7 +450,6 @@ def test_a_crash_between_storing_a_container_and_its_commit_leaves_no_orphan(tmp
     assert_no_orphans(data)
 
 
-@pytest.mark.xfail(strict=True, reason="requests-D R4b: the file goes before the row commits")
 def test_a_crash_in_a_delete_leaves_no_dataset_without_its_file(tmp_path: Path):
     data, ids = crashed_data_dir(tmp_path, "delete")
     with start_server(data) as server, server.client() as c:  # type: ignore[attr-defined]

@@ -185,3 +185,35 @@ def test_encoder_processes_run_under_the_memory_limit(tmp_path: Path):
                 os.kill(pid, signal.SIGKILL)
                 os.kill(pid, signal.SIGCONT)
         server.stop()
+
+
+def test_sweep_removes_only_containers_no_dataset_names(tmp_path: Path):
+    from wavetex.server.catalog import Catalog
+    from wavetex.server.storage import LocalStore
+
+    catalog, store = Catalog(tmp_path / "catalog.sqlite3"), LocalStore(tmp_path)
+    keys = []
+    for i in range(3):
+        job = f"{i:032x}"
+        catalog.create_job(job, "a.npy", {})
+        assert catalog.start_job(job, os.getpid())
+        (tmp_path / "c.wct").write_bytes(b"container %d" % (i % 2))  # 0 and 2: one content
+        catalog.commit_dataset(job, store, tmp_path / "c.wct", {"name": str(i)})
+    rows, _ = catalog.datasets(10, 0)
+    keys = [r["key"] for r in rows]
+    assert keys[0] == keys[2] != keys[1] and sorted(store.keys()) == sorted(set(keys))
+    orphan = tmp_path / "o.wct"
+    orphan.write_bytes(b"stored, never committed")
+    lost = store.put(orphan)
+    assert catalog.sweep_orphans(store) == 1 and not store.exists(lost)
+    assert catalog.sweep_orphans(store) == 0 and all(store.exists(k) for k in keys)
+    catalog.delete_dataset(rows[0]["id"], store)  # its content is another dataset's too
+    assert store.exists(keys[0])
+    catalog.delete_dataset(rows[2]["id"], store)
+    assert not store.exists(keys[0]) and store.exists(keys[1])
+
+    class Unlisted:  # a store that cannot list its keys is left alone
+        def delete(self, key: str) -> None:
+            raise AssertionError("deleted from a store it could not list")
+
+    assert catalog.sweep_orphans(Unlisted()) == 0  # type: ignore[arg-type]

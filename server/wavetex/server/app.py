@@ -27,7 +27,8 @@ def create_app(settings: Settings | None = None, *, store: Store | None = None) 
     (default: ``DATA/containers``), datasets and jobs in ``DATA/catalog.sqlite3``.
 
     On startup, jobs a stopped server left queued or running are marked failed
-    ("interrupted"); datasets are never touched.
+    ("interrupted"), and stored containers that no dataset names (a crash inside a commit
+    or a delete) are removed; datasets are never touched.
     """
     settings = settings or Settings()
     settings.data_dir.mkdir(parents=True, exist_ok=True)
@@ -44,6 +45,9 @@ def create_app(settings: Settings | None = None, *, store: Store | None = None) 
         interrupted = catalog.interrupt_unfinished()
         if interrupted:
             log.warning("marked %d unfinished job(s) of a previous run failed", interrupted)
+        swept = await asyncio.to_thread(catalog.sweep_orphans, store)  # no job runs yet
+        if swept:
+            log.warning("removed %d stored container(s) that no dataset names", swept)
         await runner.start()
         try:
             yield

@@ -5,6 +5,9 @@ Every call opens its own short connection, so the catalog may be used from any t
 process. A dataset row exists only for a container that is completely stored: the encoder
 process moves the file into the store and inserts the row in one write transaction, and
 only while its job is still ``running`` (a job that a restart marked ``failed`` stays so).
+A crash inside that transaction, after the file is stored, leaves a file that no dataset
+names, as a crash inside a delete may (the row goes first); :meth:`Catalog.sweep_orphans`
+removes them (at startup, and when an encoder process dies).
 
 Job states: ``queued`` -> ``running`` -> ``done`` | ``failed``.
 """
@@ -15,13 +18,13 @@ import json
 import sqlite3
 import time
 import uuid
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from contextlib import closing, contextmanager
 from pathlib import Path
 from typing import Any
 
 from wavetex.server.errors import DatasetNotFound, JobNotFound
-from wavetex.server.storage import Store
+from wavetex.server.storage import ListedStore, Store
 
 SCHEMA = """
 CREATE TABLE IF NOT EXISTS datasets (
@@ -203,12 +206,34 @@ class Catalog:
         return out, int(total)
 
     def delete_dataset(self, dataset_id: str, store: Store) -> None:
-        """Remove the dataset; its file goes when no other dataset has the same content."""
+        """Remove the dataset, then its file when no other dataset has the same content.
+        The row goes first (committed): a crash before the file goes leaves a file that no
+        dataset names (:meth:`sweep_orphans` removes it), never a dataset without its file.
+        The file goes in a write transaction of its own that checks no dataset names it,
+        so a dataset of the same content committed meanwhile keeps it."""
         with self._write() as db:
             row = db.execute("SELECT key FROM datasets WHERE id = ?", (dataset_id,)).fetchone()
             if row is None:
                 raise DatasetNotFound(f"no dataset {dataset_id!r}")
             db.execute("DELETE FROM datasets WHERE id = ?", (dataset_id,))
-            others = db.execute("SELECT 1 FROM datasets WHERE key = ?", (row["key"],)).fetchone()
-            if others is None:
-                store.delete(row["key"])
+        self._drop_unnamed(store, [row["key"]])
+
+    def _drop_unnamed(self, store: Store, keys: Iterable[str]) -> int:
+        """Delete from ``store`` each of ``keys`` that no dataset names; how many. Holds
+        the write lock, so no :meth:`commit_dataset` (which stores its file inside its
+        transaction) runs between the check and the delete."""
+        dropped = 0
+        with self._write() as db:
+            for key in keys:
+                if db.execute("SELECT 1 FROM datasets WHERE key = ?", (key,)).fetchone() is None:
+                    store.delete(key)
+                    dropped += 1
+        return dropped
+
+    def sweep_orphans(self, store: Store) -> int:
+        """Delete every stored container that no dataset names (what a crash between
+        :meth:`commit_dataset`'s store and its commit, or inside :meth:`delete_dataset`,
+        leaves); how many. A store that cannot list its keys is left as it is."""
+        if not isinstance(store, ListedStore):
+            return 0
+        return self._drop_unnamed(store, list(store.keys()))

@@ -133,6 +133,8 @@ class JobRunner:
                     await asyncio.to_thread(
                         self.catalog.fail_job, job_id, f"the encoder process died ({how})"
                     )
+                    # it may have died between storing its container and the commit
+                    await asyncio.to_thread(self.catalog.sweep_orphans, self.store)
             job = await asyncio.to_thread(self.catalog.job, job_id)
             if job["state"] == "failed":
                 reason = " ".join(str(job["error"]).split())  # one line

@@ -14,13 +14,23 @@ from __future__ import annotations
 import hashlib
 import os
 import re
+from collections.abc import Iterator
 from pathlib import Path
-from typing import BinaryIO, Protocol
+from typing import BinaryIO, Protocol, runtime_checkable
 
 from wavetex.server.errors import NotFound
 
 KEY = re.compile(r"[0-9a-f]{64}")
 CHUNK = 1 << 20
+
+
+@runtime_checkable
+class ListedStore(Protocol):
+    """A store that can list its keys (so that files no dataset names can be swept)."""
+
+    def keys(self) -> Iterator[str]:
+        """Every key stored."""
+        ...
 
 
 class Store(Protocol):
@@ -82,3 +92,8 @@ class LocalStore:
 
     def exists(self, key: str) -> bool:
         return self.path(key).is_file()
+
+    def keys(self) -> Iterator[str]:
+        for path in self.root.glob("??/*.wct"):
+            if KEY.fullmatch(path.stem) and path.parent.name == path.stem[:2]:
+                yield path.stem
