@@ -359,6 +359,7 @@ def test_a_full_disk_during_an_encode_fails_the_job_with_the_reason(small_disk: 
             ballast = fill(small_disk, len(body) + (300 << 10))
             last, _ = follow_job(c, upload(c, body, "full.npy", lossless="true")["id"])
             assert last["state"] == "failed" and "No space left on device" in last["error"], last
+            assert last["error"].startswith("the server's disk is full"), last
             assert not list((data / "tmp").iterdir())  # the half-written container is gone
             assert server.process.poll() is None
             ballast.unlink()
@@ -366,6 +367,7 @@ def test_a_full_disk_during_an_encode_fails_the_job_with_the_reason(small_disk: 
     finally:
         server.stop()
     assert_no_orphans(data)
+    assert "Traceback" not in server.log.read_text(errors="replace")  # a full disk, no bug
 
 
 def test_the_orphan_check_finds_an_orphan_and_a_missing_file(tmp_path: Path):

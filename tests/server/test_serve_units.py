@@ -285,3 +285,23 @@ def test_the_region_pattern_takes_what_clients_print_and_only_what_the_server_ta
     for text in ["00.5,0.,01.000,0.e-5", "9.99e-1,1e-400,-0.,-0"]:  # odd, yet taken by both
         assert re.fullmatch(REGION_PATTERN, text), text
         assert parse_unit_numbers(text, "region", 4)
+
+
+def test_a_job_failed_by_a_full_disk_says_so_in_one_line():
+    import errno
+    import sqlite3
+    from pathlib import Path
+
+    from wavetex.server.worker import one_line
+
+    upload = Path("/data/uploads/abc/scan.npy")
+    full = one_line(OSError(errno.ENOSPC, "No space left on device"), upload, "scan.npy")
+    assert full == (
+        "the server's disk is full (No space left on device): nothing was stored"
+        " (free space in WAVETEX_DATA_DIR)"
+    )
+    db = sqlite3.OperationalError("database or disk is full")
+    db.sqlite_errorcode = 13  # type: ignore[attr-defined]
+    assert one_line(db, upload, "scan.npy").startswith("the server's disk is full (database")
+    other = one_line(PermissionError(errno.EACCES, "Permission denied", str(upload)), upload, "x")
+    assert other.startswith("internal error (PermissionError") and str(upload) not in other

@@ -30,6 +30,7 @@ from wavetex.encoder.encoding import encode_dataset
 from wavetex.encoder.errors import WavetexError
 from wavetex.encoder.readers import declared_samples, declared_shape, read_dataset
 from wavetex.server.catalog import Catalog
+from wavetex.server.errors import storage_error
 from wavetex.server.options import EncodeRequest, check_limits
 from wavetex.server.storage import Store
 
@@ -55,8 +56,13 @@ def _watch_parent() -> None:
 
 def one_line(exc: BaseException, upload: Path, filename: str) -> str:
     """The job's error message: one line, naming the upload by its client-side name."""
+    full = storage_error(exc)
     if isinstance(exc, WavetexError):  # a refusal names its need (MemoryLimitError too)
         text = str(exc)
+    elif full is not None:  # the disk of the data dir (tmp, store or catalog) is full
+        reason = exc.strerror if isinstance(exc, OSError) and exc.strerror else str(exc)
+        head, _, tail = str(full).partition(":")
+        text = f"{head} ({reason}):{tail}"
     elif isinstance(exc, MemoryError):
         text = "out of memory (the dataset is too large for this server)"
     else:
@@ -138,8 +144,8 @@ def run_job(
         del encoded
         catalog.commit_dataset(job_id, store, tmp, _verified_manifest(tmp))
     except BaseException as exc:  # the job records every failure; the process exits cleanly
-        if not isinstance(exc, WavetexError | MemoryError):
-            traceback.print_exc(file=sys.stderr)
+        if not isinstance(exc, WavetexError | MemoryError) and storage_error(exc) is None:
+            traceback.print_exc(file=sys.stderr)  # a bug: its traceback goes to the log
         catalog.fail_job(job_id, one_line(exc, upload, filename))
     finally:
         tmp.unlink(missing_ok=True)
