@@ -11,6 +11,7 @@ interleave the tiles).
 from __future__ import annotations
 
 import math
+import os
 from collections.abc import Iterator
 from typing import Any, ClassVar
 
@@ -207,8 +208,48 @@ def test_tiles_read_their_slice(scheduler: str) -> None:
     tiled = encode_tiled(source, EncodeOptions(threshold=3.0), tile=16, scheduler=scheduler)
     assert_same(wavetex.encode(data, threshold=3.0), tiled)
     assert max(source.tiles) <= 16 * 16 * 3
-    assert len(source.tiles) >= 3 * 15  # 5 x 3 tiles: surveyed, packed and measured
+    assert len(source.tiles) == 2 * 15  # 5 x 3 tiles: transformed once, measured once
     assert not source.bands
+
+
+@pytest.mark.parametrize("keep_bytes", [None, 0, 3 * 16 * 16 * 4 * 4])
+def test_transform_once(
+    scheduler: str, monkeypatch: pytest.MonkeyPatch, tmp_path: Any, keep_bytes: int | None
+) -> None:
+    """Each tile is transformed once, whatever the attempts of a PSNR search (the pack
+    cuts the kept transform): one pyramid per tile and one of the top. Kept in memory,
+    all spilled to .npy files (0), or some of each; the spill folder is gone after."""
+    monkeypatch.setattr(tiled.tempfile, "tempdir", str(tmp_path))
+    built: list[tuple[int, ...]] = []
+    real = tiled.build_pyramid
+
+    def counting(data: Any, *args: Any, **kwargs: Any) -> Any:
+        built.append(tuple(data.shape))
+        return real(data, *args, **kwargs)
+
+    monkeypatch.setattr(tiled, "build_pyramid", counting)
+    spilled: list[str] = []
+    real_spill = tiled._spill
+
+    def spill(*args: Any) -> list[str]:
+        spilled.extend(real_spill(*args))
+        return spilled[-len(args[0]) :]
+
+    monkeypatch.setattr(tiled, "_spill", spill)
+    data = _photo((90, 77), 3)
+    options = {"target_psnr": 46.0}
+    whole = wavetex.encode(data, **options)
+    # the local cluster's in-process path: spilling is for local clusters only
+    result = encode_tiled(data, EncodeOptions(**options), tile=16, workers=2, keep_bytes=keep_bytes)
+    assert_same(whole, result)
+    assert len(built) == 6 * 5 + 1
+    tiles_spilled = len({os.path.basename(p).split("-")[0] for p in spilled})
+    if keep_bytes is None:
+        assert tiles_spilled == 0
+    else:  # all of them, or all but the first few
+        assert (tiles_spilled == 30) if keep_bytes == 0 else (20 < tiles_spilled < 30)
+    assert not any(os.path.exists(p) for p in spilled)
+    assert not list(tmp_path.glob("wavetex-tiles-*"))
 
 
 def test_memmap_on_processes(tmp_path: Any) -> None:

@@ -23,9 +23,12 @@ and the sparse histograms of its keys per chroma cut (:func:`~wavetex.encoder.se
 level_histogram`), plus the exact stored counts and dropped energy at a fixed threshold;
 the top keys follow from the tiles' root norms and root keys (a stored node keeps all its
 ancestors: a parent's key is the largest of its children's). The reduced histograms give
-the same plan as the whole-array encode (:class:`_MergedSelector`). Pass 2 (pack): the
-tiles under stored nodes recompute their subtree and cut it at the chosen threshold.
-Both passes read the tile's own slice only.
+the same plan as the whole-array encode (:class:`_MergedSelector`). Each tile's transform is
+kept where it was made (:class:`_Kept`: its details and keys, in the worker's memory up to
+``keep_bytes`` in all, the rest spilled to ``.npy`` files), so pass 2 (pack) only cuts the
+kept subtrees under stored nodes at the chosen threshold, and each attempt of a PSNR
+search re-selects from the reduced histograms and cuts again: every tile is transformed
+once. The transform and the measurement read the tile's own slice only.
 
 Equal to :func:`wavetex.encoder.encoding.encode` (held by tests/encoder/test_tiled.py):
 every blob byte for byte and the manifest but its ``stats`` for a threshold (and for
@@ -39,9 +42,8 @@ the sums run in another order).
 
 Not yet: nodata (voids, NaN/Inf) and the asinh value transform (its default scale is a
 global median) are refused in one line. Memory is not yet bounded by the tile: the merged
-tree (float32) and the container are held whole in the client; each attempt of a PSNR
-search packs the tiles again (pass 2 recomputes their pyramids rather than holding them);
-the measurement runs in the client (threads, one tile each).
+tree (float32) and the container are held whole in the client; the measurement runs in
+the client (threads, one tile each).
 """
 
 from __future__ import annotations
@@ -49,7 +51,9 @@ from __future__ import annotations
 import contextlib
 import math
 import mmap
+import operator
 import os
+import tempfile
 import time
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
@@ -108,6 +112,7 @@ from wavetex.encoder.transform import IDENTITY
 from wavetex.encoder.tree import plan_layout
 
 CONNECT_TIMEOUT = "10s"  # to reach a named scheduler
+KEEP_BYTES = 1 << 29  # the tiles' transforms kept in memory, the rest spilled
 TILE_ELEMENTS = 1 << 22  # default tile: the largest 2**k per axis within this many values
 Histogram = tuple[NDArray, NDArray, NDArray]  # (bins, counts, energies) of one level
 
@@ -190,6 +195,7 @@ class _Job:
     short: tuple[int, ...]
     cuts: tuple[int, ...]
     threshold: float | None  # exact counts at this threshold (threshold/lossless modes)
+    keep_averages: int = 0  # local levels 1 .. this of averages kept (a base below r)
 
 
 def _tile_pyramid(reader: Any, tile: _Tile, job: _Job) -> tuple[NDArray, Pyramid, Norms]:
@@ -242,9 +248,61 @@ def _exact(sel: Selector, levels: range, threshold: float) -> tuple[list[int], l
     return groups, dropped
 
 
-def _survey_tile(reader: Any, tile: _Tile, job: _Job, picks: NDArray[np.int64] | None) -> _Survey:
-    """Pass 1 for one tile (module docstring); ``picks`` ``(m, n)``: the local positions of
-    the samples the value window is taken from (None: all of them)."""
+@dataclass(frozen=True, kw_only=True)
+class _Kept:
+    """A tile's transform, kept from pass 1 for pass 2 and every attempt of a target
+    search (so each tile is transformed once): the details of its levels, per chroma cut
+    the keys of its parent levels, and its averages of local levels ``1 ..
+    job.keep_averages`` (a base below the tiles' roots). In the worker's memory, or spilled
+    to ``.npy`` files (``details``/``keys`` then hold their paths, read back as memory
+    maps)."""
+
+    shape: tuple[int, ...]  # the tile's extent
+    channels: int
+    levels: int
+    details: list[Any]  # (*S[L], K) float32 per local level, or a .npy path
+    keys: dict[int, list[Any]]  # per cut, (*S[L]) float32 per local level, or a path
+    averages: list[NDArray[np.float32]]
+
+    def pyramid(self, chroma_cut: int) -> tuple[Pyramid, list[NDArray[np.float32]]]:
+        """The tile's pyramid (details only) and the keys of ``chroma_cut``."""
+
+        def load(a: Any) -> NDArray:
+            return np.load(a, mmap_mode="r") if isinstance(a, str) else a
+
+        pyr = Pyramid(
+            shape=self.shape,
+            channels=self.channels,
+            levels=self.levels,
+            averages=[],
+            details=[load(d) for d in self.details],
+            convert=lambda a: a,
+        )
+        return pyr, [load(k) for k in self.keys[chroma_cut]]
+
+
+def _spill(arrays: Sequence[NDArray], folder: str, stem: str) -> list[str]:
+    paths = []
+    for i, a in enumerate(arrays):
+        path = os.path.join(folder, f"{stem}-{i}.npy")
+        np.save(path, a)
+        paths.append(path)
+    return paths
+
+
+def _kept_bytes(extent: tuple[int, ...], channels: int, cuts: int) -> int:
+    """About what :class:`_Kept` holds for a tile of ``extent``: its details (one float32
+    per sample and channel, summed over the levels) and the keys of each cut."""
+    n = math.prod(extent)
+    return 4 * n * channels + 4 * cuts * n // ((1 << len(extent)) - 1) ** 2
+
+
+def _survey_tile(
+    reader: Any, tile: _Tile, job: _Job, picks: NDArray[np.int64] | None, spill: str | None
+) -> tuple[_Survey, _Kept]:
+    """Pass 1 for one tile (module docstring) and what pass 2 keeps of it; ``picks``
+    ``(m, n)``: the local positions of the samples the value window is taken from (None:
+    all of them); ``spill``: a folder to write the kept arrays to (None: kept in memory)."""
     data, pyr, norms = _tile_pyramid(reader, tile, job)
     if data.dtype.kind == "f":
         lo, hi = float(np.min(data)), float(np.max(data))
@@ -253,6 +311,7 @@ def _survey_tile(reader: Any, tile: _Tile, job: _Job, picks: NDArray[np.int64] |
         lo, hi, finite = float(np.min(data)), float(np.max(data)), True
     window = data.reshape(-1) if picks is None else data[tuple(picks.T)].reshape(-1)
     cuts = {}
+    keys: dict[int, list[Any]] = {}
     for cut in job.cuts:
         sel = Selector(norms, job.dims, cut)
         exact_groups: list[int] = []
@@ -267,7 +326,8 @@ def _survey_tile(reader: Any, tile: _Tile, job: _Job, picks: NDArray[np.int64] |
             exact_groups=exact_groups,
             exact_dropped=exact_dropped,
         )
-    return _Survey(
+        keys[cut] = sel.key
+    survey = _Survey(
         index=tile.index,
         lo=lo,
         hi=hi,
@@ -278,6 +338,19 @@ def _survey_tile(reader: Any, tile: _Tile, job: _Job, picks: NDArray[np.int64] |
         norm_short=float(norms.short[0].reshape(-1)[0]),
         cuts=cuts,
     )
+    details: list[Any] = pyr.details
+    if spill is not None:
+        details = _spill(pyr.details, spill, f"t{tile.index}-d")
+        keys = {c: _spill(kc, spill, f"t{tile.index}-k{c}") for c, kc in keys.items()}
+    kept = _Kept(
+        shape=pyr.shape,
+        channels=pyr.channels,
+        levels=pyr.levels,
+        details=details,
+        keys=keys,
+        averages=[pyr.average(lv).copy() for lv in range(1, job.keep_averages + 1)],
+    )
+    return survey, kept
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -288,17 +361,16 @@ class _Packed:
 
 
 def _pack_tile(
-    reader: Any, tile: _Tile, job: _Job, chroma_cut: int, base_levels: int, threshold: float
+    kept: _Kept, index: int, job: _Job, chroma_cut: int, base_levels: int, threshold: float
 ) -> _Packed:
-    """Pass 2 for one tile: its nodes from the merge level ``max(b, r)`` down, cut at
-    ``threshold``, per level and local root; with ``b > r`` its averages down to b."""
-    _, pyr, norms = _tile_pyramid(reader, tile, job)
-    sel = Selector(norms, job.dims, chroma_cut)
+    """Pass 2 for one tile, from its kept transform: its nodes from the merge level
+    ``max(b, r)`` down, cut at ``threshold``, per level and local root; with ``b > r`` its
+    averages down to b."""
+    pyr, key = kept.pyramid(chroma_cut)
     first = max(base_levels - job.r, 0)  # the local level of the tile's roots
     roots = np.arange(math.prod(pyr.level_shape(first)), dtype=np.int64)
-    cut = cut_levels(pyr, sel.key, range(first, job.k), roots, threshold)
-    averages = [pyr.average(lv).copy() for lv in range(1, first + 1)]
-    return _Packed(index=tile.index, cut=cut, averages=averages)
+    cut = cut_levels(pyr, key, range(first, job.k), roots, threshold)
+    return _Packed(index=index, cut=cut, averages=kept.averages[:first])
 
 
 def default_tile(dims: int, channels: int) -> int:
@@ -641,6 +713,7 @@ def encode_tiled(
     channel_names: tuple[str, ...] | None = None,
     extra: dict[str, Any] | None = None,
     progress: Progress | None = None,
+    keep_bytes: int | None = None,
 ) -> Encoded:
     """Encode ``data`` ``(*shape, C)`` tile by tile on Dask; the result equals
     :func:`wavetex.encoder.encoding.encode`'s (module docstring).
@@ -651,6 +724,9 @@ def encode_tiled(
     scheduler : address of a running ``dask.distributed`` scheduler (``tcp://HOST:PORT``);
                 None: a local cluster of ``workers`` (default: the CPU count) threads, or
                 processes with ``processes=True``
+    keep_bytes: the tiles' transforms kept in memory between the passes, at most about
+                this many bytes (default :data:`KEEP_BYTES`); the other tiles' go to a
+                temporary folder as ``.npy`` files (a local cluster only)
     """
     started = time.perf_counter()
     options = options or EncodeOptions()
@@ -714,6 +790,15 @@ def encode_tiled(
     short = (1, 2) if color == "opponent" else ()
     cuts = tuple(c for c in (CHROMA_CUTS if color == "opponent" else (0,)) if c <= h)
     fixed = value if mode in ("threshold", "lossless") else None
+    outline = Pyramid(
+        shape=shape,
+        channels=channels,
+        levels=h,
+        averages=[],
+        details=[],
+        convert=lambda a: a,
+    )
+    bases = _candidate_bases(outline, options)
     job = _Job(
         dims=dims,
         k=k,
@@ -723,23 +808,45 @@ def encode_tiled(
         short=short,
         cuts=cuts,
         threshold=fixed,
+        keep_averages=min(max(max(bases) - r, 0), k),
     )
     tiles = _grid(shape, k)
     grid = tuple(-(-s // (1 << k)) for s in shape)
     reader = _reader(data)
     report(0.0, "transform")
 
-    with _dask_client(scheduler, processes, workers) as client:
+    with contextlib.ExitStack() as stack:
+        client = stack.enter_context(_dask_client(scheduler, processes, workers))
         from dask.distributed import as_completed
 
         src = reader
         if isinstance(reader, _ArrayReader) and isinstance(reader.array, np.ndarray):
             src = client.scatter(reader, broadcast=True, hash=False)
         picks = _window_picks(shape, k, tiles)
-        futures = [
-            client.submit(_survey_tile, src, t, job, p, pure=False)
-            for t, p in zip(tiles, picks, strict=True)
-        ]
+        # the tiles' transforms stay where they were made, up to keep_bytes in memory and
+        # the rest spilled to a local folder (a named scheduler's workers keep them all:
+        # Dask's own spilling applies there)
+        budget = (
+            math.inf
+            if scheduler is not None
+            else (keep_bytes if keep_bytes is not None else KEEP_BYTES)
+        )
+        spill_dir: str | None = None
+        held = 0
+        transformed = []
+        for t, p in zip(tiles, picks, strict=True):
+            held += _kept_bytes(t.extent, channels, len(cuts))
+            spill = None
+            if held > budget:
+                if spill_dir is None:
+                    spill_dir = stack.enter_context(
+                        tempfile.TemporaryDirectory(prefix="wavetex-tiles-")
+                    )
+                spill = spill_dir
+            transformed.append(client.submit(_survey_tile, src, t, job, p, spill, pure=False))
+        kept = [client.submit(operator.getitem, f, 1, pure=False) for f in transformed]
+        futures = [client.submit(operator.getitem, f, 0, pure=False) for f in transformed]
+        del transformed
         surveys: dict[int, _Survey] = {}
         for done in as_completed(futures):
             s = done.result()
@@ -826,12 +933,8 @@ def encode_tiled(
         del surveys
         report(0.4, "select")
 
-        outline = Pyramid(
-            shape=shape, channels=channels, levels=h, averages=[], details=[], convert=ident
-        )
         source_bytes = total * channels * source_dtype.itemsize
         planner = _Planner(outline, selectors, replace(options, quant=quant), color, source_bytes)
-        bases = _candidate_bases(outline, options)
         meta = _Meta(
             kind=kind,
             name=name,
@@ -869,7 +972,16 @@ def encode_tiled(
             packed: dict[int, _Packed] = {}
             if m < h or b > r:
                 futs = [
-                    client.submit(_pack_tile, src, tl, pack_job, plan.chroma_cut, b, t, pure=False)
+                    client.submit(
+                        _pack_tile,
+                        kept[tl.index],
+                        tl.index,
+                        pack_job,
+                        plan.chroma_cut,
+                        b,
+                        t,
+                        pure=False,
+                    )
                     for tl in wanted
                 ]
                 for done in as_completed(futs):
