@@ -21,11 +21,21 @@ covers it (one log line when found), while requests for other pages are served. 
 2 or 3 file is checked whole against the blob's sha256 on the first read of the blob. The
 fast path (:mod:`wavetex.server.fastpath`) never checks: an answer that would need a check
 goes to the route, which runs in a worker thread, so the event loop never hashes.
+
+**Where the bytes come from**: a :class:`RangeReader` per open container. A local file
+(:class:`FileReader`: ``os.pread``, memory-mapped for the manifest and plans) or an object
+in an S3-compatible bucket (:class:`wavetex.server.s3store.ObjectReader`: Range GETs, each
+conditional on the ETag seen at open, and :class:`RangeContainer`). The identity that keys
+the checks and the kept compressed answers is the reader's: device, inode, size and mtime
+of a file; bucket, key, ETag and size of an object. A reader that is not ``local`` (a
+read is a network request) is never read on the event loop: the fast path answers only
+what needs no read (a 304, a kept compressed answer).
 """
 
 from __future__ import annotations
 
 import hashlib
+import json
 import logging
 import mmap
 import os
@@ -33,12 +43,25 @@ import re
 import threading
 import zlib
 from collections import OrderedDict
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Callable, Hashable, Iterator, Mapping
 from dataclasses import dataclass, field
-from typing import Any, BinaryIO
+from typing import Any, BinaryIO, Protocol, runtime_checkable
 
-from wavetex.encoder.container import BlobSpec, Container, Manifest
-from wavetex.encoder.errors import ContainerError
+import numpy as np
+
+from wavetex.encoder.container import (
+    HEADER,
+    MAGIC,
+    MAX_MANIFEST_BYTES,
+    READ_VERSIONS,
+    BlobSpec,
+    Container,
+    Manifest,
+    check_children,
+    page_digests,
+    parse_manifest,
+)
+from wavetex.encoder.errors import ContainerError, UnsupportedVersion
 from wavetex.encoder.plan import level_prefix
 from wavetex.server.catalog import Catalog
 from wavetex.server.errors import BlobNotFound, ParameterError, RangeNotSatisfiable
@@ -53,6 +76,7 @@ MAX_LEVELS = 64  # the largest ``levels`` a request may name (a tree has fewer)
 DIGITS = re.compile(r"[0-9]{1,18}")  # a number in a request: ASCII digits, < 2**63
 COMPRESSED_BUDGET = 256 << 20  # bytes of compressed answers kept (CompressedAnswers)
 COMPRESS_WHOLE = 32 << 20  # representations up to this size are compressed once and kept
+OPENING_BYTES = 64 << 10  # a ranged container's first read: the header and (most) manifests
 
 log = logging.getLogger("wavetex.server")
 
@@ -213,18 +237,193 @@ def file_identity(f: BinaryIO) -> tuple[int, int, int, int]:
     return st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns
 
 
+@runtime_checkable
+class RangeReader(Protocol):
+    """The bytes of one stored container, read by range: :class:`FileReader` (a local
+    file) or :class:`wavetex.server.s3store.ObjectReader` (an object in a bucket)."""
+
+    local: bool  # a read is cheap (the page cache), so the event loop may make one
+
+    @property
+    def identity(self) -> Hashable:
+        """What the bytes were when opened (keys the checks and the kept answers)."""
+        ...
+
+    @property
+    def size(self) -> int:
+        """Bytes of the container when opened."""
+        ...
+
+    def read(self, start: int, end: int) -> bytes:
+        """Bytes ``[start, end)``: exactly ``end - start`` of them, of the bytes that were
+        opened; :class:`ContainerError` when they are no longer there (the file shrank,
+        the object changed)."""
+        ...
+
+    def changed(self) -> bool:
+        """Whether the bytes are known to be no longer the ones opened."""
+        ...
+
+    def close(self) -> None: ...
+
+
+@runtime_checkable
+class RangeStore(Protocol):
+    """A store whose containers are read by range (:class:`RangeReader`), not as files."""
+
+    def reader(self, key: str) -> RangeReader:
+        """The container of ``key``, open for range reads; :class:`NotFound` if absent."""
+        ...
+
+
+class FileReader:
+    """:class:`RangeReader` of an open local file (``os.pread``, never the memory map: a
+    file that shrinks under the server gives an error, not SIGBUS)."""
+
+    local = True
+
+    def __init__(self, file: BinaryIO, label: object = "<file>") -> None:
+        self.file, self.label = file, label
+        self._identity = file_identity(file)
+
+    @property
+    def identity(self) -> tuple[int, int, int, int]:
+        return self._identity
+
+    @property
+    def size(self) -> int:
+        return self._identity[2]
+
+    def read(self, start: int, end: int) -> bytes:
+        data = os.pread(self.file.fileno(), end - start, start)
+        if len(data) != end - start:
+            message = f"{self.label}: the file shrank under the server"
+            log.error("%s (%d of %d bytes at %d)", message, len(data), end - start, start)
+            raise ContainerError(message)
+        return data
+
+    def changed(self) -> bool:
+        """Whether the file is no longer the one opened (size, inode or mtime differ)."""
+        return file_identity(self.file) != self._identity
+
+    def close(self) -> None:
+        self.file.close()
+
+
+class RangeContainer(Container):
+    """A container read through a :class:`RangeReader` that is not a local file (an
+    object in a bucket), so never held whole: :meth:`from_reader` reads the header and manifest
+    (one read for most; :data:`OPENING_BYTES`) and checks them as
+    :meth:`Container.from_buffer` does (magic, version, manifest sha256, the zero padding
+    before the first blob, the size against the last blob's end); a blob the server needs
+    whole (``children``, for region plans) is read on first use and checked like
+    :meth:`Container.blob_bytes` (sha256, page digests) and, for ``children``, by
+    :func:`check_children`, then kept. Blob bytes that are served are read and checked per
+    page by :class:`Served`. The padding between later blobs is never read (nothing
+    serves it)."""
+
+    def __init__(self, manifest: Manifest, reader: RangeReader, path: object) -> None:
+        super().__init__(manifest, None, path)
+        self.reader = reader
+        self._blobs: dict[str, bytes] = {}
+        self._lock = threading.RLock()
+
+    @classmethod
+    def from_reader(cls, reader: RangeReader, path: object = "<object>") -> RangeContainer:
+        size = reader.size
+
+        def fail(why: str) -> ContainerError:
+            return ContainerError(f"{path}: {why}")
+
+        if size < HEADER.size:
+            raise fail("truncated: shorter than the header")
+        head = reader.read(0, min(size, OPENING_BYTES))
+        magic, version, header_size, m_off, m_size, m_sha = HEADER.unpack_from(head, 0)
+        if magic != MAGIC:
+            raise fail("not a wavetex container (bad magic)")
+        if version not in READ_VERSIONS:
+            raise UnsupportedVersion(
+                f"{path}: container format version {version!r}; this build reads {READ_VERSIONS}"
+            )
+        if header_size != HEADER.size or m_off != HEADER.size or m_off + m_size > size:
+            raise fail("truncated or corrupt header")
+        if m_size > MAX_MANIFEST_BYTES:
+            raise fail(f"manifest of {m_size} bytes, more than {MAX_MANIFEST_BYTES}")
+        if m_off + m_size > len(head):
+            head += reader.read(len(head), m_off + m_size)
+        raw = head[m_off : m_off + m_size]
+        if hashlib.sha256(raw).digest() != m_sha:
+            raise fail("corrupt manifest (sha256 mismatch)")
+        try:
+            decoded = json.loads(raw)
+        except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise fail(f"corrupt manifest ({exc})") from None
+        manifest = parse_manifest(decoded, path)
+        if manifest.version != version:
+            raise fail(f"header version {version} != manifest version {manifest.version}")
+        spans = sorted((s.offset, s.offset + s.nbytes) for s in manifest.blobs.values())
+        if spans[-1][1] != size:
+            raise fail(f"truncated or padded: {size} bytes, expected {spans[-1][1]}")
+        first = spans[0][0]
+        if first < m_off + m_size:
+            raise fail("corrupt container (a blob overlaps the manifest)")
+        if first > len(head):
+            head += reader.read(len(head), first)
+        if any(head[m_off + m_size : first]):
+            raise fail("corrupt container (bytes between blobs)")
+        return cls(manifest, reader, path)
+
+    def blob_bytes(self, name: str) -> memoryview:
+        spec = self.manifest.blobs.get(name)
+        if spec is None:
+            raise KeyError(name)
+        with self._lock:
+            data = self._blobs.get(name)
+            if data is None:
+                data = self.reader.read(spec.offset, spec.offset + spec.nbytes)
+                if hashlib.sha256(data).hexdigest() != spec.sha256:
+                    raise ContainerError(f"{self.path}: blob {name} is corrupt (sha256 mismatch)")
+                ps = self.manifest.page_size
+                if ps and page_digests(data, ps) != spec.pages:
+                    raise ContainerError(
+                        f"{self.path}: blob {name}: its page digests do not match its bytes"
+                    )
+                if name == "children":
+                    words = np.frombuffer(data, dtype=np.dtype(spec.dtype))
+                    check_children(self.manifest, words.reshape(-1, 2), self.path)
+                self._blobs[name] = data
+        return memoryview(data)
+
+
+def open_reader(store: Store, key: str, label: object) -> RangeReader:
+    """The container of ``key`` open for range reads: the store's own reader
+    (:class:`RangeStore`) or its file (:class:`FileReader`)."""
+    if isinstance(store, RangeStore):
+        return store.reader(key)
+    return FileReader(store.open(key), label)
+
+
+def open_container(reader: RangeReader, label: object) -> Container:
+    """The checked container of ``reader``: a local file memory-mapped and checked whole
+    (:meth:`Container.from_buffer`), anything else a :class:`RangeContainer`."""
+    if isinstance(reader, FileReader):
+        buffer = mmap.mmap(reader.file.fileno(), 0, access=mmap.ACCESS_READ)
+        return Container.from_buffer(buffer, label)
+    return RangeContainer.from_reader(reader, label)
+
+
 @dataclass(frozen=True)
 class Served:
-    """A stored dataset, open for reads: its container (memory-mapped; for plans), the
-    open file (blob bytes are read from it with ``os.pread``, never from the map, so a
-    file that shrinks under the server gives an error, not SIGBUS) and the file's
-    identity when it was opened. The bytes of an answer are checked before it is made
-    (:meth:`verify`: the pages it covers, or a whole version 2/3 blob); a file whose
-    identity changed is opened and checked again (:meth:`ServedCache.get`)."""
+    """A stored dataset, open for reads: its container (for the manifest and plans), the
+    :class:`RangeReader` its blob bytes are read from (an open binary file is taken as
+    a :class:`FileReader`) and the reader's identity when it was opened. The bytes of an
+    answer are checked before it is made (:meth:`verify`: the pages it covers, or a whole
+    version 2/3 blob); a container whose identity changed is opened and checked again
+    (:meth:`ServedCache.get`)."""
 
     container: Container
-    file: BinaryIO
-    identity: tuple[int, int, int, int]
+    reader: RangeReader
+    identity: Hashable
     memo: dict[tuple[str, int | None], tuple[BlobSpec, int, str]] = field(default_factory=dict)
     verified: set[str] = field(default_factory=set)  # blobs that passed their sha256
     bad: dict[str, str] = field(default_factory=dict)  # blob name -> why it is refused
@@ -232,13 +431,18 @@ class Served:
     bad_pages: dict[tuple[str, int], str] = field(default_factory=dict)  # -> why refused
     compressed: CompressedAnswers | None = None  # shared by the datasets of a ServedCache
 
+    def __post_init__(self) -> None:
+        if not isinstance(self.reader, RangeReader):  # an open file
+            object.__setattr__(self, "reader", FileReader(self.reader, self.container.path))
+
     @property
     def manifest(self) -> Manifest:
         return self.container.manifest
 
     def changed(self) -> bool:
-        """Whether the file is no longer the one opened (size, inode or mtime differ)."""
-        return file_identity(self.file) != self.identity
+        """Whether the bytes are no longer the ones opened (a file's size, inode or mtime
+        differ; an object's ETag did at a read)."""
+        return self.reader.changed()
 
     def representation(self, name: str, levels: int | None) -> tuple[BlobSpec, int, str]:
         """Blob ``name`` (``levels``: its prefix): its spec, byte count and ETag."""
@@ -316,13 +520,8 @@ class Served:
         self.verified.add(name)
 
     def read(self, start: int, end: int) -> bytes:
-        """File bytes ``[start, end)``; :class:`ContainerError` if the file is shorter."""
-        data = os.pread(self.file.fileno(), end - start, start)
-        if len(data) != end - start:
-            message = f"{self.container.path}: the file shrank under the server"
-            log.error("%s (%d of %d bytes at %d)", message, len(data), end - start, start)
-            raise ContainerError(message)
-        return data
+        """Container bytes ``[start, end)``; :class:`ContainerError` if they are gone."""
+        return self.reader.read(start, end)
 
     def chunks(self, start: int, end: int) -> Iterator[bytes]:
         for lo in range(start, end, CHUNK):
@@ -363,22 +562,22 @@ class ServedCache:
             if not served.changed():
                 return served
             log.error(
-                "dataset %s: its container file changed on disk; opening it again", dataset_id
+                "dataset %s: its container changed on disk (or in the bucket); opening it again",
+                dataset_id,
             )
             self.forget(dataset_id)
         row = self.catalog.dataset(dataset_id)  # DatasetNotFound
-        f = self.store.open(row["key"])
+        label = f"dataset {dataset_id}"
+        reader = open_reader(self.store, row["key"], label)
         try:
-            identity = file_identity(f)
-            buffer = mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ)
-            container = Container.from_buffer(buffer, f"dataset {dataset_id}")
+            container = open_container(reader, label)
         except (OSError, ValueError) as exc:  # ContainerError is a ValueError
-            f.close()
+            reader.close()
             log.error("dataset %s: cannot open its container: %s", dataset_id, exc)
             if isinstance(exc, ContainerError):
                 raise
             raise ContainerError(f"dataset {dataset_id}: cannot read its container") from None
-        served = Served(container, f, identity, compressed=self.compressed)
+        served = Served(container, reader, reader.identity, compressed=self.compressed)
         with self._lock:
             self._entries[dataset_id] = served
             while len(self._entries) > self.size:
@@ -424,7 +623,8 @@ class BlobRequest:
 
 class NotVerified(Exception):
     """:func:`answer_blob` with ``check=False``: the answer needs bytes not checked yet,
-    or compressing: work for a worker thread, not the event loop."""
+    compressing, or a read that is not ``local`` (a Range GET of an object): work for a
+    worker thread, not the event loop."""
 
 
 def answer_blob(
@@ -457,6 +657,9 @@ def answer_blob(
         return Answer(304, headers, b"")
     start, end = span or (0, size)
     if not check and not served.is_verified(name, spec, start, end):
+        raise NotVerified(name)
+    remote = not check and not served.reader.local  # the event loop makes no network read
+    if remote and (coding is None or served.compressed is None or size > COMPRESS_WHOLE):
         raise NotVerified(name)
     served.verify(name, spec, start, end)  # bytes that fail their digest are never served
     lo, hi = spec.offset + start, spec.offset + end
