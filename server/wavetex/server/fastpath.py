@@ -10,7 +10,9 @@ of bytes already checked. Anything else
 dataset not open yet, bytes not checked yet) goes on to the app unchanged, so the route
 stays the one definition of the endpoint and its documentation, and opening a container
 and checking its pages (reading and hashing) happen in the route's worker thread, never
-on the event loop.
+on the event loop. A container in an object store (its reader is not ``local``: a read is
+a Range GET) is never read here either: this layer answers only its 304s and its kept
+compressed answers, and the route makes every read (:class:`~wavetex.server.blobs.NotVerified`).
 """
 
 from __future__ import annotations

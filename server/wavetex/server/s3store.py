@@ -107,7 +107,8 @@ class S3Store:
     process makes its own)."""
 
     def __init__(self, bucket: str, prefix: str = "", *, endpoint_url: str | None = None) -> None:
-        self.bucket, self.prefix, self.endpoint_url = bucket, prefix.strip("/"), endpoint_url
+        self.bucket, self.prefix = bucket, prefix.strip("/")
+        self.endpoint_url = endpoint_url or None  # empty: AWS itself
         self._client: Any = None
         self._lock = threading.Lock()
 
