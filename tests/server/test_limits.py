@@ -182,6 +182,8 @@ def test_stalled_headers_and_bodies_are_closed_in_time(tmp_path: Path):
         for s in bodies:
             assert closed[s].startswith(b"HTTP/1.1 408"), closed[s][:200]
             assert b"WAVETEX_BODY_TIMEOUT_S" in closed[s]
+            assert b'"type":"BodyTimedOut"' in closed[s]  # the documented 408 (ErrorBody)
+            assert b"connection: close" in closed[s].lower()
         for s in socks[:STALLED_HEADERS]:
             assert closed[s] == b"" or closed[s].startswith(b"HTTP/1.1 408"), closed[s][:200]
         assert not any((server.data / "uploads").iterdir())  # the partial uploads are gone

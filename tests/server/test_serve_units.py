@@ -217,7 +217,7 @@ def test_the_openapi_schema_describes_every_answer(tmp_path):
     schema = create_app(Settings(data_dir=tmp_path)).openapi()
     paths = schema["paths"]
     expected = {
-        ("/v1/datasets", "post"): {"202", "401", "403", "413", "422", "503", "507"},
+        ("/v1/datasets", "post"): {"202", "401", "403", "408", "413", "422", "503", "507"},
         ("/v1/datasets", "get"): {"200", "422"},
         ("/v1/datasets/{dataset_id}", "get"): {"200", "404", "422"},
         ("/v1/datasets/{dataset_id}", "delete"): {"204", "401", "403", "404", "422"},
@@ -236,7 +236,7 @@ def test_the_openapi_schema_describes_every_answer(tmp_path):
     for (path, method), codes in expected.items():
         responses = paths[path][method]["responses"]
         assert set(responses) == codes, (path, method)
-        for code in codes & {"401", "403", "404", "413", "416", "503", "507"}:
+        for code in codes & {"401", "403", "404", "408", "413", "416", "503", "507"}:
             ref = responses[code]["content"]["application/json"]["schema"]["$ref"]
             assert ref.endswith("/ErrorBody"), (path, method, code)
     assert (

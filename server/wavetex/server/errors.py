@@ -12,6 +12,7 @@ Everything below the route layer raises these (or the encoder's errors), never
      │    │    └── BlobNotFound
      │    ├── Unauthorized(PermissionError)      401 (no or a wrong bearer token)
      │    ├── WritesDisabled(PermissionError)    403 (no token: not on loopback, or cross-site)
+     │    ├── BodyTimedOut                       408 (a body chunk late; connection closed)
      │    ├── PayloadTooLarge(ValueError)        413
      │    ├── RangeNotSatisfiable(ValueError)    416
      │    ├── ParameterError(ValueError)         422
@@ -97,6 +98,11 @@ class ParameterError(ServiceError, ValueError):
     """A request parameter that is well-formed but not acceptable."""
 
 
+class BodyTimedOut(ServiceError):
+    """A request body whose next chunk did not come within ``WAVETEX_BODY_TIMEOUT_S``: 408,
+    and the connection is closed (the rest of the body may still come)."""
+
+
 class ServiceBusy(ServiceError):
     """A well-formed request refused for load (every place of a limit of work in flight is
     taken): 503 with ``Retry-After: retry_after`` (seconds); the same request may succeed
@@ -141,6 +147,7 @@ ANSWERS: tuple[tuple[type[Exception], int, str], ...] = (
     (NotFound, 404, "no such dataset, job or blob (or an id or name of the wrong form)"),
     (Unauthorized, 401, "no or a wrong bearer token"),
     (WritesDisabled, 403, "writes are disabled (no token: not on loopback, or cross-site)"),
+    (BodyTimedOut, 408, "the request body stalled (WAVETEX_BODY_TIMEOUT_S)"),
     (PayloadTooLarge, 413, "the upload exceeds the server's limit"),
     (RangeNotSatisfiable, 416, "the range lies outside the representation"),
     (ParameterError, 422, "a bad parameter"),
@@ -205,6 +212,8 @@ def error_headers(exc: BaseException) -> dict[str, str]:
         return {"Content-Range": f"bytes */{exc.size}"}
     if isinstance(exc, ServiceBusy):
         return {"Retry-After": str(exc.retry_after)}
+    if isinstance(exc, BodyTimedOut):
+        return {"Connection": "close"}
     return {}
 
 

@@ -277,7 +277,7 @@ def add_dataset_routes(router: APIRouter, deps: Dependencies, settings: Settings
         "/datasets",
         status_code=202,
         dependencies=writer,
-        responses=error_responses(401, 403, 413, 503, 507),
+        responses=error_responses(401, 403, 408, 413, 503, 507),
         openapi_extra={"parameters": [encode_query_openapi()], "requestBody": UPLOAD_BODY},
     )
     async def upload_dataset(

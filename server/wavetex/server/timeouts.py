@@ -23,8 +23,9 @@ from __future__ import annotations
 import asyncio
 from typing import Any
 
-from starlette.exceptions import HTTPException
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
+
+from wavetex.server.errors import BodyTimedOut
 
 _TIMEOUT_BODY = (
     b'{"error": {"type": "HeaderTimeout", "message": "the request headers were not sent'
@@ -139,10 +140,8 @@ class BodyTimeout:
             try:
                 message = await asyncio.wait_for(receive(), seconds)
             except TimeoutError:
-                raise HTTPException(
-                    408,
-                    f"the request body stalled for {seconds:g} s (WAVETEX_BODY_TIMEOUT_S)",
-                    headers={"Connection": "close"},
+                raise BodyTimedOut(
+                    f"the request body stalled for {seconds:g} s (WAVETEX_BODY_TIMEOUT_S)"
                 ) from None
             complete = message["type"] != "http.request" or not message.get("more_body", False)
             return message
