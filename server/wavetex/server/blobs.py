@@ -243,6 +243,7 @@ class RangeReader(Protocol):
     file) or :class:`wavetex.server.s3store.ObjectReader` (an object in a bucket)."""
 
     local: bool  # a read is cheap (the page cache), so the event loop may make one
+    chunk: int  # bytes per read where a range is streamed or checked
 
     @property
     def identity(self) -> Hashable:
@@ -281,6 +282,7 @@ class FileReader:
     file that shrinks under the server gives an error, not SIGBUS)."""
 
     local = True
+    chunk = CHUNK
 
     def __init__(self, file: BinaryIO, label: object = "<file>") -> None:
         self.file, self.label = file, label
@@ -472,11 +474,16 @@ class Served:
         ok, pages = self._pages(name, spec, start, end)
         return all(ok[pages.start : pages.stop])
 
-    def verify(self, name: str, spec: BlobSpec, start: int = 0, end: int | None = None) -> None:
+    def verify(
+        self, name: str, spec: BlobSpec, start: int = 0, end: int | None = None, keep: int = 0
+    ) -> bytes | None:
         """Check bytes ``[start, end)`` (default: all) of blob ``name`` before they are
         served: in a version 4 container each page they touch against its digest, once
         per identity of the file; in a version 2/3 one the whole blob against its sha256.
-        :class:`ContainerError` (a 500) when one fails, logged once."""
+        :class:`ContainerError` (a 500) when one fails, logged once. Returns the bytes
+        ``[start, end)`` when at most ``keep`` of them were all read by one read of the
+        check (so the answer does not read them again: a second Range GET of an object),
+        else None."""
         end = spec.nbytes if end is None else end
         if name in self.bad:
             raise ContainerError(self.bad[name])
@@ -487,7 +494,9 @@ class Served:
                 if (name, page) in self.bad_pages:
                     raise ContainerError(self.bad_pages[name, page])
             todo = [p for p in pages if not ok[p]]
-            step = max(1, CHUNK // ps)  # pages per read
+            step = max(1, self.reader.chunk // ps)  # pages per read
+            once = end - start <= keep and len(todo) == len(pages) <= step  # one read: kept
+            data = b""
             i = 0
             while i < len(todo):
                 j = i + 1  # a run of consecutive pages, at most ``step`` long
@@ -506,9 +515,12 @@ class Served:
                     raise ContainerError(message)
                 ok[todo[i] : todo[j - 1] + 1] = b"\1" * (j - i)
                 i = j
-            return
+            if once:
+                first = pages.start * ps
+                return data[start - first : end - first]
+            return None
         if name in self.verified or ps:
-            return
+            return None
         digest = hashlib.sha256()
         for chunk in self.chunks(spec.offset, spec.offset + spec.nbytes):
             digest.update(chunk)
@@ -518,14 +530,16 @@ class Served:
             self.bad[name] = message
             raise ContainerError(message)
         self.verified.add(name)
+        return None
 
     def read(self, start: int, end: int) -> bytes:
         """Container bytes ``[start, end)``; :class:`ContainerError` if they are gone."""
         return self.reader.read(start, end)
 
     def chunks(self, start: int, end: int) -> Iterator[bytes]:
-        for lo in range(start, end, CHUNK):
-            yield self.read(lo, min(lo + CHUNK, end))
+        step = self.reader.chunk
+        for lo in range(start, end, step):
+            yield self.read(lo, min(lo + step, end))
 
 
 class ServedCache:
@@ -661,7 +675,8 @@ def answer_blob(
     remote = not check and not served.reader.local  # the event loop makes no network read
     if remote and (coding is None or served.compressed is None or size > COMPRESS_WHOLE):
         raise NotVerified(name)
-    served.verify(name, spec, start, end)  # bytes that fail their digest are never served
+    # bytes that fail their digest are never served; the check's read may be the body's
+    checked = served.verify(name, spec, start, end, keep=whole_limit if coding is None else 0)
     lo, hi = spec.offset + start, spec.offset + end
     body: bytes | Iterator[bytes]
     if coding is not None:
@@ -680,7 +695,10 @@ def answer_blob(
             body = iter_compressed(served.chunks(lo, hi), coding)
     else:
         headers["Content-Length"] = str(end - start)
-        body = served.read(lo, hi) if end - start <= whole_limit else served.chunks(lo, hi)
+        if end - start > whole_limit:
+            body = served.chunks(lo, hi)
+        else:
+            body = checked if checked is not None else served.read(lo, hi)
     if span is not None:
         headers["Content-Range"] = f"bytes {start}-{end - 1}/{size}"
     return Answer(206 if span else 200, headers, body)

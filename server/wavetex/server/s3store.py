@@ -42,6 +42,7 @@ from wavetex.server.storage import KEY, LocalStore, Store, sha256_file
 
 SCHEME = "s3://"
 READ_CHUNK = 1 << 20  # buffering of ObjectFile (Store.open)
+READ_BYTES = 4 << 20  # one Range GET where a range is streamed or checked (ObjectReader.chunk)
 MULTIPART_BYTES = 64 << 20  # put: larger files go up in parts of this size
 POOL_CONNECTIONS = 64  # connections kept to the endpoint (threads of the server read at once)
 CONNECT_TIMEOUT_S = 5.0
@@ -226,6 +227,7 @@ class ObjectReader:
     network request, never made on the event loop."""
 
     local = False
+    chunk = READ_BYTES
 
     def __init__(self, store: S3Store, name: str, etag: str, size: int) -> None:
         self.store, self.name, self.etag, self._size = store, name, etag, size
