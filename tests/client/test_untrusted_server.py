@@ -47,6 +47,8 @@ class Proxy(http.server.ThreadingHTTPServer):
         self.bomb = b""
         self.forged: dict[str, bytes] = {}  # mode "forge": blob -> bytes served instead
         self.claim: str | None = None  # a manifest sha256 the dataset answer claims
+        self.busy = 0  # plan requests still to answer 503 with Retry-After: 0
+        self.plans = 0  # plan requests seen
 
     @property
     def url(self) -> str:
@@ -62,6 +64,18 @@ class Handler(http.server.BaseHTTPRequestHandler):
 
     def do_GET(self) -> None:
         proxy = self.server
+        if "/plan" in self.path:
+            proxy.plans += 1
+            if proxy.busy > 0:  # as a server at WAVETEX_MAX_PLANS answers
+                proxy.busy -= 1
+                busy = b'{"error": {"type": "ServiceBusy", "message": "every plan slot is taken"}}'
+                self.send_response(503)
+                self.send_header("Retry-After", "0")
+                self.send_header("Content-Type", "application/json")
+                self.send_header("Content-Length", str(len(busy)))
+                self.end_headers()
+                self.wfile.write(busy)
+                return
         headers = {"Accept-Encoding": "identity"}
         if "Range" in self.headers:
             headers["Range"] = self.headers["Range"]
@@ -262,6 +276,24 @@ def test_a_tampered_plan_is_refused_before_anything_is_cached(proxy, upstream, t
     finally:
         c.close()
     assert _cache_bytes(tmp_path) <= blob_bytes + 4096 * len(c.manifest.blobs)
+
+
+def test_a_busy_plan_is_asked_again_after_retry_after(proxy, upstream, tmp_path):
+    """A server at its plan limit answers 503 with Retry-After: the client waits and asks
+    again, a bounded number of times, then says the server is busy in one line."""
+    from wavetex.client.remote import BUSY_RETRIES
+
+    c = _open(proxy, upstream, tmp_path)
+    try:
+        proxy.busy = BUSY_RETRIES
+        c.require(c.manifest.levels, REGION)  # the last try is answered
+        assert proxy.plans == BUSY_RETRIES + 1 and c.stats.requests > 0
+        proxy.busy, proxy.plans = BUSY_RETRIES + 1, 0
+        with pytest.raises(InputError, match="HTTP 503 every plan slot is taken") as info:
+            c.require(c.manifest.levels, View(region=(0.5, 0.5, 0.9, 0.9)))
+        assert proxy.plans == BUSY_RETRIES + 1 and "\n" not in str(info.value)
+    finally:
+        c.close()
 
 
 @pytest.mark.parametrize("mode", ["bomb", "endless", "long-length"])

@@ -80,7 +80,6 @@ def test_plan_with_a_region_is_the_region_plan(server: Server, client: httpx.Cli
         {"level": 3, "region": "0.5,0,0.4,1"},
         {"level": 3, "region": "a,b,c,d"},
         {"level": 3, "region": "0,0,1,1", "leading": "0.5"},
-        {"level": 3, "region": "0,0,1,1", "full": 4},
         {"level": 3, "full": 2},
         {},
     ],

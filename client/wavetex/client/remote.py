@@ -40,6 +40,7 @@ import json
 import mmap
 import os
 import threading
+import time
 import zlib
 from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
@@ -588,6 +589,8 @@ def _message(response: Any) -> str:
 
 
 MAX_JSON_BYTES = MAX_MANIFEST_BYTES + (4 << 20)  # a dataset's (its manifest) or plan's answer
+BUSY_RETRIES = 3  # a busy answer (503/429 with Retry-After) asked again at most this often
+BUSY_WAIT_S = 10.0  # and after at most this long each time
 MANIFEST_HEADER = "x-wavetex-manifest-sha256"  # a server's claim, checked where present
 
 
@@ -600,6 +603,34 @@ def _json_answer(
     http: Any, url: str, params: dict[str, Any] | None = None
 ) -> tuple[dict[str, Any], dict[str, str]]:
     """As :func:`_json`, with the answer's headers (lower-case names)."""
+    for attempt in range(BUSY_RETRIES + 1):
+        try:
+            return _json_once(http, url, params)
+        except ServerBusy as busy:
+            if attempt == BUSY_RETRIES:
+                raise InputError(str(busy)) from None
+            time.sleep(busy.wait)
+    raise AssertionError("unreachable")
+
+
+class ServerBusy(Exception):
+    """A 503 or 429 answer with ``Retry-After`` (seconds): asked again after ``wait``."""
+
+    def __init__(self, message: str, wait: float) -> None:
+        super().__init__(message)
+        self.wait = wait
+
+
+def _retry_after(value: str | None) -> float | None:
+    """``Retry-After`` in seconds (the delay form; at most BUSY_WAIT_S), None if absent."""
+    if value is None or not value.strip().isdigit():
+        return None
+    return min(float(value.strip()), BUSY_WAIT_S)
+
+
+def _json_once(
+    http: Any, url: str, params: dict[str, Any] | None
+) -> tuple[dict[str, Any], dict[str, str]]:
     import httpx
 
     try:
@@ -610,6 +641,9 @@ def _json_answer(
                 if declared.isdigit() and int(declared) <= 1 << 16:
                     r.read()
                     message = _message(r)
+                wait = _retry_after(r.headers.get("retry-after"))
+                if r.status_code in (429, 503) and wait is not None:
+                    raise ServerBusy(f"{url}: HTTP {r.status_code} {message}", wait)
                 raise InputError(f"{url}: HTTP {r.status_code} {message}")
             if r.headers.get("content-encoding", "identity").strip().lower() != "identity":
                 raise InputError(f"{url}: unasked-for content encoding")
