@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 
 import wavetex
-from wavetex.encoder.encoding import Encoded, EncodeOptions
+from wavetex.encoder.encoding import Encoded, EncodeOptions, encode
 from wavetex.encoder.errors import InputError
 
 distributed = pytest.importorskip("distributed")
@@ -263,12 +263,143 @@ def test_memmap_on_processes(tmp_path: Any) -> None:
     assert_same(wavetex.encode(data, target_ratio=5.0), result)
 
 
+def _dem(shape: tuple[int, int], seed: int = 5) -> np.ndarray:
+    """An int16 terrain ``(*shape, 1)`` with SRTM voids (-32768): blobs of several sizes,
+    one straddling tiles, one filling a whole tile, single samples, and the last row."""
+    rng = np.random.default_rng(seed)
+    y, x = np.meshgrid(*(np.linspace(0, 4, s) for s in shape), indexing="ij")
+    dem = 1500 + 600 * np.sin(y) * np.cos(1.3 * x) + rng.normal(0, 8, shape)
+    out = dem.astype(np.int16)
+    out[5:19, 9:30] = -32768  # across tiles
+    out[32:48, 16:32] = -32768  # one whole 16-tile
+    out[rng.random(shape) < 0.02] = -32768
+    out[-1, :] = -32768
+    return out[..., None]
+
+
+VOIDS = [
+    # (data, options, kind, tile)
+    (_dem((70, 45)), {"nodata": -32768, "threshold": 4.0}, "image", 16),
+    (_dem((70, 45)), {"nodata": -32768, "threshold": 4.0, "base_levels": 5}, "image", 16),
+    (_dem((61, 77), 2), {"nodata": -32768, "target_psnr": 48.0}, "image", 8),
+    (_dem((70, 45)), {"nodata": -32768}, "image", 4),  # the default target
+    (_dem((70, 45)), {"nodata": -32768, "lossless": True}, "array", 16),
+]
+
+
+@pytest.mark.parametrize(("data", "options", "kind", "tile"), VOIDS)
+def test_voids_equal(
+    scheduler: str, data: np.ndarray, options: dict[str, Any], kind: Any, tile: int
+) -> None:
+    """A DEM with voids: the tiles' pull-push gives the whole array's fill (the pull's
+    partial sums of the tiles, then of their roots; pushed down from there), so the
+    containers are the same, mask channel and all."""
+    whole = encode(data, EncodeOptions(**options), kind=kind)
+    assert whole.manifest.nodata is not None
+    tiled = encode_tiled(data, EncodeOptions(**options), tile=tile, kind=kind, scheduler=scheduler)
+    assert_same(whole, tiled)
+
+
+def test_voids_can_differ(scheduler: str) -> None:
+    """The fill is what makes the bytes equal: a tiled encode whose tiles fill their voids
+    from their own pull only (no value from the top) gives other blobs."""
+    data = _dem((70, 45))
+    opts = {"nodata": -32768, "threshold": 4.0}
+    whole = encode(data, EncodeOptions(**opts), kind="image")
+    real = tiled.push
+
+    def local(sums: Any, counts: Any, top: Any = None) -> Any:
+        return real(sums, counts)  # each tile its own root mean
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(tiled, "push", local)
+        other = encode_tiled(
+            data, EncodeOptions(**opts), tile=16, kind="image", scheduler=scheduler
+        )
+    with pytest.raises(AssertionError, match="differs"):
+        assert_same(whole, other)
+
+
+def _hdr(shape: tuple[int, int]) -> np.ndarray:
+    """Float RGB radiance over five orders of magnitude."""
+    rng = np.random.default_rng(11)
+    y, x = np.meshgrid(*(np.linspace(0, 1, s) for s in shape), indexing="ij")
+    lum = np.exp(8 * (x * y) - 4) * (1 + 0.2 * rng.random(shape))
+    return np.stack([lum, 0.8 * lum, 0.5 * lum + 0.01], axis=-1).astype(np.float32)
+
+
+@pytest.mark.parametrize(
+    ("options", "tile"),
+    [
+        ({"threshold": 0.02}, 16),
+        ({}, 8),
+        ({"target_ratio": 5.0}, 16),
+        ({"nonfinite": 0.5, "threshold": 0.02}, 16),
+    ],
+)
+def test_hdr_asinh_equal(scheduler: str, options: dict[str, Any], tile: int) -> None:
+    """A float image codes in asinh (the auto transform): its scale, the median of the
+    magnitudes, reduced over the tiles' bins, is the whole array's, and so is the rest."""
+    data = _hdr((70, 45))
+    if "nonfinite" in options:
+        data[3, 4] = np.nan
+        data[50, 40, 1] = np.inf
+    whole = encode(data, EncodeOptions(**options), kind="image")
+    assert whole.manifest.transform["type"] == "asinh"
+    tiled = encode_tiled(
+        data, EncodeOptions(**options), tile=tile, kind="image", scheduler=scheduler
+    )
+    assert_same(whole, tiled)
+
+
+def test_hdr_with_voids(scheduler: str) -> None:
+    """NaN as voids in a float image: the mask, the fill and the asinh scale together."""
+    data = _hdr((45, 70))
+    data[10:30, 5:20] = np.nan
+    data[40, 66] = np.inf
+    whole = encode(data, EncodeOptions(threshold=0.03), kind="image")
+    assert whole.manifest.nodata is not None and whole.manifest.transform["type"] == "asinh"
+    tiled = encode_tiled(
+        data, EncodeOptions(threshold=0.03), tile=8, kind="image", scheduler=scheduler
+    )
+    assert_same(whole, tiled)
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_scale_from_bins(seed: int) -> None:
+    """The asinh scale from parts' magnitude bins is default_scale's, also where the two
+    middle magnitudes fall in two bins (even counts) and with voids and zeros."""
+    from wavetex.encoder.transform import default_scale, magnitude_bins, scale_from_bins
+
+    rng = np.random.default_rng(seed)
+    values = (rng.lognormal(0, 3, (40, 30, 2)) * rng.choice([-1, 0, 1], (40, 30, 2))).astype(
+        np.float32
+    )
+    step = 7
+    if seed % 2:  # the two middle magnitudes in two bins (round(log2): 0 and 1), their
+        # mean in bin 1
+        values = np.array([0.7, 1.0, -1.3, 1.6, 2.0, 2.2, 0.0], np.float32).reshape(7, 1, 1)
+        step = 2
+    valid = rng.random(values.shape[:-1]) < 0.9 if seed > 3 else None
+    if seed == 5:
+        valid[:] = True
+        valid[6] = False
+    expected = default_scale(values, valid)
+    parts = [
+        magnitude_bins(values[i : i + step], None if valid is None else valid[i : i + step])
+        for i in range(0, values.shape[0], step)
+    ]
+    assert scale_from_bins(parts) == expected
+    if seed == 1:
+        assert expected == 2.0**-6  # the mean's power of two, not the lower middle's
+
+
 @pytest.mark.parametrize(
     ("data", "options", "kind", "tile", "message"),
     [
-        (np.ones((8, 8, 1), np.float32), {"nodata": 0.0}, "array", 4, "nodata"),
-        (np.ones((8, 8, 3), np.float32), {}, "image", 4, "transform asinh"),
-        (np.full((8, 8, 1), np.nan, np.float32), {"threshold": 1.0}, "array", 4, "NaN"),
+        (np.ones((8, 8, 1), np.float32), {"nodata": math.inf}, "array", 4, "not finite"),
+        (np.ones((8, 8, 3), np.float32), {"transform": "log"}, "image", 4, "unknown transform"),
+        (_dem((8, 8)).repeat(4, axis=-1), {"nodata": -32768}, "array", 4, "validity mask"),
         (np.ones((8, 8, 1), np.uint8), {"threshold": 1.0}, "array", 6, "power of two"),
     ],
 )
@@ -278,3 +409,26 @@ def test_refused_in_one_line(
     with pytest.raises(InputError, match=message) as err:
         encode_tiled(data, EncodeOptions(**options), tile=tile, kind=kind, scheduler=scheduler)
     assert "\n" not in str(err.value)
+
+
+@pytest.mark.data
+@pytest.mark.slow
+def test_srtm_mosaic_with_voids(shared_data: Any) -> None:
+    """The 16 SRTM tiles of ../shared/data as one 4801² DEM (sources.open_source on the
+    folder): tiled equals whole. These tiles have no -32768 voids, so the samples at 1609 m
+    (21606 of them, scattered) are made the nodata value."""
+    from wavetex.encoder.sources import open_source
+
+    src = open_source(shared_data / "dem")
+    assert src.shape == (4801, 4801, 1)
+    opts = EncodeOptions(nodata=1609.0)
+    meta: dict[str, Any] = {
+        "kind": src.kind,
+        "name": src.name,
+        "axes": src.axes,
+        "channel_names": src.channel_names,
+        "extra": src.extra,
+    }
+    whole = encode(np.asarray(src[...]), opts, **meta)
+    assert whole.manifest.stats["void_samples"] == 21606
+    assert_same(whole, encode_tiled(src, opts, workers=2, **meta))

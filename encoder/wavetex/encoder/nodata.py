@@ -55,24 +55,42 @@ def _block_sum(a: NDArray, dims: int) -> NDArray:
     return blocks.sum(axis=tuple(range(1, 2 * dims, 2)))
 
 
-def fill_nodata(values: NDArray[np.float32], valid: NDArray[np.bool_]) -> NDArray[np.float32]:
-    """Pull-push fill (module docstring) of ``values`` ``(*shape, C)`` float32 where ``valid``
-    ``(*shape,)`` is false; valid samples are returned unchanged. All invalid: zeros."""
-    dims = valid.ndim
-    if valid.all():
-        return values
-    if not valid.any():
-        return np.zeros_like(values)
-    # pull: (sum of valid values, valid count) per level, finest first
-    sums = [np.where(valid[..., None], values, 0).astype(np.float64)]
-    counts = [valid.astype(np.float64)]
-    while max(counts[-1].shape) > 1:
-        s = _block_sum(_pad_even(sums[-1], dims), dims)
-        c = _block_sum(_pad_even(counts[-1], dims), dims)
-        sums.append(s)
-        counts.append(c)
-    # push: coarsest to finest, invalid texels take their parent's filled mean
-    filled = sums[-1] / np.maximum(counts[-1], 1)[..., None]
+def pull(
+    values: NDArray[np.float32], valid: NDArray[np.bool_], steps: int | None = None
+) -> tuple[list[NDArray[np.float64]], list[NDArray[np.float64]]]:
+    """The pull of :func:`fill_nodata`: per level, finest first, ``(sums, counts)``, the sum
+    of the valid values ``(*S, C)`` and their count ``(*S)`` (float64), each level the
+    block sums of the edge-padded level below; ``steps`` levels above the finest (default:
+    until one texel). A tile of ``2**steps`` texels per axis (its first texel a multiple of
+    that) pulls to the same sums as its part of the whole (:mod:`wavetex.encoder.tiled`)."""
+    sums = np.where(valid[..., None], values, 0).astype(np.float64)
+    return pull_sums(sums, valid.astype(np.float64), steps)
+
+
+def pull_sums(
+    sums: NDArray[np.float64], counts: NDArray[np.float64], steps: int | None = None
+) -> tuple[list[NDArray[np.float64]], list[NDArray[np.float64]]]:
+    """:func:`pull` from a level's ``sums`` ``(*S, C)`` and ``counts`` ``(*S)`` (the tiles'
+    roots, whose pull goes on above them)."""
+    dims = counts.ndim
+    out, n = [sums], [counts]
+    while max(n[-1].shape, default=1) > 1 if steps is None else len(out) <= steps:
+        out.append(_block_sum(_pad_even(out[-1], dims), dims))
+        n.append(_block_sum(_pad_even(n[-1], dims), dims))
+    return out, n
+
+
+def push(
+    sums: list[NDArray[np.float64]],
+    counts: list[NDArray[np.float64]],
+    top: NDArray[np.float64] | None = None,
+) -> NDArray[np.float64]:
+    """The push of :func:`fill_nodata` over a :func:`pull`: coarsest to finest, each texel
+    the mean of its valid samples, or its parent's filled value where it has none; ``top``
+    the filled values of the coarsest level (default: its means), when the pull stopped
+    below the root (a tile's, whose root value comes from the pull of the tiles' roots)."""
+    dims = counts[0].ndim
+    filled = sums[-1] / np.maximum(counts[-1], 1)[..., None] if top is None else top
     for s, c in zip(reversed(sums[:-1]), reversed(counts[:-1]), strict=True):
         parent = filled
         for axis in range(dims):
@@ -80,6 +98,17 @@ def fill_nodata(values: NDArray[np.float32], valid: NDArray[np.bool_]) -> NDArra
         parent = parent[tuple(slice(0, n) for n in c.shape)]
         mean = s / np.maximum(c, 1)[..., None]
         filled = np.where((c > 0)[..., None], mean, parent)
+    return filled
+
+
+def fill_nodata(values: NDArray[np.float32], valid: NDArray[np.bool_]) -> NDArray[np.float32]:
+    """Pull-push fill (module docstring) of ``values`` ``(*shape, C)`` float32 where ``valid``
+    ``(*shape,)`` is false; valid samples are returned unchanged. All invalid: zeros."""
+    if valid.all():
+        return values
+    if not valid.any():
+        return np.zeros_like(values)
+    filled = push(*pull(values, valid))
     out = values.copy()
     out[~valid] = filled[~valid].astype(np.float32)
     return out

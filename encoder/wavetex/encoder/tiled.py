@@ -40,8 +40,18 @@ the merged container with the float32 operations of
 :func:`~wavetex.encoder.decoder.iter_bands`, so every sample's error is the same; only
 the sums run in another order).
 
-Not yet: nodata (voids, NaN/Inf) and the asinh value transform (its default scale is a
-global median) are refused in one line. Memory is not yet bounded by the tile: the merged
+Values before the transform (float data, or a nodata value given): a scan of the tiles
+gives what the whole array's preparation sees (NaN/Inf replaced by ``nonfinite`` when
+given, the voids, the valid range) and, for asinh, its scale: the median of the valid
+magnitudes, from the tiles' bins of them (:func:`~wavetex.encoder.transform.
+scale_from_bins`: the same number). Voids are filled by the whole array's pull-push
+(:mod:`wavetex.encoder.nodata`): a tile's pull up to its root is its part of the whole's
+(blocks of the edge-padded levels; a tile's first texel is a multiple of its size), so
+the tiles send their root sums and counts, the client pulls those to the top and pushes
+back down to the tiles' roots, and each tile pushes its root's filled value down through
+its own pull: the same filled values, so the same container, validity mask and all.
+
+Memory is not yet bounded by the tile: the merged
 tree (float32) and the container are held whole in the client; the measurement runs in
 the client (threads, one tile each).
 """
@@ -93,22 +103,32 @@ from wavetex.encoder.haar import (
     level_count,
 )
 from wavetex.encoder.metrics import (
+    REL_SAMPLES,
     WINDOW_PERCENTILES,
     WINDOW_SAMPLES,
     metric_name,
     peak_from_range,
     psnr_db,
 )
+from wavetex.encoder.nodata import pull, pull_sums, push, valid_mask
 from wavetex.encoder.packing import Cut, Tree, cut_levels
 from wavetex.encoder.selection import (
     Norms,
     Pyramid,
     Selector,
+    _block_reduce,
     _sum_squares,
     build_pyramid,
+    mask_groups,
     measure_norms,
 )
-from wavetex.encoder.transform import IDENTITY
+from wavetex.encoder.transform import (
+    IDENTITY,
+    MagnitudeBins,
+    forward,
+    magnitude_bins,
+    scale_from_bins,
+)
 from wavetex.encoder.tree import plan_layout
 
 CONNECT_TIMEOUT = "10s"  # to reach a named scheduler
@@ -196,19 +216,110 @@ class _Job:
     cuts: tuple[int, ...]
     threshold: float | None  # exact counts at this threshold (threshold/lossless modes)
     keep_averages: int = 0  # local levels 1 .. this of averages kept (a base below r)
+    transform: dict[str, Any] = field(default_factory=lambda: dict(IDENTITY))
+    scan: bool = False  # voids possible: NaN/Inf in float data, or a nodata value
+    nodata: float | None = None
+    nonfinite: float | None = None
+    replace: bool = False  # NaN/Inf replaced by nonfinite somewhere: values as float32
+    count_nonfinite: bool = False  # the scan counts NaN/Inf before their replacement
+    mask: bool = False  # voids somewhere: the validity mask is the last channel
 
 
-def _tile_pyramid(reader: Any, tile: _Tile, job: _Job) -> tuple[NDArray, Pyramid, Norms]:
+def _tile_values(reader: Any, tile: _Tile, job: _Job) -> tuple[NDArray, NDArray[np.bool_] | None]:
+    """The tile's source values as :func:`~wavetex.encoder.encoding.encode` prepares the
+    whole (bool as uint8; NaN/Inf replaced by ``job.nonfinite``, the values then float32,
+    when any was replaced anywhere) and the samples that count (None: all of them)."""
     data = reader.read(tile.slices)
     if data.dtype == np.bool_:
         data = data.astype(np.uint8)
+    if job.replace:
+        bad = ~np.isfinite(data)
+        data = data.astype(np.float32)
+        data[bad] = np.float32(job.nonfinite)
+    if not job.scan:
+        return data, None
+    valid = valid_mask(data, job.nodata)
+    return data, None if valid.all() else valid
 
-    def convert(band: NDArray) -> NDArray[np.float32]:
-        band = band.astype(np.float32)
-        return to_opponent(band) if job.color == "opponent" else band
 
-    pyr = build_pyramid(data, convert, levels=job.k)
-    return data, pyr, measure_norms(pyr, job.weights, job.short)
+def _tile_unfilled(values: NDArray, valid: NDArray[np.bool_] | None, job: _Job) -> NDArray:
+    """The coded values of a tile before the fill: the value, then the color transform,
+    voids as 0 (the order of ``encoding._coded``)."""
+    v = values if valid is None else np.where(valid[..., None], values, 0)
+    coded = forward(v, job.transform)
+    return to_opponent(coded) if job.color == "opponent" else coded
+
+
+def _pull_tile(reader: Any, tile: _Tile, job: _Job) -> tuple[int, NDArray, float]:
+    """A tile's pull up to its root (:func:`~wavetex.encoder.nodata.pull`): ``(index,
+    sums (C,), count)``."""
+    values, valid = _tile_values(reader, tile, job)
+    if valid is None:
+        valid = np.ones(values.shape[:-1], bool)
+    sums, counts = pull(_tile_unfilled(values, valid, job), valid, job.k)
+    return tile.index, sums[-1].reshape(-1), float(counts[-1].reshape(-1)[0])
+
+
+def _tile_pyramid(
+    reader: Any, tile: _Tile, job: _Job, root_fill: NDArray | None = None
+) -> tuple[NDArray, NDArray[np.bool_] | None, Pyramid, Norms, list[NDArray[np.bool_]] | None]:
+    """A tile's values, valid samples, pyramid, node norms and forced groups (the mask's,
+    with nodata). ``root_fill`` ``(C,)``: the filled value of the tile's root from the pull
+    of the tiles' roots (needed where the tile has voids)."""
+    values, valid = _tile_values(reader, tile, job)
+    if job.transform["type"] == "none" and not job.mask:
+
+        def convert(band: NDArray) -> NDArray[np.float32]:
+            band = band.astype(np.float32)
+            return to_opponent(band) if job.color == "opponent" else band
+
+        pyr = build_pyramid(values, convert, levels=job.k)
+        return values, valid, pyr, measure_norms(pyr, job.weights, job.short), None
+    coded = _tile_unfilled(values, valid, job)
+    if job.mask:
+        if valid is not None:
+            assert root_fill is not None
+            top = np.asarray(root_fill, np.float64).reshape((1,) * job.dims + (-1,))
+            filled = push(*pull(coded, valid, job.k), top)
+            coded = np.array(coded)
+            coded[~valid] = filled[~valid].astype(np.float32)
+        mask = np.ones(values.shape[:-1], np.float32) if valid is None else valid
+        coded = np.concatenate([coded, mask[..., None].astype(np.float32)], axis=-1)
+    pyr = build_pyramid(coded, lambda b: b.astype(np.float32), levels=job.k)
+    forced = mask_groups(pyr, pyr.channels - 1) if job.mask else None
+    return values, valid, pyr, measure_norms(pyr, job.weights, job.short), forced
+
+
+@dataclass(frozen=True, kw_only=True)
+class _Scan:
+    """A tile's values before the transform: voids, NaN/Inf replaced, the valid range, the
+    magnitudes' bins (the asinh scale)."""
+
+    index: int
+    voids: int
+    nonfinite: int
+    lo: float
+    hi: float
+    bins: MagnitudeBins | None
+
+
+def _scan_tile(reader: Any, tile: _Tile, job: _Job, magnitudes: bool) -> _Scan:
+    values, valid = _tile_values(reader, tile, job)
+    raw_bad = 0
+    if job.count_nonfinite:
+        raw = reader.read(tile.slices)
+        raw_bad = int(np.count_nonzero(~np.isfinite(raw)))
+    voids = 0 if valid is None else int(valid.size - np.count_nonzero(valid))
+    kept = values if valid is None else values[valid]
+    lo, hi = (float(np.min(kept)), float(np.max(kept))) if kept.size else (math.inf, -math.inf)
+    return _Scan(
+        index=tile.index,
+        voids=voids,
+        nonfinite=raw_bad,
+        lo=lo,
+        hi=hi,
+        bins=magnitude_bins(values, valid) if magnitudes else None,
+    )
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -231,6 +342,7 @@ class _Survey:
     hi: float
     finite: bool
     window: NDArray
+    root_mask: bool  # the root node has a nonzero detail of the validity mask
     average: NDArray[np.float32]  # (C,) the root average (level r)
     norm_full: float
     norm_short: float
@@ -298,22 +410,39 @@ def _kept_bytes(extent: tuple[int, ...], channels: int, cuts: int) -> int:
 
 
 def _survey_tile(
-    reader: Any, tile: _Tile, job: _Job, picks: NDArray[np.int64] | None, spill: str | None
+    reader: Any,
+    tile: _Tile,
+    job: _Job,
+    picks: NDArray[np.int64] | None,
+    spill: str | None,
+    root_fill: NDArray | None,
 ) -> tuple[_Survey, _Kept]:
     """Pass 1 for one tile (module docstring) and what pass 2 keeps of it; ``picks``
     ``(m, n)``: the local positions of the samples the value window is taken from (None:
     all of them); ``spill``: a folder to write the kept arrays to (None: kept in memory)."""
-    data, pyr, norms = _tile_pyramid(reader, tile, job)
+    data, valid, pyr, norms, forced = _tile_pyramid(reader, tile, job, root_fill)
     if data.dtype.kind == "f":
         lo, hi = float(np.min(data)), float(np.max(data))
         finite = math.isfinite(lo) and math.isfinite(hi)
     else:
         lo, hi, finite = float(np.min(data)), float(np.max(data)), True
-    window = data.reshape(-1) if picks is None else data[tuple(picks.T)].reshape(-1)
+    channels = data.shape[-1]
+    if picks is None:
+        window = data.reshape(-1, channels)
+        if valid is not None:
+            window = window[valid.reshape(-1)]
+    else:
+        window = data[tuple(picks.T)]
+        if valid is not None:
+            window = window[valid[tuple(picks.T)]]
+    root_mask = False
+    if job.mask:
+        d = (1 << job.dims) - 1
+        root_mask = bool(np.any(pyr.details[0][..., channels * d : (channels + 1) * d] != 0))
     cuts = {}
     keys: dict[int, list[Any]] = {}
     for cut in job.cuts:
-        sel = Selector(norms, job.dims, cut)
+        sel = Selector(norms, job.dims, cut, forced=forced)
         exact_groups: list[int] = []
         exact_dropped: list[float] = []
         if job.threshold is not None:
@@ -332,7 +461,8 @@ def _survey_tile(
         lo=lo,
         hi=hi,
         finite=finite,
-        window=np.array(window),
+        window=np.array(window).reshape(-1),
+        root_mask=root_mask,
         average=pyr.average(0).reshape(-1).copy(),
         norm_full=float(norms.full[0].reshape(-1)[0]),
         norm_short=float(norms.short[0].reshape(-1)[0]),
@@ -423,16 +553,18 @@ def _grid(shape: tuple[int, ...], k: int) -> list[_Tile]:
 
 
 def _window_picks(
-    shape: tuple[int, ...], k: int, tiles: list[_Tile]
+    shape: tuple[int, ...], k: int, tiles: list[_Tile], count: int
 ) -> list[NDArray[np.int64] | None]:
     """Per tile, the local positions of the samples of
-    :func:`~wavetex.encoder.metrics.describe_values`' window (the same fixed-seed draw);
-    None: every sample (at most :data:`WINDOW_SAMPLES` in all)."""
+    :func:`~wavetex.encoder.metrics.describe_values`' window (the same fixed-seed draw,
+    of which a tile keeps its valid samples; ``count`` valid ones in all); None: every
+    valid sample (at most :data:`WINDOW_SAMPLES` in all)."""
     total = math.prod(shape)
-    if total <= WINDOW_SAMPLES:
+    if count <= WINDOW_SAMPLES:
         return [None] * len(tiles)
+    draws = WINDOW_SAMPLES if count == total else min(total, -(-WINDOW_SAMPLES * total // count))
     rng = np.random.default_rng(0)
-    where = np.sort(rng.integers(0, total, WINDOW_SAMPLES))
+    where = np.sort(rng.integers(0, total, draws))
     coords = np.stack(np.unravel_index(where, shape), axis=1).astype(np.int64)
     grid = tuple(-(-s // (1 << k)) for s in shape)
     owner = np.ravel_multi_index(tuple((coords >> k).T), grid)
@@ -606,40 +738,89 @@ def _measure_tiles(
     container: Container,
     reader: Any,
     tiles: list[_Tile],
-    r: int,
+    job: _Job,
     peak: float,
     metric: str,
     threads: int,
 ) -> dict[str, Any]:
-    """:func:`~wavetex.encoder.metrics.measure_error`'s errors (no nodata, no value
-    transform), measured tile by tile on ``threads`` threads of the client (which holds
-    the container): the same per-sample errors, summed over tiles in tile order."""
+    """:func:`~wavetex.encoder.metrics.measure_error`'s errors, measured tile by tile on
+    ``threads`` threads of the client (which holds the container), over the valid samples:
+    the same per-sample errors, summed over tiles in tile order. With asinh the median
+    relative error is taken from every ``stride``-th error of each tile (the whole-array
+    encode strides over bands of rows): the same median wherever all are taken (at most
+    ``REL_SAMPLES`` errors), else one of as many samples."""
     dec = _TileDecoder(container)
     m = container.manifest
+    asinh = job.transform["type"] == "asinh"
+    scale = float(job.transform["scale"]) if asinh else 1.0
 
-    def one(t: _Tile) -> tuple[float, float, int]:
-        decoded = to_output(m, dec.decode(t, r))
-        src = reader.read(t.slices)
-        diff = np.subtract(
-            decoded.reshape(-1), np.asarray(src, np.float64).reshape(-1), dtype=np.float64
+    def one(t: _Tile) -> tuple[float, float, int, float, float, NDArray[np.float64]]:
+        decoded = to_output(m, dec.decode(t, job.r))
+        src, valid = _tile_values(reader, t, job)
+        if valid is not None:
+            decoded, src = decoded[valid], src[valid]
+        x = np.asarray(src, np.float64).reshape(-1)
+        diff = np.subtract(decoded.reshape(-1), x, dtype=np.float64)
+        coded_sq = rel_sq = 0.0
+        rel = np.zeros(0)
+        if asinh:
+            cd = np.arcsinh(decoded.reshape(-1).astype(np.float64) / scale) - np.arcsinh(x / scale)
+            coded_sq = float(np.dot(cd, cd))
+            rel = np.abs(diff) / (np.abs(x) + scale)
+            rel_sq = float(np.dot(rel, rel))
+        return (
+            float(np.dot(diff, diff)),
+            float(np.abs(diff).max(initial=0.0)),
+            diff.size,
+            coded_sq,
+            rel_sq,
+            rel,
         )
-        return float(np.dot(diff, diff)), float(np.abs(diff).max(initial=0.0)), diff.size
 
-    sq, worst, n = 0.0, 0.0, 0
+    sq = coded_sq = rel_sq = 0.0
+    worst, n = 0.0, 0
+    rels: list[NDArray[np.float64]] = []
     with ThreadPoolExecutor(max_workers=threads) as pool:
-        for part_sq, part_worst, part_n in pool.map(one, tiles):  # summed in tile order
-            sq += part_sq
-            worst = max(worst, part_worst)
-            n += part_n
+        parts = list(pool.map(one, tiles))
+    total_n = sum(p[2] for p in parts)
+    stride = max(1, -(-total_n // REL_SAMPLES))
+    for part_sq, part_worst, part_n, part_coded, part_rel, rel in parts:  # in tile order
+        sq += part_sq
+        worst = max(worst, part_worst)
+        n += part_n
+        coded_sq += part_coded
+        rel_sq += part_rel
+        if asinh:
+            rels.append(rel[::stride])
     rms = math.sqrt(sq / max(n, 1))
-    return {
+    stats: dict[str, Any] = {
         "rms": rms,
         "max_abs_error": worst,
         "peak": peak,
         "metric": metric,
-        "valid_samples": n // m.channels,
-        "psnr": psnr_db(peak, rms),
+        "valid_samples": n // max(m.data_channels, 1),
     }
+    if asinh:
+        coded_rms = math.sqrt(coded_sq / max(n, 1))
+        every = np.concatenate(rels) if rels else np.zeros(0)
+        stats["coded_rms"] = coded_rms
+        stats["psnr"] = psnr_db(peak, coded_rms)
+        stats["rms_rel_error"] = math.sqrt(rel_sq / max(n, 1))
+        stats["median_rel_error"] = float(np.median(every)) if every.size else 0.0
+    else:
+        stats["psnr"] = psnr_db(peak, rms)
+    return stats
+
+
+def _gather(client: Any, futures: list[Any]) -> dict[int, Any]:
+    """The results of tile tasks by their ``index``, as they complete."""
+    from dask.distributed import as_completed
+
+    out = {}
+    for done in as_completed(futures):
+        result = done.result()
+        out[result.index] = result
+    return out
 
 
 def _merge_tree(
@@ -741,8 +922,8 @@ def encode_tiled(
     dtype = np.dtype(data.dtype)
     if not (np.issubdtype(dtype, np.number) or dtype == np.bool_) or dtype.kind == "c":
         raise InputError(f"unsupported dtype {dtype}")
-    if options.nodata is not None:
-        raise InputError("the tiled encoder does not take nodata yet: encode without tiles")
+    if options.nodata is not None and not math.isfinite(options.nodata):
+        raise InputError(f"nodata {options.nodata} is not finite (NaN/Inf are nodata already)")
     mode, value = options.mode()
     defaulted = mode == "psnr" and options.target_psnr is None
     quant = options.quant
@@ -762,11 +943,8 @@ def encode_tiled(
     chosen = options.transform
     if chosen == "auto":
         chosen = "asinh" if kind == "brdf" or (kind == "image" and dtype.kind == "f") else "none"
-    if chosen != "none":
-        raise InputError(
-            f"the tiled encoder codes values as they are: transform {chosen} is not "
-            "supported yet (pass transform='none' or encode without tiles)"
-        )
+    if chosen not in ("none", "asinh"):
+        raise InputError(f"unknown transform {chosen!r}: use auto, none or asinh")
     source_dtype = np.dtype(np.uint8) if dtype == np.bool_ else dtype
 
     h = level_count(shape)
@@ -809,6 +987,9 @@ def encode_tiled(
         cuts=cuts,
         threshold=fixed,
         keep_averages=min(max(max(bases) - r, 0), k),
+        scan=dtype.kind == "f" or options.nodata is not None,
+        nodata=options.nodata,
+        nonfinite=options.nonfinite,
     )
     tiles = _grid(shape, k)
     grid = tuple(-(-s // (1 << k)) for s in shape)
@@ -822,7 +1003,69 @@ def encode_tiled(
         src = reader
         if isinstance(reader, _ArrayReader) and isinstance(reader.array, np.ndarray):
             src = client.scatter(reader, broadcast=True, hash=False)
-        picks = _window_picks(shape, k, tiles)
+        total = math.prod(shape)
+        notes: dict[str, Any] = {}
+        valid_count = total
+        lo = hi = math.nan
+        transform = dict(IDENTITY)
+        if job.scan or chosen == "asinh":
+            # the values before the transform, as encoding._prepare sees the whole
+            if job.nonfinite is not None and dtype.kind == "f":
+                job = replace(job, count_nonfinite=True)
+                counted = _gather(
+                    client,
+                    [client.submit(_scan_tile, src, t, job, False, pure=False) for t in tiles],
+                )
+                bad = sum(sc.nonfinite for sc in counted.values())
+                if bad:
+                    notes["nonfinite_replaced"] = bad
+                job = replace(job, count_nonfinite=False, replace=bad > 0)
+            scans = _gather(
+                client,
+                [
+                    client.submit(_scan_tile, src, t, job, chosen == "asinh", pure=False)
+                    for t in tiles
+                ],
+            )
+            voids = sum(sc.voids for sc in scans.values())
+            valid_count = total - voids
+            lo = min(sc.lo for sc in scans.values())
+            hi = max(sc.hi for sc in scans.values())
+            if lo > hi:
+                lo = hi = 0.0
+            if voids:
+                notes["void_samples"] = voids
+                if channels == MAX_CHANNELS:
+                    raise InputError(
+                        f"{voids} void samples in {MAX_CHANNELS}-channel data: the "
+                        f"validity mask needs a channel of its own; drop a channel or fill the "
+                        f"voids"
+                    )
+            if dtype.kind == "f" or job.replace:
+                check_range(lo, hi)
+            if chosen == "asinh":
+                parts = [scans[t.index].bins for t in tiles]
+                transform = {"type": "asinh", "scale": scale_from_bins([p for p in parts if p])}
+            job = replace(job, transform=transform, mask=voids > 0)
+            del scans
+        coded_channels = channels + job.mask
+        if job.mask:
+            job = replace(job, weights=(*job.weights, 0.0))
+            outline = replace(outline, channels=coded_channels)
+        fills: list[NDArray | None] = [None] * len(tiles)
+        if job.mask:  # the pull of every tile, then of their roots, pushed down to them
+            pulled = as_completed(
+                [client.submit(_pull_tile, src, t, job, pure=False) for t in tiles]
+            )
+            sums = np.zeros((*grid, channels), np.float64)
+            counts = np.zeros(grid, np.float64)
+            for done in pulled:
+                i, part_sums, part_count = done.result()
+                sums[tiles[i].coords] = part_sums
+                counts[tiles[i].coords] = part_count
+            roots = push(*pull_sums(sums, counts))
+            fills = [roots[t.coords] for t in tiles]
+        picks = _window_picks(shape, k, tiles, valid_count)
         # the tiles' transforms stay where they were made, up to keep_bytes in memory and
         # the rest spilled to a local folder (a named scheduler's workers keep them all:
         # Dask's own spilling applies there)
@@ -834,8 +1077,8 @@ def encode_tiled(
         spill_dir: str | None = None
         held = 0
         transformed = []
-        for t, p in zip(tiles, picks, strict=True):
-            held += _kept_bytes(t.extent, channels, len(cuts))
+        for t, p, fill in zip(tiles, picks, fills, strict=True):
+            held += _kept_bytes(t.extent, coded_channels, len(cuts))
             spill = None
             if held > budget:
                 if spill_dir is None:
@@ -843,7 +1086,7 @@ def encode_tiled(
                         tempfile.TemporaryDirectory(prefix="wavetex-tiles-")
                     )
                 spill = spill_dir
-            transformed.append(client.submit(_survey_tile, src, t, job, p, spill, pure=False))
+            transformed.append(client.submit(_survey_tile, src, t, job, p, spill, fill, pure=False))
         kept = [client.submit(operator.getitem, f, 1, pure=False) for f in transformed]
         futures = [client.submit(operator.getitem, f, 0, pure=False) for f in transformed]
         del transformed
@@ -855,20 +1098,21 @@ def encode_tiled(
         del futures
 
         # the values: the same statistics describe_values gives the whole array
-        if not all(s.finite for s in surveys.values()):
-            raise InputError(
-                "NaN or Inf in the data: the tiled encoder does not take voids yet "
-                "(encode without tiles, or replace them)"
-            )
-        lo = min(s.lo for s in surveys.values())
-        hi = max(s.hi for s in surveys.values())
-        if dtype.kind == "f":
-            check_range(lo, hi)
+        if not job.scan:
+            lo = min(s.lo for s in surveys.values())
+            hi = max(s.hi for s in surveys.values())
         picked = np.concatenate([surveys[t.index].window for t in tiles])
-        window = [float(v) for v in np.percentile(picked, WINDOW_PERCENTILES)]
-        total = math.prod(shape)
-        values = {"range": [lo, hi], "window": window, "valid_samples": total, "void_samples": 0}
-        transform = dict(IDENTITY)
+        if picked.size:
+            window = [float(v) for v in np.percentile(picked, WINDOW_PERCENTILES)]
+        else:
+            window = [lo, hi]
+        values = {
+            "range": [lo, hi],
+            "window": window,
+            "valid_samples": valid_count,
+            "void_samples": total - valid_count,
+        }
+        nodata = {"value": options.nodata} if job.mask else None
         peak = peak_from_range(kind, source_dtype, lo, hi, transform)
         metric = metric_name(kind, source_dtype, hi, transform)
         cls = default_class(kind, metric) if defaulted else None
@@ -882,18 +1126,18 @@ def encode_tiled(
             source=data,  # type: ignore[arg-type]  # read in bands by the measurement
             source_dtype=source_dtype,
             peak=peak,
-            notes={},
+            notes=notes,
             metric=metric,
             values=values,
             default_class=cls,
             valid=None,
             transform=transform,
-            nodata=None,
+            nodata=nodata,
         )
 
         # the top: the pyramid of the root averages, its norms and keys (per cut)
         ident: Callable[[NDArray], NDArray[np.float32]] = lambda a: a  # noqa: E731
-        top_avg = np.stack([surveys[t.index].average for t in tiles]).reshape(*grid, channels)
+        top_avg = np.stack([surveys[t.index].average for t in tiles]).reshape(*grid, coded_channels)
         top = build_pyramid(top_avg.astype(np.float32), ident, levels=r)
         top_norms = measure_norms(top, job.weights, short, extent=(shape, h))
         root_full = np.array([surveys[t.index].norm_full for t in tiles], np.float32)
@@ -902,11 +1146,17 @@ def encode_tiled(
             full=[*top_norms.full, root_full.reshape(grid)],
             short=[*top_norms.short, root_short.reshape(grid)],
         )
+        top_forced = None
+        if job.mask:  # the mask's groups: the top's, and those of the tiles' roots
+            root_mask = np.array([surveys[t.index].root_mask for t in tiles]).reshape(grid)
+            top_forced = mask_groups(top, coded_channels - 1)
+            if r:
+                top_forced.append(_block_reduce(root_mask, dims, np.any))
         top_selectors: dict[int, Selector] = {}
         selectors: dict[int, Selector] = {}
         for cut in cuts:
             keys = np.array([surveys[t.index].cuts[cut].root_key for t in tiles], np.float32)
-            tsel = Selector(norms, dims, cut, levels=h, below=keys.reshape(grid))
+            tsel = Selector(norms, dims, cut, top_forced, levels=h, below=keys.reshape(grid))
             top_selectors[cut] = tsel
             parts = [surveys[t.index].cuts[cut] for t in tiles]
             lost = list(tsel.lost[:r])
@@ -942,7 +1192,7 @@ def encode_tiled(
             channel_names=tuple(channel_names)
             if channel_names
             else tuple(f"c{i}" for i in range(channels)),
-            extra=dict(extra or {}),
+            extra={**(extra or {}), **notes},
         )
         pack_job = replace(job, threshold=None)
 
@@ -950,7 +1200,7 @@ def encode_tiled(
             b, t = plan.base_levels, plan.threshold
             tsel = top_selectors[plan.chroma_cut]
             z = 1 << dims
-            kc = ((1 << dims) - 1) * channels
+            kc = ((1 << dims) - 1) * coded_channels
             coeffs: list[NDArray[np.float32]] = [np.zeros((z, kc), np.float32)]
             stored: list[NDArray[np.bool_]] = [np.zeros(z, bool)]
             if b < r:  # the top's cut, walked from the base's roots to the tiles' roots
@@ -1028,7 +1278,7 @@ def encode_tiled(
             for lv in range(r + 1, b + 1):
                 parts = {i: p.averages[lv - r - 1] for i, p in packed.items()}
                 averages.append(
-                    _place(outline.level_shape(lv), channels, parts, tiles, 1 << (lv - r))
+                    _place(outline.level_shape(lv), coded_channels, parts, tiles, 1 << (lv - r))
                 )
             whole = replace(outline, averages=averages + [np.zeros(0)] * (h - b))
             return _assemble(
@@ -1040,7 +1290,7 @@ def encode_tiled(
                 meta=meta,
                 source_dtype=source_dtype,
                 transform=transform,
-                nodata=None,
+                nodata=nodata,
                 selection=selection_record(res, plan),
             )
 
@@ -1053,7 +1303,7 @@ def encode_tiled(
             report,
             pack=pack,
             measure=lambda c: _measure_tiles(
-                c, reader, tiles, r, peak, metric, workers or os.cpu_count() or 1
+                c, reader, tiles, job, peak, metric, workers or os.cpu_count() or 1
             ),
         )
     stats.update(_size_stats(blobs, plan, res, source_bytes))

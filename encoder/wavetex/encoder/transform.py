@@ -36,12 +36,58 @@ SCALE_FRACTION = 2.0**-7  # of the median positive magnitude
 
 def default_scale(values: NDArray, valid: NDArray[np.bool_] | None = None) -> float:
     """The ``s`` of the module docstring for ``values`` ``(*shape, C)`` (valid samples only)."""
-    mags = np.abs(values if valid is None else values[valid])
-    mags = mags[np.isfinite(mags) & (mags > 0)]
+    mags = _magnitudes(values, valid)
     if mags.size == 0:
         return 1.0
-    s = float(np.median(mags)) * SCALE_FRACTION
+    return _scale_of(float(np.median(mags)))
+
+
+def _magnitudes(values: NDArray, valid: NDArray[np.bool_] | None) -> NDArray:
+    mags = np.abs(values if valid is None else values[valid])
+    return mags[np.isfinite(mags) & (mags > 0)]
+
+
+def _scale_of(median: float) -> float:
+    s = median * SCALE_FRACTION
     return 2.0 ** round(math.log2(s)) if s > 0 else 1.0
+
+
+MagnitudeBins = tuple[NDArray[np.int64], NDArray[np.int64], NDArray, NDArray]
+
+
+def magnitude_bins(values: NDArray, valid: NDArray[np.bool_] | None = None) -> MagnitudeBins:
+    """The magnitudes :func:`default_scale` takes the median of, as a sparse histogram by
+    the power of two each rounds to (bin ``round(log2 |x|)``): ``(bins, counts, lows,
+    highs)``, the least and the largest magnitude of each bin. The bins of the parts of a
+    dataset (the tiles of a tiled encode) give its scale (:func:`scale_from_bins`)."""
+    mags = np.sort(_magnitudes(values, valid).reshape(-1))
+    e = np.round(np.log2(mags.astype(np.float64))).astype(np.int64)
+    bins, first, counts = np.unique(e, return_index=True, return_counts=True)
+    return bins, counts.astype(np.int64), mags[first], mags[first + counts - 1]
+
+
+def scale_from_bins(parts: list[MagnitudeBins]) -> float:
+    """:func:`default_scale` of a dataset from its parts' :func:`magnitude_bins`: the same
+    number. The median's two middle ranks in one bin fix the power of two it rounds to;
+    in two bins they are the first bin's largest and the second's least magnitude, and
+    the median their mean (as numpy takes it, in their dtype)."""
+    parts = [p for p in parts if p[0].size]
+    if not parts:
+        return 1.0
+    bins = np.concatenate([p[0] for p in parts])
+    used, inverse = np.unique(bins, return_inverse=True)
+    counts = np.bincount(inverse, weights=np.concatenate([p[1] for p in parts])).astype(np.int64)
+    lows = np.concatenate([p[2] for p in parts])
+    highs = np.concatenate([p[3] for p in parts])
+    n = int(counts.sum())
+    ends = np.cumsum(counts)
+    lo_bin = int(np.searchsorted(ends, (n - 1) // 2, side="right"))
+    hi_bin = int(np.searchsorted(ends, n // 2, side="right"))
+    if lo_bin == hi_bin:
+        return 2.0 ** (int(used[lo_bin]) + round(math.log2(SCALE_FRACTION)))
+    below = highs[inverse == lo_bin].max()
+    above = lows[inverse == hi_bin].min()
+    return _scale_of(float(np.median(np.array([below, above], lows.dtype))))
 
 
 def forward(values: NDArray, transform: dict[str, Any]) -> NDArray[np.float32]:
