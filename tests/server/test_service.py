@@ -20,7 +20,7 @@ from tests.server.conftest import (
     png_bytes,
     upload,
 )
-from wavetex.encoder.container import Container, parse_manifest
+from wavetex.encoder.container import MANIFEST_HEADER, Container, manifest_sha256, parse_manifest
 
 IMMUTABLE = "public, max-age=31536000, immutable"
 
@@ -52,12 +52,15 @@ def test_png_upload_follows_progress_to_done_and_serves_the_container_bytes(
         k: v for k, v in final.items() if k != "event"
     }
 
-    info = client.get(f"/v1/datasets/{final['dataset_id']}").json()
+    answer = client.get(f"/v1/datasets/{final['dataset_id']}")
+    info = answer.json()
     m = info["manifest"]
     assert (m["kind"], m["name"], m["shape"], m["channels"]) == ("image", "tile", [33, 47], 3)
     assert m["selection"]["target"] == 35 and info["stats"]["psnr"] >= 35
     assert info["stats"]["file_bytes"] == info["file_bytes"]
     container = container_of(server, info["sha256"])
+    pin = manifest_sha256(container.manifest.to_json())  # the file's, as wavetex info prints
+    assert answer.headers[MANIFEST_HEADER] == pin == manifest_sha256(m)
     assert set(info["links"]["blobs"]) == set(m["blobs"]) == set(container.manifest.blobs)
     for name, url in info["links"]["blobs"].items():
         r = client.get(url)

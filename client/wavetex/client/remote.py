@@ -53,6 +53,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from wavetex.encoder.container import (
+    MANIFEST_HEADER,
     MAX_MANIFEST_BYTES,
     BlobSpec,
     Container,
@@ -326,7 +327,7 @@ class RemoteContainer(Container):
             raw, headers = _json_answer(http, url)
             if "manifest" not in raw:
                 raise InputError(f"{url}: not a wavetex dataset")
-            claimed = headers.get(MANIFEST_HEADER) or raw.get("manifest_sha256")
+            claimed = headers.get(MANIFEST_HEADER.lower()) or raw.get("manifest_sha256")
             claim = claimed if isinstance(claimed, str) else None
             if claimed is not None and claim is None:
                 raise InputError(f"{url}: malformed manifest_sha256 {str(claimed)[:40]}")
@@ -591,7 +592,6 @@ def _message(response: Any) -> str:
 MAX_JSON_BYTES = MAX_MANIFEST_BYTES + (4 << 20)  # a dataset's (its manifest) or plan's answer
 BUSY_RETRIES = 3  # a busy answer (503/429 with Retry-After) asked again at most this often
 BUSY_WAIT_S = 10.0  # and after at most this long each time
-MANIFEST_HEADER = "x-wavetex-manifest-sha256"  # a server's claim, checked where present
 
 
 def _json(http: Any, url: str, params: dict[str, Any] | None = None) -> dict[str, Any]:

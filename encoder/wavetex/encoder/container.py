@@ -352,6 +352,9 @@ def parse_nodata(raw: Any) -> dict[str, Any] | None:
     return {"value": float(value)}
 
 
+MANIFEST_HEADER = "X-Wavetex-Manifest-Sha256"  # a server's dataset answer: the manifest's sha256
+
+
 def manifest_sha256(raw: dict[str, Any]) -> str:
     """The sha256 (hex) of a manifest's JSON form in canonical form (keys sorted, compact,
     ASCII): what binds a manifest received from a server to the one a file holds

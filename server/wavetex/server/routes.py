@@ -26,6 +26,7 @@ from fastapi.routing import APIRoute
 from fastapi.security import HTTPBearer
 from pydantic import BeforeValidator, Field
 
+from wavetex.encoder.container import MANIFEST_HEADER, manifest_sha256
 from wavetex.encoder.plan import DEFAULT_GAP
 from wavetex.server.blobs import MAX_LEVELS, BlobRequest, ServedCache, answer_blob, parse_levels
 from wavetex.server.catalog import TERMINAL, Catalog, new_id
@@ -327,8 +328,13 @@ def add_dataset_routes(router: APIRouter, deps: Dependencies, settings: Settings
         }
 
     @router.get("/datasets/{dataset_id}", responses=error_responses(404))
-    def get_dataset(dataset_id: DatasetId, catalog: CatalogDep) -> dict[str, Any]:
-        return dataset_json(catalog.dataset(dataset_id))
+    def get_dataset(
+        dataset_id: DatasetId, catalog: CatalogDep, response: Response
+    ) -> dict[str, Any]:
+        row = catalog.dataset(dataset_id)
+        # binds the manifest: what `wavetex info FILE` prints; the client checks it
+        response.headers[MANIFEST_HEADER] = manifest_sha256(row["manifest"])
+        return dataset_json(row)
 
     @router.delete(
         "/datasets/{dataset_id}",
