@@ -19,7 +19,10 @@ is a Range GET conditional on that ETag (``If-Match``), so bytes checked once ar
 bytes served later (an object replaced anyway answers 412: that read fails, the reader
 says it changed, and the next request opens the object again). What the servers share
 besides the bucket is the catalog (``DATA/catalog.sqlite3``): servers that see one data
-directory see the same datasets.
+directory see the same datasets. The store does not list its keys
+(:class:`~wavetex.server.storage.ListedStore`), so ``Catalog.sweep_orphans`` leaves the
+bucket alone: an object that a crash left without a dataset stays (a lifecycle rule of
+the bucket, or a sweep run by hand, removes it).
 
 Errors: a missing key is :class:`NotFound`; an object store that does not answer or
 refuses (a timeout, a dropped connection, a 5xx or 403) is :class:`StoreUnavailable`
