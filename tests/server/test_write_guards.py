@@ -255,3 +255,51 @@ def test_an_encoder_beyond_its_memory_limit_fails_out_of_memory(tmp_path: Path):
             assert job["state"] == "done", job
     finally:
         server.stop()
+
+
+def test_reads_are_open_to_other_origins_and_writes_are_not(tmp_path: Path):
+    """CORS (audit D12, deliberately): a page of any origin may read (the dataset answer,
+    a blob through the fast path, with ETag, Content-Range and the manifest's sha256
+    exposed, and a Range preflight); a write is never offered to another origin, token
+    or not; WAVETEX_CORS_ORIGINS narrows the readers."""
+    page = {"Origin": "https://viewer.example"}
+    s = start_server(tmp_path / "open")
+    try:
+        with s.client() as c:
+            dataset = follow_job(c, upload(c, BODY, "eye.npy")["id"])[0]["dataset_id"]
+            answer = c.get(f"/v1/datasets/{dataset}", headers=page)
+            assert answer.status_code == 200
+            assert answer.headers["access-control-allow-origin"] == "*"
+            exposed = answer.headers["access-control-expose-headers"].lower()
+            assert {"etag", "content-range", "x-wavetex-manifest-sha256"} <= set(
+                exposed.replace(" ", "").split(",")
+            )
+            blob = next(iter(answer.json()["manifest"]["blobs"]))
+            part = c.get(
+                f"/v1/datasets/{dataset}/blobs/{blob}", headers={**page, "Range": "bytes=0-3"}
+            )
+            assert part.status_code == 206 and part.headers["access-control-allow-origin"] == "*"
+            asked = {
+                "Access-Control-Request-Method": "GET",
+                "Access-Control-Request-Headers": "range",
+            }
+            pre = c.options(f"/v1/datasets/{dataset}/blobs/{blob}", headers={**page, **asked})
+            assert pre.status_code == 200 and "GET" in pre.headers["access-control-allow-methods"]
+            for method in ("POST", "DELETE"):
+                asked = {"Access-Control-Request-Method": method,
+                         "Access-Control-Request-Headers": "authorization"}  # fmt: skip
+                pre = c.options("/v1/datasets", headers={**page, **asked})
+                assert pre.status_code == 400, (method, pre.status_code)  # a browser stops here
+                assert method not in pre.headers.get("access-control-allow-methods", "")
+            assert _post(s, page) == (403, "WritesDisabled")  # a simple POST: no CORS needed
+    finally:
+        s.stop()
+    s = start_server(tmp_path / "narrow", cors_origins="https://viewer.example")
+    try:
+        with s.client() as c:
+            ok = c.get("/v1/datasets", headers=page)
+            other = c.get("/v1/datasets", headers={"Origin": "https://else.example"})
+        assert ok.headers["access-control-allow-origin"] == "https://viewer.example"
+        assert "access-control-allow-origin" not in other.headers
+    finally:
+        s.stop()

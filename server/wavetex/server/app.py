@@ -9,7 +9,9 @@ from concurrent.futures import ThreadPoolExecutor
 from contextlib import asynccontextmanager
 
 from fastapi import FastAPI
+from starlette.types import ASGIApp
 
+from wavetex.encoder.container import MANIFEST_HEADER
 from wavetex.server.blobs import ServedCache
 from wavetex.server.catalog import Catalog
 from wavetex.server.errors import install_error_handlers
@@ -71,3 +73,28 @@ def create_app(settings: Settings | None = None, *, store: Store | None = None) 
     )
     app.include_router(create_router(deps, settings))
     return app
+
+
+CORS_EXPOSED = ("ETag", "Content-Range", "Content-Length", "Accept-Ranges", "Content-Encoding",
+                "Retry-After", MANIFEST_HEADER)  # fmt: skip
+
+
+def cross_origin_reads(app: ASGIApp, settings: Settings) -> ASGIApp:
+    """``app`` answering cross-origin reads (CORS) from ``WAVETEX_CORS_ORIGINS``: GET and
+    HEAD with the Range and conditional headers, their answer headers exposed. Writes are
+    not offered to other origins: a browser preflights a cross-origin POST or DELETE (its
+    Authorization or body type is not "simple") and is refused, and a simple one without
+    the token is refused by the loopback Origin check (:func:`routes.bearer_auth`)."""
+    from starlette.middleware.cors import CORSMiddleware
+
+    origins = settings.read_origins
+    if not origins:
+        return app
+    return CORSMiddleware(
+        app,
+        allow_origins=origins,
+        allow_methods=["GET", "HEAD"],
+        allow_headers=["Range", "If-None-Match", "If-Range", "Accept-Encoding"],
+        expose_headers=list(CORS_EXPOSED),
+        max_age=600,
+    )

@@ -37,7 +37,7 @@ def serve_main(argv: Sequence[str]) -> int:
             import uvicorn
             from pydantic import ValidationError
 
-            from wavetex.server.app import create_app
+            from wavetex.server.app import create_app, cross_origin_reads
             from wavetex.server.fastpath import fast_blobs
             from wavetex.server.settings import Settings
             from wavetex.server.timeouts import http_protocol
@@ -57,7 +57,7 @@ def serve_main(argv: Sequence[str]) -> int:
         print(f"wavetex serve: data in {settings.data_dir.resolve()}; {policy}", file=sys.stderr)
         app = create_app(settings)
         uvicorn.run(
-            fast_blobs(app, app.state.served),
+            cross_origin_reads(fast_blobs(app, app.state.served), settings),
             host=settings.host,
             port=settings.port,
             access_log=settings.access_log,

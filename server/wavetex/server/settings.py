@@ -19,6 +19,8 @@ Variables::
     WAVETEX_KEEP_ALIVE_S           seconds an idle keep-alive connection stays open (5)
     WAVETEX_MAX_CONNECTIONS        connections and requests at once (uvicorn: 503 beyond; 1000)
     WAVETEX_THREADS                threads for blocking work of requests (Python's default)
+    WAVETEX_CORS_ORIGINS           origins whose pages may read (comma-separated; * any, the
+                                   default; empty: none); writes never cross origins
     WAVETEX_ACCESS_LOG             log every request (true)
 """
 
@@ -53,7 +55,13 @@ class Settings(BaseSettings):
     keep_alive_s: Annotated[int, Field(ge=1, le=3600)] = 5
     max_connections: Annotated[int, Field(ge=1)] = 1000
     threads: Annotated[int, Field(ge=1, le=1024)] | None = None
+    cors_origins: str = "*"
     access_log: bool = True
+
+    @property
+    def read_origins(self) -> list[str]:
+        """``cors_origins`` as a list (``["*"]``: any origin)."""
+        return [o.strip() for o in self.cors_origins.split(",") if o.strip()]
 
     @property
     def loopback(self) -> bool:
