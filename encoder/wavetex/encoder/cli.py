@@ -19,12 +19,20 @@ import os
 import sys
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
+from dataclasses import dataclass, replace
 from importlib.metadata import entry_points
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, NoReturn
 
 from wavetex.encoder.errors import InputError, WavetexError
-from wavetex.encoder.options import add_encode_arguments, option_values
+from wavetex.encoder.options import (
+    TILED_SAMPLES,
+    add_encode_arguments,
+    add_run_arguments,
+    option_values,
+    parse_scheduler,
+    run_values,
+)
 
 if TYPE_CHECKING:
     from wavetex.encoder.container import Container
@@ -252,41 +260,287 @@ def check_encode_memory(
     )
 
 
+SCHEDULER_ENV = "WAVETEX_DASK_SCHEDULER"  # a scheduler address when --scheduler names none
+# The tiled encode's memory (all processes summed), as wavetex.bench.scale measures it:
+# the client and a local cluster with no data, each worker process beyond the client's, a
+# tile in work per value (its data, float32 pyramid, norms and keys), and what the client
+# holds per input sample at most (the merged float32 tree and the container: the tiled
+# encoder keeps both whole, so this part does not shrink with the tile; a lossless encode
+# stores every coefficient).
+TILED_BASE_BYTES = 400 << 20
+TILED_PROCESS_BYTES = 160 << 20
+TILE_BYTES_PER_VALUE = 40
+MERGE_BYTES_PER_SAMPLE = 10
+SMALLEST_TILE = 64  # the least tile a refusal suggests
+
+
+@dataclass(frozen=True, kw_only=True)
+class TiledRun:
+    """How a tiled encode runs: ``tile`` texels per axis, ``workers`` local (threads, or
+    processes), or a ``scheduler`` address (the workers are the cluster's: not counted)."""
+
+    tile: int
+    workers: int
+    processes: bool
+    scheduler: str | None
+
+
+def tiled_memory(shape: tuple[int, ...], channels: int, run: TiledRun, held: int = 0) -> int:
+    """The peak bytes of a tiled encode of data ``(*shape, channels)`` (the constants
+    above), ``held`` bytes of input already in memory (an input read whole)."""
+    samples = math.prod(shape) * channels
+    tile_values = math.prod(min(run.tile, n) for n in shape) * channels
+    local = 0 if run.scheduler is not None else run.workers
+    need = TILED_BASE_BYTES + held + MERGE_BYTES_PER_SAMPLE * samples
+    need += local * TILE_BYTES_PER_VALUE * tile_values
+    if run.processes:
+        need += local * TILED_PROCESS_BYTES
+    return need
+
+
+def check_tiled_memory(
+    path: str, shape: tuple[int, ...], channels: int, run: TiledRun, limit: int, held: int = 0
+) -> None:
+    """Refuse, before any tile is read, a tiled encode whose :func:`tiled_memory` is over
+    ``limit``, in one line naming the need and the tile and workers that fit (or that
+    none does: the merged tree is held whole)."""
+    from wavetex.encoder.decoder import format_bytes
+    from wavetex.encoder.errors import MemoryLimitError
+
+    need = tiled_memory(shape, channels, run, held)
+    if need <= limit:
+        return
+    how = f"tiles of {run.tile} texels per axis"
+    if run.scheduler is None:
+        how += f", {run.workers} {'process' if run.processes else 'thread'}"
+        how += "" if run.workers == 1 else "es" if run.processes else "s"
+    fits = None
+    for workers in range(run.workers, 0, -1):
+        tile = run.tile
+        while tile >= SMALLEST_TILE and fits is None:
+            smaller = replace(run, tile=tile, workers=workers)
+            if tiled_memory(shape, channels, smaller, held) <= limit:
+                fits = smaller
+            tile //= 2
+        if fits is not None:
+            break
+    if fits is not None:
+        remedy = f"--tile {fits.tile} --workers {fits.workers} fits"
+    else:
+        least = replace(run, tile=SMALLEST_TILE, workers=1)
+        remedy = (
+            f"no tile fits: the merged tree and the container alone need about "
+            f"{format_bytes(tiled_memory(shape, channels, least, held))}"
+        )
+    raise MemoryLimitError(
+        f"{path}: a tiled encode of {math.prod(shape) * channels} samples ({how}) needs "
+        f"about {format_bytes(need)}, over the bound of {format_bytes(limit)}; {remedy}, "
+        "or raise the bound with --max-memory"
+    )
+
+
+def tiles_take(kind: str, dtype: Any, nodata: float | None, options: Any) -> bool:
+    """Whether the tiled encoder takes this data as it is (no nodata, and no value
+    transform: :func:`~wavetex.encoder.tiled.encode_tiled` refuses both)."""
+    import numpy as np
+
+    transform = options.transform
+    if transform == "auto":
+        floating = np.dtype(dtype).kind == "f"
+        transform = "asinh" if kind == "brdf" or (kind == "image" and floating) else "none"
+    return transform == "none" and nodata is None and options.nodata is None
+
+
+def tiles_asked(run: dict[str, Any]) -> bool:
+    """Whether the flags ask for tiles: ``--tile N``, ``--workers``, ``--processes`` or
+    ``--scheduler`` (the variable alone does not: it names where tiles run)."""
+    asked = run["scheduler"] is not None or run["workers"] is not None
+    return asked or bool(run["processes"]) or isinstance(run["tile"], int)
+
+
+def choose_tiled(
+    tile: int | str, asked: bool, samples: int | None, limit: int, tiled_need: int | None
+) -> bool:
+    """The rule of ``--tile``: tiles when asked for (:func:`tiles_asked`), none for
+    ``none``; for ``auto`` tiles when the input declares more than
+    :data:`~wavetex.encoder.options.TILED_SAMPLES` samples, or when its whole-array encode
+    would need more than ``limit`` (:func:`check_encode_memory`'s bound) and the tiled
+    one (``tiled_need``, :func:`tiled_memory`) fits; so small inputs encode as they always
+    have (a tiled container is the whole one's anyway, but slower to make when small)."""
+    if asked or tile == "none":
+        return asked
+    if samples is None:  # nothing declared (a BRDF, an analytic table): as ever
+        return False
+    if samples > TILED_SAMPLES:
+        return True
+    whole_fits = samples * ENCODE_BYTES_PER_SAMPLE <= limit
+    return not whole_fits and tiled_need is not None and tiled_need <= limit
+
+
+def _chunked_source(path: str, reader: dict[str, Any]) -> Any:
+    """The input as a :class:`~wavetex.encoder.sources.FileSource` (read a region at a
+    time), or None where no chunked reader reads it (it is then read whole)."""
+    from wavetex.encoder import sources
+
+    if reader.get("material") is not None or path.startswith("analytic:"):
+        return None
+    keys = {k: v for k, v in reader.items() if k != "material"}
+    if url_scheme(path) is None:  # workers reopen it by name, from another directory
+        path = os.path.abspath(path)
+    try:
+        return sources.open_source(path, **keys)
+    except InputError:  # no chunked reader (or a file it cannot read): the whole reader
+        return None
+
+
 def encode_main(argv: Sequence[str]) -> int:
-    """``wavetex encode INPUT -o OUT.wct [options]``."""
+    """``wavetex encode INPUT -o OUT.wct [options]``.
+
+    Small inputs are encoded whole (:func:`wavetex.encoder.encoding.encode_dataset`);
+    with ``--tile auto`` (the default) an input of more than
+    :data:`~wavetex.encoder.options.TILED_SAMPLES` samples, or whose whole-array encode
+    would exceed ``--max-memory``, is encoded in tiles on Dask
+    (:func:`wavetex.encoder.tiled.encode_tiled`; the same container), read a region at a
+    time where :func:`wavetex.encoder.sources.open_source` can. ``--tile N``,
+    ``--workers``, ``--processes`` and ``--scheduler`` ask for tiles; ``--tile none`` for
+    the whole array. Either path's memory is computed first and refused beyond
+    ``--max-memory`` in one line."""
     p = CommandParser(prog="wavetex encode", description="Encode a dataset into .wct")
     p.add_argument("input", help=INPUT_HELP)
     p.add_argument("-o", "--output", required=True, type=Path, help="output .wct file")
     add_encode_arguments(p)
+    add_run_arguments(p)
     p.add_argument("--max-memory", metavar="BYTES", help=MAX_MEMORY_HELP)
     args = p.parse_args(argv)
 
     def body() -> int:
         from wavetex.encoder.decoder import memory_limit
-        from wavetex.encoder.encoding import EncodeOptions, encode_dataset
+        from wavetex.encoder.encoding import EncodeOptions
         from wavetex.encoder.output import check_output
-        from wavetex.encoder.readers import declared_samples, read_dataset
+        from wavetex.encoder.readers import declared_samples, declared_shape
 
         check_output(args.output, (".wct",))
         reader, given = option_values(args)
+        run = run_values(args)
         width = given["max_width"]
         if width < 1 or width & (width - 1):
             raise InputError(f"--max-width {width} is not a power of two")
         limit = memory_limit() if args.max_memory is None else parse_bytes(args.max_memory)
-        header = {k: reader[k] for k in ("kind", "shape", "channels_last")}
-        check_encode_memory(args.input, declared_samples(args.input, **header), limit)
-        ds = read_dataset(args.input, **reader)
         options = EncodeOptions(**given)
+        options.mode()  # a bad target: refused before anything is read
+        scheduler = run["scheduler"] or os.environ.get(SCHEDULER_ENV) or None
+        if scheduler is not None and run["scheduler"] is None:
+            try:
+                scheduler = parse_scheduler(scheduler)
+            except ValueError as exc:
+                raise InputError(f"${SCHEDULER_ENV}: {exc}") from None
+        forced = tiles_asked(run)
+        if forced and run["tile"] == "none":
+            raise InputError("--tile none encodes the whole array: it takes no --workers, "
+                             "--processes or --scheduler")  # fmt: skip
+        source = None if run["tile"] == "none" else _chunked_source(args.input, reader)
+        settings = {"scheduler": scheduler, "processes": run["processes"]}
+        settings["workers"] = run["workers"]
+        tile = run["tile"] if isinstance(run["tile"], int) else None
+        header = {k: reader[k] for k in ("kind", "shape", "channels_last")}
+        if source is not None:
+            samples, held = source.size, 0
+            shape: tuple[int, ...] | None = tuple(source.shape[:-1])
+        else:  # read whole: held in memory beside the tiles (at most 4 bytes a sample)
+            samples = declared_samples(args.input, **header)
+            shape = declared_shape(args.input, **header) if samples else None
+            held = 4 * (samples or 0)
+        channels = samples // math.prod(shape) if shape and samples else 0
+        run_tiles = _tiled_run(shape, channels, tile, settings) if shape and channels else None
+        need = None if run_tiles is None else tiled_memory(shape or (), channels, run_tiles, held)
+        tiled = choose_tiled(run["tile"], forced, samples, limit, need)
+        if source is not None and not forced and tiled:
+            tiled = tiles_take(source.kind, source.dtype, source.nodata, options)
+        if tiled and run_tiles is not None:  # up front: before any tile is read
+            check_tiled_memory(args.input, shape or (), channels, run_tiles, limit, held)
         update, close = _progress_bar()
         try:
-            encoded = encode_dataset(ds, options, progress=update)
+            if tiled and source is not None:
+                encoded, note = _encode_tiled(args.input, source, options, tile, settings,
+                                              limit, update)  # fmt: skip
+            else:
+                encoded, note = _encode_read(args.input, reader, options, tiled, forced, tile,
+                                             settings, limit, samples, update)  # fmt: skip
         finally:
             close()
+            if source is not None:
+                source.close()
         encoded.write(str(args.output))
-        print(_summary(encoded.manifest.to_json(), args.output))
+        print(_summary(encoded.manifest.to_json(), args.output) + note)
         return 0
 
     return run_command(body)
+
+
+def _tiled_run(shape: tuple[int, ...], channels: int, tile: int | None,
+               settings: dict[str, Any]) -> TiledRun:  # fmt: skip
+    from wavetex.encoder.tiled import default_tile
+
+    return TiledRun(
+        tile=tile or default_tile(len(shape), channels),
+        workers=settings["workers"] or os.cpu_count() or 1,
+        processes=settings["processes"],
+        scheduler=settings["scheduler"],
+    )
+
+
+def _encode_tiled(path: str, data: Any, options: Any, tile: int | None,
+                  settings: dict[str, Any], limit: int, progress: Any,
+                  held: int = 0) -> tuple[Any, str]:  # fmt: skip
+    """Encode ``data`` (a source read a region at a time, or a Dataset's array) in tiles,
+    after :func:`check_tiled_memory`; ``data`` carries the metadata (a FileSource or a
+    Dataset). (Encoded, the words the output line ends with: the tiles and workers)."""
+    from dataclasses import replace as with_fields
+
+    from wavetex.encoder.tiled import encode_tiled
+
+    array = getattr(data, "data", data)  # a Dataset's array, or the source itself
+    shape, channels = tuple(array.shape[:-1]), int(array.shape[-1])
+    run = _tiled_run(shape, channels, tile, settings)
+    check_tiled_memory(path, shape, channels, run, limit, held)
+    if data.nodata is not None and options.nodata is None:
+        options = with_fields(options, nodata=data.nodata)  # refused in one line there
+    encoded = encode_tiled(
+        array,
+        options,
+        tile=run.tile,
+        scheduler=run.scheduler,
+        processes=run.processes,
+        workers=run.workers,
+        kind=data.kind,
+        name=data.name,
+        axes=data.axes,
+        channel_names=data.channel_names,
+        extra=data.extra,
+        progress=progress,
+    )
+    on = run.scheduler or (f"{run.workers} local {'processes' if run.processes else 'threads'}")
+    tiles = math.prod(-(-n // run.tile) for n in shape)
+    return encoded, f"; tiled: {tiles} tiles of {run.tile} texels per axis on {on}"
+
+
+def _encode_read(path: str, reader: dict[str, Any], options: Any, tiled: bool, forced: bool,
+                 tile: int | None, settings: dict[str, Any], limit: int, samples: int | None,
+                 progress: Any) -> tuple[Any, str]:  # fmt: skip
+    """An input no chunked reader reads (or ``--tile none``): read whole, then encoded
+    whole, or in tiles (``tiled``: when the data allows, or ``forced``)."""
+    from wavetex.encoder.encoding import encode_dataset
+    from wavetex.encoder.readers import read_dataset
+
+    if not tiled:
+        check_encode_memory(path, samples, limit)
+    ds = read_dataset(path, **reader)
+    if tiled and (forced or tiles_take(ds.kind, ds.data.dtype, ds.nodata, options)):
+        return _encode_tiled(path, ds, options, tile, settings, limit, progress,
+                             held=ds.data.nbytes)  # fmt: skip
+    if tiled:  # the data needs the whole-array encoder after all (nodata, asinh)
+        check_encode_memory(path, samples, limit)
+    return encode_dataset(ds, options, progress=progress), ""
 
 
 INFO_STATS = (  # the manifest's stats that `info --json` prints, null where absent

@@ -13,12 +13,19 @@ to ``EncodeOptions`` (tests hold both records to this table). The constraints a 
 state live here too: ``choices``, ``minimum``/``maximum``, ``max_length`` of the text form,
 and :data:`EXCLUSIVE` (at most one selection mode: lossless excludes the targets).
 
+:data:`RUN_OPTIONS` are the other kind: how ``wavetex encode`` runs here (tiles, workers,
+a Dask scheduler), not what it makes (a tiled encode's container is the whole-array
+encode's: tests/encoder/test_tiled.py). They are flags of ``wavetex encode`` only: upload
+does not send them and the server's query model does not take them (its jobs run under the
+server's own settings, never on a scheduler an uploader names).
+
 Light on purpose: no encoder machinery is imported, so the server and the dispatcher
 stay fast to start.
 """
 
 from __future__ import annotations
 
+import re
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any
@@ -27,18 +34,25 @@ from wavetex.encoder.errors import InputError
 from wavetex.encoder.vocabulary import DEFAULT_MAX_WIDTH, KINDS, QUANTS
 
 QUANT_CHOICES = ("auto", *QUANTS)
+TILED_SAMPLES = 1 << 28  # --tile auto: inputs of more samples (texels x channels) go tiled
 MAX_TEXTURE_WIDTH = 1 << 16
 
 __all__ = [
     "ENCODE_OPTIONS",
     "EXCLUSIVE",
+    "RUN_OPTIONS",
+    "TILED_SAMPLES",
     "OptionSpec",
     "add_encode_arguments",
+    "add_run_arguments",
     "check_exclusive",
     "option_values",
     "parse_base_levels",
+    "parse_scheduler",
     "parse_shape",
+    "parse_tile",
     "query_params",
+    "run_values",
     "spec_named",
 ]
 
@@ -62,6 +76,31 @@ def parse_shape(text: str) -> tuple[int, ...]:
         return tuple(int(v) for v in text.lower().replace("x", ",").split(",") if v)
     except ValueError:
         raise ValueError(f"expected a shape like 512,512,140, got {text!r}") from None
+
+
+def parse_tile(text: str) -> int | str:
+    """``auto``, ``none`` (no tiles: the whole array at once) or texels per tile axis, a
+    power of two >= 2 (``1024`` or ``2^10``; ValueError otherwise)."""
+    if text in ("auto", "none"):
+        return text
+    try:
+        base, caret, exponent = text.partition("^")
+        value = 1 << int(exponent) if caret and base.strip() == "2" else int(text)
+    except ValueError:
+        value = 0
+    if value < 2 or value & (value - 1) or value > 1 << 30:
+        raise ValueError(f"expected auto, none or a power of two >= 2, got {text!r}")
+    return value
+
+
+SCHEDULER_PATTERN = r"^(tcp|tls)://[A-Za-z0-9.\-\[\]:]+:[0-9]{1,5}$"
+
+
+def parse_scheduler(text: str) -> str:
+    """A dask.distributed scheduler's address, ``tcp://HOST:PORT`` (or ``tls://``)."""
+    if not re.match(SCHEDULER_PATTERN, text.strip()):
+        raise ValueError(f"expected a scheduler address like tcp://HOST:PORT, got {text!r}")
+    return text.strip()
 
 
 def format_shape(value: tuple[int, ...]) -> str:
@@ -205,6 +244,44 @@ ENCODE_OPTIONS: tuple[OptionSpec, ...] = (
     ),
 )
 
+RUN_OPTIONS: tuple[OptionSpec, ...] = (  # module docstring: encode's flags only
+    OptionSpec(
+        name="tile",
+        type=str,
+        default="auto",
+        metavar="auto|none|N",
+        help="texels per tile axis, a power of two (e.g. 1024 or 2^10); none: the whole array"
+        " at once; auto: tiles of about 4M values for inputs of more than"
+        f" 2^{TILED_SAMPLES.bit_length() - 1} samples or whose whole-array encode exceeds"
+        " --max-memory, the whole array otherwise",
+        parse=parse_tile,
+    ),
+    OptionSpec(
+        name="workers",
+        type=int,
+        metavar="N",
+        minimum=1,
+        maximum=1024,
+        help="tiled encode: N threads of a local Dask cluster (default: the CPU count)",
+    ),
+    OptionSpec(
+        name="processes",
+        type=bool,
+        default=False,
+        help="tiled encode: the local cluster's workers are processes, not threads",
+    ),
+    OptionSpec(
+        name="scheduler",
+        type=str,
+        metavar="tcp://HOST:PORT",
+        max_length=256,
+        pattern=SCHEDULER_PATTERN,
+        parse=parse_scheduler,
+        help="encode in tiles on this running dask.distributed scheduler (without it, a"
+        " tiled encode runs on $WAVETEX_DASK_SCHEDULER where set, else on a local cluster)",
+    ),
+)
+
 EXCLUSIVE = ("threshold", "target_ratio", "target_psnr", "lossless")  # at most one of these
 
 
@@ -253,6 +330,38 @@ def add_encode_arguments(parser: Any) -> None:
         into.add_argument(
             spec.flag, type=convert, default=spec.default, help=spec.help + default, **extra
         )
+
+
+def add_run_arguments(parser: Any) -> None:
+    """Add a flag for each of :data:`RUN_OPTIONS` to an ``argparse`` parser."""
+    import argparse
+
+    group = parser.add_argument_group("how the encode runs (the container is the same)")
+    for spec in RUN_OPTIONS:
+        if spec.type is bool:
+            group.add_argument(spec.flag, action="store_true", help=spec.help)
+            continue
+
+        def convert(text: str, spec: OptionSpec = spec) -> Any:
+            try:
+                return spec.from_text(text)
+            except ValueError as exc:
+                raise argparse.ArgumentTypeError(str(exc)) from None
+
+        convert.__name__ = spec.name
+        default = f" (default {spec.default})" if spec.default is not None else ""
+        group.add_argument(
+            spec.flag,
+            type=convert,
+            default=spec.default,
+            metavar=spec.metavar,
+            help=spec.help + default,
+        )
+
+
+def run_values(args: Any) -> dict[str, Any]:
+    """The :data:`RUN_OPTIONS` values of parsed flags, by name."""
+    return {s.name: getattr(args, s.name) for s in RUN_OPTIONS}
 
 
 def option_values(args: Any) -> tuple[dict[str, Any], dict[str, Any]]:
