@@ -580,9 +580,11 @@ def _search(
     samples = r.values.get("valid_samples", math.prod(r.source.shape[:-1])) * r.source.shape[-1]
     target_sq = (r.peak / 10 ** (r.value / 20)) ** 2 * samples if r.mode == "psnr" else 0.0
     allowed = target_sq
+    blobs: dict[str, NDArray] = {}
     for attempt in range(8):
         plan = _choose(planner, r.mode, r.value, allowed, bases)
         report(0.5, "pack")
+        blobs = {}  # the last attempt's container, freed before the next is packed
         if pack is not None:
             manifest, blobs = pack(plan)
         else:

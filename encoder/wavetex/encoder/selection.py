@@ -35,7 +35,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
@@ -153,6 +153,13 @@ class Norms:
 
     full: list[NDArray[np.float32]]
     short: list[NDArray[np.float32]]
+    _energy: dict[int, float] = field(default_factory=dict, compare=False, repr=False)
+
+    def short_energy(self, level: int) -> float:
+        """``sum short[level]**2`` (float64), once per level (every chroma cut asks)."""
+        if level not in self._energy:
+            self._energy[level] = _sum_squares(self.short[level])
+        return self._energy[level]
 
 
 def measure_norms(
@@ -302,21 +309,21 @@ class Selector:
         *,
         levels: int | None = None,
         below: NDArray[np.float32] | None = None,
+        cumulate: bool = True,
     ) -> None:
         """``forced``: per parent level, groups kept at every threshold (module docstring).
 
         ``levels`` and ``below`` select the top of a tree (a tiled encode): ``norms`` hold
         node levels ``0 .. n-1`` of a tree of ``levels`` levels (default: ``n``), and
         ``below`` ``(*S[n-1])`` the keys of level ``n - 1``, computed in its tiles; the
-        histograms then cover parent levels ``0 .. n-2``."""
+        histograms then cover parent levels ``0 .. n-2``. ``cumulate=False``: the keys and
+        histograms only (a tile's part, reduced elsewhere), no queries."""
         n = len(norms.full)
         h = n if levels is None else levels
         z = 1 << dims
         self.levels, self.dims, self.chroma_cut = h, dims, chroma_cut
         # chroma energy dropped whatever the cut, per level (the details beyond the extent)
-        self.lost = [
-            _sum_squares(norms.short[lv]) if lv >= h - chroma_cut else 0.0 for lv in range(n)
-        ]
+        self.lost = [norms.short_energy(lv) if lv >= h - chroma_cut else 0.0 for lv in range(n)]
         # the heaviest node's chroma dropped by the cut, in group-weight units
         self.lost_weight = max(
             (
@@ -348,7 +355,8 @@ class Selector:
             )
         self.weight = weight
         self.histograms = [level_histogram(self.key[lv], weight[lv], dims) for lv in range(n - 1)]
-        self._cumulate(self.histograms)
+        if cumulate:
+            self._cumulate(self.histograms)
 
     def _cumulate(self, histograms: Sequence[tuple[NDArray, NDArray, NDArray]]) -> None:
         """Candidates and, per level, stored groups and dropped energy at each of them, from

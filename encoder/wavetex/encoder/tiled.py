@@ -132,7 +132,7 @@ from wavetex.encoder.transform import (
 from wavetex.encoder.tree import plan_layout
 
 CONNECT_TIMEOUT = "10s"  # to reach a named scheduler
-KEEP_BYTES = 1 << 29  # the tiles' transforms kept in memory, the rest spilled
+KEEP_BYTES = 1 << 28  # the tiles' transforms kept in memory, the rest spilled
 TILE_ELEMENTS = 1 << 22  # default tile: the largest 2**k per axis within this many values
 Histogram = tuple[NDArray, NDArray, NDArray]  # (bins, counts, energies) of one level
 
@@ -366,8 +366,8 @@ class _Kept:
     search (so each tile is transformed once): the details of its levels, per chroma cut
     the keys of its parent levels, and its averages of local levels ``1 ..
     job.keep_averages`` (a base below the tiles' roots). In the worker's memory, or spilled
-    to ``.npy`` files (``details``/``keys`` then hold their paths, read back as memory
-    maps)."""
+    to ``.npy`` files (``details``/``keys`` then hold their paths, read back by each
+    cut)."""
 
     shape: tuple[int, ...]  # the tile's extent
     channels: int
@@ -380,7 +380,7 @@ class _Kept:
         """The tile's pyramid (details only) and the keys of ``chroma_cut``."""
 
         def load(a: Any) -> NDArray:
-            return np.load(a, mmap_mode="r") if isinstance(a, str) else a
+            return np.load(a) if isinstance(a, str) else a  # a tile's: freed after its cut
 
         pyr = Pyramid(
             shape=self.shape,
@@ -442,7 +442,7 @@ def _survey_tile(
     cuts = {}
     keys: dict[int, list[Any]] = {}
     for cut in job.cuts:
-        sel = Selector(norms, job.dims, cut, forced=forced)
+        sel = Selector(norms, job.dims, cut, forced=forced, cumulate=False)
         exact_groups: list[int] = []
         exact_dropped: list[float] = []
         if job.threshold is not None:
