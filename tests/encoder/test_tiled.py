@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import math
 import os
+import signal
 from collections.abc import Iterator
 from typing import Any, ClassVar
 
@@ -20,7 +21,7 @@ import pytest
 
 import wavetex
 from wavetex.encoder.encoding import Encoded, EncodeOptions, encode
-from wavetex.encoder.errors import InputError
+from wavetex.encoder.errors import InputError, WavetexError
 
 distributed = pytest.importorskip("distributed")
 
@@ -432,3 +433,41 @@ def test_srtm_mosaic_with_voids(shared_data: Any) -> None:
     whole = encode(np.asarray(src[...]), opts, **meta)
     assert whole.manifest.stats["void_samples"] == 21606
     assert_same(whole, encode_tiled(src, opts, workers=2, **meta))
+
+
+class KillsItsWorker:
+    """An array-like whose reads of rows from ``row`` on SIGKILL the process reading them,
+    unless it is the test's own: a worker dies mid-encode, every time it retries."""
+
+    def __init__(self, data: np.ndarray, row: int) -> None:
+        self.data, self.shape, self.dtype = data, data.shape, data.dtype
+        self.pid, self.row = os.getpid(), row
+
+    def __getitem__(self, index: Any) -> np.ndarray:
+        first = index[0].start if isinstance(index, tuple) else 0
+        if os.getpid() != self.pid and (first or 0) >= self.row:
+            os.kill(os.getpid(), signal.SIGKILL)
+        return self.data[index]
+
+
+@pytest.mark.slow
+def test_killed_worker_fails_in_one_line(monkeypatch: pytest.MonkeyPatch, tmp_path: Any) -> None:
+    """A worker process killed mid-encode (after other tiles were transformed and spilled):
+    one line naming the cause, a WavetexError, and the spill folder gone."""
+    import dask
+
+    monkeypatch.setattr(tiled.tempfile, "tempdir", str(tmp_path))
+    source = KillsItsWorker(_photo((64, 48), 3), row=32)
+    with dask.config.set({"distributed.scheduler.allowed-failures": 0}):
+        with pytest.raises(tiled.WorkerLost, match="worker died") as err:
+            encode_tiled(
+                source,
+                EncodeOptions(threshold=3.0),
+                tile=16,
+                processes=True,
+                workers=1,
+                keep_bytes=0,
+            )
+    assert isinstance(err.value, WavetexError)
+    assert "\n" not in str(err.value) and "_survey_tile" in str(err.value)
+    assert not list(tmp_path.glob("wavetex-tiles-*"))

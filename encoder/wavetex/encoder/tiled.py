@@ -94,7 +94,7 @@ from wavetex.encoder.encoding import (
     encode,
     selection_record,
 )
-from wavetex.encoder.errors import InputError
+from wavetex.encoder.errors import InputError, WavetexError
 from wavetex.encoder.haar import (
     MAX_CHANNELS,
     check_range,
@@ -539,6 +539,31 @@ def _dask_client(scheduler: str | None, processes: bool, workers: int | None) ->
         )
     with cluster, Client(cluster) as client:
         yield client
+
+
+class WorkerLost(WavetexError, RuntimeError):
+    """A Dask worker died running a tile (killed, out of memory) as often as the scheduler
+    allows (``distributed.scheduler.allowed-failures``): the encode is abandoned, nothing
+    is returned (and so nothing written)."""
+
+
+@contextlib.contextmanager
+def _lost_workers() -> Iterator[None]:
+    """Dask's ``KilledWorker`` (a multi-line message naming task keys) as one line."""
+    try:
+        yield
+    except Exception as exc:
+        try:
+            from distributed import KilledWorker
+        except ImportError:  # pragma: no cover - the client needs distributed
+            raise exc from None
+        if not isinstance(exc, KilledWorker):
+            raise
+        task = str(getattr(exc, "task", "")).split("-")[0].strip("('\"")
+        raise WorkerLost(
+            f"a Dask worker died running the tiled encode ({task or 'a task'}, killed or out "
+            f"of memory, {getattr(exc, 'allowed_failures', 0) + 1} time(s)): nothing encoded"
+        ) from None
 
 
 def _grid(shape: tuple[int, ...], k: int) -> list[_Tile]:
@@ -997,6 +1022,7 @@ def encode_tiled(
     report(0.0, "transform")
 
     with contextlib.ExitStack() as stack:
+        stack.enter_context(_lost_workers())
         client = stack.enter_context(_dask_client(scheduler, processes, workers))
         from dask.distributed import as_completed
 
