@@ -282,6 +282,8 @@ VOIDS = [
     # (data, options, kind, tile)
     (_dem((70, 45)), {"nodata": -32768, "threshold": 4.0}, "image", 16),
     (_dem((70, 45)), {"nodata": -32768, "threshold": 4.0, "base_levels": 5}, "image", 16),
+    # all in the base: the tiles' finest averages, transformed again from the kept fill
+    (_dem((70, 45)), {"nodata": -32768, "threshold": 4.0, "base_levels": 7}, "image", 16),
     (_dem((61, 77), 2), {"nodata": -32768, "target_psnr": 48.0}, "image", 8),
     (_dem((70, 45)), {"nodata": -32768}, "image", 4),  # the default target
     (_dem((70, 45)), {"nodata": -32768, "lossless": True}, "array", 16),

@@ -365,9 +365,9 @@ class _Kept:
     """A tile's transform, kept from pass 1 for pass 2 and every attempt of a target
     search (so each tile is transformed once): the details of its levels, per chroma cut
     the keys of its parent levels, and its averages of local levels ``1 ..
-    job.keep_averages`` (a base below the tiles' roots). In the worker's memory, or spilled
-    to ``.npy`` files (``details``/``keys`` then hold their paths, read back by each
-    cut)."""
+    job.keep_averages`` (a base below the tiles' roots, to 1/16 of its texels). In the
+    worker's memory, or spilled to ``.npy`` files (``details``/``keys`` then hold their
+    paths, read back by each cut)."""
 
     shape: tuple[int, ...]  # the tile's extent
     channels: int
@@ -375,6 +375,7 @@ class _Kept:
     details: list[Any]  # (*S[L], K) float32 per local level, or a .npy path
     keys: dict[int, list[Any]]  # per cut, (*S[L]) float32 per local level, or a path
     averages: list[NDArray[np.float32]]
+    root_fill: NDArray | None  # what the tile's pyramid was made with (nodata)
 
     def pyramid(self, chroma_cut: int) -> tuple[Pyramid, list[NDArray[np.float32]]]:
         """The tile's pyramid (details only) and the keys of ``chroma_cut``."""
@@ -479,6 +480,7 @@ def _survey_tile(
         details=details,
         keys=keys,
         averages=[pyr.average(lv).copy() for lv in range(1, job.keep_averages + 1)],
+        root_fill=root_fill,
     )
     return survey, kept
 
@@ -491,7 +493,13 @@ class _Packed:
 
 
 def _pack_tile(
-    kept: _Kept, index: int, job: _Job, chroma_cut: int, base_levels: int, threshold: float
+    kept: _Kept,
+    reader: Any,
+    tile: _Tile,
+    job: _Job,
+    chroma_cut: int,
+    base_levels: int,
+    threshold: float,
 ) -> _Packed:
     """Pass 2 for one tile, from its kept transform: its nodes from the merge level
     ``max(b, r)`` down, cut at ``threshold``, per level and local root; with ``b > r`` its
@@ -500,7 +508,11 @@ def _pack_tile(
     first = max(base_levels - job.r, 0)  # the local level of the tile's roots
     roots = np.arange(math.prod(pyr.level_shape(first)), dtype=np.int64)
     cut = cut_levels(pyr, key, range(first, job.k), roots, threshold)
-    return _Packed(index=index, cut=cut, averages=kept.averages[:first])
+    averages = kept.averages[:first]
+    if len(averages) < first:  # a base finer than the kept averages: transform again
+        _, _, again, _, _ = _tile_pyramid(reader, tile, job, kept.root_fill)
+        averages = [again.average(lv).copy() for lv in range(1, first + 1)]
+    return _Packed(index=tile.index, cut=cut, averages=averages)
 
 
 def default_tile(dims: int, channels: int) -> int:
@@ -1011,7 +1023,9 @@ def encode_tiled(
         short=short,
         cuts=cuts,
         threshold=fixed,
-        keep_averages=min(max(max(bases) - r, 0), k),
+        # the averages of a base below the tiles' roots, at most 1/16 of the tile's texels
+        # (a finer base is rare, and its tiles are transformed again)
+        keep_averages=max(min(max(bases) - r, k - 2), 0),
         scan=dtype.kind == "f" or options.nodata is not None,
         nodata=options.nodata,
         nonfinite=options.nonfinite,
@@ -1251,7 +1265,8 @@ def encode_tiled(
                     client.submit(
                         _pack_tile,
                         kept[tl.index],
-                        tl.index,
+                        src,
+                        tl,
                         pack_job,
                         plan.chroma_cut,
                         b,
