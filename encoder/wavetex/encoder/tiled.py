@@ -530,7 +530,7 @@ def _dask_client(scheduler: str | None, processes: bool, workers: int | None) ->
         from dask.distributed import Client, LocalCluster
     except ImportError:
         raise InputError(
-            "the tiled encoder runs on Dask: pip install 'wavetex[dask]' (dask[distributed])"
+            "the tiled encoder runs on Dask: pip install 'wavetex[scale]' (dask[distributed])"
         ) from None
     if scheduler is not None:
         try:
