@@ -9,6 +9,7 @@ import argparse
 import math
 import os
 import re
+import signal
 import subprocess
 import sys
 from collections.abc import Iterator
@@ -263,6 +264,7 @@ def test_auto_takes_tiles_when_only_they_fit(npy: Path, monkeypatch: pytest.Monk
     monkeypatch.setattr(cli, "TILED_BASE_BYTES", 0)
     monkeypatch.setattr(cli, "MERGE_BYTES_PER_SAMPLE", 1)
     monkeypatch.setattr(cli, "TILE_BYTES_PER_VALUE", 1)
+    monkeypatch.setattr(cli, "KEPT_BYTES_PER_SAMPLE", 0)
     samples = 70 * 45 * 3
     limit = samples * ENCODE_BYTES_PER_SAMPLE - 1
     out = npy.parent / "a.wct"
@@ -284,3 +286,50 @@ def test_the_whole_bound_is_unchanged_when_tiles_do_not_fit(npy: Path, capsys: A
                             "--max-memory", "1K"]) == 2  # fmt: skip
     err = capsys.readouterr().err
     assert "whose encode needs at least" in err and err.count("\n") == 1
+
+
+class _KillOnFirstTask(distributed.diagnostics.plugin.SchedulerPlugin):  # type: ignore[misc]
+    """A scheduler plugin that SIGKILLs the worker process the first task goes to: a Dask
+    worker killed mid-encode, at the moment it has work, without waiting on a clock."""
+
+    name = "kill-on-first-task"
+
+    def __init__(self, scheduler: Any, pids: dict[str, int]) -> None:
+        self.scheduler, self.pids = scheduler, pids
+        self.killed: list[str] = []
+
+    def transition(self, key: Any, start: str, finish: str, *args: Any, **kwargs: Any) -> None:
+        task = self.scheduler.tasks.get(key) if finish == "processing" else None
+        worker = getattr(getattr(task, "processing_on", None), "address", None)
+        if worker in self.pids and not self.killed:
+            self.killed.append(worker)
+            os.kill(self.pids[worker], signal.SIGKILL)
+
+
+def test_a_killed_worker_fails_the_encode_in_one_line(npy: Path) -> None:
+    """Its worker process SIGKILLed at the first task (no retries allowed): the command
+    says so in one line, status 2, and leaves no output file."""
+    import dask
+
+    with (
+        dask.config.set({"distributed.scheduler.allowed-failures": 0}),
+        distributed.LocalCluster(
+            n_workers=1,
+            threads_per_worker=1,
+            processes=True,
+            protocol="tcp",
+            host="127.0.0.1",
+            dashboard_address=":0",
+        ) as cluster,
+        distributed.Client(cluster) as client,
+    ):
+        pids = client.run(os.getpid)
+        plugin = _KillOnFirstTask(cluster.scheduler, pids)
+        cluster.scheduler.add_plugin(plugin)
+        r = wavetex("encode", npy.name, "-o", "x.wct", "--channels-last", "--scheduler",
+                    cluster.scheduler_address, cwd=npy.parent)  # fmt: skip
+    assert plugin.killed, "the plugin never saw a task: the test proved nothing"
+    assert r.returncode == 2, r.stderr
+    assert r.stderr.startswith("wavetex: error: ") and r.stderr.count("\n") == 1, r.stderr
+    assert "a Dask worker died" in r.stderr
+    assert sorted(p.name for p in npy.parent.iterdir()) == ["photo.npy"]

@@ -270,8 +270,13 @@ SCHEDULER_ENV = "WAVETEX_DASK_SCHEDULER"  # a scheduler address when --scheduler
 TILED_BASE_BYTES = 400 << 20
 TILED_PROCESS_BYTES = 160 << 20
 TILE_BYTES_PER_VALUE = 40
-MERGE_BYTES_PER_SAMPLE = 10
+MERGE_BYTES_PER_SAMPLE = 14
+# the tiles' transforms kept between the passes on a local cluster (tiled.KEEP_BYTES at
+# most, the rest spilled to files): their float32 details and keys, per sample
+KEPT_BYTES_PER_SAMPLE = 5
 SMALLEST_TILE = 64  # the least tile a refusal suggests
+# what dask.distributed raises when a worker dies or its connection drops mid-encode
+DASK_FAILURES = frozenset({"KilledWorker", "CommClosedError", "FutureCancelledError"})
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -288,11 +293,15 @@ class TiledRun:
 def tiled_memory(shape: tuple[int, ...], channels: int, run: TiledRun, held: int = 0) -> int:
     """The peak bytes of a tiled encode of data ``(*shape, channels)`` (the constants
     above), ``held`` bytes of input already in memory (an input read whole)."""
+    from wavetex.encoder.tiled import KEEP_BYTES
+
     samples = math.prod(shape) * channels
     tile_values = math.prod(min(run.tile, n) for n in shape) * channels
     local = 0 if run.scheduler is not None else run.workers
     need = TILED_BASE_BYTES + held + MERGE_BYTES_PER_SAMPLE * samples
     need += local * TILE_BYTES_PER_VALUE * tile_values
+    if local:
+        need += min(KEEP_BYTES, KEPT_BYTES_PER_SAMPLE * samples)
     if run.processes:
         need += local * TILED_PROCESS_BYTES
     return need
@@ -337,18 +346,6 @@ def check_tiled_memory(
         f"about {format_bytes(need)}, over the bound of {format_bytes(limit)}; {remedy}, "
         "or raise the bound with --max-memory"
     )
-
-
-def tiles_take(kind: str, dtype: Any, nodata: float | None, options: Any) -> bool:
-    """Whether the tiled encoder takes this data as it is (no nodata, and no value
-    transform: :func:`~wavetex.encoder.tiled.encode_tiled` refuses both)."""
-    import numpy as np
-
-    transform = options.transform
-    if transform == "auto":
-        floating = np.dtype(dtype).kind == "f"
-        transform = "asinh" if kind == "brdf" or (kind == "image" and floating) else "none"
-    return transform == "none" and nodata is None and options.nodata is None
 
 
 def tiles_asked(run: dict[str, Any]) -> bool:
@@ -454,8 +451,6 @@ def encode_main(argv: Sequence[str]) -> int:
         run_tiles = _tiled_run(shape, channels, tile, settings) if shape and channels else None
         need = None if run_tiles is None else tiled_memory(shape or (), channels, run_tiles, held)
         tiled = choose_tiled(run["tile"], forced, samples, limit, need)
-        if source is not None and not forced and tiled:
-            tiled = tiles_take(source.kind, source.dtype, source.nodata, options)
         if tiled and run_tiles is not None:  # up front: before any tile is read
             check_tiled_memory(args.input, shape or (), channels, run_tiles, limit, held)
         update, close = _progress_bar()
@@ -504,42 +499,54 @@ def _encode_tiled(path: str, data: Any, options: Any, tile: int | None,
     run = _tiled_run(shape, channels, tile, settings)
     check_tiled_memory(path, shape, channels, run, limit, held)
     if data.nodata is not None and options.nodata is None:
-        options = with_fields(options, nodata=data.nodata)  # refused in one line there
-    encoded = encode_tiled(
-        array,
-        options,
-        tile=run.tile,
-        scheduler=run.scheduler,
-        processes=run.processes,
-        workers=run.workers,
-        kind=data.kind,
-        name=data.name,
-        axes=data.axes,
-        channel_names=data.channel_names,
-        extra=data.extra,
-        progress=progress,
-    )
+        options = with_fields(options, nodata=data.nodata)  # SRTM voids, as encode_dataset
+    try:
+        encoded = encode_tiled(
+            array,
+            options,
+            tile=run.tile,
+            scheduler=run.scheduler,
+            processes=run.processes,
+            workers=run.workers,
+            kind=data.kind,
+            name=data.name,
+            axes=data.axes,
+            channel_names=data.channel_names,
+            extra=data.extra,
+            progress=progress,
+        )
+    except OSError as exc:  # a worker that cannot read the input, or spill
+        raise InputError(f"{path}: the tiled encode failed: {_one_line(exc)}") from None
+    except Exception as exc:  # a worker that died: no traceback, nothing written
+        if type(exc).__name__ not in DASK_FAILURES:
+            raise
+        raise InputError(
+            f"{path}: the tiled encode failed: a Dask worker died mid-encode "
+            f"({type(exc).__name__}: {_one_line(exc)}); nothing was written"
+        ) from None
     on = run.scheduler or (f"{run.workers} local {'processes' if run.processes else 'threads'}")
     tiles = math.prod(-(-n // run.tile) for n in shape)
     return encoded, f"; tiled: {tiles} tiles of {run.tile} texels per axis on {on}"
+
+
+def _one_line(exc: BaseException) -> str:
+    return " ".join(str(exc).split())[:300]
 
 
 def _encode_read(path: str, reader: dict[str, Any], options: Any, tiled: bool, forced: bool,
                  tile: int | None, settings: dict[str, Any], limit: int, samples: int | None,
                  progress: Any) -> tuple[Any, str]:  # fmt: skip
     """An input no chunked reader reads (or ``--tile none``): read whole, then encoded
-    whole, or in tiles (``tiled``: when the data allows, or ``forced``)."""
+    whole, or in tiles (``tiled``)."""
     from wavetex.encoder.encoding import encode_dataset
     from wavetex.encoder.readers import read_dataset
 
     if not tiled:
         check_encode_memory(path, samples, limit)
     ds = read_dataset(path, **reader)
-    if tiled and (forced or tiles_take(ds.kind, ds.data.dtype, ds.nodata, options)):
+    if tiled:
         return _encode_tiled(path, ds, options, tile, settings, limit, progress,
                              held=ds.data.nbytes)  # fmt: skip
-    if tiled:  # the data needs the whole-array encoder after all (nodata, asinh)
-        check_encode_memory(path, samples, limit)
     return encode_dataset(ds, options, progress=progress), ""
 
 
