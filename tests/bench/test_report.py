@@ -127,9 +127,11 @@ def test_streaming(result: dict) -> None:
     for r in rows:
         assert r["matches_local"], r  # the streamed frame is the local file's
         assert 0 < r["touched_bytes"] <= r["gpu_bytes"] <= r["full_bytes"]
-        assert 0 < r["fetched_bytes"] <= r["prefix_bytes"] <= r["full_bytes"]
+        # the client fetches what it verifies: whole pages of the manifest's page digests
+        assert 0 < r["fetched_bytes"] <= r["prefix_page_bytes"] <= r["full_bytes"]
+        assert r["prefix_bytes"] <= r["prefix_page_bytes"]
         if r["view"] == "quad close-up":
-            assert r["plan_bytes"] == r["fetched_bytes"] < r["prefix_bytes"]
+            assert r["plan_bytes"] <= r["fetched_bytes"] < r["prefix_bytes"]
 
 
 @pytest.mark.slow

@@ -101,7 +101,7 @@ def test_whole_blobs_are_compressed_where_accepted(client: httpx.Client, photo: 
         r = client.get(url, params=params, headers={"Accept-Encoding": coding})
         raw = r.content  # decoded by httpx
         assert r.status_code == 200 and r.headers["content-encoding"] == coding
-        assert r.headers["vary"] == "Accept-Encoding"
+        assert "Accept-Encoding" in r.headers["vary"].split(", ")  # Origin too: CORS
         assert r.headers["etag"].endswith(f'+{coding}"') and sha in r.headers["etag"]
         want = client.get(url, params=params).content
         assert raw == want  # (the size gain: wavetex.bench.service)

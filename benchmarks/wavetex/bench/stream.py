@@ -60,10 +60,13 @@ def upload(http: Any, path: Path) -> str:
 
 def _row(name: str, view: str, local: Any, remote: Any, level: int, gpu: int,
          touched: dict[str, int], same: bool, **extra: Any) -> dict[str, Any]:  # fmt: skip
+    from wavetex.encoder.container import page_span
     from wavetex.encoder.plan import full_bytes, level_prefix
 
     m = local.manifest
     s = remote.stats
+    prefix = level_prefix(m, level).blobs
+    paged = m.page_size or 1  # v4: what the client verifies and so fetches, whole pages
     return {
         "dataset": name,
         "view": view,
@@ -74,6 +77,9 @@ def _row(name: str, view: str, local: Any, remote: Any, level: int, gpu: int,
         "file_bytes": Path(str(local.path)).stat().st_size,
         "full_bytes": full_bytes(m),
         "prefix_bytes": level_prefix(m, level).nbytes,
+        "prefix_page_bytes": sum(
+            page_span(0, end, paged, m.blobs[name].nbytes)[1] for name, end in prefix.items()
+        ),
         "fetched_bytes": s.fetched_bytes,
         "wire_bytes": s.wire_bytes,
         "requests": s.requests,
