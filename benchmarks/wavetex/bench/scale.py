@@ -28,7 +28,8 @@ model for that path (``model``: :func:`wavetex.encoder.cli.tiled_memory`; for wh
 least ``ENCODE_BYTES_PER_SAMPLE`` bound), ratio and PSNR from the container's stats, and
 ``same``: whether the container equals the whole-array encode's (the manifest but its
 stats, so every blob's sha256; None where the whole encode did not run). A case the CLI
-refuses (e.g. the whole-array encode beyond --max-memory) is a row with its one line.
+refuses (e.g. the whole-array encode beyond --max-memory) or that fails is a row with its
+one line.
 Writes OUT/scale.json and OUT/scale.md (default OUT: benchmarks/results) with the machine.
 """
 
@@ -273,7 +274,10 @@ def table(rows: list[dict[str, Any]]) -> str:
         ratio = "" if r["ratio"] is None else f"{r['ratio']:.2f}"
         psnr = "" if r["psnr"] is None else f"{r['psnr']:.2f}"
         same = "" if r["same"] is None else ("yes" if r["same"] else "NO")
-        seconds = f"{r['seconds']:.1f}" if r["error"] is None else f"refused: {r['error']}"
+        seconds = f"{r['seconds']:.1f}"
+        if r["error"] is not None:  # the CLI's up-front refusal, or a failure
+            how = "refused" if "over the bound" in r["error"] else "failed"
+            seconds = f"{how}: {r['error']}"
         lines.append(
             f"| {r['case']} | {r['samples']} | {r['path']} | {seconds} | "
             f"{_bytes(r['peak_rss'])} | {_bytes(r['peak_anon'])} | {_bytes(r['model'])} | "
