@@ -63,6 +63,7 @@ import math
 import mmap
 import operator
 import os
+import shutil
 import tempfile
 import time
 from collections.abc import Callable, Iterator, Sequence
@@ -578,6 +579,11 @@ def _lost_workers() -> Iterator[None]:
         ) from None
 
 
+def _remove_all(folders: list[str]) -> None:
+    for folder in folders:
+        shutil.rmtree(folder, ignore_errors=True)
+
+
 def _grid(shape: tuple[int, ...], k: int) -> list[_Tile]:
     grid = tuple(-(-s // (1 << k)) for s in shape)
     tiles = []
@@ -1037,6 +1043,8 @@ def encode_tiled(
 
     with contextlib.ExitStack() as stack:
         stack.enter_context(_lost_workers())
+        spill_dirs: list[str] = []  # removed once the cluster is closed (no writer left)
+        stack.callback(_remove_all, spill_dirs)
         client = stack.enter_context(_dask_client(scheduler, processes, workers))
         from dask.distributed import as_completed
 
@@ -1114,18 +1122,15 @@ def encode_tiled(
             if scheduler is not None
             else (keep_bytes if keep_bytes is not None else KEEP_BYTES)
         )
-        spill_dir: str | None = None
         held = 0
         transformed = []
         for t, p, fill in zip(tiles, picks, fills, strict=True):
             held += _kept_bytes(t.extent, coded_channels, len(cuts))
             spill = None
             if held > budget:
-                if spill_dir is None:
-                    spill_dir = stack.enter_context(
-                        tempfile.TemporaryDirectory(prefix="wavetex-tiles-")
-                    )
-                spill = spill_dir
+                if not spill_dirs:
+                    spill_dirs.append(tempfile.mkdtemp(prefix="wavetex-tiles-"))
+                spill = spill_dirs[0]
             transformed.append(client.submit(_survey_tile, src, t, job, p, spill, fill, pure=False))
         kept = [client.submit(operator.getitem, f, 1, pure=False) for f in transformed]
         futures = [client.submit(operator.getitem, f, 0, pure=False) for f in transformed]
