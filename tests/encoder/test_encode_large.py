@@ -333,3 +333,27 @@ def test_a_killed_worker_fails_the_encode_in_one_line(npy: Path) -> None:
     assert r.stderr.startswith("wavetex: error: ") and r.stderr.count("\n") == 1, r.stderr
     assert "a Dask worker died" in r.stderr
     assert sorted(p.name for p in npy.parent.iterdir()) == ["photo.npy"]
+
+
+def test_a_zarr_array_whole_and_tiled(tmp_path: Path) -> None:
+    """A Zarr array (only the chunked reader reads it): --tile none reads it whole through
+    the source, --tile 16 a chunk at a time; the same container."""
+    zarr = pytest.importorskip("zarr")
+    data = _photo((70, 45), 3)
+    array = zarr.create_array(tmp_path / "a.zarr", shape=data.shape, chunks=(16, 16, 3),
+                              dtype=data.dtype)  # fmt: skip
+    array[...] = data
+    whole = wavetex("encode", "a.zarr", "-o", "w.wct", "--channels-last", "--threshold", "3",
+                    "--tile", "none", cwd=tmp_path)  # fmt: skip
+    tiled = wavetex("encode", "a.zarr", "-o", "t.wct", "--channels-last", "--threshold", "3",
+                    "--tile", "16", "--workers", "1", cwd=tmp_path)  # fmt: skip
+    assert whole.returncode == 0 and tiled.returncode == 0, (whole.stderr, tiled.stderr)
+    assert _without_stats(tmp_path / "w.wct") == _without_stats(tmp_path / "t.wct")
+
+
+def test_the_srtm_mosaic_folder(shared_data: Path, tmp_path: Path) -> None:
+    """The 16 SRTM tiles as one folder: the whole-array path reads the mosaic source."""
+    r = wavetex("encode", shared_data / "dem", "-o", "dem.wct", "--threshold", "8",
+                cwd=tmp_path)  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    assert Container.open(tmp_path / "dem.wct").manifest.shape == (4801, 4801)

@@ -435,7 +435,7 @@ def encode_main(argv: Sequence[str]) -> int:
         if forced and run["tile"] == "none":
             raise InputError("--tile none encodes the whole array: it takes no --workers, "
                              "--processes or --scheduler")  # fmt: skip
-        source = None if run["tile"] == "none" else _chunked_source(args.input, reader)
+        source = _chunked_source(args.input, reader)
         settings = {"scheduler": scheduler, "processes": run["processes"]}
         settings["workers"] = run["workers"]
         tile = run["tile"] if isinstance(run["tile"], int) else None
@@ -459,8 +459,9 @@ def encode_main(argv: Sequence[str]) -> int:
                 encoded, note = _encode_tiled(args.input, source, options, tile, settings,
                                               limit, update)  # fmt: skip
             else:
+                whole = source if _only_chunked(args.input, source) else None
                 encoded, note = _encode_read(args.input, reader, options, tiled, forced, tile,
-                                             settings, limit, samples, update)  # fmt: skip
+                                             settings, limit, samples, update, whole)  # fmt: skip
         finally:
             close()
             if source is not None:
@@ -533,17 +534,41 @@ def _one_line(exc: BaseException) -> str:
     return " ".join(str(exc).split())[:300]
 
 
+def _only_chunked(path: str, source: Any) -> bool:
+    """Whether only the chunked reader reads ``path`` (a Zarr array, a mosaic of SRTM
+    tiles): the whole-array path then reads the source whole; else readers.read_dataset
+    reads it, as it always has."""
+    from wavetex.encoder.sources import HgtMosaic, ZarrSource
+
+    mosaic = isinstance(source, HgtMosaic) and not path.lower().endswith(".hgt")
+    return isinstance(source, ZarrSource) or mosaic
+
+
 def _encode_read(path: str, reader: dict[str, Any], options: Any, tiled: bool, forced: bool,
                  tile: int | None, settings: dict[str, Any], limit: int, samples: int | None,
-                 progress: Any) -> tuple[Any, str]:  # fmt: skip
-    """An input no chunked reader reads (or ``--tile none``): read whole, then encoded
-    whole, or in tiles (``tiled``)."""
+                 progress: Any, source: Any = None) -> tuple[Any, str]:  # fmt: skip
+    """An input encoded whole (``--tile none``, or small), or one no chunked reader reads:
+    read whole (by ``source`` where only it reads the input), then encoded whole, or in
+    tiles (``tiled``)."""
+    import numpy as np
+
     from wavetex.encoder.encoding import encode_dataset
-    from wavetex.encoder.readers import read_dataset
+    from wavetex.encoder.readers import Dataset, read_dataset
 
     if not tiled:
         check_encode_memory(path, samples, limit)
-    ds = read_dataset(path, **reader)
+    if source is None:
+        ds = read_dataset(path, **reader)
+    else:
+        ds = Dataset(
+            data=np.asarray(source),
+            kind=source.kind,
+            name=source.name,
+            axes=source.axes,
+            channel_names=source.channel_names,
+            extra=source.extra,
+            nodata=source.nodata,
+        )
     if tiled:
         return _encode_tiled(path, ds, options, tile, settings, limit, progress,
                              held=ds.data.nbytes)  # fmt: skip
