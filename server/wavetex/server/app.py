@@ -17,8 +17,9 @@ from wavetex.server.catalog import Catalog
 from wavetex.server.errors import install_error_handlers
 from wavetex.server.jobs import JobRunner
 from wavetex.server.routes import Dependencies, bearer_auth, create_router
+from wavetex.server.s3store import open_store
 from wavetex.server.settings import Settings
-from wavetex.server.storage import LocalStore, Store
+from wavetex.server.storage import Store
 from wavetex.server.timeouts import BodyTimeout
 
 log = logging.getLogger("wavetex.server")
@@ -26,7 +27,8 @@ log = logging.getLogger("wavetex.server")
 
 def create_app(settings: Settings | None = None, *, store: Store | None = None) -> FastAPI:
     """The service for ``settings`` (default: from ``WAVETEX_*``), containers in ``store``
-    (default: ``DATA/containers``), datasets and jobs in ``DATA/catalog.sqlite3``.
+    (default: ``WAVETEX_STORE``, :func:`~wavetex.server.s3store.open_store`, else
+    ``DATA/containers``), datasets and jobs in ``DATA/catalog.sqlite3``.
 
     On startup, jobs a stopped server left queued or running are marked failed
     ("interrupted"), and stored containers that no dataset names (a crash inside a commit
@@ -35,7 +37,7 @@ def create_app(settings: Settings | None = None, *, store: Store | None = None) 
     settings = settings or Settings()
     settings.data_dir.mkdir(parents=True, exist_ok=True)
     catalog = Catalog(settings.data_dir / "catalog.sqlite3")
-    store = store or LocalStore(settings.data_dir)
+    store = store or open_store(settings.store, settings.data_dir, settings.s3_endpoint_url)
     runner = JobRunner(catalog, store, settings)
     served = ServedCache(catalog, store)
 

@@ -3,6 +3,9 @@
 Variables::
 
     WAVETEX_DATA_DIR               containers, SQLite catalog, uploads (default ./wavetex-data)
+    WAVETEX_STORE                  where containers live: s3://BUCKET/PREFIX (the s3 extra;
+                                   AWS_* credentials) or a directory (default DATA_DIR)
+    WAVETEX_S3_ENDPOINT_URL        an S3-compatible endpoint other than AWS (MinIO, R2, ...)
     WAVETEX_HOST / WAVETEX_PORT    where ``wavetex serve`` binds (127.0.0.1:8000)
     WAVETEX_TOKEN                  bearer token for writes; unset: writes only on loopback
     WAVETEX_MAX_UPLOAD_BYTES       largest accepted upload body (413 beyond)
@@ -38,6 +41,8 @@ class Settings(BaseSettings):
     model_config = SettingsConfigDict(env_prefix="WAVETEX_", frozen=True)
 
     data_dir: Path = Path("wavetex-data")
+    store: str | None = None
+    s3_endpoint_url: str | None = None
     host: str = "127.0.0.1"
     port: Annotated[int, Field(ge=0, le=65535)] = 8000
     token: SecretStr | None = None
