@@ -73,6 +73,20 @@ def test_a_bad_levels_is_the_same_422_json_on_the_fast_path_and_the_route(
     assert is_json_error(r, 422, 423), (r.status_code, r.text[:200])
 
 
+@pytest.mark.parametrize("encoding", ["identity", "gzip"])  # the fast path, then the route
+def test_levels_past_the_tree_are_the_whole_tree(
+    fclient: httpx.Client, good_id: str, encoding: str
+):
+    """``?levels=d`` for d > h (schema-valid up to 64) is levels 0..h: the same bytes and
+    ETag as ``?levels=h``, not a 422 (schemathesis's positive check)."""
+    h = fclient.get(f"/v1/datasets/{good_id}").json()["manifest"]["levels"]
+    url = f"/v1/datasets/{good_id}/blobs/coeffs0"
+    got = [fclient.get(url, params={"levels": d}, headers={"Accept-Encoding": encoding})
+           for d in (h, h + 1, 64)]  # fmt: skip
+    assert all(r.status_code == 200 for r in got), [r.text[:200] for r in got]
+    assert len({r.headers["etag"] for r in got}) == 1 and len({r.content for r in got}) == 1
+
+
 @pytest.mark.parametrize(
     "header",
     [

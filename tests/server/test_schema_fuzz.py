@@ -49,10 +49,7 @@ OPERATIONS = [
 STATEFUL = "Stateful tests"
 # Operations whose failures are known and filed (/tmp/wt/requests-D.md): strict, so that
 # the fix shows as an XPASS to be removed here.
-KNOWN = {
-    "GET /v1/datasets/{dataset_id}/blobs/{name}": "requests-D R2 (levels beyond the dataset's:"
-    " 422; the clamp is blobs.py's, requests-G)",
-}
+KNOWN: dict[str, str] = {}  # operation -> the request that fixes it (a strict xfail)
 
 
 # schemathesis's statuses of a rejected invalid request, and 413 (see config_text)

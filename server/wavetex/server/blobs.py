@@ -1,8 +1,8 @@
 """Serving blob bytes: level prefixes, strong ETags, conditional and Range requests.
 
-**Level prefix** (``?levels=d``, ``0 <= d <= h``): the bytes of a blob that render every
-level ``<= d``, :func:`wavetex.encoder.plan.level_prefix` (levels ``b..d`` are a byte
-prefix of every node blob, rounded up to whole texture rows). A prefix is its own
+**Level prefix** (``?levels=d``, ``0 <= d <= h``; a larger d is h): the bytes of a blob
+that render every level ``<= d``, :func:`wavetex.encoder.plan.level_prefix` (levels
+``b..d`` are a byte prefix of every node blob, rounded up to whole texture rows). A prefix is its own
 representation: ETag ``"<blob sha256>.levels-<d>"``, immutable like the whole blob, and
 Range requests apply within it.
 
@@ -655,6 +655,8 @@ def answer_blob(
     (:meth:`Served.verify`); with ``check=False`` (the event loop's fast path)
     :class:`NotVerified` is raised instead when that, or compressing, would be needed."""
     levels, range_, if_range = request.levels, request.range, request.if_range
+    if levels is not None:  # levels 0..d with d past the tree: every level, as d = h
+        levels = min(levels, served.manifest.levels)
     if_none_match, accept_encoding = request.if_none_match, request.accept_encoding
     spec, size, etag = served.representation(name, levels)
     span = parse_range(range_, size) if range_ and if_range in (None, etag) else None
