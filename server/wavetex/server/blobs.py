@@ -2,9 +2,9 @@
 
 **Level prefix** (``?levels=d``, ``0 <= d <= h``; a larger d is h): the bytes of a blob
 that render every level ``<= d``, :func:`wavetex.encoder.plan.level_prefix` (levels
-``b..d`` are a byte prefix of every node blob, rounded up to whole texture rows). A prefix is its own
-representation: ETag ``"<blob sha256>.levels-<d>"``, immutable like the whole blob, and
-Range requests apply within it.
+``b..d`` are a byte prefix of every node blob, rounded up to whole texture rows). A prefix
+is its own representation: ETag ``"<blob sha256>.levels-<d>"``, immutable like the whole
+blob, and Range requests apply within it.
 
 **Compression**: a whole representation (no Range) goes zstd- or gzip-compressed where
 ``Accept-Encoding`` allows, with its own ETag (``...+zstd"``) and ``Vary: Accept-Encoding``.
