@@ -32,8 +32,10 @@ COPY shaders /src/shaders
 COPY benchmarks/wavetex /src/benchmarks/wavetex
 # Non-editable installs, one virtual environment per image.
 ARG PIP_CERT=/etc/ssl/certs/ca-certificates.crt
+# the server's extras: server,s3 for the object-store variant (deploy/compose.yaml, profile s3)
+ARG EXTRAS=server
 RUN python3 -m venv /opt/server \
- && PIP_CERT=$PIP_CERT /opt/server/bin/pip install --no-cache-dir --quiet "/src[server]"
+ && PIP_CERT=$PIP_CERT /opt/server/bin/pip install --no-cache-dir --quiet "/src[$EXTRAS]"
 RUN python3 -m venv /opt/client \
  && PIP_CERT=$PIP_CERT /opt/client/bin/pip install --no-cache-dir --quiet "/src[scenes,remote,demo]"
 

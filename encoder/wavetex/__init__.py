@@ -39,10 +39,12 @@ project's metadata) load on first use.
 
 from __future__ import annotations
 
+import contextlib
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
     import os
+    from collections.abc import Iterator
 
     import numpy as np
     from numpy.typing import ArrayLike, NDArray
@@ -125,6 +127,19 @@ def _container(source: Any) -> Container:
     return open(source)
 
 
+@contextlib.contextmanager
+def _opened(source: Any) -> Iterator[Container]:
+    """:func:`_container` of ``source``, closed after use when opened here (a path or URL:
+    a remote container's connection)."""
+    container = _container(source)
+    try:
+        yield container
+    finally:
+        close = getattr(container, "close", None)
+        if container is not source and callable(close):
+            close()
+
+
 def decode(
     source: Any, level: int | None = None, max_memory: int | None = None
 ) -> NDArray[np.float32]:
@@ -135,14 +150,14 @@ def decode(
     from wavetex.encoder.decoder import check_memory, memory_limit
     from wavetex.encoder.decoder import decode as decode_container
 
-    container = _container(source)
-    m = container.manifest
-    level = m.levels if level is None else level
-    limit = memory_limit() if max_memory is None else max_memory
-    if 0 <= level <= m.levels:  # out of range: the decoder says so
-        check_memory(m, level, limit, path=container.path)
-    container.require(m.levels)  # a URL: fetch (the decoder checks it all)
-    return decode_container(container, level, max_memory=limit)
+    with _opened(source) as container:
+        m = container.manifest
+        level = m.levels if level is None else level
+        limit = memory_limit() if max_memory is None else max_memory
+        if 0 <= level <= m.levels:  # out of range: the decoder says so
+            check_memory(m, level, limit, path=container.path)
+        container.require(m.levels)  # a URL: fetch (the decoder checks it all)
+        return decode_container(container, level, max_memory=limit)
 
 
 def sample(
@@ -157,9 +172,10 @@ def sample(
 
     if filter not in FILTERS:
         raise InputError(f"unknown filter {filter!r}: use nearest or linear")
-    container = _container(source)
-    array = np.asarray(points, np.float64)
-    if array.ndim != 2 or array.shape[1] != container.manifest.dims:
-        raise InputError(f"points of shape {array.shape}: expected (m, {container.manifest.dims})")
-    container.require(container.manifest.levels)
-    return sample_container(container, array, level, filter)
+    with _opened(source) as container:
+        array = np.asarray(points, np.float64)
+        dims = container.manifest.dims
+        if array.ndim != 2 or array.shape[1] != dims:
+            raise InputError(f"points of shape {array.shape}: expected (m, {dims})")
+        container.require(container.manifest.levels)
+        return sample_container(container, array, level, filter)

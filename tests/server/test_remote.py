@@ -306,3 +306,26 @@ def test_a_failed_open_closes_its_connection(server: Server, monkeypatch: pytest
     with pytest.raises(InputError, match="HTTP 404"):
         RemoteContainer.open(f"{server.url}/v1/datasets/{'0' * 32}")
     assert len(clients) == 1 and clients[0].is_closed
+
+
+def test_the_public_decode_and_sample_of_a_url_close_their_connection(
+    server: Server, photo: str, monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+):
+    """``wavetex.decode(URL)`` and ``wavetex.sample(URL, ...)`` open a remote container and
+    close it when done (a leaked client is a ResourceWarning at garbage collection)."""
+    import wavetex
+
+    clients: list[httpx.Client] = []
+    real = httpx.Client
+
+    def recording(*args: Any, **kwargs: Any) -> httpx.Client:
+        clients.append(real(*args, **kwargs))
+        return clients[-1]
+
+    monkeypatch.setenv("WAVETEX_CACHE_DIR", str(tmp_path / "cache"))
+    monkeypatch.setattr(httpx, "Client", recording)
+    url = f"{server.url}/v1/datasets/{photo}"
+    image = wavetex.decode(url, level=2)
+    values = wavetex.sample(url, [[0.5, 0.5]], level=2)
+    assert image.ndim == 3 and values.shape == (1, image.shape[-1])
+    assert len(clients) == 2 and all(c.is_closed for c in clients)
