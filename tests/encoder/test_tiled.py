@@ -66,6 +66,9 @@ def assert_same(whole: Encoded, tiled: Encoded) -> None:
         assert a.size == b.size and np.array_equal(a, b), f"blob {name} differs"
     mw, mt = whole.manifest.to_json(), tiled.manifest.to_json()
     mw.pop("stats"), mt.pop("stats")
+    for m in (mw, mt):  # a blob's file offset follows the manifest's length, stats included
+        for spec in m["blobs"].values():
+            spec.pop("offset")
     assert mw == mt
     sw, st = _stats(whole), _stats(tiled)
     assert sw.keys() == st.keys()

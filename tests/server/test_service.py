@@ -132,8 +132,8 @@ def test_level_prefix_is_the_clients_prefix(client: httpx.Client, image_id: str)
             assert r.headers["etag"] == f'"{m.blobs[name].sha256}.levels-{level}"'
             assert r.headers["cache-control"] == IMMUTABLE
     url = info["links"]["blobs"]["base"]
-    r = client.get(url, params={"levels": m.levels + 1})
-    assert r.status_code == 422 and r.json()["error"]["type"] == "ParameterError"
+    r = client.get(url, params={"levels": m.levels + 1})  # past the tree: every level
+    assert r.status_code == 200 and r.headers["etag"].endswith(f'.levels-{m.levels}"')
     r = client.get(url, params={"levels": 0}, headers={"Range": "bytes=0-3"})
     assert r.status_code == 206 and r.headers["content-range"].endswith(
         f"/{level_prefix(m, 0).blobs['base']}"

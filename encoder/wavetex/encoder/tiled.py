@@ -130,7 +130,7 @@ from wavetex.encoder.transform import (
     magnitude_bins,
     scale_from_bins,
 )
-from wavetex.encoder.tree import plan_layout
+from wavetex.encoder.tree import WORD_BITS, WORD_SHIFT, plan_layout
 
 CONNECT_TIMEOUT = "10s"  # to reach a named scheduler
 KEEP_BYTES = 1 << 28  # the tiles' transforms kept in memory, the rest spilled
@@ -720,9 +720,9 @@ class _TileDecoder:
 
     def first_child(self, rows: NDArray[np.int64]) -> NDArray[np.int64]:
         """The first child row of inner node rows (0: none), from the masks and ranks."""
-        w = self.words[rows >> 5]
+        w = self.words[rows >> WORD_SHIFT]
         mask = w[:, 0].astype(np.uint32)
-        bit = (rows & 31).astype(np.uint32)
+        bit = (rows & (WORD_BITS - 1)).astype(np.uint32)
         has = (mask >> bit) & 1
         below = mask & ((np.uint32(1) << bit) - np.uint32(1))
         rank = w[:, 1].astype(np.int64) + np.bitwise_count(below).astype(np.int64)
