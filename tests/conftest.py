@@ -1,5 +1,9 @@
 """Shared test fixtures: where the real datasets are, small synthetic data, and one headless
-EGL context for the session (skipped only without EGL, never in CI)."""
+EGL context for the session.
+
+A test skips where this machine lacks something (EGL, ../shared/data, root for a tmpfs, an
+extra); with ``WAVETEX_TEST_NO_SKIP`` set (``.ci/run`` sets it, since CI installs all of
+it) every skip is a failure instead, so a missing install step cannot pass as green."""
 
 from __future__ import annotations
 
@@ -15,12 +19,25 @@ from wavetex.client.context import GLUnavailable, HeadlessContext
 
 ROOT = Path(__file__).resolve().parents[1]
 SHARED_DATA = ROOT.parent / "shared" / "data"
+NO_SKIP = "WAVETEX_TEST_NO_SKIP"
 
 settings.register_profile(
     "ci", max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow]
 )
 settings.register_profile("dev", max_examples=15, deadline=None)
 settings.load_profile("ci")
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_makereport(item: pytest.Item, call: pytest.CallInfo[None]) -> Iterator[None]:
+    """Under ``WAVETEX_TEST_NO_SKIP``, a skipped test (not an expected failure) fails,
+    with the skip's reason."""
+    outcome = yield
+    report = outcome.get_result()
+    if report.skipped and not hasattr(report, "wasxfail") and os.environ.get(NO_SKIP):
+        reason = report.longrepr[2] if isinstance(report.longrepr, tuple) else report.longrepr
+        report.outcome = "failed"
+        report.longrepr = f"skipped under {NO_SKIP} (CI installs everything): {reason}"
 
 
 @pytest.fixture
@@ -41,8 +58,6 @@ def gl_session() -> Iterator[HeadlessContext]:
     try:
         context = HeadlessContext()
     except GLUnavailable as exc:  # a machine without EGL; any other failure fails the test
-        if os.environ.get("CI"):  # CI installs Mesa's EGL: there a missing context is a bug
-            pytest.fail(f"no EGL context in CI: {exc}")
         pytest.skip(f"no EGL context: {exc}")
     yield context
     context.close()

@@ -271,13 +271,12 @@ def test_damaged_files_fail_their_dataset_only(tmp_path: Path):
 @pytest.fixture
 def small_disk(tmp_path: Path) -> Iterator[Path]:
     """A 24 MiB tmpfs (a disk that fills), mounted for the test; needs root (CI is). Where
-    it cannot be mounted the test is skipped, with the reason, unless
-    ``WAVETEX_TEST_REQUIRE_TMPFS`` is set (CI sets it): then it fails."""
-    refuse = pytest.fail if os.environ.get("WAVETEX_TEST_REQUIRE_TMPFS") else pytest.skip
+    it cannot be mounted the test is skipped, with the reason (a failure in CI:
+    tests/conftest.py)."""
     if os.geteuid() != 0:
-        refuse("a size-limited tmpfs needs root to mount (CI runs as root)")
+        pytest.skip("a size-limited tmpfs needs root to mount (CI runs as root)")
     if shutil.which("mount") is None:
-        refuse("no mount command (util-linux)")
+        pytest.skip("no mount command (util-linux)")
     disk = tmp_path / "disk"
     disk.mkdir()
     done = subprocess.run(
@@ -287,7 +286,7 @@ def small_disk(tmp_path: Path) -> Iterator[Path]:
         check=False,
     )
     if done.returncode != 0:
-        refuse(f"the kernel refused a tmpfs mount: {done.stderr.strip()}")
+        pytest.skip(f"the kernel refused a tmpfs mount: {done.stderr.strip()}")
     try:
         yield disk
     finally:
