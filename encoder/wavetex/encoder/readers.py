@@ -125,16 +125,22 @@ def _text(name: bytes | str) -> str:
     return name.decode() if isinstance(name, bytes) else str(name)
 
 
-def _native(data: NDArray, path: str) -> NDArray:
-    """``data`` as a native-endian array of an allowed dtype (float16 -> float32, bool -> uint8)."""
-    if data.dtype == np.bool_:
-        return data.astype(np.uint8)
-    if data.dtype == np.float16:
-        return data.astype(np.float32)
-    native = data.dtype.newbyteorder("=")
+def native_dtype(dtype: np.dtype, path: str) -> np.dtype:
+    """The dtype data stored as ``dtype`` is read as: native-endian and allowed (float16 ->
+    float32, bool -> uint8)."""
+    if dtype == np.bool_:
+        return np.dtype(np.uint8)
+    if dtype == np.float16:
+        return np.dtype(np.float32)
+    native = dtype.newbyteorder("=")
     if native not in ALLOWED_DTYPES:
-        raise _error(path, f"unsupported data type {data.dtype}")
-    return np.asarray(data, dtype=native)
+        raise _error(path, f"unsupported data type {dtype}")
+    return native
+
+
+def _native(data: NDArray, path: str) -> NDArray:
+    """``data`` as :func:`native_dtype` reads it."""
+    return np.asarray(data, dtype=native_dtype(data.dtype, path))
 
 
 def _dataset(path: str, data: NDArray, kind: str, axes: Sequence[str], **fields: Any) -> Dataset:
@@ -428,25 +434,62 @@ def _read_volume(path: str) -> Dataset:
     )  # fmt: skip
 
 
-def _from_array(
-    path: str, data: NDArray, kind: str | None, channels_last: bool, default_kind: str
-) -> Dataset:
-    """Wrap an array read from .npy or raw: all axes spatial unless ``channels_last``."""
-    if data.ndim == 0 or data.size == 0:
-        raise _error(path, f"empty or 0-d array (shape {data.shape})")
-    if not channels_last:
-        data = data[..., None]
-    spatial = data.ndim - 1
+@dataclass(frozen=True)
+class ArrayLayout:
+    """How an array of .npy or raw is read: ``shape`` ``(*spatial, C)``, its kind, axes and
+    channel names."""
+
+    shape: tuple[int, ...]
+    kind: str
+    axes: tuple[str, ...]
+    channel_names: tuple[str, ...]
+
+
+def array_layout(
+    path: str, dims: Sequence[int], kind: str | None, channels_last: bool, default_kind: str
+) -> ArrayLayout:
+    """The :class:`ArrayLayout` of an array of ``dims``: all axes spatial (one channel)
+    unless ``channels_last``."""
+    dims = tuple(int(n) for n in dims)
+    if not dims or math.prod(dims) == 0:
+        raise _error(path, f"empty or 0-d array (shape {dims})")
+    shape = dims if channels_last else (*dims, 1)
+    spatial = len(shape) - 1
     if not 1 <= spatial <= 4:
-        raise _error(path, f"{spatial} spatial axes in shape {data.shape}; 1 to 4 are supported")
+        raise _error(path, f"{spatial} spatial axes in shape {shape}; 1 to 4 are supported")
     kind = kind or default_kind
     if kind == "brdf":
         raise _error(path, "arrays cannot be read as kind 'brdf'")
     axes = ARRAY_AXES.get(kind, tuple(f"a{i}" for i in range(spatial)))
-    channels = data.shape[-1]
+    channels = shape[-1]
     names = ("value",) if channels == 1 else tuple(f"c{i}" for i in range(channels))
-    extra = {"source": Path(path).name}
-    return _dataset(path, data, kind, axes, name=_stem(path), channel_names=names, extra=extra)
+    return ArrayLayout(shape, kind, tuple(axes), names)
+
+
+def raw_layout(
+    path: str, shape: Sequence[int], dtype: str
+) -> tuple[np.dtype, tuple[int, ...], int]:
+    """A raw file's stored dtype, dims and byte size from ``--shape`` and ``--dtype``."""
+    try:
+        stored = np.dtype(dtype)
+        dims = tuple(operator.index(s) for s in shape)
+    except TypeError as err:
+        raise _error(path, f"bad raw shape {shape!r} or dtype {dtype!r} ({err})") from err
+    if any(d <= 0 for d in dims):
+        raise _error(path, f"raw shape {dims} has non-positive sizes")
+    return stored, dims, math.prod(dims) * stored.itemsize
+
+
+def _from_array(
+    path: str, data: NDArray, kind: str | None, channels_last: bool, default_kind: str
+) -> Dataset:
+    """Wrap an array read from .npy or raw (:func:`array_layout`)."""
+    layout = array_layout(path, data.shape, kind, channels_last, default_kind)
+    data = data if channels_last else data[..., None]
+    return _dataset(
+        path, data, layout.kind, layout.axes, name=_stem(path),
+        channel_names=layout.channel_names, extra={"source": Path(path).name},
+    )  # fmt: skip
 
 
 def _read_npy(path: str, kind: str | None, channels_last: bool) -> Dataset:
@@ -461,14 +504,7 @@ def _read_raw(
     path: str, kind: str | None, shape: Sequence[int], dtype: str, channels_last: bool
 ) -> Dataset:
     """Headerless file of exactly prod(shape) * itemsize bytes."""
-    try:
-        dt = np.dtype(dtype)
-        dims = tuple(operator.index(s) for s in shape)
-    except TypeError as err:
-        raise _error(path, f"bad raw shape {shape!r} or dtype {dtype!r} ({err})") from err
-    if any(d <= 0 for d in dims):
-        raise _error(path, f"raw shape {dims} has non-positive sizes")
-    expected = math.prod(dims) * dt.itemsize
+    dt, dims, expected = raw_layout(path, shape, dtype)
 
     def sizes(n: int) -> str | None:
         return (

@@ -104,18 +104,6 @@ def _stem(path: str) -> str:
     return name[: -len(suffix)] if suffix else name
 
 
-def _native_dtype(dtype: np.dtype, path: str) -> np.dtype:
-    """The dtype readers.py gives data stored as ``dtype`` (its ``_native``)."""
-    if dtype == np.bool_:
-        return np.dtype(np.uint8)
-    if dtype == np.float16:
-        return np.dtype(np.float32)
-    native = dtype.newbyteorder("=")
-    if native not in readers.ALLOWED_DTYPES:
-        raise _error(path, f"unsupported data type {dtype}")
-    return native
-
-
 def _regions(index: Any, shape: tuple[int, ...]) -> tuple[tuple[slice, ...], tuple[int, ...]]:
     """``index`` -> one slice (step 1, within bounds) per axis, and the axes an integer
     index drops."""
@@ -250,28 +238,20 @@ def _array_fields(
     source: FileSource, path: str, dims: tuple[int, ...], kind: str | None, channels_last: bool,
     default_kind: str,
 ) -> None:  # fmt: skip
-    """Shape and metadata of an array read as readers.py reads .npy and raw (its
-    ``_from_array``): all axes spatial (C = 1) unless ``channels_last``."""
-    if not dims or math.prod(dims) == 0:
-        raise _error(path, f"empty or 0-d array (shape {dims})")
-    shape = dims if channels_last else (*dims, 1)
-    spatial = len(shape) - 1
-    if not 1 <= spatial <= 4:
-        raise _error(path, f"{spatial} spatial axes in shape {shape}; 1 to 4 are supported")
+    """Shape and metadata of an array read as readers.py reads .npy and raw
+    (:func:`readers.array_layout`), checked up front as its ``_dataset`` checks them."""
+    layout = readers.array_layout(path, dims, kind, channels_last, default_kind)
+    shape, spatial = layout.shape, len(layout.shape) - 1
     if not 1 <= shape[-1] <= 4:
         raise _error(path, f"{shape[-1]} channels; 1 to 4 are supported")
-    kind = kind or default_kind
-    if kind == "brdf":
-        raise _error(path, "arrays cannot be read as kind 'brdf'")
-    axes = readers.ARRAY_AXES.get(kind, tuple(f"a{i}" for i in range(spatial)))
-    if len(axes) != spatial:
-        raise _error(path, f"kind {kind!r} needs {len(axes)} spatial axes, got shape {shape}")
-    source._shape = tuple(int(n) for n in shape)
-    source.kind = kind
-    source.axes = tuple(axes)
-    source.channel_names = (
-        ("value",) if shape[-1] == 1 else tuple(f"c{i}" for i in range(shape[-1]))
-    )
+    if len(layout.axes) != spatial:
+        raise _error(
+            path, f"kind {layout.kind!r} needs {len(layout.axes)} spatial axes, got shape {shape}"
+        )
+    source._shape = shape
+    source.kind = layout.kind
+    source.axes = layout.axes
+    source.channel_names = layout.channel_names
     source.name = _stem(path)
     source.extra = {"source": Path(path.rstrip("/")).name}
 
@@ -295,7 +275,7 @@ class MemmapSource(FileSource):
         self.path = path
         self._dims, self._stored, self._offset, self._fortran = dims, stored, offset, fortran
         _array_fields(self, path, dims, kind, channels_last, default_kind)
-        self._dtype = _native_dtype(stored, path)
+        self._dtype = readers.native_dtype(stored, path)
         self._init_handles()
 
     def _region(self, slices: tuple[slice, ...]) -> NDArray:
@@ -326,14 +306,7 @@ def _open_raw(
     path: str, kind: str | None, shape: Sequence[int], dtype: str, channels_last: bool
 ) -> MemmapSource:
     """A headerless file of exactly prod(shape) * itemsize bytes (readers' ``_read_raw``)."""
-    try:
-        stored = np.dtype(dtype)
-        dims = tuple(operator.index(s) for s in shape)
-    except TypeError as err:
-        raise _error(path, f"bad raw shape {shape!r} or dtype {dtype!r} ({err})") from err
-    if any(d <= 0 for d in dims):
-        raise _error(path, f"raw shape {dims} has non-positive sizes")
-    expected = math.prod(dims) * stored.itemsize
+    stored, dims, expected = readers.raw_layout(path, shape, dtype)
     try:
         size = os.stat(path).st_size
     except OSError as err:
@@ -365,7 +338,7 @@ class ZarrSource(FileSource):
         array = self._array()
         _array_fields(self, path, tuple(array.shape), kind, channels_last, "array")
         self._stored = np.dtype(array.dtype)
-        self._dtype = _native_dtype(self._stored, path)
+        self._dtype = readers.native_dtype(self._stored, path)
         chunks = tuple(int(c) for c in array.shards or array.chunks)  # a shard: one object
         self.chunks = chunks if channels_last else (*chunks, 1)
         self.extra["zarr_format"] = int(array.metadata.zarr_format)
@@ -443,7 +416,7 @@ class TiffSource(FileSource):
         self._shape = (sizes["X"], sizes["Y"], sizes.get("S", 1)) if turned else self._stored_shape
         if not 1 <= self._shape[-1] <= 4:
             raise _error(path, f"{self._shape[-1]} channels; 1 to 4 are supported")
-        self._dtype = _native_dtype(stored, path)
+        self._dtype = readers.native_dtype(stored, path)
         stored_chunks = tuple(int(n) for n in self._array().chunks)  # what one read decodes
         chunk_bytes = math.prod(stored_chunks) * stored.itemsize
         if chunk_bytes > max_chunk_bytes:
@@ -538,7 +511,9 @@ class NiftiSource(FileSource):
             raise _error(path, f"cannot read volume ({err})") from err
         self._frame = len(dims) == 4
         self._scaled = probe.dtype != img.get_data_dtype()
-        self._dtype = np.dtype(np.float32) if self._scaled else _native_dtype(probe.dtype, path)
+        self._dtype = (
+            np.dtype(np.float32) if self._scaled else readers.native_dtype(probe.dtype, path)
+        )
         self._shape = (*dims[:3], 1)
         self.kind, self.axes, self.name = "volume", ("x", "y", "z"), _stem(path)
         self.channel_names = ("value",)
