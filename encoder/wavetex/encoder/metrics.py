@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterable
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -188,7 +189,6 @@ def measure_error(
     (:func:`metric_name`; by default ``psnr-log-domain`` with asinh, else
     ``psnr-valid-range``)."""
     asinh = _is_asinh(transform)
-    scale = float(transform["scale"]) if transform is not None and asinh else 1.0
     positions = math.prod(source.shape[:-1])
     count = positions if valid is None else int(np.count_nonzero(valid))
     n = count * source.shape[-1]
@@ -201,30 +201,72 @@ def measure_error(
         if valid is not None:
             keep = valid[first : first + band.shape[0]]
             band, src = band[keep], src[keep]
-        x = np.asarray(src, np.float64).reshape(-1)
-        diff = np.subtract(band.reshape(-1), x, dtype=np.float64)
-        sq += float(np.dot(diff, diff))
-        worst = max(worst, float(np.abs(diff).max(initial=0.0)))
-        if transform is not None and asinh:
-            cd = _coded(band.reshape(-1), transform) - _coded(x, transform)
-            coded_sq += float(np.dot(cd, cd))
-            rel = np.abs(diff) / (np.abs(x) + scale)
-            rel_sq += float(np.dot(rel, rel))
-            rel_parts.append(rel[::stride])
-    rms = math.sqrt(sq / max(n, 1))
+        part = error_sums(band, src, transform)
+        sq, coded_sq, rel_sq = sq + part.sq, coded_sq + part.coded_sq, rel_sq + part.rel_sq
+        worst = max(worst, part.worst)
+        if asinh:
+            rel_parts.append(part.rel[::stride])
+    total = ErrorSums(sq, worst, n, coded_sq, rel_sq, np.zeros(0))
+    return error_stats(total, rel_parts, peak, count, transform, metric)
+
+
+@dataclass(frozen=True)
+class ErrorSums:
+    """The sums an error measurement adds over its pieces (bands of rows, tiles): squared
+    error, largest error, sample count, and with asinh the squared coded and relative
+    errors and the relative errors themselves (for their median)."""
+
+    sq: float
+    worst: float
+    n: int
+    coded_sq: float
+    rel_sq: float
+    rel: NDArray[np.float64]
+
+
+def error_sums(decoded: NDArray, source: NDArray, transform: dict[str, Any] | None) -> ErrorSums:
+    """:class:`ErrorSums` of one piece: ``decoded`` against ``source`` (same samples, the
+    valid ones only), in float64."""
+    x = np.asarray(source, np.float64).reshape(-1)
+    flat = decoded.reshape(-1)
+    diff = np.subtract(flat, x, dtype=np.float64)
+    coded_sq = rel_sq = 0.0
+    rel: NDArray[np.float64] = np.zeros(0)
+    if transform is not None and _is_asinh(transform):
+        cd = _coded(flat, transform) - _coded(x, transform)
+        coded_sq = float(np.dot(cd, cd))
+        rel = np.abs(diff) / (np.abs(x) + float(transform["scale"]))
+        rel_sq = float(np.dot(rel, rel))
+    worst = float(np.abs(diff).max(initial=0.0))
+    return ErrorSums(float(np.dot(diff, diff)), worst, diff.size, coded_sq, rel_sq, rel)
+
+
+def error_stats(
+    total: ErrorSums,
+    rel_parts: list[NDArray[np.float64]],
+    peak: float,
+    count: int,
+    transform: dict[str, Any] | None,
+    metric: str | None = None,
+) -> dict[str, Any]:
+    """The error stats (module docstring) from the summed ``total`` over ``count`` valid
+    positions, the median relative error from ``rel_parts`` (asinh)."""
+    asinh = _is_asinh(transform)
+    n = total.n
+    rms = math.sqrt(total.sq / max(n, 1))
     stats: dict[str, Any] = {
         "rms": rms,
-        "max_abs_error": worst,
+        "max_abs_error": total.worst,
         "peak": peak,
         "metric": metric or (METRIC_LOG_DOMAIN if asinh else METRIC_VALID_RANGE),
         "valid_samples": count,
     }
     if asinh:
-        coded_rms = math.sqrt(coded_sq / max(n, 1))
+        coded_rms = math.sqrt(total.coded_sq / max(n, 1))
         rels = np.concatenate(rel_parts) if rel_parts else np.zeros(0)
         stats["coded_rms"] = coded_rms
         stats["psnr"] = psnr_db(peak, coded_rms)
-        stats["rms_rel_error"] = math.sqrt(rel_sq / max(n, 1))
+        stats["rms_rel_error"] = math.sqrt(total.rel_sq / max(n, 1))
         # no valid sample: no error (as rms is 0 over no samples)
         stats["median_rel_error"] = float(np.median(rels)) if rels.size else 0.0
     else:

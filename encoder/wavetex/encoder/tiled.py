@@ -107,9 +107,11 @@ from wavetex.encoder.metrics import (
     REL_SAMPLES,
     WINDOW_PERCENTILES,
     WINDOW_SAMPLES,
+    ErrorSums,
+    error_stats,
+    error_sums,
     metric_name,
     peak_from_range,
-    psnr_db,
 )
 from wavetex.encoder.nodata import pull, pull_sums, push, valid_mask
 from wavetex.encoder.packing import Cut, Tree, cut_levels
@@ -795,64 +797,24 @@ def _measure_tiles(
     dec = _TileDecoder(container)
     m = container.manifest
     asinh = job.transform["type"] == "asinh"
-    scale = float(job.transform["scale"]) if asinh else 1.0
 
-    def one(t: _Tile) -> tuple[float, float, int, float, float, NDArray[np.float64]]:
+    def one(t: _Tile) -> ErrorSums:
         decoded = to_output(m, dec.decode(t, job.r))
         src, valid = _tile_values(reader, t, job)
         if valid is not None:
             decoded, src = decoded[valid], src[valid]
-        x = np.asarray(src, np.float64).reshape(-1)
-        diff = np.subtract(decoded.reshape(-1), x, dtype=np.float64)
-        coded_sq = rel_sq = 0.0
-        rel = np.zeros(0)
-        if asinh:
-            cd = np.arcsinh(decoded.reshape(-1).astype(np.float64) / scale) - np.arcsinh(x / scale)
-            coded_sq = float(np.dot(cd, cd))
-            rel = np.abs(diff) / (np.abs(x) + scale)
-            rel_sq = float(np.dot(rel, rel))
-        return (
-            float(np.dot(diff, diff)),
-            float(np.abs(diff).max(initial=0.0)),
-            diff.size,
-            coded_sq,
-            rel_sq,
-            rel,
-        )
+        return error_sums(decoded, src, job.transform)
 
-    sq = coded_sq = rel_sq = 0.0
-    worst, n = 0.0, 0
-    rels: list[NDArray[np.float64]] = []
     with ThreadPoolExecutor(max_workers=threads) as pool:
-        parts = list(pool.map(one, tiles))
-    total_n = sum(p[2] for p in parts)
-    stride = max(1, -(-total_n // REL_SAMPLES))
-    for part_sq, part_worst, part_n, part_coded, part_rel, rel in parts:  # in tile order
-        sq += part_sq
-        worst = max(worst, part_worst)
-        n += part_n
-        coded_sq += part_coded
-        rel_sq += part_rel
-        if asinh:
-            rels.append(rel[::stride])
-    rms = math.sqrt(sq / max(n, 1))
-    stats: dict[str, Any] = {
-        "rms": rms,
-        "max_abs_error": worst,
-        "peak": peak,
-        "metric": metric,
-        "valid_samples": n // max(m.data_channels, 1),
-    }
-    if asinh:
-        coded_rms = math.sqrt(coded_sq / max(n, 1))
-        every = np.concatenate(rels) if rels else np.zeros(0)
-        stats["coded_rms"] = coded_rms
-        stats["psnr"] = psnr_db(peak, coded_rms)
-        stats["rms_rel_error"] = math.sqrt(rel_sq / max(n, 1))
-        stats["median_rel_error"] = float(np.median(every)) if every.size else 0.0
-    else:
-        stats["psnr"] = psnr_db(peak, rms)
-    return stats
+        parts = list(pool.map(one, tiles))  # summed in tile order
+    n = sum(p.n for p in parts)
+    stride = max(1, -(-n // REL_SAMPLES))
+    total = ErrorSums(
+        sum(p.sq for p in parts), max((p.worst for p in parts), default=0.0), n,
+        sum(p.coded_sq for p in parts), sum(p.rel_sq for p in parts), np.zeros(0),
+    )  # fmt: skip
+    rels = [p.rel[::stride] for p in parts] if asinh else []
+    return error_stats(total, rels, peak, n // max(m.data_channels, 1), job.transform, metric)
 
 
 def _gather(client: Any, futures: list[Any]) -> dict[int, Any]:
