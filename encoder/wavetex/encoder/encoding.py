@@ -232,15 +232,48 @@ def _value_transform(
 ) -> dict[str, Any]:
     """The manifest's ``transform``: asinh with the default scale for ``transform="asinh"``
     and, under ``"auto"``, for BRDFs and float images; none otherwise."""
+    if transform_kind(options, kind, source_dtype) == "none":
+        return dict(IDENTITY)
+    return {"type": "asinh", "scale": default_scale(source, valid)}
+
+
+def transform_kind(options: EncodeOptions, kind: Kind, source_dtype: np.dtype) -> str:
+    """``none`` or ``asinh``: the option, or under ``"auto"`` asinh for BRDFs and float
+    images."""
     chosen = options.transform
     if chosen == "auto":
         floating = np.issubdtype(source_dtype, np.floating)
         chosen = "asinh" if kind == "brdf" or (kind == "image" and floating) else "none"
-    if chosen == "none":
-        return dict(IDENTITY)
-    if chosen != "asinh":
+    if chosen not in ("none", "asinh"):
         raise InputError(f"unknown transform {chosen!r}: use auto, none or asinh")
-    return {"type": "asinh", "scale": default_scale(source, valid)}
+    return chosen
+
+
+def resolve_quant(options: EncodeOptions, mode: str, dtype: np.dtype) -> Quant:
+    """The quantization: the option, ``auto`` as u8 for integer data and f16 for float
+    data; f32 when lossless."""
+    quant = options.quant
+    if quant == "auto":
+        quant = "u8" if np.issubdtype(dtype, np.integer) or dtype == np.bool_ else "f16"
+    if mode == "lossless":
+        quant = "f32"
+    for known in QUANTS:  # the Literal the option's text names
+        if quant == known:
+            return known
+    raise InputError(f"unknown quantization {quant!r}: use f32, f16 or u8")
+
+
+def resolve_color(options: EncodeOptions, mode: str, channels: int) -> ColorTransform:
+    """The colour transform: the option, ``auto`` as opponent for 3-4 channels unless
+    lossless."""
+    color = options.color
+    if color == "auto":
+        return "opponent" if channels >= 3 and mode != "lossless" else "none"
+    if color == "opponent" and channels < 3:
+        raise InputError(
+            f"the opponent color transform needs 3 or 4 channels, the data has {channels}"
+        )
+    return color
 
 
 CHROMA_CUTS = (0, 1, 2, 3)  # how many finest levels may drop chroma detail
@@ -418,22 +451,10 @@ def _resolve(data: NDArray, options: EncodeOptions, kind: Kind = "array") -> _Re
     selection option the target is the default PSNR of the data's class."""
     mode, value = options.mode()
     defaulted = mode == "psnr" and options.target_psnr is None
-    quant = options.quant
-    if quant == "auto":
-        quant = "u8" if np.issubdtype(data.dtype, np.integer) or data.dtype == np.bool_ else "f16"
-    if mode == "lossless":
-        quant = "f32"
-    if quant not in QUANTS:
-        raise InputError(f"unknown quantization {quant!r}: use f32, f16 or u8")
+    quant = resolve_quant(options, mode, data.dtype)
     source, notes, valid = _prepare(data, options)
     channels = source.shape[-1]
-    color = options.color
-    if color == "auto":
-        color = "opponent" if channels >= 3 and mode != "lossless" else "none"
-    if color == "opponent" and channels < 3:
-        raise InputError(
-            f"the opponent color transform needs 3 or 4 channels, the data has {channels}"
-        )
+    color = resolve_color(options, mode, channels)
     source_dtype = np.dtype(np.uint8) if data.dtype == np.bool_ else data.dtype
     transform = _value_transform(options, kind, source, source_dtype, valid)
     nodata = None if valid is None else {"value": options.nodata}

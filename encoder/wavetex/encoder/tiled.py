@@ -75,7 +75,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from wavetex.encoder.color import OPPONENT_WEIGHTS, to_opponent
-from wavetex.encoder.container import QUANTS, Container, Kind, Manifest, finalize_manifest
+from wavetex.encoder.container import Container, Kind, Manifest, finalize_manifest
 from wavetex.encoder.decoder import to_output
 from wavetex.encoder.encoding import (
     CHROMA_CUTS,
@@ -93,7 +93,10 @@ from wavetex.encoder.encoding import (
     _size_stats,
     default_class,
     encode,
+    resolve_color,
+    resolve_quant,
     selection_record,
+    transform_kind,
 )
 from wavetex.encoder.errors import InputError, WavetexError
 from wavetex.encoder.haar import (
@@ -931,26 +934,10 @@ def encode_tiled(
         raise InputError(f"nodata {options.nodata} is not finite (NaN/Inf are nodata already)")
     mode, value = options.mode()
     defaulted = mode == "psnr" and options.target_psnr is None
-    quant = options.quant
-    if quant == "auto":
-        quant = "u8" if dtype.kind in "biu" else "f16"
-    if mode == "lossless":
-        quant = "f32"
-    if quant not in QUANTS:
-        raise InputError(f"unknown quantization {quant!r}: use f32, f16 or u8")
-    color = options.color
-    if color == "auto":
-        color = "opponent" if channels >= 3 and mode != "lossless" else "none"
-    if color == "opponent" and channels < 3:
-        raise InputError(
-            f"the opponent color transform needs 3 or 4 channels, the data has {channels}"
-        )
-    chosen = options.transform
-    if chosen == "auto":
-        chosen = "asinh" if kind == "brdf" or (kind == "image" and dtype.kind == "f") else "none"
-    if chosen not in ("none", "asinh"):
-        raise InputError(f"unknown transform {chosen!r}: use auto, none or asinh")
+    quant = resolve_quant(options, mode, dtype)
+    color = resolve_color(options, mode, channels)
     source_dtype = np.dtype(np.uint8) if dtype == np.bool_ else dtype
+    chosen = transform_kind(options, kind, source_dtype)
 
     h = level_count(shape)
     if tile is not None and (tile < 2 or tile & (tile - 1)):
