@@ -6,6 +6,11 @@
 //   int wt_auto_level(WT_VEC uv)              the finest level with at most one texel per
 //                                             pixel, from screen-space derivatives (mipmaps
 //                                             for free), at most WT_MAX_LEVEL (the uploaded)
+//   vec4 wt_texel_stop(ivec4 t, int level, out int stop)
+//                                             the coded value of integer texel t of a
+//                                             level (as wt_texel) and the coarsest level
+//                                             stop <= level over whose texel around t the
+//                                             level is constant (see wt_texel_stop below)
 //   bool wt_valid(vec4 v)                     false where a sample is void (nodata): the
 //                                             mask component v[WT_MASK_CHANNEL] < 0.5;
 //                                             always true without nodata (WT_MASK_CHANNEL -1)
@@ -155,8 +160,16 @@ int wt_child(int node, int q) {
 #endif
 #endif
 
-// The value of texel t (integer, texture order) of a level, before the color transform.
-vec4 wt_texel(ivec4 t, int level) {
+// The value of texel t (integer, texture order) of a level, before the color transform,
+// and where the walk stopped: stop is the coarsest level s <= level known to hold one value
+// over the block of t, i.e. every texel of `level` inside the texel of level s that holds t
+// has this value (for empty-space skipping). A walk that ends at a node of node level l
+// without children: s = WT_BASE_LEVELS + l + 1 (the zero group adds nothing below); a
+// walk to the end, or a level at or above the base: s = level. The same with
+// WT_NO_EARLY_EXIT (the walk then goes on through the zero group; stop marks where it
+// entered it).
+vec4 wt_texel_stop(ivec4 t, int level, out int stop) {
+    stop = level;
 #if WT_NODE_LEVELS > 0
     if (level > WT_BASE_LEVELS) {
         int shift = level - WT_BASE_LEVELS;
@@ -170,7 +183,9 @@ vec4 wt_texel(ivec4 t, int level) {
             value += wt_details(node, l, q);
 #if WT_NODE_LEVELS > 1
             if (l + 1 == shift) break;
+            bool inner = node >= WT_Z;
             node = wt_child(node, q);
+            if (inner && node < WT_Z) stop = WT_BASE_LEVELS + l + 1;
 #ifndef WT_NO_EARLY_EXIT
             if (node < WT_Z) break;  // the zero group adds nothing below
 #endif
@@ -180,6 +195,12 @@ vec4 wt_texel(ivec4 t, int level) {
     }
 #endif
     return wt_base_texel(level, t);
+}
+
+// The value of texel t (integer, texture order) of a level, before the color transform.
+vec4 wt_texel(ivec4 t, int level) {
+    int stop;
+    return wt_texel_stop(t, level, stop);
 }
 
 // The walked (coded) value -> source units on the data components (see the header).
