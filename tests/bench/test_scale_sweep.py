@@ -101,3 +101,8 @@ def test_the_figure_has_both_panels_and_the_target(tmp_path: Path) -> None:
     assert svg.count("input samples (texels x channels)") == 2
     assert "target: 2 GiB" in svg and "3D u8, default: stopped/failed" in svg
     assert "2D RGB u8, default" in svg and "peak RSS, all processes (GiB)" in svg
+
+
+def test_only_the_huge_inputs_of_each_series_are_kept() -> None:
+    assert scale.is_huge(2, 65536) and scale.is_huge(2, 32768) and scale.is_huge(3, 2048)
+    assert not scale.is_huge(2, 2048) and not scale.is_huge(3, 1024)  # 2048^2 RGB: 12 MiB

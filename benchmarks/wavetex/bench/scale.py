@@ -192,6 +192,12 @@ def synthesize(path: Path, picture: NDArray[np.uint8], shape: tuple[int, ...]) -
     return path
 
 
+def is_huge(dims: int, size: int) -> bool:
+    """Whether the input of ``size`` per axis in ``dims`` dimensions is one of the
+    ``--huge`` ones (kept between runs)."""
+    return size in (HUGE_2D if dims == 2 else HUGE_3D)
+
+
 def _remove(path: Path) -> None:
     if path.is_dir():
         shutil.rmtree(path, ignore_errors=True)
@@ -591,7 +597,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         rows += case_rows
         for path in args.paths:
             (args.work / f"{stem}-{path}.wct").unlink(missing_ok=True)
-        if not (args.keep_inputs or size in (*HUGE_2D, *HUGE_3D)):
+        if not (args.keep_inputs or is_huge(dims, size)):
             _remove(source)
     rows = merge(rows, args.merge)
     record: dict[str, Any] = {
