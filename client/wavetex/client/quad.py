@@ -21,9 +21,10 @@ from numpy.typing import NDArray
 from OpenGL import GL
 from OpenGL.raw.GL.VERSION import GL_1_0  # type: ignore[attr-defined]  # PyOpenGL's stubs lack it
 
-from wavetex.client.textures import upload
+from wavetex.client.paging import FrameStats, PagedTextures, refine
+from wavetex.client.textures import Textures, upload
 from wavetex.encoder.container import Container
-from wavetex.encoder.plan import FULL_REGION, Region, View
+from wavetex.encoder.plan import DEFAULT_PAGE_NODES, FULL_REGION, PageLayout, Region, View
 from wavetex.encoder.vocabulary import Filter
 from wavetex.shaders import GLSL_VERSION, quad_sources
 
@@ -141,6 +142,13 @@ class QuadRenderer:
     blob prefixes of levels ``0..max_level`` (:func:`wavetex.client.textures.upload`),
     which are then the only levels it renders; ``view``: of those, only what that view shows
     (a streamed container fetches no more; any other view renders wrong).
+
+    ``budget`` (bytes) makes it paged (:mod:`wavetex.client.paging`): the base pyramid, page
+    caches of ``page_nodes``-row pages and a page table within ``budget``; the sampler
+    with ``WT_PAGED`` and ``WT_FEEDBACK`` renders any level (``max_level`` and ``view``
+    unused), coarser where pages are absent; :meth:`refine` fetches and loads what a
+    view lacks until it converges. Paged programs are GLSL 3.30 with
+    GL_ARB_shader_image_load_store (or 4.20+): not GLSL ES.
     """
 
     def __init__(
@@ -150,12 +158,19 @@ class QuadRenderer:
         version: str = GLSL_VERSION,
         max_level: int | None = None,
         view: View | None = None,
+        budget: int | None = None,
+        page_nodes: int = DEFAULT_PAGE_NODES,
     ) -> None:
         self.manifest = container.manifest
-        self.textures = upload(container, max_level, view)
-        self.program = link_program(
-            *quad_sources(self.manifest, filter, version, self.textures.max_level)
-        )
+        self.textures: Textures | PagedTextures
+        if budget is None:
+            self.textures = upload(container, max_level, view)
+            sources = quad_sources(self.manifest, filter, version, self.textures.max_level)
+        else:
+            self.textures = PagedTextures(container, budget, page_nodes)
+            pages = PageLayout(self.manifest, page_nodes)
+            sources = quad_sources(self.manifest, filter, version, None, True, pages, True)
+        self.program = link_program(*sources)
         self.vao = int(GL.glGenVertexArrays(1))
 
     def use(
@@ -199,6 +214,30 @@ class QuadRenderer:
             timed_draws(self.vao, 1)
             out = read_pixels(size)
         return out[..., : self.manifest.channels]
+
+    def refine(
+        self,
+        size: tuple[int, int],
+        level: int | None = None,
+        leading: Sequence[float] = (),
+        region: Region = FULL_REGION,
+        max_rounds: int = 64,
+    ) -> tuple[NDArray[np.float32], FrameStats]:
+        """Paged: render :meth:`render`'s view, fetch and load the pages it lacked, and
+        render again until none is missing (:func:`wavetex.client.paging.refine`): the
+        last frame and its statistics."""
+        textures = self.textures
+        if not isinstance(textures, PagedTextures):
+            raise ValueError("refine needs a paged renderer (a budget)")
+        with framebuffer(size):
+
+            def draw() -> None:
+                self.use(size, level, leading, region)
+                timed_draws(self.vao, 1)
+
+            stats = refine(textures, draw, max_rounds)
+            out = read_pixels(size)
+        return out[..., : self.manifest.channels], stats
 
     def frame_times(
         self,

@@ -28,7 +28,14 @@ from wavetex.encoder.container import BlobSource, Manifest, base_texture_size
 from wavetex.encoder.plan import View, full_bytes, level_prefix
 from wavetex.shaders import scale_uniform
 
-_TYPES = {"<f4": GL.GL_FLOAT, "<f2": GL.GL_HALF_FLOAT, "|i1": GL.GL_BYTE, "<u4": GL.GL_UNSIGNED_INT}
+_TYPES = {
+    "<f4": GL.GL_FLOAT,
+    "<f2": GL.GL_HALF_FLOAT,
+    "|i1": GL.GL_BYTE,
+    "<u4": GL.GL_UNSIGNED_INT,
+    "<i4": GL.GL_INT,  # the page table (wavetex.client.paging)
+    "|u1": GL.GL_UNSIGNED_BYTE,  # the feedback image
+}
 _FORMATS = (GL.GL_RED, GL.GL_RG, GL.GL_RGB, GL.GL_RGBA)
 _INTEGER_FORMATS = (GL.GL_RED_INTEGER, GL.GL_RG_INTEGER, GL.GL_RGB_INTEGER, GL.GL_RGBA_INTEGER)
 

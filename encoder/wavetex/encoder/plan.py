@@ -317,3 +317,88 @@ def _clip(whole: int, runs: NDArray[np.int64], size: int, gap: int) -> Ranges:
     """The prefix ``[0, whole)`` and ``runs``, merged, within ``[0, size)``."""
     spans = [(0, whole)] + [(int(s), min(int(e), size)) for s, e in runs]
     return merge_ranges(spans, gap)
+
+
+# ---- pages: the unit of paged GPU residency (wavetex.client.paging) ----
+#
+# Node rows are cut into pages of ``page_nodes`` rows (a power of two, a multiple of the
+# child word's WORD_BITS nodes): page ``v`` holds rows ``[v * page_nodes, (v + 1) *
+# page_nodes)``, i.e. bytes ``[v * page_nodes * node_bytes, ...)`` of every coefficient
+# blob and the child words ``[v * page_nodes / WORD_BITS, ...)`` of ``children``: ranges
+# of the existing per-level runs, so the container is unchanged. Level ``b + l``'s nodes
+# ``level_nodes[l]`` span pages ``level_pages(l)``; a page on a level boundary belongs to
+# both. Bytes past a blob's end (a coefficient texture that stops before the finest
+# level, the last page) read as zeros, as the sampler never reaches them.
+
+DEFAULT_PAGE_NODES = 256
+
+
+@dataclass(frozen=True)
+class PageLayout:
+    """The pages of ``m``'s node rows (comment above): ``page_nodes`` rows each,
+    ``count`` pages; ``node_bytes[blob]``: bytes per node row of each node blob (a
+    ``children`` row is ``WORD_BYTES / WORD_BITS`` of a byte: a page holds
+    ``page_nodes / WORD_BITS`` words)."""
+
+    manifest: Manifest
+    page_nodes: int = DEFAULT_PAGE_NODES
+
+    def __post_init__(self) -> None:
+        n = self.page_nodes
+        if n < WORD_BITS or n & (n - 1) or n > 1 << 14:
+            raise ValueError(f"page_nodes {n}: a power of two in {WORD_BITS}..16384")
+
+    @property
+    def shift(self) -> int:
+        return self.page_nodes.bit_length() - 1
+
+    @property
+    def count(self) -> int:
+        return -(-self.manifest.node_count // self.page_nodes)
+
+    @property
+    def table_width(self) -> int:
+        """Width of the page table texture (a power of two, about the square root of the
+        page count): page ``v`` at ``(v mod width, v // width)``."""
+        return 1 << max(0, (self.count - 1).bit_length() + 1) // 2
+
+    @property
+    def table_height(self) -> int:
+        return -(-self.count // self.table_width)
+
+    def level_pages(self, node_level: int) -> range:
+        """The pages holding the nodes of node level ``b + node_level``."""
+        start, end = self.manifest.level_nodes[node_level]
+        return range(start >> self.shift, -(-end // self.page_nodes))
+
+    def page_bytes(self, blob: str) -> int:
+        """Bytes of one page of node blob ``blob`` (``children``: its child words)."""
+        spec = self.manifest.blobs[blob]
+        if blob == "children":
+            return self.page_nodes // WORD_BITS * WORD_BYTES
+        return self.page_nodes * spec.components * np.dtype(spec.dtype).itemsize
+
+    @property
+    def blobs(self) -> tuple[str, ...]:
+        """The node blobs a page has bytes in: the coefficient textures the walk reads
+        (``levels`` > 0), then ``children`` when the tree has child steps."""
+        m = self.manifest
+        names = tuple(t.blob for t in m.coeff_textures if t.levels > 0)
+        return names + (("children",) if len(m.level_nodes) > 1 else ())
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes of one page over all its blobs (one cache slot)."""
+        return sum(self.page_bytes(b) for b in self.blobs)
+
+    def ranges(self, pages: Sequence[int] | NDArray[np.int64]) -> dict[str, Ranges]:
+        """Byte ranges of each blob holding ``pages`` (sorted unique page numbers), one
+        range per run of consecutive pages (so adjacent pages are one request), clipped
+        to the blob (possibly empty there)."""
+        runs = _runs(np.asarray(pages, np.int64))
+        out: dict[str, Ranges] = {}
+        for blob in self.blobs:
+            size, n = self.page_bytes(blob), self.manifest.blobs[blob].nbytes
+            spans = [(min(int(s) * size, n), min(int(e) * size, n)) for s, e in runs]
+            out[blob] = [(s, e) for s, e in spans if e > s]
+        return out

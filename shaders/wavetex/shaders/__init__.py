@@ -34,6 +34,7 @@ from numpy.typing import NDArray
 
 from wavetex.encoder.color import OPPONENT_INVERSE
 from wavetex.encoder.container import QUANTS, Manifest
+from wavetex.encoder.plan import PageLayout
 from wavetex.encoder.tree import WORD_BITS, WORD_SHIFT
 from wavetex.encoder.vocabulary import FILTERS, Filter
 
@@ -49,11 +50,26 @@ def defines(
     filter: Filter = "nearest",
     max_level: int | None = None,
     early_exit: bool = True,
+    pages: PageLayout | None = None,
+    feedback: bool = False,
 ) -> dict[str, str]:
     """The ``WT_`` macros of ``m``, name -> value (``WT_SHAPE`` in texture order);
     ``max_level``: the finest level uploaded, the bound of ``wt_level`` (default: all);
     ``early_exit=False`` adds ``WT_NO_EARLY_EXIT``: the walk goes on through the zero group
-    (same values, more fetches; for benchmarks)."""
+    (same values, more fetches; for benchmarks). ``pages``: the paged sampler
+    (``WT_PAGED``, ``WT_PAGE_SHIFT``, ``WT_PAGE_COUNT``, ``WT_PAGE_TABLE_WIDTH_LOG2``:
+    :mod:`wavetex.client.paging`), with ``feedback`` also ``WT_FEEDBACK``."""
+    if feedback and pages is None:
+        raise ValueError("feedback needs pages")
+    paged = {}
+    if pages is not None:
+        paged = {
+            "WT_PAGED": "1",
+            "WT_PAGE_SHIFT": str(pages.shift),
+            "WT_PAGE_COUNT": str(pages.count),
+            "WT_PAGE_TABLE_WIDTH_LOG2": str(pages.table_width.bit_length() - 1),
+            **({"WT_FEEDBACK": "1"} if feedback else {}),
+        }
     if filter not in FILTERS:
         raise ValueError(f"unknown filter {filter!r}")
     shape = (*reversed(m.shape), *(1,) * (4 - m.dims))
@@ -87,6 +103,7 @@ def defines(
         "WT_OPPONENT_INVERSE": _mat3(OPPONENT_INVERSE),
         "WT_LINEAR": str(int(filter == "linear")),
         **({} if early_exit else {"WT_NO_EARLY_EXIT": "1"}),
+        **paged,
     }
 
 
@@ -110,11 +127,25 @@ def _mat3(matrix: NDArray[np.float32]) -> str:
 
 
 def define_block(
-    m: Manifest, filter: Filter = "nearest", max_level: int | None = None, early_exit: bool = True
+    m: Manifest,
+    filter: Filter = "nearest",
+    max_level: int | None = None,
+    early_exit: bool = True,
+    pages: PageLayout | None = None,
+    feedback: bool = False,
 ) -> str:
     """``#define`` lines for :func:`defines`."""
-    items = defines(m, filter, max_level, early_exit).items()
+    items = defines(m, filter, max_level, early_exit, pages, feedback).items()
     return "".join(f"#define {k} {v}\n" for k, v in items)
+
+
+def _extensions(version: str, feedback: bool) -> str:
+    """``#extension`` lines the sampler needs at ``version``: image stores for the
+    feedback before GLSL 4.20 (desktop)."""
+    number = int(version.split()[0])
+    if feedback and not version.endswith("es") and number < 420:
+        return "#extension GL_ARB_shader_image_load_store : require\n"
+    return ""
 
 
 def sampler_source(
@@ -123,11 +154,15 @@ def sampler_source(
     version: str = GLSL_VERSION,
     max_level: int | None = None,
     early_exit: bool = True,
+    pages: PageLayout | None = None,
+    feedback: bool = False,
 ) -> str:
     """The whole sampler for ``m``: ``#version``, the defines, then ``sampler.glsl``; append
-    the shader that calls ``wt_sample``. ``version``: ``"330 core"`` or ``"300 es"`` (or later)."""
-    block = define_block(m, filter, max_level, early_exit)
-    return f"#version {version}\n{block}{_glsl('sampler.glsl')}"
+    the shader that calls ``wt_sample``. ``version``: ``"330 core"`` or ``"300 es"`` (or later).
+    ``pages``, ``feedback``: the paged sampler (:func:`defines`)."""
+    block = define_block(m, filter, max_level, early_exit, pages, feedback)
+    head = f"#version {version}\n{_extensions(version, feedback)}"
+    return f"{head}{block}{_glsl('sampler.glsl')}"
 
 
 def quad_sources(
@@ -136,9 +171,11 @@ def quad_sources(
     version: str = GLSL_VERSION,
     max_level: int | None = None,
     early_exit: bool = True,
+    pages: PageLayout | None = None,
+    feedback: bool = False,
 ) -> tuple[str, str]:
     """Vertex and fragment shader of the full-screen quad (``quad_fragment.glsl``)."""
-    sampler = sampler_source(m, filter, version, max_level, early_exit)
+    sampler = sampler_source(m, filter, version, max_level, early_exit, pages, feedback)
     fragment = sampler + _glsl("quad_fragment.glsl")
     return quad_vertex_source(version), fragment
 

@@ -23,7 +23,15 @@
 //
 // WT_NO_EARLY_EXIT (defined before this text) makes the walk go on through the zero group
 // (which adds 0) instead of stopping at a node without children: the same values, for
-// measuring what the early exit saves.
+// measuring what the early exit saves (not with WT_PAGED).
+//
+// WT_PAGED (wavetex.shaders.defines(paging=...)) reads the node textures as page caches
+// through one page-table fetch per node level (wt_page_table; see wt_slot below): where
+// a node's page is not resident the walk stops there and returns the exact value of the
+// deepest resident level (stop = that level), never garbage. WT_FEEDBACK (needs image
+// load/store: GLSL 4.20, or 3.30 with GL_ARB_shader_image_load_store) also marks in
+// wt_feedback every page the frame read and every absent one it needed. Without
+// WT_PAGED (the default) the sampler is the unpaged one, GLSL ES 3.00 included.
 //
 // WT_VEC is float, vec2, vec3 or vec4 for 1-4 dimensions. uv is in texture order
 // (uv.x = the last array axis), normalized so that [0, 1] spans the valid extent. The C
@@ -135,10 +143,36 @@ void wt_terms(inout vec4 d, vec4 x, int t, int first, int comps, int l, int q) {
     }
 }
 
+#ifdef WT_PAGED
+// Paged residency: node rows in pages of 2**WT_PAGE_SHIFT; the node textures are page
+// caches, page (slot) s in row s: node n of a resident page at (n mod page, s), its child
+// word at ((n mod page) >> WT_WORD_SHIFT, s). wt_page_table: R32I, virtual page v at
+// (v mod 2**WT_PAGE_TABLE_WIDTH_LOG2, v >> WT_PAGE_TABLE_WIDTH_LOG2), its slot or -1.
+uniform isampler2D wt_page_table;
+#ifdef WT_FEEDBACK
+// R8UI, the page table's layout: 1 where the frame read a resident page, 2 where it
+// needed an absent one (cleared to 0 by the client before the frame).
+layout(r8ui) uniform writeonly highp uimage2D wt_feedback;
+#endif
+int wt_slot(int node) {
+    int v = node >> WT_PAGE_SHIFT;
+    if (v >= WT_PAGE_COUNT) return -1;  // a corrupt rank: stop as if absent
+    ivec2 at = ivec2(v & ((1 << WT_PAGE_TABLE_WIDTH_LOG2) - 1), v >> WT_PAGE_TABLE_WIDTH_LOG2);
+    int slot = texelFetch(wt_page_table, at, 0).x;
+#ifdef WT_FEEDBACK
+    imageStore(wt_feedback, at, uvec4(slot < 0 ? 2u : 1u));
+#endif
+    return slot;
+}
+#define WT_NODE_AT(node, slot) ivec2((node) & ((1 << WT_PAGE_SHIFT) - 1), slot)
+#else
+#define WT_NODE_AT(node, slot) ivec2((node) & ((1 << WT_TEXTURE_WIDTH_LOG2) - 1), (node) >> WT_TEXTURE_WIDTH_LOG2)
+#endif
+
 // Texture t covers coefficients first .. first+comps-1 of node levels b .. b+levels-1.
 #define WT_COEFF(t, first, comps, levels) if (l < levels) wt_terms(d, vec4(texelFetch(wt_coeffs[t], at, 0)), t, first, comps, l, q);
-vec4 wt_details(int node, int l, int q) {
-    ivec2 at = ivec2(node & ((1 << WT_TEXTURE_WIDTH_LOG2) - 1), node >> WT_TEXTURE_WIDTH_LOG2);
+vec4 wt_details(int node, int slot, int l, int q) {
+    ivec2 at = WT_NODE_AT(node, slot);
     vec4 d = vec4(0.0);
     WT_COEFF_CALLS
     return d;
@@ -148,9 +182,13 @@ vec4 wt_details(int node, int l, int q) {
 uniform usampler2D wt_children;  // RG32UI per WT_WORD_BITS nodes: (child mask, set bits before)
 
 // Row of child q of an inner node; q itself (in the zero group) when it has none.
-int wt_child(int node, int q) {
+int wt_child(int node, int slot, int q) {
+#ifdef WT_PAGED
+    ivec2 at = ivec2((node & ((1 << WT_PAGE_SHIFT) - 1)) >> WT_WORD_SHIFT, slot);
+#else
     int w = node >> WT_WORD_SHIFT;
     ivec2 at = ivec2(w & ((1 << WT_CHILDREN_WIDTH_LOG2) - 1), w >> WT_CHILDREN_WIDTH_LOG2);
+#endif
     uvec2 word = texelFetch(wt_children, at, 0).xy;
     uint bit = uint(node & (WT_WORD_BITS - 1));
     if (((word.x >> bit) & 1u) == 0u) return q;
@@ -167,7 +205,8 @@ int wt_child(int node, int q) {
 // without children: s = WT_BASE_LEVELS + l + 1 (the zero group adds nothing below); a
 // walk to the end, or a level at or above the base: s = level. The same with
 // WT_NO_EARLY_EXIT (the walk then goes on through the zero group; stop marks where it
-// entered it).
+// entered it). WT_PAGED, a walk that stops at an absent page of node level l: the value is
+// level b + l's and s = WT_BASE_LEVELS + l (constant over what is resident now).
 vec4 wt_texel_stop(ivec4 t, int level, out int stop) {
     stop = level;
 #if WT_NODE_LEVELS > 0
@@ -177,16 +216,24 @@ vec4 wt_texel_stop(ivec4 t, int level, out int stop) {
         ivec4 s = wt_size(WT_BASE_LEVELS);
         vec4 value = wt_base_texel(WT_BASE_LEVELS, p);
         int node = WT_Z + ((p.w * s.z + p.z) * s.y + p.y) * s.x + p.x;
+        int slot = 0;
         for (int l = 0; l < shift; ++l) {
+#ifdef WT_PAGED
+            slot = wt_slot(node);
+            if (slot < 0) {  // not resident: the exact value of level b + l
+                stop = WT_BASE_LEVELS + l;
+                break;
+            }
+#endif
             ivec4 bit = (t >> (shift - 1 - l)) & 1;
             int q = bit.x + 2 * bit.y + 4 * bit.z + 8 * bit.w;
-            value += wt_details(node, l, q);
+            value += wt_details(node, slot, l, q);
 #if WT_NODE_LEVELS > 1
             if (l + 1 == shift) break;
             bool inner = node >= WT_Z;
-            node = wt_child(node, q);
+            node = wt_child(node, slot, q);
             if (inner && node < WT_Z) stop = WT_BASE_LEVELS + l + 1;
-#ifndef WT_NO_EARLY_EXIT
+#if !defined(WT_NO_EARLY_EXIT) || defined(WT_PAGED)
             if (node < WT_Z) break;  // the zero group adds nothing below
 #endif
 #endif
