@@ -30,6 +30,7 @@ from wavetex.encoder.options import (
     add_encode_arguments,
     add_run_arguments,
     option_values,
+    parse_byte_count,
     parse_scheduler,
     run_values,
 )
@@ -49,6 +50,7 @@ SUMMARIES = {  # one line per command for `wavetex --help`, without importing an
     "ls": "list a server's datasets",
     "demo": "the whole path on this machine: encode, serve, stream and render samples",
     "bench": "run the benchmarks and write their tables",
+    "export": "write a container's levels as OME-Zarr multiscales or a KTX2 texture",
 }
 
 
@@ -240,11 +242,12 @@ INPUT_HELP = "image, volume, .npy, raw, MERL .binary, BRDF zip[#NAME], or analyt
 # 16 or more per sample for any data, tests/encoder/test_input_bounds.py)
 ENCODE_BYTES_PER_SAMPLE = 8
 MAX_MEMORY_HELP = "refuse work needing more memory (e.g. 512M, 4G; default: half the RAM)"
+MEMORY_FLAG = "--memory-limit"  # encode's budget (--max-memory: its older name, the same)
 
 
 def check_encode_memory(
     path: str, samples: int | None, limit: int, remedy: str = "raise the bound with --max-memory"
-) -> None:
+) -> None:  # the default names the decode's and the older encode flag (tests hold its words)
     """Refuse, before reading it, an input whose declared ``samples`` need at least
     ``samples * ENCODE_BYTES_PER_SAMPLE`` bytes to encode, more than ``limit`` (a small
     file declaring a huge shape: a decompression bomb); the message ends with ``remedy``."""
@@ -308,11 +311,19 @@ def tiled_memory(shape: tuple[int, ...], channels: int, run: TiledRun, held: int
 
 
 def check_tiled_memory(
-    path: str, shape: tuple[int, ...], channels: int, run: TiledRun, limit: int, held: int = 0
+    path: str,
+    shape: tuple[int, ...],
+    channels: int,
+    run: TiledRun,
+    limit: int,
+    held: int = 0,
+    bound: str = f"raise the bound with {MEMORY_FLAG}",
+    flags: bool = True,
 ) -> None:
     """Refuse, before any tile is read, a tiled encode whose :func:`tiled_memory` is over
-    ``limit``, in one line naming the need and the tile and workers that fit (or that
-    none does: the merged tree is held whole)."""
+    ``limit``, in one line naming the need, the tile and workers that fit (or that none
+    does: the merged tree is held whole; not with ``flags=False``, a server's job, whose
+    uploader sets neither) and ``bound``: how to raise the bound."""
     from wavetex.encoder.decoder import format_bytes
     from wavetex.encoder.errors import MemoryLimitError
 
@@ -334,17 +345,17 @@ def check_tiled_memory(
         if fits is not None:
             break
     if fits is not None:
-        remedy = f"--tile {fits.tile} --workers {fits.workers} fits"
+        fitting = f"--tile {fits.tile} --workers {fits.workers} fits"
     else:
         least = replace(run, tile=SMALLEST_TILE, workers=1)
-        remedy = (
+        fitting = (
             f"no tile fits: the merged tree and the container alone need about "
             f"{format_bytes(tiled_memory(shape, channels, least, held))}"
         )
+    remedy = f"{fitting}, or {bound}" if flags else bound
     raise MemoryLimitError(
         f"{path}: a tiled encode of {math.prod(shape) * channels} samples ({how}) needs "
-        f"about {format_bytes(need)}, over the bound of {format_bytes(limit)}; {remedy}, "
-        "or raise the bound with --max-memory"
+        f"about {format_bytes(need)}, over the bound of {format_bytes(limit)}; {remedy}"
     )
 
 
@@ -390,31 +401,121 @@ def _chunked_source(path: str, reader: dict[str, Any]) -> Any:
         return None
 
 
+@dataclass(frozen=True, kw_only=True)
+class EncodeRun:
+    """How an encode runs: what :func:`encode_input`, the one rule of ``wavetex encode``
+    and of the server's encode jobs, decides from. ``tile`` is ``--tile`` (auto, none or
+    texels per axis); a tiled encode runs on a local cluster of ``workers`` (default: the
+    CPU count) threads, or processes with ``processes``, or on the dask.distributed
+    ``scheduler`` at that address; ``forced``: tiles were asked for
+    (:func:`tiles_asked`). ``limit`` is the memory budget in bytes, ``bound`` how to
+    raise it (the words a refusal ends with), ``flags`` whether a refusal may name the
+    ``--tile``/``--workers`` that fit (not for a server's job: its uploader sets none)."""
+
+    tile: int | str = "auto"
+    workers: int | None = None
+    processes: bool = False
+    scheduler: str | None = None
+    forced: bool = False
+    limit: int
+    bound: str = f"raise the bound with {MEMORY_FLAG}"
+    flags: bool = True
+
+
+@dataclass(frozen=True)
+class EncodedFile:
+    """What :func:`encode_input` wrote: the container's ``manifest`` (JSON form), whether
+    it was made in tiles, and the words the command's output line ends with."""
+
+    manifest: dict[str, Any]
+    tiled: bool
+    note: str
+
+
+def encode_input(
+    path: str,
+    output: Path,
+    reader: dict[str, Any],
+    options: Any,
+    run: EncodeRun,
+    *,
+    progress: Callable[[float, str], None] | None = None,
+    check_shape: Callable[[tuple[int, ...]], None] | None = None,
+) -> EncodedFile:
+    """Encode the input at ``path`` into the container ``output``, whole or in tiles by
+    the rule of ``--tile`` (:func:`choose_tiled`), its memory computed and refused beyond
+    ``run.limit`` before any pixel is read (:func:`check_encode_memory`,
+    :func:`check_tiled_memory`). ``reader``: the read_dataset keywords of
+    :data:`~wavetex.encoder.options.ENCODE_OPTIONS`, ``options`` the
+    :class:`~wavetex.encoder.encoding.EncodeOptions`. ``check_shape`` sees the spatial
+    shape as soon as it is known (a header, the chunked source), and again once an input
+    without one is read (a server's ``WAVETEX_MAX_*`` limits).
+
+    A tiled encode reads the input a region at a time where
+    :func:`wavetex.encoder.sources.open_source` can (raw and ``.npy`` through memory
+    maps, tiled TIFF, Zarr, NIfTI, SRTM mosaics); otherwise it is read whole first."""
+    from wavetex.encoder.readers import declared_samples, declared_shape
+
+    report = progress or (lambda fraction, stage: None)
+    source = _chunked_source(path, reader)
+    try:
+        tile = run.tile if isinstance(run.tile, int) else None
+        header: dict[str, Any] = {k: reader[k] for k in ("kind", "shape", "channels_last")}
+        if source is not None:
+            samples, held = source.size, 0
+            shape: tuple[int, ...] | None = tuple(source.shape[:-1])
+        else:  # read whole: held in memory beside the tiles (at most 4 bytes a sample)
+            samples = declared_samples(path, **header)
+            shape = declared_shape(path, **header) if samples else None
+            held = 4 * (samples or 0)
+        if shape and check_shape is not None:  # before any pixel is read
+            check_shape(shape)
+        channels = samples // math.prod(shape) if shape and samples else 0
+        run_tiles = _tiled_run(shape, channels, tile, run) if shape and channels else None
+        need = None if run_tiles is None else tiled_memory(shape or (), channels, run_tiles, held)
+        tiled = choose_tiled(run.tile, run.forced, samples, run.limit, need)
+        if tiled and run_tiles is not None:  # up front: before any tile is read
+            check_tiled_memory(path, shape or (), channels, run_tiles, run.limit, held,
+                               run.bound, run.flags)  # fmt: skip
+        if tiled and source is not None:
+            encoded, note = _encode_tiled(path, source, options, tile, run, report)
+        else:
+            whole = source if _only_chunked(path, source) else None
+            encoded, note = _encode_read(path, reader, options, tiled, tile, run, samples,
+                                         report, whole, check_shape)  # fmt: skip
+    finally:
+        if source is not None:
+            source.close()
+    encoded.write(str(output))
+    return EncodedFile(encoded.manifest.to_json(), tiled, note)
+
+
 def encode_main(argv: Sequence[str]) -> int:
     """``wavetex encode INPUT -o OUT.wct [options]``.
 
     Small inputs are encoded whole (:func:`wavetex.encoder.encoding.encode_dataset`);
     with ``--tile auto`` (the default) an input of more than
     :data:`~wavetex.encoder.options.TILED_SAMPLES` samples, or whose whole-array encode
-    would exceed ``--max-memory``, is encoded in tiles on Dask
+    would exceed ``--memory-limit``, is encoded in tiles on Dask
     (:func:`wavetex.encoder.tiled.encode_tiled`; the same container), read a region at a
     time where :func:`wavetex.encoder.sources.open_source` can. ``--tile N``,
     ``--workers``, ``--processes`` and ``--scheduler`` ask for tiles; ``--tile none`` for
     the whole array. Either path's memory is computed first and refused beyond
-    ``--max-memory`` in one line."""
+    ``--memory-limit`` (``--max-memory``, its older name) in one line
+    (:func:`encode_input`, the rule the server's jobs follow too)."""
     p = CommandParser(prog="wavetex encode", description="Encode a dataset into .wct")
     p.add_argument("input", help=INPUT_HELP)
     p.add_argument("-o", "--output", required=True, type=Path, help="output .wct file")
     add_encode_arguments(p)
     add_run_arguments(p)
-    p.add_argument("--max-memory", metavar="BYTES", help=MAX_MEMORY_HELP)
     args = p.parse_args(argv)
+    # a refusal names the flag as given (the older name where that was used)
+    older = any(a == "--max-memory" or a.startswith("--max-memory=") for a in argv)
 
     def body() -> int:
         from wavetex.encoder.decoder import memory_limit
         from wavetex.encoder.encoding import EncodeOptions
         from wavetex.encoder.output import check_output
-        from wavetex.encoder.readers import declared_samples, declared_shape
 
         check_output(args.output, (".wct",))
         reader, given = option_values(args)
@@ -422,72 +523,59 @@ def encode_main(argv: Sequence[str]) -> int:
         width = given["max_width"]
         if width < 1 or width & (width - 1):
             raise InputError(f"--max-width {width} is not a power of two")
-        limit = memory_limit() if args.max_memory is None else parse_bytes(args.max_memory)
+        limit = run["memory_limit"] or memory_limit()
         options = EncodeOptions(**given)
         options.mode()  # a bad target: refused before anything is read
-        scheduler = run["scheduler"] or os.environ.get(SCHEDULER_ENV) or None
-        if scheduler is not None and run["scheduler"] is None:
-            try:
-                scheduler = parse_scheduler(scheduler)
-            except ValueError as exc:
-                raise InputError(f"${SCHEDULER_ENV}: {exc}") from None
         forced = tiles_asked(run)
         if forced and run["tile"] == "none":
             raise InputError("--tile none encodes the whole array: it takes no --workers, "
                              "--processes or --scheduler")  # fmt: skip
-        source = _chunked_source(args.input, reader)
-        settings = {"scheduler": scheduler, "processes": run["processes"]}
-        settings["workers"] = run["workers"]
-        tile = run["tile"] if isinstance(run["tile"], int) else None
-        header = {k: reader[k] for k in ("kind", "shape", "channels_last")}
-        if source is not None:
-            samples, held = source.size, 0
-            shape: tuple[int, ...] | None = tuple(source.shape[:-1])
-        else:  # read whole: held in memory beside the tiles (at most 4 bytes a sample)
-            samples = declared_samples(args.input, **header)
-            shape = declared_shape(args.input, **header) if samples else None
-            held = 4 * (samples or 0)
-        channels = samples // math.prod(shape) if shape and samples else 0
-        run_tiles = _tiled_run(shape, channels, tile, settings) if shape and channels else None
-        need = None if run_tiles is None else tiled_memory(shape or (), channels, run_tiles, held)
-        tiled = choose_tiled(run["tile"], forced, samples, limit, need)
-        if tiled and run_tiles is not None:  # up front: before any tile is read
-            check_tiled_memory(args.input, shape or (), channels, run_tiles, limit, held)
+        how = EncodeRun(
+            tile=run["tile"],
+            workers=run["workers"],
+            processes=run["processes"],
+            scheduler=run["scheduler"] or scheduler_from_env(),
+            forced=forced,
+            limit=limit,
+            bound=f"raise the bound with {'--max-memory' if older else MEMORY_FLAG}",
+        )
         update, close = _progress_bar()
         try:
-            if tiled and source is not None:
-                encoded, note = _encode_tiled(args.input, source, options, tile, settings,
-                                              limit, update)  # fmt: skip
-            else:
-                whole = source if _only_chunked(args.input, source) else None
-                encoded, note = _encode_read(args.input, reader, options, tiled, forced, tile,
-                                             settings, limit, samples, update, whole)  # fmt: skip
+            done = encode_input(args.input, args.output, reader, options, how, progress=update)
         finally:
             close()
-            if source is not None:
-                source.close()
-        encoded.write(str(args.output))
-        print(_summary(encoded.manifest.to_json(), args.output) + note)
+        print(_summary(done.manifest, args.output) + done.note)
         return 0
 
     return run_command(body)
 
 
+def scheduler_from_env(variable: str = SCHEDULER_ENV) -> str | None:
+    """The scheduler address ``$WAVETEX_DASK_SCHEDULER`` names (None when unset or empty;
+    a malformed one: one :class:`InputError` line naming the variable)."""
+    text = os.environ.get(variable) or None
+    if text is None:
+        return None
+    try:
+        return parse_scheduler(text)
+    except ValueError as exc:
+        raise InputError(f"${variable}: {exc}") from None
+
+
 def _tiled_run(shape: tuple[int, ...], channels: int, tile: int | None,
-               settings: dict[str, Any]) -> TiledRun:  # fmt: skip
+               run: EncodeRun) -> TiledRun:  # fmt: skip
     from wavetex.encoder.tiled import default_tile
 
     return TiledRun(
         tile=tile or default_tile(len(shape), channels),
-        workers=settings["workers"] or os.cpu_count() or 1,
-        processes=settings["processes"],
-        scheduler=settings["scheduler"],
+        workers=run.workers or os.cpu_count() or 1,
+        processes=run.processes,
+        scheduler=run.scheduler,
     )
 
 
-def _encode_tiled(path: str, data: Any, options: Any, tile: int | None,
-                  settings: dict[str, Any], limit: int, progress: Any,
-                  held: int = 0) -> tuple[Any, str]:  # fmt: skip
+def _encode_tiled(path: str, data: Any, options: Any, tile: int | None, run: EncodeRun,
+                  progress: Any, held: int = 0) -> tuple[Any, str]:  # fmt: skip
     """Encode ``data`` (a source read a region at a time, or a Dataset's array) in tiles,
     after :func:`check_tiled_memory`; ``data`` carries the metadata (a FileSource or a
     Dataset). (Encoded, the words the output line ends with: the tiles and workers)."""
@@ -497,18 +585,18 @@ def _encode_tiled(path: str, data: Any, options: Any, tile: int | None,
 
     array = getattr(data, "data", data)  # a Dataset's array, or the source itself
     shape, channels = tuple(array.shape[:-1]), int(array.shape[-1])
-    run = _tiled_run(shape, channels, tile, settings)
-    check_tiled_memory(path, shape, channels, run, limit, held)
+    tiles_run = _tiled_run(shape, channels, tile, run)
+    check_tiled_memory(path, shape, channels, tiles_run, run.limit, held, run.bound, run.flags)
     if data.nodata is not None and options.nodata is None:
         options = with_fields(options, nodata=data.nodata)  # SRTM voids, as encode_dataset
     try:
         encoded = encode_tiled(
             array,
             options,
-            tile=run.tile,
-            scheduler=run.scheduler,
-            processes=run.processes,
-            workers=run.workers,
+            tile=tiles_run.tile,
+            scheduler=tiles_run.scheduler,
+            processes=tiles_run.processes,
+            workers=tiles_run.workers,
             kind=data.kind,
             name=data.name,
             axes=data.axes,
@@ -525,9 +613,10 @@ def _encode_tiled(path: str, data: Any, options: Any, tile: int | None,
             f"{path}: the tiled encode failed: a Dask worker died mid-encode "
             f"({type(exc).__name__}: {_one_line(exc)}); nothing was written"
         ) from None
-    on = run.scheduler or (f"{run.workers} local {'processes' if run.processes else 'threads'}")
-    tiles = math.prod(-(-n // run.tile) for n in shape)
-    return encoded, f"; tiled: {tiles} tiles of {run.tile} texels per axis on {on}"
+    kind = "processes" if tiles_run.processes else "threads"
+    on = tiles_run.scheduler or f"{tiles_run.workers} local {kind}"
+    tiles = math.prod(-(-n // tiles_run.tile) for n in shape)
+    return encoded, f"; tiled: {tiles} tiles of {tiles_run.tile} texels per axis on {on}"
 
 
 def _one_line(exc: BaseException) -> str:
@@ -544,9 +633,9 @@ def _only_chunked(path: str, source: Any) -> bool:
     return isinstance(source, ZarrSource) or mosaic
 
 
-def _encode_read(path: str, reader: dict[str, Any], options: Any, tiled: bool, forced: bool,
-                 tile: int | None, settings: dict[str, Any], limit: int, samples: int | None,
-                 progress: Any, source: Any = None) -> tuple[Any, str]:  # fmt: skip
+def _encode_read(path: str, reader: dict[str, Any], options: Any, tiled: bool,
+                 tile: int | None, run: EncodeRun, samples: int | None, progress: Any,
+                 source: Any = None, check_shape: Any = None) -> tuple[Any, str]:  # fmt: skip
     """An input encoded whole (``--tile none``, or small), or one no chunked reader reads:
     read whole (by ``source`` where only it reads the input), then encoded whole, or in
     tiles (``tiled``)."""
@@ -556,7 +645,7 @@ def _encode_read(path: str, reader: dict[str, Any], options: Any, tiled: bool, f
     from wavetex.encoder.readers import Dataset, read_dataset
 
     if not tiled:
-        check_encode_memory(path, samples, limit)
+        check_encode_memory(path, samples, run.limit, run.bound)
     if source is None:
         ds = read_dataset(path, **reader)
     else:
@@ -569,9 +658,12 @@ def _encode_read(path: str, reader: dict[str, Any], options: Any, tiled: bool, f
             extra=source.extra,
             nodata=source.nodata,
         )
+    if check_shape is not None:
+        check_shape(tuple(ds.data.shape[:-1]))
     if tiled:
-        return _encode_tiled(path, ds, options, tile, settings, limit, progress,
+        return _encode_tiled(path, ds, options, tile, run, progress,
                              held=ds.data.nbytes)  # fmt: skip
+    progress(0.0, "transform")
     return encode_dataset(ds, options, progress=progress), ""
 
 
@@ -722,22 +814,15 @@ def info_main(argv: Sequence[str]) -> int:
     return run_command(body)
 
 
-BYTE_UNITS = {"": 1, "K": 1 << 10, "M": 1 << 20, "G": 1 << 30, "T": 1 << 40}
-
-
 def parse_bytes(text: str) -> int:
-    """``"512M"`` -> ``536870912``: a positive byte count, with an optional binary unit
-    K, M, G or T (KiB, MiB, ...; ``B``, ``iB`` accepted after it)."""
-    raw = text.strip().upper().removesuffix("B").removesuffix("I")
-    unit = raw[-1:] if raw[-1:] in BYTE_UNITS else ""
-    number = raw[: len(raw) - len(unit)].strip()
+    """``"512M"`` -> ``536870912`` (:func:`~wavetex.encoder.options.parse_byte_count`),
+    an :class:`InputError` naming ``--max-memory`` otherwise."""
     try:
-        value = float(number) * BYTE_UNITS[unit]
+        return parse_byte_count(text)
     except ValueError:
-        value = float("nan")
-    if not (value >= 1 and value < 2.0**63):
-        raise InputError(f"--max-memory {text!r} is not a byte count (e.g. 512M, 4G, 1000000)")
-    return int(value)
+        raise InputError(
+            f"--max-memory {text!r} is not a byte count (e.g. 512M, 4G, 1000000)"
+        ) from None
 
 
 def decode_main(argv: Sequence[str]) -> int:

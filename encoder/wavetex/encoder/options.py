@@ -48,6 +48,7 @@ __all__ = [
     "check_exclusive",
     "option_values",
     "parse_base_levels",
+    "parse_byte_count",
     "parse_scheduler",
     "parse_shape",
     "parse_tile",
@@ -93,6 +94,24 @@ def parse_tile(text: str) -> int | str:
     return value
 
 
+BYTE_UNITS = {"": 1, "K": 1 << 10, "M": 1 << 20, "G": 1 << 30, "T": 1 << 40}
+
+
+def parse_byte_count(text: str) -> int:
+    """``"512M"`` -> ``536870912``: a positive byte count, with an optional binary unit
+    K, M, G or T (KiB, MiB, ...; ``B``, ``iB`` accepted after it); ValueError otherwise."""
+    raw = text.strip().upper().removesuffix("B").removesuffix("I")
+    unit = raw[-1:] if raw[-1:] in BYTE_UNITS else ""
+    number = raw[: len(raw) - len(unit)].strip()
+    try:
+        value = float(number) * BYTE_UNITS[unit]
+    except ValueError:
+        value = float("nan")
+    if not (value >= 1 and value < 2.0**63):
+        raise ValueError(f"{text!r} is not a byte count (e.g. 512M, 4G, 1000000)")
+    return int(value)
+
+
 SCHEDULER_PATTERN = r"^(tcp|tls)://[A-Za-z0-9.\-\[\]:]+:[0-9]{1,5}$"
 
 
@@ -126,6 +145,7 @@ class OptionSpec:
     parse: Callable[[str], Any] | None = None
     format: Callable[[Any], str] | None = None
     reader: bool = False  # a read_dataset keyword, not an EncodeOptions field
+    aliases: tuple[str, ...] = ()  # other flags of the same option (older names)
 
     @property
     def flag(self) -> str:
@@ -253,7 +273,7 @@ RUN_OPTIONS: tuple[OptionSpec, ...] = (  # module docstring: encode's flags only
         help="texels per tile axis, a power of two (e.g. 1024 or 2^10); none: the whole array"
         " at once; auto: tiles of about 4M values for inputs of more than"
         f" 2^{TILED_SAMPLES.bit_length() - 1} samples or whose whole-array encode exceeds"
-        " --max-memory, the whole array otherwise",
+        " --memory-limit, the whole array otherwise",
         parse=parse_tile,
     ),
     OptionSpec(
@@ -279,6 +299,17 @@ RUN_OPTIONS: tuple[OptionSpec, ...] = (  # module docstring: encode's flags only
         parse=parse_scheduler,
         help="encode in tiles on this running dask.distributed scheduler (without it, a"
         " tiled encode runs on $WAVETEX_DASK_SCHEDULER where set, else on a local cluster)",
+    ),
+    OptionSpec(
+        name="memory_limit",
+        type=int,
+        metavar="BYTES",
+        parse=parse_byte_count,
+        aliases=("--max-memory",),
+        help="the encode's memory budget (all its processes; e.g. 512M, 4G; default: half"
+        " the RAM): auto tiles when the whole-array encode exceeds it, and an encode whose"
+        " computed need exceeds it is refused up front, naming the need (the server's"
+        " per-job budget: WAVETEX_JOB_MEMORY_BYTES)",
     ),
 )
 
@@ -352,6 +383,8 @@ def add_run_arguments(parser: Any) -> None:
         default = f" (default {spec.default})" if spec.default is not None else ""
         group.add_argument(
             spec.flag,
+            *spec.aliases,
+            dest=spec.name,
             type=convert,
             default=spec.default,
             metavar=spec.metavar,

@@ -121,7 +121,11 @@ class JobRunner:
                 process = _CONTEXT.Process(
                     target=_run_job,
                     args=(self.catalog, self.store, job_id, upload, filename, self.tmp),
-                    kwargs={"limits": (s.max_axis, s.max_samples), "memory": s.job_memory_bytes},
+                    kwargs={
+                        "limits": (s.max_axis, s.max_samples),
+                        "memory": s.job_memory_bytes,
+                        "run": s.job_run,
+                    },
                     name=f"wavetex-job-{job_id}",
                 )
                 self._processes[job_id] = process

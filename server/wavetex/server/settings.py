@@ -14,7 +14,19 @@ Variables::
     WAVETEX_MAX_QUEUED_JOBS        jobs queued or running at once (an upload beyond: 422)
     WAVETEX_MAX_AXIS               largest accepted size of one spatial axis
     WAVETEX_MAX_SAMPLES            largest accepted texel count (product of the shape)
-    WAVETEX_JOB_MEMORY_BYTES       address-space limit of each encoder process (none)
+    WAVETEX_JOB_MEMORY_BYTES       each job's memory budget: a job whose computed need is
+                                   more fails up front naming it; and the address-space
+                                   limit of each encoder process (none: half the RAM)
+    WAVETEX_JOB_TILE               the jobs' --tile: auto (the default; the rule of
+                                   ``wavetex encode``), none, or texels per tile axis
+    WAVETEX_DASK_SCHEDULER         tiled jobs run on this dask.distributed scheduler
+                                   (tcp://HOST:PORT; its workers read DATA/uploads by path);
+                                   unset: on a local cluster in the encoder process
+    WAVETEX_JOB_WORKERS            that local cluster's workers (default: the CPU count)
+    WAVETEX_JOB_PROCESSES          its workers are processes, not threads (false)
+    WAVETEX_STORE_GRACE_S          an object in an s3:// store that no dataset record names
+                                   is swept once older than this (3600 s: a server may be
+                                   uploading it); ``0``: never swept
     WAVETEX_MAX_PLANS              plans computed at once (a plan beyond: 503, Retry-After)
     WAVETEX_MAX_PLAN_NODES         nodes a region plan may walk (beyond: the level prefix)
     WAVETEX_HEADER_TIMEOUT_S       seconds a request's headers may take (then 408, closed; 10)
@@ -33,8 +45,10 @@ import ipaddress
 from pathlib import Path
 from typing import Annotated
 
-from pydantic import Field, SecretStr
+from pydantic import Field, SecretStr, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
+
+from wavetex.encoder.options import SCHEDULER_PATTERN, parse_tile
 
 
 class Settings(BaseSettings):
@@ -53,6 +67,11 @@ class Settings(BaseSettings):
     max_axis: Annotated[int, Field(ge=1)] = 1 << 16
     max_samples: Annotated[int, Field(ge=1)] = 1 << 28
     job_memory_bytes: Annotated[int, Field(ge=1 << 26)] | None = None
+    job_tile: str = "auto"
+    dask_scheduler: Annotated[str, Field(pattern=SCHEDULER_PATTERN)] | None = None
+    job_workers: Annotated[int, Field(ge=1, le=1024)] | None = None
+    job_processes: bool = False
+    store_grace_s: Annotated[float, Field(ge=0)] = 3600.0
     max_plans: Annotated[int, Field(ge=1, le=1024)] = 4
     max_plan_nodes: Annotated[int, Field(ge=1)] = 1 << 20
     header_timeout_s: Annotated[float, Field(gt=0, le=3600)] = 10.0
@@ -62,6 +81,31 @@ class Settings(BaseSettings):
     threads: Annotated[int, Field(ge=1, le=1024)] | None = None
     cors_origins: str = "*"
     access_log: bool = True
+
+    @field_validator("job_tile")
+    @classmethod
+    def _tile(cls, value: str) -> str:
+        parse_tile(value)  # ValueError: the setting's one-line message
+        return value
+
+    @field_validator("dask_scheduler", mode="before")
+    @classmethod
+    def _unset(cls, value: object) -> object:
+        return None if value == "" else value  # an empty variable: unset
+
+    @property
+    def job_run(self) -> dict[str, object]:
+        """How the jobs' encodes run (:class:`wavetex.encoder.cli.EncodeRun`'s fields but
+        the budget): a tile size asks for tiles as ``--tile N`` does; the scheduler alone
+        does not (it names where tiles run, as ``$WAVETEX_DASK_SCHEDULER`` does)."""
+        tile = parse_tile(self.job_tile)
+        return {
+            "tile": tile,
+            "workers": self.job_workers,
+            "processes": self.job_processes,
+            "scheduler": self.dask_scheduler,
+            "forced": isinstance(tile, int),
+        }
 
     @property
     def read_origins(self) -> list[str]:

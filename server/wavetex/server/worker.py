@@ -1,7 +1,12 @@
 """The encoder process: one job, from the uploaded file to a stored container.
 
 An upload that is a ``.wct`` container already (its magic bytes) is verified (every blob
-against its sha256) and stored unchanged; any other file is read and encoded.
+against its sha256) and stored unchanged; any other file is encoded by the rule of
+``wavetex encode`` (:func:`wavetex.encoder.cli.encode_input`): whole, or in tiles on Dask
+(a local cluster, or ``WAVETEX_DASK_SCHEDULER``) for inputs beyond
+:data:`~wavetex.encoder.options.TILED_SAMPLES` samples or the job's memory budget, read a
+region at a time (raw and ``.npy`` uploads through memory maps). The encode's memory is
+computed first and a job beyond the budget fails in one line naming its need.
 
 Runs in its own process (never on the server's event loop). Progress goes to the catalog,
 at most every :data:`PROGRESS_INTERVAL` seconds or on a stage change. The container is
@@ -17,18 +22,19 @@ import multiprocessing
 import os
 import resource
 import sys
+import tempfile
 import threading
 import time
 import traceback
 from pathlib import Path
 from typing import Any
 
-from wavetex.encoder.cli import check_encode_memory
+from wavetex.encoder.cli import EncodeRun, encode_input
 from wavetex.encoder.container import MAGIC, Container
 from wavetex.encoder.decoder import memory_limit
-from wavetex.encoder.encoding import encode_dataset
+from wavetex.encoder.encoding import EncodeOptions
 from wavetex.encoder.errors import WavetexError
-from wavetex.encoder.readers import declared_samples, declared_shape, read_dataset
+from wavetex.encoder.options import option_values
 from wavetex.server.catalog import Catalog
 from wavetex.server.errors import storage_error
 from wavetex.server.options import EncodeRequest, check_limits
@@ -92,9 +98,14 @@ def run_job(
     tmp_dir: Path,
     limits: tuple[int, int],
     memory: int | None = None,
+    run: dict[str, Any] | None = None,
 ) -> None:
     """Encode the job's upload; the outcome (done or failed) is written to the catalog.
-    ``memory``: this process's address-space limit in bytes (beyond: "out of memory")."""
+    ``memory``: this process's address-space limit in bytes (beyond: "out of memory"),
+    and so the budget the encode's computed need is held to before any pixel is read.
+    ``run``: how it runs (:attr:`wavetex.server.settings.Settings.job_run`), by the rule
+    of ``wavetex encode`` (:func:`wavetex.encoder.cli.encode_input`): whole, or in tiles
+    on a local Dask cluster or the named scheduler."""
     if memory is not None:
         resource.setrlimit(resource.RLIMIT_AS, (memory, memory))
     _watch_parent()
@@ -118,30 +129,27 @@ def run_job(
             catalog.commit_dataset(job_id, store, upload, manifest)
             return
         request = EncodeRequest.from_json(catalog.job_params(job_id))
-        declared = declared_shape(
-            upload, kind=request.kind, shape=request.shape, channels_last=request.channels_last
+        reader, given = option_values(request)
+        how = EncodeRun(
+            **(run or {}),
+            limit=memory_limit(),
+            bound=JOB_MEMORY_REMEDY,
+            flags=False,
         )
-        if declared is not None:  # before decoding: a small file may declare a huge shape
-            check_limits(declared, *limits)
-        samples = declared_samples(
-            upload, kind=request.kind, shape=request.shape, channels_last=request.channels_last
+        tempfile.tempdir = str(tmp_dir)  # a tiled encode's spilled tiles: removed with it
+        catalog.report_progress(job_id, 0.05, "read")
+        done = encode_input(
+            str(upload),
+            tmp,
+            reader,
+            EncodeOptions(**given),
+            how,
+            progress=progress,
+            check_shape=lambda shape: check_limits(shape, *limits),
         )
-        check_encode_memory(filename, samples, memory_limit(), JOB_MEMORY_REMEDY)
-        ds = read_dataset(
-            upload,
-            kind=request.kind,
-            shape=request.shape,
-            dtype=request.dtype,
-            channels_last=request.channels_last,
-            material=request.material,
-        )
-        check_limits(tuple(ds.data.shape[:-1]), *limits)
-        catalog.report_progress(job_id, 0.05, "transform")
-        encoded = encode_dataset(ds, request.options(), progress=progress)
-        del ds
         catalog.report_progress(job_id, 0.95, "store")
-        encoded.write(str(tmp))
-        del encoded
+        if done.tiled:
+            print(f"job {job_id}: {filename}{done.note.replace(';', ':', 1)}", file=sys.stderr)
         catalog.commit_dataset(job_id, store, tmp, _verified_manifest(tmp))
     except BaseException as exc:  # the job records every failure; the process exits cleanly
         if not isinstance(exc, WavetexError | MemoryError) and storage_error(exc) is None:
