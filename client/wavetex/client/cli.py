@@ -3,6 +3,7 @@
     wavetex render INPUT.wct [--scene quad|terrain|volume|brdf] -o OUT.png [--float OUT.npy]
         [--width W] [--height H] [--filter nearest|linear] [--level auto|N]
         [--region x0,y0,x1,y1] [--leading u0[,u1]] [--camera SPEC] [--frames N]
+        [--gpu-budget MB] [--path x0,y0,x1,y1]
 
 The ``quad`` scene is an orthographic, texel-exact view: pixel ``(x, y)`` samples the pixel
 centre of ``region`` (normalized texture coordinates, x = the last array axis; default the
@@ -38,6 +39,17 @@ has an alpha channel or the view holds nodata samples (alpha 0 there).
 It prints the time per frame (quad: median of ``--frames`` finished draws after one
 warm-up), samples per second, and the bytes uploaded against a full upload of the container;
 ``--json`` adds the display mapping used (``display``).
+
+Paged residency (quad). ``--gpu-budget MB`` bounds the GPU textures of the container; when
+the level prefix the view needs fits, the render is unpaged as above (small data), else
+paged (:mod:`wavetex.client.paging`): each frame is refined (rendered, its missing pages
+fetched and loaded, rendered again) until no page is missing, and one line per frame
+prints the rounds, the bytes fetched and requests, the bytes of the pages its samples
+touched and the bytes resident on the GPU. ``--path x0,y0,x1,y1`` with ``--frames N``
+renders a fly-through: N frames zooming from ``--region`` to that region (the region's
+size interpolated geometrically, its centre linearly), each at its own level
+(``--level auto``) at ``--width`` x ``--height`` (default 512 wide); the PNG and
+``--float`` are the last frame. ``--json`` adds ``frames`` (one object per frame).
 """
 
 from __future__ import annotations
@@ -81,6 +93,34 @@ SCENES = ("quad", "terrain", "volume", "brdf")
 MAX_SIZE = 16384
 
 
+def _budget(text: str | None) -> int | None:
+    """``--gpu-budget MB`` in bytes (None: not given)."""
+    if text is None:
+        return None
+    try:
+        mb = float(text)
+    except ValueError:
+        raise InputError(f"--gpu-budget {text!r}: expected a number of MB") from None
+    if not 0 < mb <= 1 << 20:
+        raise InputError(f"--gpu-budget {text!r}: expected a number of MB in (0, 1048576]")
+    return int(mb * (1 << 20))
+
+
+def zoom_path(start: Region, end: Region, frames: int) -> list[Region]:
+    """``frames`` regions from ``start`` to ``end``: the size interpolated geometrically
+    (a steady zoom), the centre linearly; the first is ``start``, the last ``end``."""
+    out = []
+    for i in range(frames):
+        f = i / (frames - 1) if frames > 1 else 1.0
+        w = (start[2] - start[0]) ** (1 - f) * (end[2] - end[0]) ** f
+        h = (start[3] - start[1]) ** (1 - f) * (end[3] - end[1]) ** f
+        cx = (1 - f) * (start[0] + start[2]) / 2 + f * (end[0] + end[2]) / 2
+        cy = (1 - f) * (start[1] + start[3]) / 2 + f * (end[1] + end[3]) / 2
+        x0, y0 = min(max(cx - w / 2, 0.0), 1.0 - w), min(max(cy - h / 2, 0.0), 1.0 - h)
+        out.append((x0, y0, x0 + w, y0 + h))
+    return out
+
+
 class Frame(NamedTuple):
     """A rendered frame: ``pixels`` ``(H, W, C)`` uint8 for the PNG (row 0 = top), the
     float32 readback ``(H, W, C)`` (quad only), seconds per frame, samples per second,
@@ -95,6 +135,7 @@ class Frame(NamedTuple):
     what: str
     note: str = ""
     display: dict[str, object] | None = None
+    frames: list[dict[str, object]] | None = None  # paged: one record per frame
 
 
 # the flags only some scenes use (the others: every scene)
@@ -106,6 +147,8 @@ SCENE_FLAGS: dict[str, tuple[str, ...]] = {
     "dem": ("terrain",),
     "slices": ("volume",),
     "window": ("quad", "terrain", "volume"),
+    "gpu_budget": ("quad",),
+    "path": ("quad",),
 }
 
 
@@ -117,7 +160,9 @@ def check_scene_flags(args: argparse.Namespace) -> None:
         if name == "camera":
             raise InputError("the quad scene takes --region, not --camera")
         names = scenes[0] if len(scenes) == 1 else f"{', '.join(scenes[:-1])} and {scenes[-1]}"
-        raise InputError(f"--{name} is for the {names} scene{'s' if len(scenes) > 1 else ''} only")
+        flag = name.replace("_", "-")
+        plural = "s" if len(scenes) > 1 else ""
+        raise InputError(f"--{flag} is for the {names} scene{plural} only")
 
 
 def _floats(text: str, what: str, count: int) -> tuple[float, ...]:
@@ -182,7 +227,29 @@ def _render_quad(container: Container, args: argparse.Namespace) -> Frame:
         if not leading_count:
             raise InputError(f"{m.dims}D data takes no --leading coordinates")
         leading = _floats(args.leading, "--leading", leading_count)
-    size, level = _size(m, args, level, region)
+    budget = _budget(args.gpu_budget)
+    if args.path is not None:
+        if budget is None:
+            raise InputError("--path needs --gpu-budget (the paged fly-through)")
+        path = zoom_path(region, _region(args.path), args.frames)
+        if args.width is None and args.height is None:
+            args.width = 512
+        size, _ = _size(m, args, level, path[-1])
+    else:
+        size, level = _size(m, args, level, region)
+        path = [region]
+    if budget is not None:
+        from wavetex.client.paging import use_paging
+
+        finest = max(quad_level(m, size, r) if level is None else level for r in path)
+        if use_paging(m, finest, budget):
+            return _render_paged(container, args, size, level, leading, path, budget)
+        if args.path is not None:
+            raise InputError(
+                f"--path: the level {finest} prefix fits in the budget, so the render is"
+                " unpaged; give a smaller --gpu-budget for the paged fly-through"
+            )
+    assert level is not None
     from wavetex.client.context import GLUnavailable, HeadlessContext
 
     try:
@@ -205,6 +272,71 @@ def _render_quad(container: Container, args: argparse.Namespace) -> Frame:
     what = f"level {level}/{m.levels} {args.filter or 'nearest'}"
     rate = size[0] * size[1] / median
     return Frame(pixels, image, median, rate, uploaded, what, display=display.record())
+
+
+def _render_paged(
+    container: Container,
+    args: argparse.Namespace,
+    size: tuple[int, int],
+    level: int | None,
+    leading: tuple[float, ...],
+    path: list[Region],
+    budget: int,
+) -> Frame:
+    """The paged quad: each region of ``path`` refined until it converges (module
+    docstring), one line printed per frame; the last frame is the output."""
+    import time
+
+    from wavetex.client.context import GLUnavailable, HeadlessContext
+
+    m = container.manifest
+    try:
+        context = HeadlessContext()
+    except GLUnavailable as exc:
+        raise InputError(f"cannot render without OpenGL: {exc}") from None
+    records: list[dict[str, object]] = []
+    try:
+        from wavetex.client.quad import QuadRenderer  # loads OpenGL: after the context
+
+        filter: Filter = args.filter or "nearest"
+        with QuadRenderer(container, filter, budget=budget) as renderer:
+            for i, region in enumerate(path):
+                lv = quad_level(m, size, region) if level is None else level
+                start = time.perf_counter()
+                image, stats = renderer.refine(size, lv, leading, region)
+                seconds = time.perf_counter() - start
+                record: dict[str, object] = {
+                    "frame": i,
+                    "region": list(region),
+                    "level": lv,
+                    "rounds": stats.rounds,
+                    "converged": stats.converged,
+                    "fetched_bytes": stats.fetched_bytes,
+                    "requests": stats.requests,
+                    "loaded_bytes": stats.loaded_bytes,
+                    "touched_bytes": stats.touched_bytes,
+                    "resident_bytes": stats.resident_bytes,
+                    "evicted_pages": stats.evicted,
+                    "ms": seconds * 1e3,
+                }
+                records.append(record)
+                if not args.json:
+                    state = "converged" if stats.converged else "NOT converged (budget)"
+                    print(
+                        f"frame {i}: level {lv}/{m.levels}, {stats.rounds} rounds {state}, "
+                        f"fetched {stats.fetched_bytes} bytes in {stats.requests} requests, "
+                        f"touched {stats.touched_bytes}, resident {stats.resident_bytes} "
+                        f"of {budget} bytes, {seconds * 1e3:.1f} ms"
+                    )
+            allocated = renderer.textures.nbytes
+    finally:
+        context.close()
+    pixels, display = quad_pixels(image, m, parse_window(args.window), args.exposure)
+    what = f"level {records[-1]['level']}/{m.levels} {filter} paged"
+    rate = size[0] * size[1] / max(seconds, 1e-9)
+    return Frame(
+        pixels, image, seconds, rate, allocated, what, display=display.record(), frames=records
+    )
 
 
 def _render_scene(container: Container, args: argparse.Namespace) -> Frame:
@@ -282,6 +414,8 @@ def render_record(
         "full_bytes": full,
         "display": frame.display,
     }
+    if frame.frames is not None:
+        record["frames"] = frame.frames
     if isinstance(container, RemoteContainer):
         st = container.stats
         record.update(
@@ -335,6 +469,16 @@ def render_main(argv: Sequence[str]) -> int:
         type=float,
         help="every scene: linear radiance scale before the sRGB transfer (float images:"
         " default the median luminance at 0.18; brdf: 1)",
+    )
+    p.add_argument(
+        "--gpu-budget",
+        metavar="MB",
+        help="quad: GPU texture budget; beyond it the render is paged and refined per frame",
+    )
+    p.add_argument(
+        "--path",
+        metavar="x0,y0,x1,y1",
+        help="quad, with --gpu-budget: a fly-through of --frames N frames from --region to this",
     )
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     args = p.parse_args(argv)

@@ -365,6 +365,17 @@ class RemoteContainer(Container):
             need = plan_ranges(m, level, plan, f"{self.url}/plan")
             self.stats.plans.append({k: v for k, v in plan.items() if k != "blobs"})
             whole = set()
+        self._fetch_missing(need, whole, level)
+
+    def fetch_ranges(self, need: dict[str, Ranges]) -> None:
+        """Fetch the byte ranges ``need`` (blob -> sorted disjoint ranges) that the cache
+        lacks, each widened to whole pages, a run of adjacent pages one Range request, at
+        most ``FETCH_WORKERS`` in flight (the pages of :mod:`wavetex.client.paging`)."""
+        self._fetch_missing({name: r for name, r in need.items() if r}, set(), None)
+
+    def _fetch_missing(self, need: dict[str, Ranges], whole: set[str], level: int | None) -> None:
+        """Fetch what the cache lacks of ``need``; the blobs in ``whole`` are level
+        prefixes of ``level``, fetched in one compressible GET when nothing is cached."""
         jobs: list[Fetch] = []
         for name, ranges in need.items():
             cache = self.blobs[name]
@@ -378,7 +389,7 @@ class RemoteContainer(Container):
                 continue
             if not cache.paged:  # no page digests: the whole blob, checked by its sha256
                 jobs.append(Fetch(name, 0, n))
-            elif name in whole and not have:  # a whole prefix: one compressible GET
+            elif name in whole and not have and level is not None:  # one compressible GET
                 end = page_span(0, ranges[0][1], cache.page_size, n)[1]
                 jobs.append(Fetch(name, 0, end, level, ranges[0][1]))
             else:
