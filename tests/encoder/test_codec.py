@@ -91,6 +91,14 @@ def test_sample_agrees_with_decode(data, base, level, quant, drop, seed):
     lin = sample(reader, pts, level, "linear")
     assert np.abs(lin - want).max() <= tol + 1e-6 * float(np.abs(grid).max())
 
+    # a reader of the level's prefix only (the server's tiles): the same walk, bit for bit
+    prefix = TreeReader(enc.container(), level)
+    np.testing.assert_array_equal(sample(prefix, pts, level, "linear"), lin)
+    assert prefix.memory() <= TreeReader(enc.container()).memory()
+    m = enc.manifest
+    if level > m.base_levels:  # it reads only node levels b .. level - 1
+        assert prefix.coeffs.shape[0] == m.nodes_through(level - m.base_levels)
+
 
 @given(
     data=datasets(),

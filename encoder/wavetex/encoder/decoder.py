@@ -45,21 +45,31 @@ SMALL_BYTES = 1 << 20  # what decode_memory does not itemize: small arrays, the 
 
 class TreeReader:
     """Node arrays of a container, dequantized once: ``coeffs`` (N, K) float32 and the
-    first-child row of each inner node, ``pointer`` (N_inner,) int64 (0: no children)."""
+    first-child row of each inner node, ``pointer`` (N_inner,) int64 (0: no children).
 
-    def __init__(self, container: BlobSource) -> None:
+    ``level`` (at most h): only what walks to that level read, the rows of node levels
+    ``b .. level - 1`` (a prefix of every array, :meth:`memory` bytes), so a coarse level of
+    a large tree does not dequantize its fine levels."""
+
+    def __init__(self, container: BlobSource, level: int | None = None) -> None:
         self.container = container
         self.m = container.manifest
+        self.node_levels, self.rows, self.inner_rows = tree_prefix(self.m, level)
+
+    def memory(self) -> int:
+        """Bytes :attr:`coeffs` and :attr:`pointer` hold (:func:`tree_memory`)."""
+        return tree_memory(self.m, self.m.base_levels + self.node_levels)
 
     @cached_property
     def coeffs(self) -> NDArray[np.float32]:
         m = self.m
-        stored = np.zeros((m.node_count, m.coefficients), QUANT_DTYPE[m.quant])
+        stored = np.zeros((self.rows, m.coefficients), QUANT_DTYPE[m.quant])
         for t in m.coeff_textures:
-            rows = m.nodes_through(t.levels)
+            rows = min(m.nodes_through(t.levels), self.rows)
             texels = self.container.blob(t.blob).reshape(-1, t.components)
             stored[:rows, t.first : t.first + t.components] = texels[:rows]
-        return dequantize(stored, m.scale_array(), m.level_nodes)
+        levels = m.level_nodes[: self.node_levels]
+        return dequantize(stored, m.scale_array()[: self.node_levels], levels)
 
     @cached_property
     def pointer(self) -> NDArray[np.int64]:
@@ -68,14 +78,17 @@ class TreeReader:
         rather than read out of bounds."""
         m = self.m
         z = m.zero_nodes
-        words = self.container.blob("children").reshape(-1, 2)[: word_count(m.inner_node_count)]
+        inner = self.inner_rows
+        words = self.container.blob("children").reshape(-1, 2)[: word_count(inner)]
         bits = np.unpackbits(words[:, 0].astype("<u4").view(np.uint8), bitorder="little")
-        has = bits[: m.inner_node_count].astype(bool)
+        has = bits[:inner].astype(bool)
         counts = bits.reshape(-1, WORD_BITS).sum(axis=1, dtype=np.int64)
         ranks = np.concatenate([[0], np.cumsum(counts)[:-1]])
-        ok = np.array_equal(words[:, 1], ranks) and not bits[m.inner_node_count :].any()
+        ok = np.array_equal(words[:, 1], ranks)
+        if inner == m.inner_node_count:  # the whole tree: no bit past the last inner node
+            ok = ok and not bits[inner:].any()
         ok = ok and not has[:z].any()
-        for i in range(len(m.level_nodes) - 1):
+        for i in range(self.node_levels - 1):
             start, end = m.level_nodes[i]
             nstart, nend = m.level_nodes[i + 1]
             ok = ok and z * int(has[start:end].sum()) == nend - nstart
@@ -87,6 +100,27 @@ class TreeReader:
     @cached_property
     def base(self) -> list[NDArray[np.float32]]:
         return [self.container.base_level(lv) for lv in range(self.m.base_levels + 1)]
+
+
+def tree_prefix(m: Manifest, level: int | None = None) -> tuple[int, int, int]:
+    """What walks to ``level`` (default: the finest) read: ``(node levels, rows, inner
+    rows)``, the node levels ``b .. level - 1`` and the rows (a prefix of every array) and
+    inner rows (of the child words) they take."""
+    node_levels = len(m.level_nodes)
+    if level is not None:
+        node_levels = min(max(level - m.base_levels, 0), len(m.level_nodes))
+    rows = m.nodes_through(node_levels) if node_levels else m.zero_nodes
+    # all rows before the last kept node level may have children (Layout.inner_node_count)
+    inner_rows = m.level_nodes[node_levels - 1][0] if node_levels else 0
+    return node_levels, rows, inner_rows
+
+
+def tree_memory(m: Manifest, level: int | None = None) -> int:
+    """Bytes a :class:`TreeReader` of ``level`` holds: the stored and dequantized rows,
+    the child pointers and their temporaries (bits, ranks)."""
+    _, rows, inner_rows = tree_prefix(m, level)
+    itemsize = np.dtype(QUANT_DTYPE[m.quant]).itemsize
+    return rows * m.coefficients * (4 + itemsize) + inner_rows * 24
 
 
 def to_output_color(m: Manifest, values: NDArray[np.float32]) -> NDArray[np.float32]:

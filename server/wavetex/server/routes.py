@@ -19,6 +19,7 @@ import json
 from collections.abc import AsyncIterator, Callable
 from dataclasses import dataclass
 from typing import Annotated, Any
+from urllib.parse import urlencode
 
 from fastapi import APIRouter, Depends, Header, HTTPException, Path, Query, Request, Response
 from fastapi.responses import JSONResponse, StreamingResponse
@@ -47,6 +48,16 @@ from wavetex.server.planning import (
 )
 from wavetex.server.settings import Settings
 from wavetex.server.storage import Store
+from wavetex.server.tiles import (
+    FORMATS,
+    IMMUTABLE,
+    TileReaders,
+    check_tile,
+    display_options,
+    render_tile,
+    tile_etag,
+    tilejson,
+)
 from wavetex.server.uploads import receive_upload
 
 ID = r"^[0-9a-f]{32}$"
@@ -208,6 +219,8 @@ def dataset_json(row: dict[str, Any]) -> dict[str, Any]:
         out["links"]["blobs"] = {
             name: f"/v1/datasets/{row['id']}/blobs/{name}" for name in manifest["blobs"]
         }
+        if len(manifest.get("shape", ())) == 2:
+            out["links"]["tiles"] = f"/v1/datasets/{row['id']}/tiles.json"
     return out
 
 
@@ -221,6 +234,7 @@ def create_router(deps: Dependencies, settings: Settings) -> APIRouter:
 
     add_dataset_routes(router, deps, settings)
     add_blob_routes(router, deps, settings)
+    add_tile_routes(router, deps)
     add_job_routes(router, deps)
     add_head_and_allow(router)
     return router
@@ -421,6 +435,93 @@ def add_blob_routes(router: APIRouter, deps: Dependencies, settings: Settings) -
             dataset = served.get(dataset_id)
             plan = plan_for(dataset, level, region, leading, full, gap, settings.max_plan_nodes)
             return plan_json(dataset, plan)
+
+
+TILE_RESPONSES: dict[int | str, dict[str, Any]] = {
+    200: {
+        "content": {media: {} for media in FORMATS.values()},
+        "description": "the tile, RGBA",
+    },
+    304: {"description": "not modified (If-None-Match)"},
+    **error_responses(404, 422),
+}
+
+
+def add_tile_routes(router: APIRouter, deps: Dependencies) -> None:
+    """XYZ image tiles of 2D datasets and their TileJSON (:mod:`wavetex.server.tiles`)."""
+    CatalogDep = Annotated[Catalog, Depends(deps.catalog)]
+    ServedDep = Annotated[ServedCache, Depends(deps.served)]
+    DatasetId = Annotated[str, Path(pattern=ID)]
+    Window = Annotated[
+        str | None, Query(max_length=64, description="LO,HI: data values black..white")
+    ]
+    Exposure = Annotated[float | None, Query(description="float images: radiance scale")]
+    readers = TileReaders()
+
+    @router.get("/datasets/{dataset_id}/tiles.json", responses=error_responses(404, 422))
+    def get_tilejson(
+        dataset_id: DatasetId,
+        request: Request,
+        served: ServedDep,
+        window: Window = None,
+        exposure: Exposure = None,
+    ) -> dict[str, Any]:
+        """The TileJSON 3.0.0 of a 2D dataset: its tile URL template, zooms 0..maxzoom."""
+        display_options(window, exposure)  # a bad option: 422 here, not on every tile
+        query = urlencode({k: v for k, v in (("window", window), ("exposure", exposure)) if v})
+        m = served.get(dataset_id).manifest
+        return tilejson(m, dataset_id, str(request.base_url), query)
+
+    def tile(
+        dataset_id: str,
+        z: int,
+        x: int,
+        y: int,
+        fmt: str,
+        catalog: Catalog,
+        served: ServedCache,
+        window: str | None,
+        exposure: float | None,
+        if_none_match: str | None,
+    ) -> Response:
+        shown = display_options(window, exposure)
+        key = catalog.dataset(dataset_id)["key"]
+        dataset = served.get(dataset_id)
+        check_tile(dataset.manifest, z, x, y)
+        etag = tile_etag(key, z, x, y, fmt, *shown)
+        headers = {"ETag": etag, "Cache-Control": IMMUTABLE}
+        if if_none_match is not None and etag in [t.strip() for t in if_none_match.split(",")]:
+            return Response(status_code=304, headers=headers)
+        body = render_tile(readers, key, dataset.container, z, x, y, fmt, *shown)
+        return Response(body, 200, headers, FORMATS[fmt])
+
+    def tile_route(fmt: str) -> Callable[..., Response]:
+        def get_tile(
+            dataset_id: DatasetId,
+            z: Annotated[int, Path(ge=0, le=64)],
+            x: Annotated[int, Path(ge=0, le=1 << 40)],
+            y: Annotated[int, Path(ge=0, le=1 << 40)],
+            catalog: CatalogDep,
+            served: ServedDep,
+            window: Window = None,
+            exposure: Exposure = None,
+            if_none_match: Annotated[str | None, Header()] = None,
+        ) -> Response:
+            """Tile ``x, y`` of level ``z`` (256 texels a side, from the top left),
+            through the dataset's display mapping; immutable."""
+            return tile(dataset_id, z, x, y, fmt, catalog, served, window, exposure, if_none_match)
+
+        return get_tile
+
+    for fmt in FORMATS:
+        router.add_api_route(
+            f"/datasets/{{dataset_id}}/tiles/{{z}}/{{x}}/{{y}}.{fmt}",
+            tile_route(fmt),
+            methods=["GET"],
+            responses=TILE_RESPONSES,
+            response_class=Response,
+            name=f"get_tile_{fmt}",
+        )
 
 
 def add_job_routes(router: APIRouter, deps: Dependencies) -> None:
