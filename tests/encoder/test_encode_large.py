@@ -96,7 +96,7 @@ def test_run_options_are_not_sent_by_upload() -> None:
     add_run_arguments(p)
     args = p.parse_args(["--tile", "2^8", "--workers", "3", "--scheduler", "tcp://h:1"])
     assert run_values(args) == {"tile": 256, "workers": 3, "processes": False,
-                                "scheduler": "tcp://h:1"}  # fmt: skip
+                                "scheduler": "tcp://h:1", "memory_limit": None}  # fmt: skip
     assert query_params(args) == {}
 
 
