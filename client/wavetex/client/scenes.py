@@ -14,9 +14,14 @@ scene's object fits in about [-1, 1]^3; pyrender's cameras look down their -z ax
   stored (sRGB), linear float images times the exposure, other data through the window
   (one channel: the hypsometric tint :data:`TINT`). The default camera sees the whole
   mesh (:func:`fit_distance`).
-- ``volume``: a 3D container drawn as ``args.slices`` view-aligned quads between the near
-  and far depth of its box, back to front, premultiplied alpha, through the transfer
-  function :func:`transfer_function` (``shaders/scene_volume.glsl``); the window defaults
+- ``volume``: a 3D container ray-marched per pixel (``shaders/scene_volume.glsl``, on one
+  quad in front of the box: :func:`march_quad`), ``args.slices`` samples along the depth
+  range (where as many view-aligned slices would cut each ray: :func:`view_depths`),
+  front to back, premultiplied alpha, through the transfer function
+  :func:`transfer_function`. ``args.skip`` (default on) skips uniform and empty space
+  (the tree walk's stop level, ``wt_texel_stop``) and ends rays whose opacity saturates
+  (:func:`volume_saturation`): the same picture as ``skip=False`` within one 8-bit step
+  (tests/client/test_volume_skip.py says why). The window defaults
   to the encoder's ``stats["window"]`` (0.5-99.5 percentiles of the valid data).
 
 Every scene writes linear radiance times ``args.exposure`` through the sRGB transfer
@@ -77,6 +82,7 @@ BRDF_DIRECTIONAL_LIGHT = ((-1.0, -0.7, 0.4), (0.75, 0.85, 1.0), 1.2)
 VOLUME_OPACITY = 0.35  # alpha at v = 1 for slices REFERENCE_SPACING apart
 VOLUME_LOW = (0.55, 0.12, 0.05)  # transfer function color at v = 0
 VOLUME_HIGH = (1.0, 0.93, 0.80)  # ... and at v = 1
+VOLUME_SKIP_ERROR = 2.0**-9  # early termination changes an 8-bit channel by < 0.5 step
 # hypsometric tint of one-channel terrain data, sRGB colours at window fractions 0 .. 1
 TINT = (
     (0.0, (0.20, 0.42, 0.25)),
@@ -133,7 +139,8 @@ class SceneArgs:
     dem: str | os.PathLike[str] | None = None  # terrain; None: matplotlib's jacksboro DEM
     grid: int = 257  # terrain: vertices along the DEM's longer side (odd: a centre vertex)
     relief: float = 0.35  # terrain: elevation range in world units (the width is 2)
-    slices: int = 128  # volume
+    slices: int = 128  # volume: samples along the depth range (as many view-aligned slices)
+    skip: bool = True  # volume: skip uniform space, end saturated rays (False: every sample)
     # volume, terrain data: the values mapped to 0, 1 (None: stats["window"])
     window: tuple[float, float] | None = None
     exposure: float | None = None  # linear radiance scale (None: 1; float images: the key)
@@ -570,26 +577,56 @@ def auto_window(container: Container) -> tuple[float, float]:
     return 0.25 * hi, hi
 
 
-def view_slices(
+def view_depths(
     box: NDArray, pose: NDArray, count: int, znear: float = 0.05
-) -> tuple[NDArray, NDArray, float]:
-    """``count`` quads perpendicular to the view direction of camera ``pose`` between the
-    near and far depth of the box (centred at the origin), farthest first, each covering
-    the box's bounding sphere: ``(positions (4 count, 3) float32, faces (2 count, 3)
-    uint32, spacing)`` with ``spacing`` the depth between slices (world units)."""
+) -> tuple[float, float, float]:
+    """The depth range (along the view direction of camera ``pose``, from its eye) that the
+    box (centred at the origin) spans, cut ``count`` ways: ``(near, far, spacing)`` in
+    world units, ``spacing = (far - near) / count``; ``near`` stays in front of the
+    camera's ``znear``. The march samples each ray at depths ``far - (k + 0.5) spacing``,
+    ``k = 0 .. count - 1``: where ``count`` view-aligned slices would cut it."""
+    forward, eye = -pose[:3, 2], pose[:3, 3]
+    corners = np.stack(np.meshgrid(*[(-0.5, 0.5)] * 3, indexing="ij"), -1).reshape(-1, 3) @ box.T
+    depth = (corners - eye) @ forward
+    near, far = max(float(depth.min()), 1.01 * znear), float(depth.max())
+    return near, far, (far - near) / count
+
+
+def march_quad(box: NDArray, pose: NDArray, near: float) -> tuple[NDArray, NDArray]:
+    """One quad perpendicular to the view direction of camera ``pose`` at depth ``near``,
+    covering every ray (perspective or parallel) that meets the box (centred at the
+    origin): ``(positions (4, 3) float32, faces (2, 3) uint32)``. Its centre is on the
+    view line through the box centre; its half side is the box's bounding radius plus the
+    eye's distance from that line (a ray from the eye to a box point crosses the plane
+    between the two)."""
     right, up, forward, eye = pose[:3, 0], pose[:3, 1], -pose[:3, 2], pose[:3, 3]
     corners = np.stack(np.meshgrid(*[(-0.5, 0.5)] * 3, indexing="ij"), -1).reshape(-1, 3) @ box.T
     radius = float(np.linalg.norm(corners, axis=1).max())
-    depth = (corners - eye) @ forward
-    near, far = max(float(depth.min()), 1.01 * znear), float(depth.max())
-    spacing = (far - near) / count
-    depths = far - (np.arange(count) + 0.5) * spacing
-    centres = (depths - (-eye) @ forward)[:, None] * forward  # the box centre's projections
-    offsets = np.array([(-1, -1), (1, -1), (1, 1), (-1, 1)], float) * radius
-    positions = centres[:, None, :] + offsets[None, :, :1] * right + offsets[None, :, 1:] * up
-    base = 4 * np.arange(count)[:, None]
-    faces = np.concatenate([base + (0, 1, 2), base + (0, 2, 3)], axis=1).reshape(-1, 3)
-    return positions.reshape(-1, 3).astype(np.float32), faces.astype(np.uint32), spacing
+    along = float(eye @ forward)
+    half = radius + float(np.linalg.norm(eye - along * forward))
+    centre = (near + along) * forward
+    offsets = np.array([(-1, -1), (1, -1), (1, 1), (-1, 1)], float) * half
+    positions = centre + offsets[:, :1] * right + offsets[:, 1:] * up
+    faces = np.array([(0, 1, 2), (0, 2, 3)], np.uint32)
+    return positions.astype(np.float32), faces
+
+
+def volume_saturation(exposure: float) -> float:
+    """The opacity at which a ray ends (early termination): what the rest of the ray would
+    add changes an output channel by at most ``(1 - A) max(color, background)`` (premultiplied
+    colours composite to at most ``A_rest`` times the brightest colour; the background is
+    covered by at most ``A_rest``), so ``1 - A`` = :data:`VOLUME_SKIP_ERROR` over the
+    larger of the two keeps the change below half a step of 255."""
+    brightest = max(max(VOLUME_HIGH), max(VOLUME_LOW)) * exposure
+    return 1.0 - VOLUME_SKIP_ERROR / max(brightest, max(BACKGROUND[:3]), 1e-30)
+
+
+def volume_fragment(m: Manifest, filter: Filter, skip: bool = True, steps: bool = False) -> str:
+    """The volume scene's fragment shader for ``m``: ``skip=False`` defines ``WT_NO_SKIP``
+    (the unskipped march: every sample walks the tree, no early termination);
+    ``steps=True`` defines ``WT_VOLUME_STEPS`` (red = samples walked / 255, for tests)."""
+    head = ("" if skip else "#define WT_NO_SKIP\n") + ("#define WT_VOLUME_STEPS\n" if steps else "")
+    return _fragment(m, filter, head, scene_glsl("scene_volume.glsl"))
 
 
 def _volume_probe(box: NDArray, n: int = 9) -> tuple[NDArray, NDArray, NDArray]:
@@ -622,7 +659,9 @@ def _volume(container: Container, textures_for: TexturesFor, a: SceneArgs) -> Bu
     textures = textures_for(level)
     scene = _new_scene(camera, a.width / a.height)
     _light(scene, *TERRAIN_LIGHT)
-    positions, faces, spacing = view_slices(box, camera.pose(), a.slices)
+    pose = camera.pose()
+    near, far, spacing = view_depths(box, pose, a.slices)
+    positions, faces = march_quad(box, pose, near)
     # pyrender draws meshes with alpha < 1 after the solid ones
     material = pyrender.MetallicRoughnessMaterial(alphaMode="BLEND", baseColorFactor=(1, 1, 1, 0.5))
     mesh = _mesh(material, positions=positions, indices=faces)
@@ -640,12 +679,20 @@ def _volume(container: Container, textures_for: TexturesFor, a: SceneArgs) -> Bu
         "wt_low_color": np.asarray(VOLUME_LOW),
         "wt_high_color": np.asarray(VOLUME_HIGH),
         "wt_exposure": float(a.exposure or 1.0),
+        "wt_eye": pose[:3, 3],
+        "wt_forward": -pose[:3, 2],
+        "wt_ortho": int(camera.ortho is not None),
+        "wt_far": far,
+        "wt_spacing": spacing,
+        "wt_steps": int(a.slices),
+        "wt_saturation": volume_saturation(float(a.exposure or 1.0)),
     }
-    fragment = _fragment(m, a.filter, scene_glsl("scene_volume.glsl"))
+    fragment = volume_fragment(m, a.filter, skip=a.skip)
     shading = Shading(fragment, textures, uniforms, blend="premultiplied")
     stats = {
         "slices": a.slices,
         "slice_spacing": spacing,
+        "skip": a.skip,
         "window": [float(w) for w in window],
         "display": {"mapping": "transfer", "window": [float(w) for w in window],
                     "exposure": float(a.exposure or 1.0), "srgb": False},
