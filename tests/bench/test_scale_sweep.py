@@ -101,6 +101,10 @@ def test_the_figure_has_both_panels_and_the_target(tmp_path: Path) -> None:
     assert svg.count("input samples (texels x channels)") == 2
     assert "target: 2 GiB" in svg and "3D u8, default: stopped/failed" in svg
     assert "2D RGB u8, default" in svg and "peak RSS, all processes (GiB)" in svg
+    rows.append(_row("2048x2048 RGB", "t1", 8.0, samples=12 << 20))
+    assert "2D RGB u8, t1" in scale.plot(rows, tmp_path / "all.svg").read_text()
+    only = scale.plot(rows, tmp_path / "default.svg", ["default"]).read_text()
+    assert "2D RGB u8, t1" not in only and "2D RGB u8, default" in only
 
 
 def test_only_the_huge_inputs_of_each_series_are_kept() -> None:

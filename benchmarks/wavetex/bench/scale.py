@@ -3,7 +3,8 @@
 
     .venv/bin/python -m wavetex.bench.scale [--quick] [--huge] [--sizes N,N,...]
         [--only 2d|3d] [--paths default,whole,t1,t2,p2] [--work DIR] [--out DIR]
-        [--name NAME] [--merge A.json,...] [--no-run] [--plot FILE.svg] [--timeout S]
+        [--name NAME] [--merge A.json,...] [--no-run] [--plot FILE.svg] [--plot-paths P,...]
+        [--timeout S] [--input zarr|npy] [--keep-inputs]
 
 Inputs, synthesized from real pixels where the shared data is there (else smooth noise):
 
@@ -483,10 +484,11 @@ def merge(rows: list[dict[str, Any]], files: Sequence[Path]) -> list[dict[str, A
     return sorted(by_key.values(), key=lambda r: (r["case"].count("x"), r["samples"], r["path"]))
 
 
-def plot(rows: list[dict[str, Any]], path: Path) -> Path:
+def plot(rows: list[dict[str, Any]], path: Path, paths: Sequence[str] | None = None) -> Path:
     """``path`` (.svg or .png): seconds and peak RSS (all processes summed) against the
-    input's samples, log-log, one series per dimension and path; the 2 GiB target line.
-    A row stopped or failed is an open marker at what it had reached (a lower bound)."""
+    input's samples, log-log, one series per dimension and path (of ``paths``, default
+    all); the 2 GiB target line. A row stopped or failed is an open marker at what it had
+    reached (a lower bound)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -496,6 +498,8 @@ def plot(rows: list[dict[str, Any]], path: Path) -> Path:
     fig, (left, right) = plt.subplots(1, 2, figsize=(11, 4.4))
     series: dict[str, list[dict[str, Any]]] = {}
     for r in rows:
+        if paths is not None and r["path"] not in paths:
+            continue
         dims = "3D u8" if r["case"].count("x") == 2 else "2D RGB u8"
         series.setdefault(f"{dims}, {r['path']}", []).append(r)
     markers = iter("osD^v<>")
@@ -549,6 +553,8 @@ def parse(argv: Sequence[str] | None) -> argparse.Namespace:
                    help="earlier results (JSON) whose rows join this run's")  # fmt: skip
     p.add_argument("--no-run", action="store_true", help="measure nothing: merge and plot")
     p.add_argument("--plot", type=Path, help="write the figure here (.svg or .png)")
+    p.add_argument("--plot-paths", type=lambda t: t.split(","),
+                   help="the paths the figure shows (default: every path)")  # fmt: skip
     args = p.parse_args(argv)
     unknown = set(args.paths) - set(PATHS)
     if unknown:
@@ -632,7 +638,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     harness.write_results(args.out, args.name, record, text)
     if args.plot is not None:
-        plot(rows, args.plot)
+        plot(rows, args.plot, args.plot_paths)
     print(text)
     return 0
 
