@@ -241,7 +241,7 @@ def test_transform_once(
 
     monkeypatch.setattr(tiled, "_spill", spill)
     data = _photo((90, 77), 3)
-    options = {"target_psnr": 46.0}
+    options: dict[str, Any] = {"target_psnr": 46.0}
     whole = wavetex.encode(data, **options)
     # the local cluster's in-process path: spilling is for local clusters only
     result = encode_tiled(data, EncodeOptions(**options), tile=16, workers=2, keep_bytes=keep_bytes)
@@ -254,6 +254,7 @@ def test_transform_once(
         assert (tiles_spilled == 30) if keep_bytes == 0 else (20 < tiles_spilled < 30)
     assert not any(os.path.exists(p) for p in spilled)
     assert not list(tmp_path.glob("wavetex-tiles-*"))
+    assert not list(tmp_path.glob(".wavetex.*"))  # nor the blob files of the attempts
 
 
 def test_memmap_on_processes(tmp_path: Any) -> None:
@@ -310,7 +311,7 @@ def test_voids_can_differ(scheduler: str) -> None:
     """The fill is what makes the bytes equal: a tiled encode whose tiles fill their voids
     from their own pull only (no value from the top) gives other blobs."""
     data = _dem((70, 45))
-    opts = {"nodata": -32768, "threshold": 4.0}
+    opts: dict[str, Any] = {"nodata": -32768, "threshold": 4.0}
     whole = encode(data, EncodeOptions(**opts), kind="image")
     real = tiled.push
 
@@ -388,6 +389,7 @@ def test_scale_from_bins(seed: int) -> None:
         step = 2
     valid = rng.random(values.shape[:-1]) < 0.9 if seed > 3 else None
     if seed == 5:
+        assert valid is not None
         valid[:] = True
         valid[6] = False
     expected = default_scale(values, valid)
@@ -476,3 +478,168 @@ def test_killed_worker_fails_in_one_line(monkeypatch: pytest.MonkeyPatch, tmp_pa
     assert isinstance(err.value, WavetexError)
     assert "\n" not in str(err.value) and "_survey_tile" in str(err.value)
     assert not list(tmp_path.glob("wavetex-tiles-*"))
+    assert not list(tmp_path.glob(".wavetex.*"))
+
+
+# The container written as it is produced (issue 14, item 3): the client holds neither the
+# merged tree nor the container; the blobs are files beside the output, the final file is
+# written atomically from them.
+
+
+def _same_file(whole: Encoded, path: Any, result: Encoded) -> None:
+    """The written file is a valid container whose blobs and manifest (but its stats) are
+    the whole encode's, and it is what ``encode_tiled`` returned (its blobs maps of it)."""
+    from wavetex.encoder.container import Container
+
+    c = Container.open(path)
+    assert c.manifest == result.manifest
+    read = Encoded(c.manifest, {name: c.blob(name) for name in c.manifest.blobs})
+    assert_same(whole, read)
+    assert_same(whole, result)
+    assert all(isinstance(b, np.memmap) for b in result.blobs.values())
+
+
+@pytest.mark.parametrize(
+    "options",
+    [
+        {"threshold": 3.0},
+        {"lossless": True},
+        {"target_psnr": 44.0},
+        {"threshold": 2.0, "quant": "f16"},
+    ],
+)
+def test_output_written_as_produced(scheduler: str, tmp_path: Any, options: dict[str, Any]) -> None:
+    data = _photo((70, 45), 3)
+    whole = wavetex.encode(data, **options)
+    out = tmp_path / "a.wct"
+    result = encode_tiled(data, EncodeOptions(**options), tile=16, scheduler=scheduler, output=out)
+    _same_file(whole, out, result)
+    assert sorted(os.listdir(tmp_path)) == ["a.wct"]  # no temporary file left
+
+
+def test_output_base_below_the_tiles(scheduler: str, tmp_path: Any) -> None:
+    """Base levels below the tiles' roots: each tile writes several runs per level."""
+    data = _photo((70, 45), 3)
+    whole = wavetex.encode(data, threshold=2.0, base_levels=5)
+    out = tmp_path / "b.wct"
+    opts = EncodeOptions(threshold=2.0, base_levels=5)
+    _same_file(whole, out, encode_tiled(data, opts, tile=8, scheduler=scheduler, output=out))
+
+
+def test_output_through_the_client(
+    scheduler: str, tmp_path: Any, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Workers that do not see the output's folder (another machine): the cuts come to the
+    client a tile at a time and it writes them; the measurement runs in its threads."""
+    seen: list[bool] = []
+    real = tiled._shared_folder
+
+    def not_shared(client: Any, folder: str) -> bool:
+        seen.append(real(client, folder))
+        return False
+
+    monkeypatch.setattr(tiled, "_shared_folder", not_shared)
+    data = _photo((70, 45), 3)
+    whole = wavetex.encode(data, target_psnr=44.0)
+    out = tmp_path / "c.wct"
+    result = encode_tiled(
+        data, EncodeOptions(target_psnr=44.0), tile=16, scheduler=scheduler, output=out
+    )
+    assert seen == [True]  # the probe itself sees the in-process workers share the folder
+    _same_file(whole, out, result)
+
+
+class Fails(Exception):
+    pass
+
+
+@pytest.mark.parametrize("where", ["pack", "measure", "final"])
+def test_failure_leaves_nothing(
+    scheduler: str, tmp_path: Any, monkeypatch: pytest.MonkeyPatch, where: str
+) -> None:
+    """A failure while the blobs are written, while they are measured, or while the final
+    file is copied together: no output, no temporary file; an older file there stays."""
+    from wavetex.encoder import container
+
+    def fail(*args: Any, **kwargs: Any) -> Any:
+        raise Fails(where)
+
+    if where == "pack":
+        monkeypatch.setattr(tiled, "_write_children", fail)
+    elif where == "measure":
+        monkeypatch.setattr(tiled, "_shared_folder", lambda client, folder: False)
+        monkeypatch.setattr(tiled, "_measure_tile", fail)
+    else:
+        real = container._copy_file
+        calls: list[int] = []
+
+        def copy_then_fail(src: int, dst: int, nbytes: int) -> None:
+            calls.append(nbytes)
+            real(src, dst, nbytes)
+            if len(calls) == 2:  # base and children copied, the coefficients not
+                raise Fails(where)
+
+        monkeypatch.setattr(container, "_copy_file", copy_then_fail)
+    out = tmp_path / "d.wct"
+    out.write_bytes(b"older")
+    with pytest.raises(Fails):
+        encode_tiled(
+            _photo((40, 37), 3), EncodeOptions(threshold=3.0), tile=8, scheduler=scheduler,
+            output=out,
+        )  # fmt: skip
+    assert sorted(os.listdir(tmp_path)) == ["d.wct"] and out.read_bytes() == b"older"
+
+
+def test_disk_budget_transforms_again(monkeypatch: pytest.MonkeyPatch, tmp_path: Any) -> None:
+    """Kept transforms over the memory budget that the disk cannot take either are not kept:
+    the tiles are transformed again by each cut (twice per attempt: the survey and the
+    write), never spilled; the same container."""
+    monkeypatch.setattr(tiled.tempfile, "tempdir", str(tmp_path))
+    monkeypatch.setattr(tiled, "DISK_RESERVE", 1 << 62)  # no disk to spare
+    built: list[tuple[int, ...]] = []
+    real = tiled.build_pyramid
+
+    def counting(data: Any, *args: Any, **kwargs: Any) -> Any:
+        built.append(tuple(data.shape))
+        return real(data, *args, **kwargs)
+
+    monkeypatch.setattr(tiled, "build_pyramid", counting)
+    monkeypatch.setattr(tiled, "_spill", lambda *a: pytest.fail("spilled"))
+    data = _photo((64, 48), 3)
+    whole = wavetex.encode(data, threshold=3.0)
+    result = encode_tiled(data, EncodeOptions(threshold=3.0), tile=16, workers=2, keep_bytes=0)
+    assert_same(whole, result)
+    assert len(built) == 12 * 3 + 1  # 12 tiles: survey, then the cut's two halves; the top
+    assert not [p for p in tmp_path.iterdir() if "wavetex" in p.name]  # no spill, no blobs
+
+
+def test_memory_need_refused_up_front(scheduler: str) -> None:
+    """A memory limit below :func:`tiled.tiled_memory_need`: one line naming the need,
+    before any tile is read; at the need itself the encode runs."""
+    from wavetex.encoder.errors import MemoryLimitError
+
+    data = _photo((70, 45), 3)
+    need = tiled.tiled_memory_need((70, 45), 3, np.uint8, tile=16, scheduler=scheduler)
+    SlicedOnly.tiles.clear()
+    with pytest.raises(MemoryLimitError, match=r"needs about [\d.]+ MiB, over the memory") as err:
+        encode_tiled(
+            SlicedOnly(data), EncodeOptions(threshold=3.0), tile=16, scheduler=scheduler,
+            memory_limit=need - 1,
+        )  # fmt: skip
+    assert "\n" not in str(err.value) and not SlicedOnly.tiles
+    result = encode_tiled(
+        data, EncodeOptions(threshold=3.0), tile=16, scheduler=scheduler, memory_limit=need
+    )
+    assert_same(wavetex.encode(data, threshold=3.0), result)
+
+
+def test_memory_need_grows_with_the_tile_not_the_input() -> None:
+    """The need of 65536² RGB is that of 16384² but for the surveys (16 times the tiles),
+    within issue 14's 2 GiB on 2 threads; a larger tile and more workers need more."""
+    need = tiled.tiled_memory_need
+    small, huge = need((16384, 16384), 3, workers=2), need((65536, 65536), 3, workers=2)
+    assert huge - small == 15 * 256 * tiled.SURVEY_BYTES_PER_TILE
+    assert huge <= 2 << 30
+    assert need((65536, 65536), 3, workers=2, tile=2048) > huge
+    assert need((65536, 65536), 3, workers=4) > huge
+    assert need((65536, 65536), 3, workers=2, processes=True) > huge

@@ -52,7 +52,7 @@ import os
 import re
 import struct
 import tempfile
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Protocol, cast
@@ -810,7 +810,6 @@ def write_container(
 
 def finalize_manifest(manifest: Manifest, blobs: dict[str, NDArray]) -> tuple[Manifest, bytes]:
     """Fill in blob offsets, sizes and hashes; return the manifest and its JSON bytes."""
-    specs = dict(manifest.blobs)
     if manifest.version >= 4 and not manifest.page_size:
         total = sum(int(np.asarray(a).nbytes) for a in blobs.values())
         manifest = Manifest(**{**manifest.__dict__, "page_size": page_size_for(total)})
@@ -824,10 +823,17 @@ def finalize_manifest(manifest: Manifest, blobs: dict[str, NDArray]) -> tuple[Ma
             "sha256": hashlib.sha256(buf.data).hexdigest(),
             "pages": page_digests(buf.data, manifest.page_size) if manifest.version >= 4 else "",
         }
+    return _place_blobs(manifest, facts)
+
+
+def _place_blobs(manifest: Manifest, facts: dict[str, dict[str, Any]]) -> tuple[Manifest, bytes]:
+    """The manifest with each blob's ``facts`` (nbytes, sha256, pages) and its offset, in
+    the order of ``facts``; and its JSON bytes."""
+    specs = dict(manifest.blobs)
     raw = b""
     for _ in range(3):  # offsets depend on the manifest's length; converges in two rounds
         offset = _align(HEADER.size + len(raw))
-        for name in blobs:
+        for name in facts:
             specs[name] = BlobSpec(**{**asdict(specs[name]), **facts[name], "offset": offset})
             offset = _align(offset + facts[name]["nbytes"])
         manifest = Manifest(**{**manifest.__dict__, "blobs": specs})
@@ -852,6 +858,100 @@ def serialize_container(manifest: Manifest, blobs: dict[str, NDArray]) -> list[b
         chunks.append(np.ascontiguousarray(array).view(np.uint8).data.cast("B"))
         pos = spec.offset + spec.nbytes
     return chunks
+
+
+STREAM_CHUNK = 16 << 20  # bytes the streamed writer reads at a time: whole pages of any size
+
+
+def blob_file_facts(path: str | os.PathLike[str], page_size: int) -> dict[str, Any]:
+    """The nbytes, sha256 and page digests (``page_size`` 0: none) of the blob whose bytes
+    are file ``path``, read :data:`STREAM_CHUNK` bytes at a time (every page size divides
+    it, so the digests are :func:`page_digests` of the whole)."""
+    sha = hashlib.sha256()
+    pages = []
+    buf = bytearray(STREAM_CHUNK)
+    nbytes = 0
+    with open(path, "rb", buffering=0) as f:
+        while n := f.readinto(buf):
+            view = memoryview(buf)[:n]
+            sha.update(view)
+            if page_size:
+                pages.append(page_digests(view, page_size))
+            nbytes += n
+    return {"nbytes": nbytes, "sha256": sha.hexdigest(), "pages": "".join(pages)}
+
+
+def write_container_files(
+    path: str | os.PathLike[str],
+    manifest: Manifest,
+    blob_files: Mapping[str, str | os.PathLike[str]],
+) -> Manifest:
+    """Write the container of ``manifest`` whose blobs are files (``blob_files``: name ->
+    a file of exactly the blob's bytes, in the container's blob order) atomically, as
+    :func:`write_container` does (temporary file beside ``path``, fsync, rename; nothing
+    left on failure), with the same bytes as ``write_container`` of those blobs as arrays;
+    the client holds no blob: hashes and page digests are computed reading the files a
+    chunk at a time, and the bytes are copied file to file. Returns the written manifest
+    (offsets, sizes, hashes filled in)."""
+    if manifest.version >= 4 and not manifest.page_size:
+        total = sum(os.stat(f).st_size for f in blob_files.values())
+        manifest = Manifest(**{**manifest.__dict__, "page_size": page_size_for(total)})
+    page_size = manifest.page_size if manifest.version >= 4 else 0
+    facts = {name: blob_file_facts(f, page_size) for name, f in blob_files.items()}
+    if page_size == 0:
+        for fact in facts.values():
+            fact["pages"] = ""
+    manifest, raw = _place_blobs(manifest, facts)
+    header = HEADER.pack(
+        MAGIC, manifest.version, HEADER.size, HEADER.size, len(raw), hashlib.sha256(raw).digest()
+    )
+    p = Path(path)
+    fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".part", dir=p.parent or ".")
+    os.chmod(tmp, new_file_mode())
+    try:
+        with os.fdopen(fd, "wb", buffering=0) as out:  # unbuffered: the copies move its position
+            _write_all(out.fileno(), header + raw)
+            pos = HEADER.size + len(raw)
+            for name, f in blob_files.items():
+                spec = manifest.blobs[name]
+                _write_all(out.fileno(), b"\0" * (spec.offset - pos))
+                with open(f, "rb", buffering=0) as src:
+                    _copy_file(src.fileno(), out.fileno(), spec.nbytes)
+                pos = spec.offset + spec.nbytes
+            os.fsync(out.fileno())
+        os.replace(tmp, p)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return manifest
+
+
+def _copy_file(src: int, dst: int, nbytes: int) -> None:
+    """``nbytes`` from file descriptor ``src`` to ``dst`` (each at its position), in the
+    kernel where it can (no user-space buffer), else a chunk at a time."""
+    left = nbytes
+    kernel = hasattr(os, "copy_file_range")
+    while left:
+        n = 0
+        if kernel:
+            try:
+                n = os.copy_file_range(src, dst, min(left, 1 << 30))
+            except OSError:  # not between these files: copy through a buffer
+                kernel = False
+                continue
+        else:
+            chunk = os.read(src, min(left, STREAM_CHUNK))
+            _write_all(dst, chunk)
+            n = len(chunk)
+        if n == 0:
+            raise OSError(f"blob file ended {left} bytes short")
+        left -= n
+
+
+def _write_all(fd: int, data: bytes) -> None:
+    view = memoryview(data)
+    while view:
+        view = view[os.write(fd, view) :]
 
 
 def container_from_blobs(manifest: Manifest, blobs: dict[str, NDArray]) -> Container:

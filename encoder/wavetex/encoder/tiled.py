@@ -51,9 +51,27 @@ the tiles send their root sums and counts, the client pulls those to the top and
 back down to the tiles' roots, and each tile pushes its root's filled value down through
 its own pull: the same filled values, so the same container, validity mask and all.
 
-Memory is not yet bounded by the tile: the merged
-tree (float32) and the container are held whole in the client; the measurement runs in
-the client (threads, one tile each).
+Memory: bounded by the tile and the workers, not by the input or the container
+(:func:`tiled_memory_need`, an upper estimate; ``memory_limit`` refuses up front). The
+container is written as it is produced, into blob files in a folder beside the output
+(:class:`_BlobFiles`): per attempt, each tile's cut is surveyed (nodes per local root,
+stored groups, the largest magnitude per level and slot: :class:`_TileCut`), the client
+lays the tree out from those (:func:`~wavetex.encoder.tree.plan_layout`) and reduces the
+quantization scales from the peaks, then each tile cuts again, quantizes its runs with
+the level's scales and writes them at their rows (the workers write where they see the
+folder, else the client writes a tile at a time); the stored flags go to a file of a
+byte per inner node, from which the child words are made a chunk at a time. The error is
+measured from those files, per tile, in the workers. The chosen attempt's files become
+the container (:func:`~wavetex.encoder.container.write_container_files`: hashes and page
+digests read back a chunk at a time, the bytes copied file to file, temporary file,
+fsync, rename); on any failure nothing is left, neither the output nor a temporary file.
+The client holds per tile its survey's facts, the top of the tree (the pyramid of the
+tiles' roots) and the base (auto bases over :data:`BASE_BYTES` are not tried).
+
+Disk: the kept transforms beyond ``keep_bytes`` are spilled while the spill's folder
+keeps :data:`DISK_RESERVE` free; the tiles beyond are not kept and are transformed again
+by each cut (twice per attempt: slower, never a full disk). The output needs about
+twice the container's size beside it while it is written (the blob files, the file).
 """
 
 from __future__ import annotations
@@ -74,31 +92,47 @@ from typing import Any, Protocol
 import numpy as np
 from numpy.typing import NDArray
 
+from wavetex.encoder import quantization
 from wavetex.encoder.color import OPPONENT_WEIGHTS, to_opponent
-from wavetex.encoder.container import Container, Kind, Manifest, finalize_manifest
-from wavetex.encoder.decoder import to_output
+from wavetex.encoder.container import (
+    _GL_FORMATS,
+    QUANT_DTYPE,
+    CoeffTexture,
+    Container,
+    Kind,
+    Manifest,
+    Quant,
+    base_texture_size,
+    from_base_texture,
+    node_blob_spec,
+    to_base_texture,
+    write_container_files,
+)
+from wavetex.encoder.decoder import format_bytes, to_output
 from wavetex.encoder.encoding import (
     CHROMA_CUTS,
     DEFAULT_PSNR,
     Encoded,
     EncodeOptions,
     Progress,
-    _assemble,
+    _base_bytes,
     _candidate_bases,
+    _choose,
     _Meta,
     _Plan,
     _Planner,
     _Resolved,
-    _search,
     _size_stats,
+    _spec,
     default_class,
     encode,
     resolve_color,
     resolve_quant,
     selection_record,
+    texture_plan,
     transform_kind,
 )
-from wavetex.encoder.errors import InputError, WavetexError
+from wavetex.encoder.errors import InputError, MemoryLimitError, TargetError, WavetexError
 from wavetex.encoder.haar import (
     MAX_CHANNELS,
     check_range,
@@ -117,7 +151,7 @@ from wavetex.encoder.metrics import (
     peak_from_range,
 )
 from wavetex.encoder.nodata import pull, pull_sums, push, valid_mask
-from wavetex.encoder.packing import Cut, Tree, cut_levels
+from wavetex.encoder.packing import Cut, cut_levels
 from wavetex.encoder.selection import (
     Norms,
     Pyramid,
@@ -135,10 +169,11 @@ from wavetex.encoder.transform import (
     magnitude_bins,
     scale_from_bins,
 )
-from wavetex.encoder.tree import WORD_BITS, WORD_SHIFT, plan_layout
+from wavetex.encoder.tree import WORD_BITS, WORD_SHIFT, children_words, plan_layout, word_range
 
 CONNECT_TIMEOUT = "10s"  # to reach a named scheduler
 KEEP_BYTES = 1 << 28  # the tiles' transforms kept in memory, the rest spilled
+DISK_RESERVE = 8 << 30  # disk left free by the spill (for the output and everyone else)
 TILE_ELEMENTS = 1 << 22  # default tile: the largest 2**k per axis within this many values
 Histogram = tuple[NDArray, NDArray, NDArray]  # (bins, counts, energies) of one level
 
@@ -373,18 +408,26 @@ class _Kept:
     the keys of its parent levels, and its averages of local levels ``1 ..
     job.keep_averages`` (a base below the tiles' roots, to 1/16 of its texels). In the
     worker's memory, or spilled to ``.npy`` files (``details``/``keys`` then hold their
-    paths, read back by each cut)."""
+    paths, read back by each cut), or not kept (``details`` None: beyond the memory and
+    the disk budget, the tile is transformed again by each cut)."""
 
     shape: tuple[int, ...]  # the tile's extent
     channels: int
     levels: int
-    details: list[Any]  # (*S[L], K) float32 per local level, or a .npy path
+    details: list[Any] | None  # (*S[L], K) float32 per local level, or a .npy path
     keys: dict[int, list[Any]]  # per cut, (*S[L]) float32 per local level, or a path
     averages: list[NDArray[np.float32]]
     root_fill: NDArray | None  # what the tile's pyramid was made with (nodata)
 
-    def pyramid(self, chroma_cut: int) -> tuple[Pyramid, list[NDArray[np.float32]]]:
+    def pyramid(
+        self, chroma_cut: int, reader: Any, tile: _Tile, job: _Job
+    ) -> tuple[Pyramid, list[NDArray[np.float32]]]:
         """The tile's pyramid (details only) and the keys of ``chroma_cut``."""
+        if self.details is None:  # not kept: the tile's transform again
+            _, _, pyr, norms, forced = _tile_pyramid(reader, tile, job, self.root_fill)
+            sel = Selector(norms, job.dims, chroma_cut, forced=forced, cumulate=False)
+            pyr.averages.clear()
+            return pyr, sel.key
 
         def load(a: Any) -> NDArray:
             return np.load(a) if isinstance(a, str) else a  # a tile's: freed after its cut
@@ -426,7 +469,8 @@ def _survey_tile(
 ) -> tuple[_Survey, _Kept]:
     """Pass 1 for one tile (module docstring) and what pass 2 keeps of it; ``picks``
     ``(m, n)``: the local positions of the samples the value window is taken from (None:
-    all of them); ``spill``: a folder to write the kept arrays to (None: kept in memory)."""
+    all of them); ``spill``: a folder to write the kept arrays to (None: kept in memory;
+    "": not kept)."""
     data, valid, pyr, norms, forced = _tile_pyramid(reader, tile, job, root_fill)
     if data.dtype.kind == "f":
         lo, hi = float(np.min(data)), float(np.max(data))
@@ -475,8 +519,10 @@ def _survey_tile(
         norm_short=float(norms.short[0].reshape(-1)[0]),
         cuts=cuts,
     )
-    details: list[Any] = pyr.details
-    if spill is not None:
+    details: list[Any] | None = pyr.details
+    if spill == "":  # over the memory and the disk budget: transformed again when cut
+        details, keys = None, {}
+    elif spill is not None:
         details = _spill(pyr.details, spill, f"t{tile.index}-d")
         keys = {c: _spill(kc, spill, f"t{tile.index}-k{c}") for c, kc in keys.items()}
     kept = _Kept(
@@ -491,34 +537,52 @@ def _survey_tile(
     return survey, kept
 
 
-@dataclass(frozen=True, kw_only=True)
-class _Packed:
-    index: int
-    cut: Cut
-    averages: list[NDArray[np.float32]]  # local levels 1 .. b - r, when b > r
+# The peak of a tiled encode, all processes summed (measured with wavetex.bench.scale's
+# harness on this 2-core host, rounded up): the client with a local cluster and no data;
+# each worker process beyond the client's; per tile in work, per value (its data, float32
+# pyramid, norms and keys; later its cut, quantized, or its decoded region and errors);
+# per tile of the grid, what the client keeps of its survey (root facts, the value window)
+CLIENT_BYTES = 400 << 20
+PROCESS_BYTES = 160 << 20
+TILE_BYTES_PER_VALUE = 40
+SURVEY_BYTES_PER_TILE = 64 << 10
+BASE_BYTES = 1 << 26  # the deepest base the client holds (auto bases beyond are not tried)
+STREAM_BYTES = 64 << 20  # the client's buffers writing children and the final file
 
 
-def _pack_tile(
-    kept: _Kept,
-    reader: Any,
-    tile: _Tile,
-    job: _Job,
-    chroma_cut: int,
-    base_levels: int,
-    threshold: float,
-) -> _Packed:
-    """Pass 2 for one tile, from its kept transform: its nodes from the merge level
-    ``max(b, r)`` down, cut at ``threshold``, per level and local root; with ``b > r`` its
-    averages down to b."""
-    pyr, key = kept.pyramid(chroma_cut)
-    first = max(base_levels - job.r, 0)  # the local level of the tile's roots
-    roots = np.arange(math.prod(pyr.level_shape(first)), dtype=np.int64)
-    cut = cut_levels(pyr, key, range(first, job.k), roots, threshold)
-    averages = kept.averages[:first]
-    if len(averages) < first:  # a base finer than the kept averages: transform again
-        _, _, again, _, _ = _tile_pyramid(reader, tile, job, kept.root_fill)
-        averages = [again.average(lv).copy() for lv in range(1, first + 1)]
-    return _Packed(index=tile.index, cut=cut, averages=averages)
+def tiled_memory_need(
+    shape: tuple[int, ...],
+    channels: int,
+    dtype: Any = np.uint8,
+    *,
+    tile: int | None = None,
+    workers: int | None = None,
+    processes: bool = False,
+    scheduler: str | None = None,
+    keep_bytes: int | None = None,
+) -> int:
+    """The peak bytes of :func:`encode_tiled` on data ``(*shape, channels)`` of ``dtype``,
+    all processes summed (a named ``scheduler``'s workers are not counted; on a local
+    cluster ``workers`` threads, or processes), an upper estimate: it grows with the tile
+    and the workers, with the tile count only by a survey's facts, and not with the
+    container, which is written as it is produced (module docstring, "Memory")."""
+    dims = len(shape)
+    k = (tile or default_tile(dims, channels)).bit_length() - 1
+    h = level_count(shape)
+    k = min(k, h)
+    tiles = math.prod(-(-s // (1 << k)) for s in shape)
+    values = math.prod(min(1 << k, s) for s in shape) * (channels + 1)  # a mask, maybe
+    width = max(np.dtype(dtype).itemsize, 4) / 4
+    local = 0 if scheduler is not None else workers or os.cpu_count() or 1
+    need = CLIENT_BYTES + STREAM_BYTES + tiles * SURVEY_BYTES_PER_TILE
+    need += 3 * min(BASE_BYTES, 4 * (channels + 1) * math.prod(shape) * 4 // 3)
+    need += int(max(local, 1) * TILE_BYTES_PER_VALUE * width * values)
+    if local:
+        kept = tiles * _kept_bytes(tuple(min(1 << k, s) for s in shape), channels + 1, 3)
+        need += min(kept, KEEP_BYTES if keep_bytes is None else keep_bytes)
+        if processes:
+            need += local * PROCESS_BYTES
+    return need
 
 
 def default_tile(dims: int, channels: int) -> int:
@@ -700,9 +764,10 @@ class _TileDecoder:
     texel: :func:`~wavetex.encoder.haar.inverse_level` node by node), reading and
     dequantizing only the node rows of the tile's subtree."""
 
-    def __init__(self, container: Container) -> None:
-        self.c, self.m = container, container.manifest
-        m = self.m
+    def __init__(self, container: Container | _BlobFiles) -> None:
+        m = container.manifest
+        assert m is not None
+        self.c, self.m = container, m
         self.z = m.zero_nodes
         self.scales = m.scale_array()
         self.words = container.blob("children").reshape(-1, 2)
@@ -782,44 +847,6 @@ class _TileDecoder:
         return averages
 
 
-def _measure_tiles(
-    container: Container,
-    reader: Any,
-    tiles: list[_Tile],
-    job: _Job,
-    peak: float,
-    metric: str,
-    threads: int,
-) -> dict[str, Any]:
-    """:func:`~wavetex.encoder.metrics.measure_error`'s errors, measured tile by tile on
-    ``threads`` threads of the client (which holds the container), over the valid samples:
-    the same per-sample errors, summed over tiles in tile order. With asinh the median
-    relative error is taken from every ``stride``-th error of each tile (the whole-array
-    encode strides over bands of rows): the same median wherever all are taken (at most
-    ``REL_SAMPLES`` errors), else one of as many samples."""
-    dec = _TileDecoder(container)
-    m = container.manifest
-    asinh = job.transform["type"] == "asinh"
-
-    def one(t: _Tile) -> ErrorSums:
-        decoded = to_output(m, dec.decode(t, job.r))
-        src, valid = _tile_values(reader, t, job)
-        if valid is not None:
-            decoded, src = decoded[valid], src[valid]
-        return error_sums(decoded, src, job.transform)
-
-    with ThreadPoolExecutor(max_workers=threads) as pool:
-        parts = list(pool.map(one, tiles))  # summed in tile order
-    n = sum(p.n for p in parts)
-    stride = max(1, -(-n // REL_SAMPLES))
-    total = ErrorSums(
-        sum(p.sq for p in parts), max((p.worst for p in parts), default=0.0), n,
-        sum(p.coded_sq for p in parts), sum(p.rel_sq for p in parts), np.zeros(0),
-    )  # fmt: skip
-    rels = [p.rel[::stride] for p in parts] if asinh else []
-    return error_stats(total, rels, peak, n // max(m.data_channels, 1), job.transform, metric)
-
-
 def _gather(client: Any, futures: list[Any]) -> dict[int, Any]:
     """The results of tile tasks by their ``index``, as they complete."""
     from dask.distributed import as_completed
@@ -831,61 +858,288 @@ def _gather(client: Any, futures: list[Any]) -> dict[int, Any]:
     return out
 
 
-def _merge_tree(
-    dims: int,
-    roots: int,
-    head_coeffs: list[NDArray[np.float32]],
-    head_stored: list[NDArray[np.bool_]],
-    cuts: list[Cut],
-    order: NDArray[np.int64],
-    levels: int,
-    max_width: int,
-) -> Tree:
-    """The tree of the zero group and the top's levels (``head_*``), then ``levels`` node
-    levels from the tiles' ``cuts``: each level the tiles' runs per local root, taken in
-    ``order`` (per root of the first tile level in tree order: its index in the tiles'
-    roots, concatenated; -1 a padding node). Written into one array, each tile's runs
-    freed once placed; the finest node level has no stored flags."""
-    kc = head_coeffs[0].shape[1]
-    nroots = np.array([c.counts[0].size if c.counts else 0 for c in cuts], np.int64)
-    root_base = np.concatenate([[0], np.cumsum(nroots)]).astype(np.int64)
-    valid = order >= 0
-    entry = np.zeros(int(root_base[-1]), np.int64)
-    entry[order[valid]] = np.flatnonzero(valid)
-    sizes = []
-    for j in range(levels):
-        per_root = np.concatenate([np.zeros(0, np.int64)] + [c.counts[j] for c in cuts])
-        sizes.append(np.where(valid, per_root[np.where(valid, order, 0)], 1 if j == 0 else 0))
-    head_rows = sum(len(c) for c in head_coeffs)
-    total = head_rows + sum(int(n.sum()) for n in sizes)
-    out = np.zeros((total, kc), np.float32)
-    has = np.zeros(total, bool)
-    pos = 0
-    for c, st in zip(head_coeffs, head_stored, strict=True):
-        out[pos : pos + len(c)] = c
-        has[pos : pos + len(c)] = st
-        pos += len(c)
-    groups = [int(st.sum()) for st in head_stored[1:]]
-    inner = levels - 1  # levels with stored flags: all but the finest node level
-    for j in range(levels):
-        lens = sizes[j]
-        dst = pos + np.concatenate([[0], np.cumsum(lens)[:-1]]).astype(np.int64)
-        for i, cut in enumerate(cuts):
-            count = cut.counts[j]
-            starts = dst[entry[root_base[i] : root_base[i + 1]]]
+@dataclass(frozen=True, kw_only=True)
+class _TileCut:
+    """What the client needs of one tile's cut to lay the tree out (module docstring,
+    "Memory"): per node level from the merge level down, the nodes under each local root
+    and the stored groups; per level and slot the largest magnitude (the quantization
+    scales are reduced from these); with ``b > r`` its base averages."""
+
+    index: int
+    counts: list[NDArray[np.int64]]
+    groups: list[int]
+    peaks: NDArray[np.float32]  # (levels, K)
+    averages: list[NDArray[np.float32]]
+
+
+def _cut_tile(
+    kept: _Kept,
+    reader: Any,
+    tile: _Tile,
+    job: _Job,
+    chroma_cut: int,
+    base_levels: int,
+    threshold: float,
+) -> tuple[Cut, list[NDArray[np.float32]]]:
+    """One tile's cut at ``threshold`` from its kept transform: its nodes from the merge
+    level ``max(b, r)`` down, per level and local root; with ``b > r`` its averages down
+    to b."""
+    pyr, key = kept.pyramid(chroma_cut, reader, tile, job)
+    first = max(base_levels - job.r, 0)  # the local level of the tile's roots
+    roots = np.arange(math.prod(pyr.level_shape(first)), dtype=np.int64)
+    cut = cut_levels(pyr, key, range(first, job.k), roots, threshold)
+    averages = kept.averages[:first]
+    if len(averages) < first:  # a base finer than the kept averages: transform again
+        _, _, again, _, _ = _tile_pyramid(reader, tile, job, kept.root_fill)
+        averages = [again.average(lv).copy() for lv in range(1, first + 1)]
+    return cut, averages
+
+
+def _survey_cut(
+    kept: _Kept,
+    reader: Any,
+    tile: _Tile,
+    job: _Job,
+    chroma_cut: int,
+    base_levels: int,
+    threshold: float,
+) -> _TileCut:
+    """Pass 2, first half, for one tile: :class:`_TileCut` of its cut (the cut freed)."""
+    cut, averages = _cut_tile(kept, reader, tile, job, chroma_cut, base_levels, threshold)
+    kc = ((1 << job.dims) - 1) * kept.channels
+    peaks = np.zeros((len(cut.coeffs), kc), np.float32)
+    for j, c in enumerate(cut.coeffs):
+        if len(c):
+            peaks[j] = np.abs(c).max(axis=0)
+    return _TileCut(
+        index=tile.index,
+        counts=cut.counts,
+        groups=[int(s.sum()) for s in cut.stored],
+        peaks=peaks,
+        averages=averages,
+    )
+
+
+@dataclass(frozen=True, kw_only=True)
+class _BlobFiles:
+    """The blobs of one attempt as files in a folder (``paths``: name -> file), and what
+    writing node rows into them needs: the coefficient textures ``(first, components,
+    levels)``, the quantization, the peaks the scales are made of, the file of the stored
+    flags (one byte per inner node). A :class:`~wavetex.encoder.container.BlobSource`
+    over the files (unverified: this process wrote them) for the measurement."""
+
+    paths: dict[str, str]
+    has_path: str
+    textures: tuple[tuple[int, int, int], ...]
+    quant: Quant
+    peaks: NDArray[np.float32]  # (node levels, K), zero beyond a texture's levels
+    manifest: Manifest | None = None
+
+    def blob(self, name: str) -> NDArray:
+        assert self.manifest is not None
+        spec = self.manifest.blobs[name]
+        if name == "base":
+            return _map(self.paths[name], spec.dtype, (-1, spec.components))
+        return _map(self.paths[name], spec.dtype, (-1, spec.width, spec.components))
+
+    def base_level(self, level: int) -> NDArray[np.float32]:
+        assert self.manifest is not None
+        m = self.manifest
+        start, end = m.blobs["base"].level_ranges[level]
+        flat = _map(self.paths["base"], "<f4", (-1,))[start // 4 : end // 4]
+        return from_base_texture(flat.reshape(-1, m.channels), m.level_shape(level))
+
+    def write_rows(
+        self,
+        level: int,
+        rows: slice | NDArray[np.int64],
+        coeffs: NDArray[np.float32],
+        stored: NDArray[np.bool_] | None,
+    ) -> None:
+        """Quantize node rows of node level ``b + level`` (``coeffs`` ``(n, K)``) with the
+        whole level's scales and write them, and their stored flags, at ``rows``."""
+        if not len(coeffs):
+            return
+        kept = [t for t in self.textures if level < t[2]]
+        coeffs = np.array(coeffs, np.float32)
+        for first, comps, levels in self.textures:  # nothing beyond a texture's levels
+            if level >= levels:
+                coeffs[:, first : first + comps] = 0
+        # quantization.quantize's scales are those of the level's largest magnitudes: a
+        # row of them appended makes the tile's scales the whole level's
+        both = np.concatenate([coeffs, self.peaks[level][None]])
+        values = quantization.quantize(both, ((0, len(both)),), self.quant)[0][:-1]
+        for t, (first, comps, _) in enumerate(self.textures):
+            if (first, comps, _) in kept:
+                tex = _map(self.paths[f"coeffs{t}"], values.dtype, (-1, comps), "r+")
+                tex[rows] = values[:, first : first + comps]
+                del tex
+        if stored is not None:
+            has = _map(self.has_path, np.uint8, (-1,), "r+")
+            has[rows] = stored
+            del has
+
+
+def _map(path: str, dtype: Any, shape: tuple[int, ...], mode: Any = "r") -> NDArray:
+    """A file as an array of ``shape`` (-1: from the size), mapped for this use only (so
+    its pages do not stay resident)."""
+    dtype = np.dtype(dtype)
+    size = os.path.getsize(path)
+    if size == 0:
+        return np.zeros((0, *shape[1:]), dtype)
+    n = size // (dtype.itemsize * math.prod(shape[1:]))
+    return np.memmap(path, dtype, mode, shape=(n, *shape[1:]))
+
+
+def _write_tile(
+    kept: _Kept,
+    reader: Any,
+    tile: _Tile,
+    job: _Job,
+    chroma_cut: int,
+    base_levels: int,
+    threshold: float,
+    starts: list[NDArray[np.int64]],
+    files: _BlobFiles | None,
+) -> tuple[int, Cut | None]:
+    """Pass 2, second half, for one tile: its cut again, quantized and written at its
+    rows (``starts``: per level, the first row under each local root) into ``files``;
+    ``files`` None: the cut is returned for the client to write (workers that do not see
+    the output's folder)."""
+    cut, _ = _cut_tile(kept, reader, tile, job, chroma_cut, base_levels, threshold)
+    if files is None:
+        return tile.index, cut
+    _write_cut(files, cut, starts, max(base_levels, job.r) - base_levels)
+    return tile.index, None
+
+
+def _write_cut(files: _BlobFiles, cut: Cut, starts: list[NDArray[np.int64]], level0: int) -> None:
+    for j, coeffs in enumerate(cut.coeffs):
+        count = cut.counts[j]
+        if count.size == 1:
+            rows: slice | NDArray[np.int64] = slice(int(starts[j][0]), int(starts[j][0] + count[0]))
+        else:
             seg = np.concatenate([[0], np.cumsum(count)[:-1]]).astype(np.int64)
-            rows = np.repeat(starts - seg, count) + np.arange(int(count.sum()), dtype=np.int64)
-            out[rows] = cut.coeffs[j]
-            cut.coeffs[j] = out[:0]  # placed: free the tile's run
-            if j < inner:
-                has[rows] = cut.stored[j]
-        level_rows = int(lens.sum())
-        if j < inner:
-            groups.append(int(has[pos : pos + level_rows].sum()))
-        pos += level_rows
-    layout = plan_layout(dims, roots, groups, max_width)
-    assert layout.node_count == total and pos == total
-    return Tree(layout=layout, coeffs=out, has_children=has[: layout.inner_node_count])
+            rows = np.repeat(starts[j] - seg, count) + np.arange(int(count.sum()), dtype=np.int64)
+        files.write_rows(level0 + j, rows, coeffs, cut.stored[j] if j < len(cut.stored) else None)
+        cut.coeffs[j] = coeffs[:0]  # written: free the run
+
+
+def _blob_file(path: str, nbytes: int) -> str:
+    """A new file of ``nbytes`` zero bytes (sparse until written)."""
+    with open(path, "wb") as f:
+        f.truncate(nbytes)
+    return path
+
+
+def _write_children(has_path: str, words: int, width: int, out: str) -> NDArray[np.uint32]:
+    """The ``children`` blob (RG32UI, ``width`` texels a row) from the stored flags' file
+    (a byte per inner node), a chunk of words at a time: its file ``out``; returns a map of
+    it ``(rows, width, 2)``."""
+    rows = -(-words // width) if words else 0
+    _blob_file(out, rows * width * 2 * 4)
+    chunk = 1 << 20  # words per step
+    rank = 0
+    with open(has_path, "rb") as f, open(out, "r+b") as o:
+        for w0 in range(0, words, chunk):
+            n = min(chunk, words - w0)
+            bits = np.frombuffer(f.read(n * WORD_BITS), np.uint8).astype(bool)
+            part = children_words(bits, n)
+            part[:, 1] += np.uint32(rank)
+            rank += int(np.count_nonzero(bits))
+            o.write(part.astype("<u4").tobytes())
+    return _map(out, "<u4", (-1, width, 2))
+
+
+def _measure_tile(files: _BlobFiles, reader: Any, tile: _Tile, job: _Job, stride: int) -> Any:
+    """One tile's :class:`~wavetex.encoder.metrics.ErrorSums` (its relative errors every
+    ``stride``-th) against the attempt's blob files, and its index."""
+    assert files.manifest is not None
+    decoded = to_output(files.manifest, _TileDecoder(files).decode(tile, job.r))
+    src, valid = _tile_values(reader, tile, job)
+    if valid is not None:
+        decoded, src = decoded[valid], src[valid]
+    sums = error_sums(decoded, src, job.transform)
+    return tile.index, replace(sums, rel=sums.rel[::stride].copy())
+
+
+def _shared_folder(client: Any, folder: str) -> bool:
+    """Whether every worker of ``client`` sees ``folder`` (a token file written here is
+    read back by each of them), so they can write the output's blobs themselves."""
+    token = os.urandom(16).hex()
+    probe = os.path.join(folder, f"probe-{token}")
+    with open(probe, "w") as f:
+        f.write(token)
+    try:
+        seen = client.run(_read_probe, probe)
+    finally:
+        os.unlink(probe)
+    return bool(seen) and all(v == token for v in seen.values())
+
+
+def _read_probe(path: str) -> str | None:
+    try:
+        with open(path) as f:
+            return f.read()
+    except OSError:
+        return None
+
+
+def _search_files(
+    r: _Resolved,
+    planner: _Planner,
+    bases: list[int],
+    samples: int,
+    report: Progress,
+    pack: Callable[[_Plan], tuple[Manifest, _BlobFiles]],
+    measure: Callable[[_BlobFiles], dict[str, Any]],
+) -> tuple[_Plan, Manifest, _BlobFiles, dict[str, Any]]:
+    """:func:`~wavetex.encoder.encoding._search`'s steps over blob files: choose a plan,
+    pack it into files, measure those; for a PSNR target again with less dropped while
+    quantization pushed the measured PSNR below it. The same rule (``_search`` measures a
+    container made in memory, which this encoder never holds); tiled == whole on targets
+    (tests/encoder/test_tiled.py) holds the two to the same choices."""
+    target_sq = (r.peak / 10 ** (r.value / 20)) ** 2 * samples if r.mode == "psnr" else 0.0
+    allowed = target_sq
+    for attempt in range(8):
+        plan = _choose(planner, r.mode, r.value, allowed, bases)
+        report(0.5, "pack")
+        manifest, files = pack(plan)
+        report(0.7, "measure")
+        stats = measure(files)
+        if r.mode != "psnr" or stats["psnr"] is None or stats["psnr"] >= r.value:
+            break
+        if plan.dropped == 0.0:
+            bases = [b for b in bases if b > plan.base_levels]
+            allowed = target_sq
+        else:
+            coded_rms = stats.get("coded_rms", stats["rms"])
+            quant_sq = max(coded_rms**2 * samples - plan.dropped, 0.0)
+            allowed = max((target_sq - quant_sq) * 0.97, 0.0) if attempt < 4 else 0.0
+        if not bases:
+            break
+    if r.mode == "psnr" and stats["psnr"] is not None and stats["psnr"] < r.value:
+        raise TargetError(
+            f"PSNR {r.value:g} dB is not reachable with --quant {r.quant} "
+            f"(best {stats['psnr']:.2f} dB): use f16 or f32, or more base levels"
+        )
+    return plan, manifest, files, stats
+
+
+def _mapped_blobs(path: str, manifest: Manifest) -> dict[str, NDArray]:
+    """The blobs of the container file ``path`` as read-only maps, shaped as
+    :func:`~wavetex.encoder.encoding.encode` gives them (base flat, node blobs
+    ``(height, width, components)``)."""
+    out: dict[str, NDArray] = {}
+    for name, spec in manifest.blobs.items():
+        dtype = np.dtype(spec.dtype)
+        n = spec.nbytes // dtype.itemsize
+        shape = (n,) if name == "base" else (-1, spec.width, spec.components)
+        flat = (
+            np.memmap(path, dtype, "r", offset=spec.offset, shape=(n,)) if n else np.zeros(0, dtype)
+        )
+        out[name] = flat.reshape(shape)
+    return out
 
 
 def encode_tiled(
@@ -903,6 +1157,8 @@ def encode_tiled(
     extra: dict[str, Any] | None = None,
     progress: Progress | None = None,
     keep_bytes: int | None = None,
+    output: str | os.PathLike[str] | None = None,
+    memory_limit: int | None = None,
 ) -> Encoded:
     """Encode ``data`` ``(*shape, C)`` tile by tile on Dask; the result equals
     :func:`wavetex.encoder.encoding.encode`'s (module docstring).
@@ -915,7 +1171,16 @@ def encode_tiled(
                 processes with ``processes=True``
     keep_bytes: the tiles' transforms kept in memory between the passes, at most about
                 this many bytes (default :data:`KEEP_BYTES`); the other tiles' go to a
-                temporary folder as ``.npy`` files (a local cluster only)
+                temporary folder as ``.npy`` files (a local cluster only), as far as the
+                disk allows (:data:`DISK_RESERVE`); the rest are transformed again by
+                each cut
+    output    : the container file to write (atomically: nothing there, nor any
+                temporary file, on failure); the returned blobs are read-only maps of
+                it. None: the blobs are returned in memory (written to a temporary
+                folder first, the same way)
+    memory_limit: refuse up front (:class:`~wavetex.encoder.errors.MemoryLimitError`,
+                one line, before any tile is read) when :func:`tiled_memory_need` is over
+                this many bytes
     """
     started = time.perf_counter()
     options = options or EncodeOptions()
@@ -943,7 +1208,7 @@ def encode_tiled(
     if tile is not None and (tile < 2 or tile & (tile - 1)):
         raise InputError(f"tile {tile}: texels per axis must be a power of two, at least 2")
     if h == 0:  # one texel: nothing to tile
-        return encode(
+        one = encode(
             np.asarray(data[...]),
             options,
             kind=kind,
@@ -953,7 +1218,27 @@ def encode_tiled(
             extra=extra,
             progress=progress,
         )
+        if output is not None:
+            one.write(os.fspath(output))
+        return one
     k = min((tile or default_tile(len(shape), channels)).bit_length() - 1, h)
+    if memory_limit is not None:
+        need = tiled_memory_need(
+            shape,
+            channels,
+            dtype,
+            tile=1 << k,
+            workers=workers,
+            processes=processes,
+            scheduler=scheduler,
+            keep_bytes=keep_bytes,
+        )
+        if need > memory_limit:
+            raise MemoryLimitError(
+                f"a tiled encode of {math.prod(shape) * channels} samples (tiles of {1 << k} "
+                f"texels per axis) needs about {format_bytes(need)}, over the memory limit "
+                f"of {format_bytes(memory_limit)}: smaller tiles or fewer workers need less"
+            )
     r = h - k
     dims = len(shape)
     weights = OPPONENT_WEIGHTS[:channels] if color == "opponent" else (1.0,) * channels
@@ -969,6 +1254,8 @@ def encode_tiled(
         convert=lambda a: a,
     )
     bases = _candidate_bases(outline, options)
+    if options.base_levels == "auto":  # the base is held in the client: BASE_BYTES at most
+        bases = [b for b in bases if _base_bytes(outline, b) <= BASE_BYTES] or bases[:1]
     job = _Job(
         dims=dims,
         k=k,
@@ -994,6 +1281,10 @@ def encode_tiled(
         stack.enter_context(_lost_workers())
         spill_dirs: list[str] = []  # removed once the cluster is closed (no writer left)
         stack.callback(_remove_all, spill_dirs)
+        out_dir = None if output is None else os.path.dirname(os.path.abspath(output))
+        name_of = "wavetex" if output is None else os.path.basename(os.fspath(output))
+        work = tempfile.mkdtemp(prefix=f".{name_of}.", suffix=".parts", dir=out_dir)
+        spill_dirs.append(work)  # the attempts' blob files
         client = stack.enter_context(_dask_client(scheduler, processes, workers))
         from dask.distributed import as_completed
 
@@ -1072,14 +1363,21 @@ def encode_tiled(
             else (keep_bytes if keep_bytes is not None else KEEP_BYTES)
         )
         held = 0
+        spilled = 0
+        room: int | None = None  # the disk the spill may take, once it is needed
+        spill_dir = ""
         transformed = []
         for t, p, fill in zip(tiles, picks, fills, strict=True):
-            held += _kept_bytes(t.extent, coded_channels, len(cuts))
+            nbytes = _kept_bytes(t.extent, coded_channels, len(cuts))
+            held += nbytes
             spill = None
             if held > budget:
-                if not spill_dirs:
-                    spill_dirs.append(tempfile.mkdtemp(prefix="wavetex-tiles-"))
-                spill = spill_dirs[0]
+                if room is None:
+                    spill_dir = tempfile.mkdtemp(prefix="wavetex-tiles-")
+                    spill_dirs.append(spill_dir)
+                    room = shutil.disk_usage(spill_dir).free - DISK_RESERVE
+                spilled += nbytes
+                spill = spill_dir if spilled <= room else ""  # "": not kept, made again
             transformed.append(client.submit(_survey_tile, src, t, job, p, spill, fill, pure=False))
         kept = [client.submit(operator.getitem, f, 1, pure=False) for f in transformed]
         futures = [client.submit(operator.getitem, f, 0, pure=False) for f in transformed]
@@ -1189,14 +1487,20 @@ def encode_tiled(
             extra={**(extra or {}), **notes},
         )
         pack_job = replace(job, threshold=None)
+        shared = scheduler is None or _shared_folder(client, work)
+        pyr_coded = replace(outline, channels=coded_channels)
+        quant_dtype = np.dtype(QUANT_DTYPE[quant]).newbyteorder("<")
 
-        def pack(plan: _Plan) -> tuple[Manifest, dict[str, NDArray]]:
+        def pack(plan: _Plan) -> tuple[Manifest, _BlobFiles]:
+            """The plan's blobs written into files of ``work`` as they are produced: the
+            tiles' cuts surveyed (counts, groups, peaks), the layout and the scales from
+            those, then each tile's runs quantized and written at their rows."""
             b, t = plan.base_levels, plan.threshold
             tsel = top_selectors[plan.chroma_cut]
             z = 1 << dims
             kc = ((1 << dims) - 1) * coded_channels
-            coeffs: list[NDArray[np.float32]] = [np.zeros((z, kc), np.float32)]
-            stored: list[NDArray[np.bool_]] = [np.zeros(z, bool)]
+            head_coeffs: list[NDArray[np.float32]] = [np.zeros((z, kc), np.float32)]
+            head_stored: list[NDArray[np.bool_]] = [np.zeros(z, bool)]
             if b < r:  # the top's cut, walked from the base's roots to the tiles' roots
                 top_cut = cut_levels(
                     top,
@@ -1206,103 +1510,227 @@ def encode_tiled(
                     t,
                     finest=h - 1,
                 )
-                coeffs += top_cut.coeffs
-                stored += top_cut.stored
+                head_coeffs += top_cut.coeffs
+                head_stored += top_cut.stored
                 order = top_cut.below  # tile index per root at level r, tree order
-                wanted = [tiles[i] for i in np.unique(order[order >= 0])]
+                present = [tiles[i] for i in np.unique(order[order >= 0])]
             else:
-                wanted = tiles
+                present = tiles
             m = max(b, r)
-            packed: dict[int, _Packed] = {}
+            levels = h - m  # the tiles' node levels
+            args = (pack_job, plan.chroma_cut, b, t)
+            cuts: dict[int, _TileCut] = {}
             if m < h or b > r:
+                cuts = _gather(
+                    client,
+                    [
+                        client.submit(_survey_cut, kept[tl.index], src, tl, *args, pure=False)
+                        for tl in present
+                    ],
+                )
+            slot = np.full(len(tiles), -1, np.int64)  # tile index -> place in present
+            slot[[tl.index for tl in present]] = np.arange(len(present))
+            nroots = np.array(
+                [cuts[tl.index].counts[0].size if levels else 0 for tl in present], np.int64
+            )
+            if not levels:
+                roots_order = np.zeros(0, np.int64)
+            elif b < r:
+                roots_order = np.where(order >= 0, slot[np.maximum(order, 0)], -1)
+            else:  # the roots of level b, row-major, each in its tile's local order
+                lshape = outline.level_shape(b)
+                g = np.stack(np.unravel_index(np.arange(math.prod(lshape)), lshape), axis=1)
+                d = b - r
+                tcoord = g >> d
+                tid = np.ravel_multi_index(tuple(tcoord.T), grid)
+                local = g - (tcoord << d)
+                ext = np.array([tiles[i].extent for i in range(len(tiles))], np.int64)
+                lsh = -(-ext[tid] // (1 << (k - d)))
+                lflat = np.zeros(len(tid), np.int64)
+                for ax in range(dims):
+                    lflat = lflat * lsh[:, ax] + local[:, ax]
+                first_root = np.concatenate([[0], np.cumsum(nroots)[:-1]])
+                roots_order = first_root[slot[tid]] + lflat
+            # the rows: per level the tiles' runs per root in roots_order (-1: a padding
+            # node, one row of level r), after the zero group and the top's levels
+            root_base = np.concatenate([[0], np.cumsum(nroots)]).astype(np.int64)
+            valid = roots_order >= 0
+            entry = np.zeros(int(root_base[-1]), np.int64)
+            entry[roots_order[valid]] = np.flatnonzero(valid)
+            head_rows = sum(len(c) for c in head_coeffs)
+            groups = [int(st.sum()) for st in head_stored[1:]]
+            for j in range(levels - 1):  # levels with stored flags: all but the finest
+                groups.append(sum(cuts[tl.index].groups[j] for tl in present))
+            roots = math.prod(outline.level_shape(b)) if b < h else 0
+            layout = plan_layout(dims, roots, groups, options.max_width)
+            starts: dict[int, list[NDArray[np.int64]]] = {tl.index: [] for tl in present}
+            pos = head_rows
+            for j in range(levels):
+                per_root = np.concatenate(
+                    [np.zeros(0, np.int64)] + [cuts[tl.index].counts[j] for tl in present]
+                )
+                lens = np.where(valid, per_root[np.where(valid, roots_order, 0)], j == 0)
+                dst = pos + np.concatenate([[0], np.cumsum(lens)[:-1]]).astype(np.int64)
+                for i, tl in enumerate(present):
+                    starts[tl.index].append(dst[entry[root_base[i] : root_base[i + 1]]])
+                pos += int(lens.sum())
+            assert layout.node_count == pos
+            node_levels = len(layout.level_nodes)
+            textures = texture_plan(pyr_coded, color, node_levels, plan.chroma_cut)
+            peaks = np.zeros((node_levels, kc), np.float32)
+            for i, c in enumerate(head_coeffs[1:]):
+                if len(c):
+                    peaks[i] = np.abs(c).max(axis=0)
+            for tc in cuts.values():
+                for j in range(len(tc.peaks)):
+                    np.maximum(peaks[m - b + j], tc.peaks[j], out=peaks[m - b + j])
+            for first, comps, tlevels in textures:  # nothing beyond a texture's levels
+                peaks[tlevels:, first : first + comps] = 0
+            w = layout.width
+            paths = {name: os.path.join(work, f"{name}.blob") for name in ("base", "children")}
+            for i, (_, comps, tlevels) in enumerate(textures):
+                rows = layout.rows(layout.nodes_through(tlevels))
+                nbytes = w * rows * comps * quant_dtype.itemsize
+                paths[f"coeffs{i}"] = _blob_file(os.path.join(work, f"coeffs{i}.blob"), nbytes)
+            files = _BlobFiles(
+                paths=paths,
+                has_path=_blob_file(os.path.join(work, "has.bits"), layout.inner_node_count),
+                textures=tuple(textures),
+                quant=quant,
+                peaks=peaks,
+            )
+            for i, c in enumerate(head_coeffs[1:]):  # the top's rows, from the client
+                lo, hi = layout.level_nodes[i]
+                files.write_rows(i, slice(lo, hi), c, head_stored[1 + i])
+            if levels:
                 futs = [
                     client.submit(
-                        _pack_tile,
+                        _write_tile,
                         kept[tl.index],
                         src,
                         tl,
-                        pack_job,
-                        plan.chroma_cut,
-                        b,
-                        t,
+                        *args,
+                        starts[tl.index],
+                        files if shared else None,
                         pure=False,
                     )
-                    for tl in wanted
+                    for tl in present
                 ]
-                for done in as_completed(futs):
-                    p = done.result()
-                    packed[p.index] = p
+                for done in as_completed(futs):  # a tile at a time through the client
+                    index, cut = done.result()
+                    if cut is not None:
+                        _write_cut(files, cut, starts[index], m - b)
                 del futs
-            present = wanted
-            slot = np.full(len(tiles), -1, np.int64)  # tile index -> place in present
-            slot[[tl.index for tl in present]] = np.arange(len(present))
-            if m < h:
-                if b < r:
-                    roots_order = np.where(order >= 0, slot[np.maximum(order, 0)], -1)
-                else:  # the roots of level b, row-major, each in its tile's local order
-                    lshape = outline.level_shape(b)
-                    g = np.stack(np.unravel_index(np.arange(math.prod(lshape)), lshape), axis=1)
-                    d = b - r
-                    tcoord = g >> d
-                    tid = np.ravel_multi_index(tuple(tcoord.T), grid)
-                    local = g - (tcoord << d)
-                    ext = np.array([tiles[i].extent for i in range(len(tiles))], np.int64)
-                    lsh = -(-ext[tid] // (1 << (k - d)))
-                    lflat = np.zeros(len(tid), np.int64)
-                    for ax in range(dims):
-                        lflat = lflat * lsh[:, ax] + local[:, ax]
-                    nroots = np.array(
-                        [packed[tl.index].cut.counts[0].size for tl in present], np.int64
-                    )
-                    base = np.concatenate([[0], np.cumsum(nroots)[:-1]])
-                    roots_order = base[slot[tid]] + lflat
-            else:
-                roots_order = np.zeros(0, np.int64)
-            roots = math.prod(outline.level_shape(b)) if b < h else 0
-            tree = _merge_tree(
-                dims,
-                roots,
-                coeffs,
-                stored,
-                [packed[tl.index].cut for tl in present],
-                roots_order,
-                h - m,
-                options.max_width,
+            children = _write_children(
+                files.has_path, layout.children_words, layout.children_width, paths["children"]
             )
             averages: list[NDArray] = [top.averages[lv] for lv in range(min(b, r) + 1)]
             for lv in range(r + 1, b + 1):
-                parts = {i: p.averages[lv - r - 1] for i, p in packed.items()}
+                parts = {i: c.averages[lv - r - 1] for i, c in cuts.items()}
                 averages.append(
                     _place(outline.level_shape(lv), coded_channels, parts, tiles, 1 << (lv - r))
                 )
-            whole = replace(outline, averages=averages + [np.zeros(0)] * (h - b))
-            return _assemble(
-                whole,
-                tree,
-                plan,
-                quant,
-                color,
-                meta=meta,
-                source_dtype=source_dtype,
-                transform=transform,
+            base_parts = [to_base_texture(averages[lv]) for lv in range(b + 1)]
+            offsets = np.cumsum([0] + [p.nbytes for p in base_parts])
+            with open(paths["base"], "wb") as f:
+                for part in base_parts:
+                    f.write(np.ascontiguousarray(part, "<f4").tobytes())
+            del averages, base_parts
+            bw, bh, bd = base_texture_size(outline.level_shape(b))
+            specs = {
+                "base": _spec(
+                    dtype="<f4",
+                    components=coded_channels,
+                    width=bw,
+                    height=bh,
+                    depth=bd,
+                    gl_internal_format=_GL_FORMATS["<f4"][coded_channels - 1],
+                    level_ranges=tuple(
+                        zip(map(int, offsets[:-1]), map(int, offsets[1:]), strict=True)
+                    ),
+                ),
+                "children": _spec(
+                    **node_blob_spec(children, [word_range(n) for n in layout.level_nodes[:-1]])
+                ),
+            }
+            del children
+            coeff_textures = []
+            for i, (first, comps, tlevels) in enumerate(textures):
+                tex = _map(paths[f"coeffs{i}"], quant_dtype, (-1, w, comps))
+                specs[f"coeffs{i}"] = _spec(**node_blob_spec(tex, layout.level_nodes[:tlevels]))
+                del tex
+                coeff_textures.append(
+                    CoeffTexture(blob=f"coeffs{i}", first=first, components=comps, levels=tlevels)
+                )
+            scales = quantization.level_scales(
+                peaks, tuple((i, i + 1) for i in range(node_levels)), quant
+            )
+            manifest = Manifest(
+                kind=meta.kind,
+                name=meta.name,
+                shape=shape,
+                channels=coded_channels,
+                axes=meta.axes,
+                channel_names=(*meta.channel_names, "valid") if nodata else meta.channel_names,
+                source_dtype=np.dtype(source_dtype).name,
+                levels=h,
+                base_levels=b,
+                quant=quant,
+                texture_width=w,
+                node_count=layout.node_count,
+                inner_node_count=layout.inner_node_count,
+                level_nodes=layout.level_nodes,
+                scales=tuple(tuple(float(v) for v in row) for row in scales),
+                coeff_textures=tuple(coeff_textures),
+                color_transform=color,
+                blobs=specs,
+                transform=dict(transform),
                 nodata=nodata,
                 selection=selection_record(res, plan),
+                extra=meta.extra,
             )
+            return manifest, replace(files, manifest=manifest)
 
-        plan, manifest, blobs, stats = _search(
-            res,
-            planner,
-            bases,
-            meta,
-            options.max_width,
-            report,
-            pack=pack,
-            measure=lambda c: _measure_tiles(
-                c, reader, tiles, job, peak, metric, workers or os.cpu_count() or 1
-            ),
+        asinh = job.transform["type"] == "asinh"
+        samples = valid_count * channels
+
+        def measure(files: _BlobFiles) -> dict[str, Any]:
+            """The errors of the attempt's blob files, tile by tile in the workers (in the
+            client's threads where the workers do not see the files): the whole encode's
+            per-sample errors, summed in tile order (:func:`_measure_tile`)."""
+            stride = max(1, -(-samples // REL_SAMPLES))
+            if shared:
+                futs = [
+                    client.submit(_measure_tile, files, src, tl, job, stride, pure=False)
+                    for tl in tiles
+                ]
+                parts = dict(f.result() for f in as_completed(futs))
+                del futs
+            else:
+                with ThreadPoolExecutor(max_workers=workers or os.cpu_count() or 1) as pool:
+                    parts = dict(
+                        pool.map(lambda tl: _measure_tile(files, reader, tl, job, stride), tiles)
+                    )
+            sums = [parts[tl.index] for tl in tiles]
+            n = sum(p.n for p in sums)
+            total = ErrorSums(
+                sum(p.sq for p in sums), max((p.worst for p in sums), default=0.0), n,
+                sum(p.coded_sq for p in sums), sum(p.rel_sq for p in sums), np.zeros(0),
+            )  # fmt: skip
+            rels = [p.rel for p in sums] if asinh else []
+            return error_stats(total, rels, peak, n // max(channels, 1), job.transform, metric)
+
+        plan, manifest, files, stats = _search_files(
+            res, planner, bases, samples, report, pack, measure
         )
-    stats.update(_size_stats(blobs, plan, res, source_bytes))
-    stats["encode_seconds"] = time.perf_counter() - started
-    manifest, _ = finalize_manifest(replace(manifest, stats=stats), blobs)
+        sized = {name: _map(p, np.uint8, (-1,)) for name, p in files.paths.items()}
+        stats.update(_size_stats(sized, plan, res, source_bytes))
+        del sized
+        stats["encode_seconds"] = time.perf_counter() - started
+        target = os.fspath(output) if output is not None else os.path.join(work, "out.wct")
+        manifest = write_container_files(target, replace(manifest, stats=stats), files.paths)
+        blobs = _mapped_blobs(target, manifest)
+        if output is None:  # asked for in memory: read back before the folder goes
+            blobs = {name: np.array(a) for name, a in blobs.items()}
     report(1.0, "done")
     return Encoded(manifest, blobs)
