@@ -73,7 +73,7 @@ def fly(
     """The fly-through of one dataset (module docstring): one row per frame."""
     import wavetex.client.quad as quad
     from wavetex.client.cli import zoom_path
-    from wavetex.client.paging import refine
+    from wavetex.client.paging import PagedTextures
     from wavetex.client.remote import RemoteContainer
     from wavetex.client.streaming import quad_level
     from wavetex.encoder.plan import FULL_REGION
@@ -84,22 +84,12 @@ def fly(
     remote = RemoteContainer.open(url, cache=cache)
     try:
         with quad.QuadRenderer(remote, "linear", budget=budget, page_nodes=page_nodes) as r:
+            assert isinstance(r.textures, PagedTextures)
             for i, region in enumerate(path):
                 level = quad_level(m, size, region)
-                first: list[float] = []
-                with quad.framebuffer(size):
-
-                    def draw(region: tuple[float, float, float, float] = region) -> None:
-                        start = time.perf_counter()
-                        r.use(size, level, (), region)
-                        quad.timed_draws(r.vao, 1)
-                        if not first:
-                            first.append(time.perf_counter() - start)
-
-                    start = time.perf_counter()
-                    stats = refine(r.textures, draw)
-                    seconds = time.perf_counter() - start
-                    got = quad.read_pixels(size)[..., : m.channels]
+                start = time.perf_counter()
+                got, stats = r.refine(size, level, (), region)
+                seconds = time.perf_counter() - start
                 points = quad.pixel_points(m.dims, size, (), region).reshape(-1, m.dims)
                 touched = sum(touched_bytes(local, points, level, "linear").values())
                 same = None
@@ -114,7 +104,7 @@ def fly(
                     "allocated_bytes": r.textures.allocated_bytes,
                     "touched_bytes": touched, "touched_page_bytes": stats.touched_bytes,
                     "evicted_pages": stats.evicted, "ms": seconds * 1e3,
-                    "first_ms": first[0] * 1e3 if first else None, "matches_unpaged": same,
+                    "first_ms": stats.first_ms, "matches_unpaged": same,
                 })  # fmt: skip
                 row = rows[-1]
                 harness.log(
@@ -134,6 +124,7 @@ def cold_close_up(
 ) -> dict[str, Any]:
     """The last region of the path from cold (module docstring)."""
     import wavetex.client.quad as quad
+    from wavetex.client.paging import PagedTextures
     from wavetex.client.remote import RemoteContainer
     from wavetex.client.streaming import quad_level
 
@@ -145,6 +136,7 @@ def cold_close_up(
         with quad.QuadRenderer(remote, "linear", budget=budget, page_nodes=page_nodes) as r:
             _, stats = r.refine(size, level, (), region)
             t = r.textures
+            assert isinstance(t, PagedTextures)
             pages = len(t.lru) * t.layout.nbytes
             base, table = t.base_bytes, t.table_bytes
     finally:

@@ -318,6 +318,7 @@ def _render_paged(
                     "resident_bytes": stats.resident_bytes,
                     "evicted_pages": stats.evicted,
                     "ms": seconds * 1e3,
+                    "first_ms": stats.first_ms,
                 }
                 records.append(record)
                 if not args.json:
@@ -326,7 +327,8 @@ def _render_paged(
                         f"frame {i}: level {lv}/{m.levels}, {stats.rounds} rounds {state}, "
                         f"fetched {stats.fetched_bytes} bytes in {stats.requests} requests, "
                         f"touched {stats.touched_bytes}, resident {stats.resident_bytes} "
-                        f"of {budget} bytes, {seconds * 1e3:.1f} ms"
+                        f"of {budget} bytes, {seconds * 1e3:.1f} ms (first render "
+                        f"{stats.first_ms:.1f} ms)"
                     )
             allocated = renderer.textures.nbytes
     finally:

@@ -26,6 +26,7 @@ paged otherwise.
 from __future__ import annotations
 
 import ctypes
+import time
 from collections import OrderedDict
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
@@ -69,7 +70,8 @@ class FrameStats:
     ``converged``), ``fetched_bytes`` and ``requests`` of the fetches it made,
     ``loaded_bytes`` uploaded into the caches, ``resident_bytes`` on the GPU after it
     (base, resident pages, page table, feedback image), ``touched_bytes`` the pages the
-    last render read (whole pages), ``evicted`` pages."""
+    last render read (whole pages), ``evicted`` pages, ``first_ms`` the first render
+    (``draw`` and the feedback readback: what shows before any fetch)."""
 
     rounds: int = 0
     converged: bool = False
@@ -80,6 +82,7 @@ class FrameStats:
     touched_bytes: int = 0
     touched_pages: int = 0
     evicted: int = 0
+    first_ms: float = 0.0
     history: list[Round] | None = None
 
 
@@ -301,10 +304,13 @@ def refine(textures: PagedTextures, draw: Callable[[], None], max_rounds: int = 
     frame: set[int] = set()  # pages this frame read or loaded: never evicted by it
     touched = np.zeros(0, np.int64)
     for _ in range(max_rounds):
+        start = time.perf_counter()
         textures.clear_feedback()
         draw()
         stats.rounds += 1
         touched, missing = textures.read_feedback()
+        if stats.rounds == 1:
+            stats.first_ms = (time.perf_counter() - start) * 1e3
         assert stats.history is not None
         stats.history.append(Round(len(touched), len(missing)))
         textures.touch(touched)
