@@ -32,6 +32,7 @@ from OpenGL import GL
 from pyrender.constants import BufFlags, ProgramFlags, RenderFlags
 from pyrender.shader_program import ShaderProgram
 
+from wavetex.client.paging import PagedTextures
 from wavetex.client.quad import framebuffer, link_program, read_pixels
 from wavetex.client.textures import Textures
 from wavetex.shaders import scale_uniform
@@ -66,7 +67,7 @@ class Shading:
     ``samples_per_fragment``: ``wt_sample`` calls per fragment (for the statistics)."""
 
     fragment: str
-    textures: Textures
+    textures: Textures | PagedTextures
     uniforms: dict[str, Uniform] = field(default_factory=dict)
     blend: Literal["opaque", "premultiplied"] = "opaque"
     samples_per_fragment: int = 1
@@ -107,15 +108,22 @@ def _python(value: Uniform) -> Uniform:
     return value.item() if isinstance(value, np.generic) else value
 
 
-def texture_units(textures: Textures) -> int:
-    """Texture units the sampler of ``textures`` uses: base levels, children, coefficients."""
+def texture_units(textures: Textures | PagedTextures) -> int:
+    """Texture units the sampler of ``textures`` uses: base levels, children, coefficients
+    (paged: and the page table)."""
+    if isinstance(textures, PagedTextures):
+        return textures.units()
     return len(textures.base) + 1 + len(textures.coeffs)
 
 
-def bind_textures(textures: Textures, program: int, first_unit: int) -> None:
+def bind_textures(textures: Textures | PagedTextures, program: int, first_unit: int) -> None:
     """As ``Textures.bind`` but on units ``first_unit..``: bind the base levels, children and
     coefficient textures and set ``wt_base``, ``wt_children``, ``wt_coeffs`` and
-    ``wt_scales`` of ``program`` (in use)."""
+    ``wt_scales`` of ``program`` (in use); paged textures (:mod:`wavetex.client.paging`)
+    also the page table and the feedback image (image unit 0)."""
+    if isinstance(textures, PagedTextures):
+        textures.bind(program, first_unit)
+        return
     m, b = textures.manifest, len(textures.base)
     base_target = GL.GL_TEXTURE_3D if m.dims == 3 else GL.GL_TEXTURE_2D
     names = [(base_target, t) for t in textures.base]
