@@ -14,6 +14,7 @@ documents each route's error answers.
 
 import asyncio
 import hmac
+import html
 import ipaddress
 import json
 from collections.abc import AsyncIterator, Callable
@@ -22,7 +23,7 @@ from typing import Annotated, Any
 from urllib.parse import urlencode
 
 from fastapi import APIRouter, Depends, Header, HTTPException, Path, Query, Request, Response
-from fastapi.responses import JSONResponse, StreamingResponse
+from fastapi.responses import HTMLResponse, JSONResponse, StreamingResponse
 from fastapi.routing import APIRoute
 from fastapi.security import HTTPBearer
 from pydantic import BeforeValidator, Field
@@ -59,6 +60,7 @@ from wavetex.server.tiles import (
     tilejson,
 )
 from wavetex.server.uploads import receive_upload
+from wavetex.server.viewer import STATIC, page, viewer_document, web_file
 
 ID = r"^[0-9a-f]{32}$"
 BLOB_NAME = r"^[A-Za-z0-9_]{1,64}$"
@@ -219,6 +221,7 @@ def dataset_json(row: dict[str, Any]) -> dict[str, Any]:
         out["links"]["blobs"] = {
             name: f"/v1/datasets/{row['id']}/blobs/{name}" for name in manifest["blobs"]
         }
+        out["links"]["view"] = f"/v1/datasets/{row['id']}/view"
         if len(manifest.get("shape", ())) == 2:
             out["links"]["tiles"] = f"/v1/datasets/{row['id']}/tiles.json"
     return out
@@ -235,6 +238,7 @@ def create_router(deps: Dependencies, settings: Settings) -> APIRouter:
     add_dataset_routes(router, deps, settings)
     add_blob_routes(router, deps, settings)
     add_tile_routes(router, deps)
+    add_viewer_routes(router, deps)
     add_job_routes(router, deps)
     add_head_and_allow(router)
     return router
@@ -522,6 +526,51 @@ def add_tile_routes(router: APIRouter, deps: Dependencies) -> None:
             response_class=Response,
             name=f"get_tile_{fmt}",
         )
+
+
+PAGE: dict[int | str, dict[str, Any]] = {200: {"content": {"text/html": {}}}}
+
+
+def add_viewer_routes(router: APIRouter, deps: Dependencies) -> None:
+    """The browser viewer (:mod:`wavetex.server.viewer`): a page per dataset, the index
+    of datasets, the module it runs and what it needs to draw a dataset."""
+    ServedDep = Annotated[ServedCache, Depends(deps.served)]
+    DatasetId = Annotated[str, Path(pattern=ID)]
+
+    @router.get("/viewer/", response_class=HTMLResponse, responses=PAGE)
+    def viewer_index() -> HTMLResponse:
+        """A page listing the datasets, each linked to its viewer."""
+        return HTMLResponse(page("index.html"))
+
+    @router.get("/viewer/{name}", responses={200: {"content": {"text/javascript": {}}}})
+    def viewer_file(name: Annotated[str, Path(max_length=64)]) -> Response:
+        """The viewer's ES module (served here: the page needs no CDN)."""
+        return Response(web_file(name), 200, {"Cache-Control": "no-cache"}, STATIC[name])
+
+    @router.get(
+        "/datasets/{dataset_id}/view",
+        response_class=HTMLResponse,
+        responses={**PAGE, **error_responses(404)},
+    )
+    def view_dataset(dataset_id: DatasetId, served: ServedDep) -> HTMLResponse:
+        """The WebGL2 viewer of a dataset (query: width, height, region, leading, level,
+        filter, window, exposure)."""
+        m = served.get(dataset_id).manifest
+        return HTMLResponse(
+            page("view.html", ID=dataset_id, NAME=html.escape(m.name), SHAPE=json.dumps(m.shape))
+        )
+
+    @router.get("/datasets/{dataset_id}/viewer.json", responses=error_responses(404, 422))
+    def viewer_json(
+        dataset_id: DatasetId,
+        served: ServedDep,
+        filter: Annotated[str, Query(max_length=16)] = "nearest",
+        window: Annotated[str | None, Query(max_length=64)] = None,
+        exposure: float | None = None,
+    ) -> dict[str, Any]:
+        """What the viewer compiles and fetches to draw the dataset."""
+        m = served.get(dataset_id).manifest
+        return viewer_document(m, filter, *display_options(window, exposure))
 
 
 def add_job_routes(router: APIRouter, deps: Dependencies) -> None:
