@@ -4,11 +4,12 @@ on llvmpipe, at small sizes.
 
 The bound, per 8-bit channel: at most 1 step. Early termination stops a ray at opacity
 ``A >= volume_saturation(exposure)``; what the rest would add changes a channel by at
-most ``(1 - A) max(colour, background)`` < 0.5 / 255 (scenes.volume_saturation). The
+most ``(1 - A) max(colour, background)`` < 0.25 / 255 (scenes.volume_saturation). The
 uniform-space skip composites n equal samples in closed form (the value is the one the
 unskipped march reads there: the same walk sums), which differs from n steps only by
 float32 rounding (~1e-6). So the unrounded outputs differ by less than half a step, and
-the rounded ones by at most one.
+the rounded ones by at most one (a pixel differs where the two straddle a rounding
+boundary: a few percent of them).
 """
 
 from __future__ import annotations
@@ -90,6 +91,7 @@ def test_skip_matches_the_unskipped_march(scenes: ModuleType, filter: str) -> No
     )
     assert (background.max(axis=-1) > 20).mean() > 0.03, "the volume is not in the picture"
     assert _difference(on, off).max() <= BOUND_8BIT
+    assert (_difference(on, off) > 0).mean() < 0.1
 
 
 def test_skip_walks_fewer_samples(scenes: ModuleType, monkeypatch) -> None:
@@ -130,10 +132,11 @@ def test_the_checker_sees_a_block_edge_skipped_wrongly(scenes: ModuleType, monke
 def test_real_volume(scenes: ModuleType, monkeypatch) -> None:
     """A real MRI volume, its default encode, the scene's defaults (its window from the
     encoder's stats): skipping on and off within the bound, fewer samples walked
-    (measured 68% of the unskipped march's: EPI noise leaves few uniform blocks)."""
+    (measured 70% of the unskipped march's: EPI noise leaves few uniform blocks)."""
     c = real()
     off, on = _render(scenes, c, False, slices=64), _render(scenes, c, True, slices=64)
     assert _difference(on, off).max() <= BOUND_8BIT
+    assert (_difference(on, off) > 0).mean() < 0.1
     walked_off = _walked(scenes, monkeypatch, c, False, slices=64)
     walked_on = _walked(scenes, monkeypatch, c, True, slices=64)
     assert walked_on.sum() < 0.8 * walked_off.sum()
@@ -145,6 +148,8 @@ def test_skip_is_the_default_and_reported(scenes: ModuleType) -> None:
     _, stats = scenes.render("volume", synthetic(), args)
     assert stats["skip"] is False
     assert 0.99 < scenes.volume_saturation(1.0) < 1.0
-    # the early-termination bound: (1 - A) max(colour, background) < half a step
+    # the early-termination bound: (1 - A) max(colour, background) < a quarter step
     bright = max(max(scenes.VOLUME_HIGH), max(scenes.VOLUME_LOW))
-    assert (1 - scenes.volume_saturation(3.0)) * 3.0 * bright * 255 < 0.5
+    for exposure in (0.5, 1.0, 3.0):
+        rest = 1 - scenes.volume_saturation(exposure)
+        assert rest * max(exposure * bright, max(scenes.BACKGROUND[:3])) * 255 < 0.25

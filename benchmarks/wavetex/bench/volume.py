@@ -12,7 +12,8 @@ uploads), wall seconds and this process's CPU seconds (all its threads, llvmpipe
 included: on a shared machine CPU seconds follow the work, wall seconds the load), the
 samples walked per pixel (``WT_VOLUME_STEPS``: one more frame each), the largest
 difference of the two images in 8-bit steps and the pixels that differ, and the load
-average before and after. ``--quick``: 160x120, centre 32^3 crops, 32 samples, 1 frame.
+average before and after; OUT/volume-NAME.png is the picture with skipping on.
+``--quick``: 160x120, centre 32^3 crops, 32 samples, 1 frame.
 Writes OUT/volume.json and OUT/volume.md (the table).
 """
 
@@ -25,12 +26,14 @@ import sys
 import time
 from collections.abc import Iterator
 from dataclasses import replace
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from wavetex.bench import datasets as ds
 from wavetex.bench import harness, probe
+from wavetex.bench.renders import write_png
 
 FRAMES = 3
 
@@ -89,8 +92,11 @@ def timed_frames(container: Any, args: Any, count: int) -> dict[str, Any]:
             "level": level}  # fmt: skip
 
 
-def volume_row(item: ds.Item, container: Any, args: Any, frames: int) -> dict[str, Any]:
-    """Skipping off, then on, on the same warm context; the difference; the steps."""
+def volume_row(
+    item: ds.Item, container: Any, args: Any, frames: int, png: Path | None = None
+) -> dict[str, Any]:
+    """Skipping off, then on, on the same warm context; the difference; the steps; the
+    picture with skipping on written to ``png``."""
     m = container.manifest
     load_before = probe.load_average()
     runs = {
@@ -102,6 +108,8 @@ def volume_row(item: ds.Item, container: Any, args: Any, frames: int) -> dict[st
             color = timed_frames(container, replace(args, skip=skip), 0)["color"]
             steps[skip] = float(color[..., 0].astype(float).mean())
     off, on = runs[False], runs[True]
+    if png is not None:
+        write_png(png, on["color"])
     diff = np.abs(on["color"].astype(int) - off["color"].astype(int))
     row = {
         "volume": item.name.removeprefix("volume/"),
@@ -173,7 +181,8 @@ def main() -> int:
             key = "volume-" + item.name.replace("/", "-")
             c = harness.cached(args.work, key, lambda: harness.encode_item(item)[0])  # noqa: B023
             harness.log(f"volume: {item.name} {c.manifest.shape}")
-            rows.append(volume_row(item, c, base, frames))
+            png = args.out / f"volume-{item.name.removeprefix('volume/').split('.')[0]}.png"
+            rows.append(volume_row(item, c, base, frames, png))
             r = rows[-1]
             harness.log(
                 f"  off {r['off_ms']:.0f} ms, on {r['on_ms']:.0f} ms ({r['speedup_wall']:.2f}x; "

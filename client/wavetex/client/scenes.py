@@ -82,7 +82,7 @@ BRDF_DIRECTIONAL_LIGHT = ((-1.0, -0.7, 0.4), (0.75, 0.85, 1.0), 1.2)
 VOLUME_OPACITY = 0.35  # alpha at v = 1 for slices REFERENCE_SPACING apart
 VOLUME_LOW = (0.55, 0.12, 0.05)  # transfer function color at v = 0
 VOLUME_HIGH = (1.0, 0.93, 0.80)  # ... and at v = 1
-VOLUME_SKIP_ERROR = 2.0**-9  # early termination changes an 8-bit channel by < 0.5 step
+VOLUME_SKIP_ERROR = 2.0**-10  # early termination changes an 8-bit channel by < 1/4 step
 # hypsometric tint of one-channel terrain data, sRGB colours at window fractions 0 .. 1
 TINT = (
     (0.0, (0.20, 0.42, 0.25)),
@@ -616,7 +616,7 @@ def volume_saturation(exposure: float) -> float:
     add changes an output channel by at most ``(1 - A) max(color, background)`` (premultiplied
     colours composite to at most ``A_rest`` times the brightest colour; the background is
     covered by at most ``A_rest``), so ``1 - A`` = :data:`VOLUME_SKIP_ERROR` over the
-    larger of the two keeps the change below half a step of 255."""
+    larger of the two keeps the change below a quarter of a step of 255."""
     brightest = max(max(VOLUME_HIGH), max(VOLUME_LOW)) * exposure
     return 1.0 - VOLUME_SKIP_ERROR / max(brightest, max(BACKGROUND[:3]), 1e-30)
 

@@ -3,8 +3,8 @@
 // GL_ONE_MINUS_SRC_ALPHA). The samples are where the pixel's ray meets the planes
 // perpendicular to the view direction wt_forward at the depths (from wt_eye)
 //   d_k = wt_far - (k + 0.5) * wt_spacing,   k = wt_steps - 1 .. 0  (nearest first)
-// (the view-aligned slices of wavetex.client.scenes.view_slices). A sample is left out
-// outside [0, 1]^3 (texture-order volume coordinates, wt_world_to_tex) and where the
+// (where view-aligned slices would cut the ray: wavetex.client.scenes.view_depths). A
+// sample is left out outside [0, 1]^3 (texture-order volume coordinates, wt_world_to_tex) and where the
 // sampler marks it void (wt_valid); otherwise channel 0 goes through the transfer function
 // (wavetex.client.scenes.transfer_function is the same in numpy):
 //   v = clamp((value - window.x) / (window.y - window.x), 0, 1)
@@ -24,7 +24,7 @@
 //   C + (1 - A) color (1 - (1 - alpha)^n)); fully transparent or void ones add nothing.
 // - early termination: the march ends once A >= wt_saturation; what it leaves out changes
 //   each output channel by at most (1 - A) max(color, background) (the scene sets the
-//   threshold so that this is below half a step of 255).
+//   threshold so that this is below a quarter of a step of 255).
 // WT_NO_SKIP: every sample walks, to the last (the unskipped march, for comparison).
 // WT_VOLUME_STEPS: write the number of samples walked / 255 to red (alpha 1), for tests.
 uniform mat4 wt_world_to_tex;
