@@ -214,3 +214,7 @@ def test_a_budget_without_room_for_a_page_is_refused(quad: ModuleType):
     container, _ = _container("2d-f32-sparse-b2")
     with pytest.raises(InputError, match="holds no page"):
         quad.QuadRenderer(container, budget=1000)
+    tree_less, _ = _container("2d-f32-all-base")  # no node pages at all: the base alone
+    base = tree_less.manifest.blobs["base"].nbytes
+    with pytest.raises(InputError, match="holds no page"):
+        quad.QuadRenderer(tree_less, budget=base - 1)

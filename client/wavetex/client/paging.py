@@ -105,7 +105,7 @@ class PagedTextures:
         self.table_bytes = 4 * width * height + width * height  # table + feedback
         fixed = self.base_bytes + self.table_bytes
         self.slots = min(MAX_SLOTS, max(budget - fixed, 0) // max(layout.nbytes, 1))
-        if layout.blobs and self.slots < 1:
+        if fixed > budget or (layout.blobs and self.slots < 1):
             raise InputError(
                 f"a GPU budget of {budget} bytes holds no page: the base pyramid and page"
                 f" table need {fixed}, a page {layout.nbytes}"
