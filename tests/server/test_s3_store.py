@@ -137,7 +137,7 @@ def s3_settings(url: str) -> dict[str, str]:
 
 @pytest.fixture(scope="module")
 def data_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """The data directory (catalog, uploads) the servers of this module share."""
+    """The data directory (catalog, uploads) of the module's server."""
     return tmp_path_factory.mktemp("s3serve") / "data"
 
 
@@ -225,12 +225,16 @@ def test_remote_decode_equals_the_stored_files_decode(
 
 
 def test_two_servers_on_one_bucket_serve_the_same_dataset(
-    server: Server, client: httpx.Client, endpoint: str, data_dir: Path, image_id: str
+    server: Server, client: httpx.Client, endpoint: str, tmp_path: Path, image_id: str
 ) -> None:
-    """A second server process on the same bucket and catalog (started after the first's
-    jobs are done) answers every read of the dataset as the first does."""
+    """A second server process on the same bucket, with its own data directory (the
+    bucket is all they share: tests/server/test_shared_store.py), answers every read of
+    the dataset as the first does."""
     info = client.get(f"/v1/datasets/{image_id}").json()
-    with start_server(data_dir, **s3_settings(endpoint)) as other, other.client() as second:
+    with (
+        start_server(tmp_path / "other", **s3_settings(endpoint)) as other,
+        other.client() as second,
+    ):
         assert second.get(f"/v1/datasets/{image_id}").json() == info
         for url in info["links"]["blobs"].values():
             for headers in ({}, {"Range": "bytes=3-40"}):

@@ -11,13 +11,16 @@ job here. Every failed job is logged (one line: its id, file name and reason).
 from __future__ import annotations
 
 import asyncio
+import fcntl
 import logging
 import multiprocessing
+import os
 import shutil
 from multiprocessing.process import BaseProcess
 from pathlib import Path
 from typing import Any
 
+from wavetex.encoder.errors import InputError
 from wavetex.server.catalog import INTERRUPTED, Catalog
 from wavetex.server.settings import Settings
 from wavetex.server.storage import Store
@@ -56,11 +59,36 @@ async def _exited(process: BaseProcess) -> None:
     process.join()  # reaps it at once: it has exited
 
 
+def own_data_dir(data_dir: Path) -> int:
+    """Take this process's exclusive hold of ``data_dir`` (an ``flock`` of
+    ``DATA/server.lock``, let go when the process ends, even by ``kill -9``) and return
+    its file descriptor; one :class:`InputError` line when another live server holds it.
+    A server clears the uploads and interrupts the jobs it finds at its start: those of a
+    server that is gone, never those of one still running."""
+    path = data_dir / "server.lock"
+    fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        os.close(fd)
+        raise InputError(
+            f"{data_dir}: another wavetex serve uses this data directory; give each server"
+            " its own WAVETEX_DATA_DIR (servers share datasets through one"
+            " WAVETEX_STORE=s3://BUCKET/PREFIX)"
+        ) from None
+    return fd
+
+
 class JobRunner:
-    """Runs the encoder processes of the jobs submitted to it."""
+    """Runs the encoder processes of the jobs submitted to it. Holds the data directory
+    (:func:`own_data_dir`) from its creation, before the app's startup interrupts the
+    jobs a previous server left, and makes the catalog serve a shared store's datasets
+    (:meth:`Catalog.share`)."""
 
     def __init__(self, catalog: Catalog, store: Store, settings: Settings) -> None:
         self.catalog, self.store, self.settings = catalog, store, settings
+        self._owner = own_data_dir(settings.data_dir)
+        catalog.share(store, settings.store_grace_s)
         self.uploads = settings.data_dir / "uploads"
         self.tmp = settings.data_dir / "tmp"
         self._slots: asyncio.Semaphore | None = None

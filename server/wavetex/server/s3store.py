@@ -1,9 +1,11 @@
 """Containers in an S3-compatible bucket: :class:`S3Store`, the object-store implementation
 of :class:`wavetex.server.storage.Store` (the local directory is the other).
 
-Layout under ``s3://BUCKET/PREFIX`` (the local store's, below the prefix)::
+Layout under ``s3://BUCKET/PREFIX`` (the containers as in the local store)::
 
     PREFIX/containers/ab/abcdef....wct      the object whose bytes have sha256 abcdef...
+    PREFIX/datasets/ID.json                 dataset ID's record: its row and manifest
+    PREFIX/claims/abcdef.../ID              dataset ID names container abcdef... (empty)
 
 Configuration (:func:`open_store`): ``WAVETEX_STORE=s3://bucket/prefix``; credentials,
 region and profile from the usual ``AWS_*`` variables (``AWS_ACCESS_KEY_ID``,
@@ -11,18 +13,24 @@ region and profile from the usual ``AWS_*`` variables (``AWS_ACCESS_KEY_ID``,
 boto3's own chain, so instance roles work too); ``WAVETEX_S3_ENDPOINT_URL`` for an
 endpoint other than AWS (MinIO, Ceph, R2, moto). Needs boto3: ``pip install 'wavetex[s3]'``.
 
-Several servers, on several machines, serve one bucket: a key is the sha256 of the
-object's bytes, so an object never changes once written; ``put`` of a key already there
-only removes the local file (a HEAD first); a container is open for reads as an
+Several servers, on several machines, serve one bucket, each with its own data directory
+(catalog, uploads, jobs): the bucket is the only thing they share
+(:class:`~wavetex.server.storage.SharedStore`). A key is the sha256 of the object's
+bytes, so an object never changes once written; ``put`` of a key already there only
+removes the local file (a HEAD first); a container is open for reads as an
 :class:`ObjectReader` whose identity is bucket, key, ETag and size, and whose every read
 is a Range GET conditional on that ETag (``If-Match``), so bytes checked once are the
 bytes served later (an object replaced anyway answers 412: that read fails, the reader
-says it changed, and the next request opens the object again). What the servers share
-besides the bucket is the catalog (``DATA/catalog.sqlite3``): servers that see one data
-directory see the same datasets. The store does not list its keys
-(:class:`~wavetex.server.storage.ListedStore`), so ``Catalog.sweep_orphans`` leaves the
-bucket alone: an object that a crash left without a dataset stays (a lifecycle rule of
-the bucket, or a sweep run by hand, removes it).
+says it changed, and the next request opens the object again). A dataset is committed
+as claim, container, record: once its record is written every server serves it (its
+catalog fetches the record and caches it as a row); deleting removes the record first
+(gone for every server: a catalog checks the record before it answers from its cache),
+then the claim, then the container once no claim names it. ``Catalog.sweep_orphans``
+(at startup, and when an encoder process dies) removes claims without a record and
+containers without a claim once older than ``WAVETEX_STORE_GRACE_S``, so a commit under
+way on another server is never swept. What is left: a delete and a commit of the same
+bytes on two servers within the same moment (between the delete's last claim check and
+its DELETE) can lose that container; the next request for it answers 500.
 
 Errors: a missing key is :class:`NotFound`; an object store that does not answer or
 refuses (a timeout, a dropped connection, a 5xx or 403) is :class:`StoreUnavailable`
@@ -34,7 +42,11 @@ from __future__ import annotations
 
 import importlib
 import io
+import json
+import re
 import threading
+import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any, BinaryIO
 from urllib.parse import urlsplit
@@ -51,6 +63,9 @@ POOL_CONNECTIONS = 64  # connections kept to the endpoint (threads of the server
 CONNECT_TIMEOUT_S = 5.0
 READ_TIMEOUT_S = 60.0
 EXTRA = "an s3:// store needs boto3: pip install 'wavetex[s3]'"
+RECORDS = "datasets"  # PREFIX/datasets/ID.json: a dataset's record
+CLAIMS = "claims"  # PREFIX/claims/KEY/ID: dataset ID names container KEY
+DATASET_ID = re.compile(r"[0-9a-f]{32}")
 
 
 class StoreUnavailable(ServiceBusy):
@@ -180,11 +195,12 @@ class S3Store:
         except errors.BotoCoreError as exc:
             raise self._unavailable(exc, f"HEAD {name}") from None
 
-    def put(self, source: Path) -> str:
-        """Upload ``source`` as its sha256 (unless there already), then remove it."""
+    def put(self, source: Path, key: str | None = None) -> str:
+        """Upload ``source`` as its sha256 (``key`` when the caller has it already;
+        unless there already), then remove it."""
         errors = _botocore()
         transfer = _module("boto3.s3.transfer")
-        key = sha256_file(source)
+        key = key or sha256_file(source)
         if self.head(key) is None:
             name = self.object_key(key)
             parts = transfer.TransferConfig(
@@ -200,6 +216,126 @@ class S3Store:
                 raise self._unavailable(exc, f"PUT {name}") from None
         source.unlink()
         return key
+
+    # --- the datasets' records and the containers' claims (storage.SharedStore) -------
+
+    def _name(self, name: str) -> str:
+        return f"{self.prefix}/{name}" if self.prefix else name
+
+    def record_name(self, dataset_id: str) -> str:
+        if not DATASET_ID.fullmatch(dataset_id):
+            raise NotFound(f"no dataset {dataset_id!r}")
+        return self._name(f"{RECORDS}/{dataset_id}.json")
+
+    def claim_name(self, key: str, dataset_id: str) -> str:
+        self.object_key(key)  # NotFound for a malformed key
+        return self._name(f"{CLAIMS}/{key}/{dataset_id}")
+
+    def _call(self, doing: str, method: str, **kwargs: Any) -> Any:
+        """One request of the client, its failures as :class:`StoreUnavailable`."""
+        errors = _botocore()
+        try:
+            return getattr(self.client, method)(Bucket=self.bucket, **kwargs)
+        except (errors.ClientError, errors.BotoCoreError) as exc:
+            raise self._unavailable(exc, doing) from None
+
+    def _listed(self, under: str) -> Iterator[tuple[str, float]]:
+        """Every object whose name starts with ``under`` (below the prefix): its name and
+        its LastModified (seconds since the epoch)."""
+        errors = _botocore()
+        prefix = self._name(under)
+        try:
+            pages = self.client.get_paginator("list_objects_v2").paginate(
+                Bucket=self.bucket, Prefix=prefix
+            )
+            for page in pages:
+                for found in page.get("Contents", []):
+                    yield str(found["Key"]), float(found["LastModified"].timestamp())
+        except (errors.ClientError, errors.BotoCoreError) as exc:
+            raise self._unavailable(exc, f"LIST {prefix}") from None
+
+    def claim(self, key: str, dataset_id: str) -> None:
+        name = self.claim_name(key, dataset_id)
+        self._call(f"PUT {name}", "put_object", Key=name, Body=b"")
+
+    def unclaim(self, key: str, dataset_id: str) -> None:
+        name = self.claim_name(key, dataset_id)
+        self._call(f"DELETE {name}", "delete_object", Key=name)
+
+    def claimed(self, key: str) -> bool:
+        under = self.claim_name(key, "")
+        answer = self._call(f"LIST {under}", "list_objects_v2", Prefix=under, MaxKeys=1)
+        return int(answer.get("KeyCount", 0)) > 0
+
+    def put_record(self, dataset_id: str, record: dict[str, Any]) -> None:
+        name = self.record_name(dataset_id)
+        body = json.dumps(record, separators=(",", ":")).encode()
+        self._call(f"PUT {name}", "put_object", Key=name, Body=body)
+
+    def get_record(self, dataset_id: str) -> dict[str, Any] | None:
+        errors = _botocore()
+        name = self.record_name(dataset_id)
+        try:
+            answer = self.client.get_object(Bucket=self.bucket, Key=name)
+            return dict(json.loads(answer["Body"].read()))
+        except errors.ClientError as exc:
+            if _status(exc) == 404 or _code(exc) == "NoSuchKey":
+                return None
+            raise self._unavailable(exc, f"GET {name}") from None
+        except errors.BotoCoreError as exc:
+            raise self._unavailable(exc, f"GET {name}") from None
+
+    def has_record(self, dataset_id: str) -> bool:
+        errors = _botocore()
+        name = self.record_name(dataset_id)
+        try:
+            self.client.head_object(Bucket=self.bucket, Key=name)
+            return True
+        except errors.ClientError as exc:
+            if _status(exc) == 404:
+                return False
+            raise self._unavailable(exc, f"HEAD {name}") from None
+        except errors.BotoCoreError as exc:
+            raise self._unavailable(exc, f"HEAD {name}") from None
+
+    def delete_record(self, dataset_id: str) -> None:
+        name = self.record_name(dataset_id)
+        self._call(f"DELETE {name}", "delete_object", Key=name)
+
+    def record_ids(self) -> set[str]:
+        ids = set()
+        for name, _ in self._listed(f"{RECORDS}/"):
+            stem = name.rsplit("/", 1)[-1].removesuffix(".json")
+            if DATASET_ID.fullmatch(stem):
+                ids.add(stem)
+        return ids
+
+    def sweep(self, grace_s: float) -> int:
+        """Remove what no dataset record accounts for, once older than ``grace_s``: claims
+        of datasets without a record (a server that died between its claim and its
+        record), then containers that no claim names (a crash inside a delete, or
+        after an upload). A container is checked for claims again just before it goes, so
+        a server committing the same bytes meanwhile keeps it (its claim comes first)."""
+        now = time.time()
+        records = self.record_ids()
+        live: set[str] = set()
+        removed = 0
+        for name, modified in list(self._listed(f"{CLAIMS}/")):
+            key, dataset_id = name.rsplit("/", 2)[-2:]
+            if dataset_id in records or now - modified < grace_s:
+                live.add(key)
+                continue
+            self._call(f"DELETE {name}", "delete_object", Key=name)
+            removed += 1
+        for name, modified in list(self._listed("containers/")):
+            key = name.rsplit("/", 1)[-1].removesuffix(".wct")
+            if not KEY.fullmatch(key) or key in live or now - modified < grace_s:
+                continue
+            if self.claimed(key):  # claimed since the listing: a commit under way
+                continue
+            self.delete(key)
+            removed += 1
+        return removed
 
     def reader(self, key: str) -> ObjectReader:
         """Container ``key`` open for range reads (its ETag and size fixed now)."""

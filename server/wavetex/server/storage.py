@@ -1,8 +1,9 @@
 """Where container files live: a small interface and its local-directory implementation.
 
 Containers are immutable and content-addressed: a file's key is the sha256 of its bytes
-(64 lowercase hex digits), so a key names one content forever. Later implementations
-(S3-compatible object storage through fsspec) keep the same four operations.
+(64 lowercase hex digits), so a key names one content forever. The S3-compatible store
+(:mod:`wavetex.server.s3store`) keeps the same four operations, and is a
+:class:`SharedStore`: several servers serve it, each with its own catalog.
 
 Local layout under ``root``::
 
@@ -16,7 +17,7 @@ import os
 import re
 from collections.abc import Iterator
 from pathlib import Path
-from typing import BinaryIO, Protocol, runtime_checkable
+from typing import Any, BinaryIO, Protocol, runtime_checkable
 
 from wavetex.server.errors import NotFound
 
@@ -30,6 +31,55 @@ class ListedStore(Protocol):
 
     def keys(self) -> Iterator[str]:
         """Every key stored."""
+        ...
+
+
+@runtime_checkable
+class SharedStore(Protocol):
+    """A store that several servers share, each with its own data directory and catalog
+    (:class:`wavetex.server.s3store.S3Store`): beside the containers it keeps the
+    datasets' records (the truth every server reads; a catalog's rows are its cache of
+    them) and, per container, which datasets name it (its claims), so that a container
+    is removed only when no server's dataset names it.
+
+    A dataset is committed as: claim, container, record (:meth:`put_record`, the moment
+    every server sees it); deleted as: record, claim, then the container once unclaimed.
+    What a crash leaves between those steps (a claim or a container without a record) is
+    removed by :meth:`sweep` once older than a grace period (a server may be uploading)."""
+
+    def put(self, source: Path, key: str | None = None) -> str:
+        """:meth:`Store.put`, ``key`` the sha256 of ``source`` when known already."""
+        ...
+
+    def delete(self, key: str) -> None: ...
+
+    def claim(self, key: str, dataset_id: str) -> None:
+        """Record that ``dataset_id`` names container ``key`` (before it is stored)."""
+        ...
+
+    def unclaim(self, key: str, dataset_id: str) -> None: ...
+
+    def claimed(self, key: str) -> bool:
+        """Whether any dataset claims ``key``."""
+        ...
+
+    def put_record(self, dataset_id: str, record: dict[str, Any]) -> None: ...
+
+    def get_record(self, dataset_id: str) -> dict[str, Any] | None:
+        """The record of ``dataset_id``, None when there is none (deleted)."""
+        ...
+
+    def has_record(self, dataset_id: str) -> bool: ...
+
+    def delete_record(self, dataset_id: str) -> None: ...
+
+    def record_ids(self) -> set[str]:
+        """The ids of every dataset with a record."""
+        ...
+
+    def sweep(self, grace_s: float) -> int:
+        """Remove claims without a record and containers without a claim, each older than
+        ``grace_s`` seconds; how many objects went."""
         ...
 
 
