@@ -110,3 +110,19 @@ def test_the_figure_has_both_panels_and_the_target(tmp_path: Path) -> None:
 def test_only_the_huge_inputs_of_each_series_are_kept() -> None:
     assert scale.is_huge(2, 65536) and scale.is_huge(2, 32768) and scale.is_huge(3, 2048)
     assert not scale.is_huge(2, 2048) and not scale.is_huge(3, 1024)  # 2048^2 RGB: 12 MiB
+
+
+def test_sizes_name_their_series() -> None:
+    """1024 is in both series; 2048 is 2048^2 RGB and 2048^3; 128 is 128^3 only (128^2 RGB
+    is also a quick size)."""
+
+    def chosen(*argv: str) -> list[tuple[int, int]]:
+        return scale.cases(scale.parse(["--no-run", *argv]))
+
+    assert chosen("--sizes", "1024,128") == [(2, 1024), (3, 1024), (3, 128)]
+    assert chosen("--sizes", "2d:2048,3d:2048") == [(2, 2048), (3, 2048)]
+    assert chosen("--sizes", "3d:2048") == [(3, 2048)]
+    assert chosen("--sizes", "2048", "--only", "2d") == [(2, 2048)]
+    assert chosen("--quick", "--sizes", "128") == [(2, 128), (3, 128)]  # quick 128² RGB too
+    with pytest.raises(SystemExit):
+        chosen("--sizes", "4d:16")

@@ -407,7 +407,9 @@ def _same_as_whole(rows: list[dict[str, Any]], work: Path, stem: str) -> None:
 
 
 def cases(args: argparse.Namespace) -> list[tuple[int, int]]:
-    """(dims, size) of every case this run measures."""
+    """(dims, size) of every case this run measures. ``--sizes`` items are ``N`` (every
+    series that has that size: 1024 is 1024^2 RGB and 1024^3) or ``2d:N`` / ``3d:N``; the
+    quick sizes only with ``--quick``."""
     out: list[tuple[int, int]] = []
     for dims, sizes, quick, huge in ((2, SIZES_2D, QUICK_2D, HUGE_2D),
                                      (3, SIZES_3D, QUICK_3D, HUGE_3D)):  # fmt: skip
@@ -415,12 +417,20 @@ def cases(args: argparse.Namespace) -> list[tuple[int, int]]:
             continue
         chosen = list(quick if args.quick else sizes)
         if args.sizes:
-            known = (*sizes, *quick, *huge)
-            chosen = [n for n in args.sizes if n in known]
+            known = (*(quick if args.quick else ()), *sizes, *huge)
+            chosen = [n for d, n in args.sizes if d in (None, dims) and n in known]
         elif args.huge:
             chosen += huge
         out += [(dims, n) for n in chosen]
     return out
+
+
+def _size(text: str) -> tuple[int | None, int]:
+    """A ``--sizes`` item: ``N``, ``2d:N`` or ``3d:N`` -> (dims or None, N)."""
+    series, _, n = text.strip().rpartition(":")
+    if series not in ("", "2d", "3d"):
+        raise argparse.ArgumentTypeError(f"{text!r}: a size is N, 2d:N or 3d:N")
+    return (int(series[0]) if series else None), int(n)
 
 
 def _bytes(n: int | None) -> str:
@@ -544,8 +554,9 @@ def parse(argv: Sequence[str] | None) -> argparse.Namespace:
     p.add_argument("--input", choices=("zarr", "npy"), default="zarr", help="input format")
     p.add_argument("--keep-inputs", action="store_true", help="keep every synthesized input")
     p.add_argument("--only", choices=("2d", "3d"), help="one of the two series")
-    p.add_argument("--sizes", type=lambda t: [int(v) for v in t.split(",")],
-                   help="these sizes of the series only (e.g. 16384,65536)")  # fmt: skip
+    p.add_argument("--sizes", type=lambda t: [_size(v) for v in t.split(",")],
+                   help="these sizes only: N (each series with it), 2d:N or 3d:N "
+                   "(e.g. 2d:16384,3d:1024)")  # fmt: skip
     p.add_argument("--paths", type=lambda t: t.split(","), default=["default"],
                    help=f"of {','.join(PATHS)} (default: default)")  # fmt: skip
     p.add_argument("--timeout", type=float, default=3600, help="seconds per case")
