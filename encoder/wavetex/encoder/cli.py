@@ -264,19 +264,6 @@ def check_encode_memory(
 
 
 SCHEDULER_ENV = "WAVETEX_DASK_SCHEDULER"  # a scheduler address when --scheduler names none
-# The tiled encode's memory (all processes summed), as wavetex.bench.scale measures it:
-# the client and a local cluster with no data, each worker process beyond the client's, a
-# tile in work per value (its data, float32 pyramid, norms and keys), and what the client
-# holds per input sample at most (the merged float32 tree and the container: the tiled
-# encoder keeps both whole, so this part does not shrink with the tile; a lossless encode
-# stores every coefficient).
-TILED_BASE_BYTES = 400 << 20
-TILED_PROCESS_BYTES = 160 << 20
-TILE_BYTES_PER_VALUE = 40
-MERGE_BYTES_PER_SAMPLE = 14
-# the tiles' transforms kept between the passes on a local cluster (tiled.KEEP_BYTES at
-# most, the rest spilled to files): their float32 details and keys, per sample
-KEPT_BYTES_PER_SAMPLE = 5
 SMALLEST_TILE = 64  # the least tile a refusal suggests
 # what dask.distributed raises when a worker dies or its connection drops mid-encode
 DASK_FAILURES = frozenset({"KilledWorker", "CommClosedError", "FutureCancelledError"})
@@ -293,21 +280,25 @@ class TiledRun:
     scheduler: str | None
 
 
-def tiled_memory(shape: tuple[int, ...], channels: int, run: TiledRun, held: int = 0) -> int:
-    """The peak bytes of a tiled encode of data ``(*shape, channels)`` (the constants
-    above), ``held`` bytes of input already in memory (an input read whole)."""
-    from wavetex.encoder.tiled import KEEP_BYTES
+def tiled_memory(
+    shape: tuple[int, ...], channels: int, run: TiledRun, held: int = 0, dtype: Any = "float32"
+) -> int:
+    """The peak bytes of a tiled encode of data ``(*shape, channels)`` of ``dtype``, all
+    processes summed (:func:`wavetex.encoder.tiled.tiled_memory_need`: the client, a
+    local cluster's workers and their tiles in work; the container is written as it is
+    produced), plus ``held`` bytes of input already in memory (an input read whole)."""
+    from wavetex.encoder.tiled import tiled_memory_need
 
-    samples = math.prod(shape) * channels
-    tile_values = math.prod(min(run.tile, n) for n in shape) * channels
-    local = 0 if run.scheduler is not None else run.workers
-    need = TILED_BASE_BYTES + held + MERGE_BYTES_PER_SAMPLE * samples
-    need += local * TILE_BYTES_PER_VALUE * tile_values
-    if local:
-        need += min(KEEP_BYTES, KEPT_BYTES_PER_SAMPLE * samples)
-    if run.processes:
-        need += local * TILED_PROCESS_BYTES
-    return need
+    need = tiled_memory_need(
+        shape,
+        channels,
+        dtype,
+        tile=run.tile,
+        workers=run.workers,
+        processes=run.processes,
+        scheduler=run.scheduler,
+    )
+    return int(need) + held
 
 
 def check_tiled_memory(
@@ -319,6 +310,7 @@ def check_tiled_memory(
     held: int = 0,
     bound: str = f"raise the bound with {MEMORY_FLAG}",
     flags: bool = True,
+    dtype: Any = "float32",
 ) -> None:
     """Refuse, before any tile is read, a tiled encode whose :func:`tiled_memory` is over
     ``limit``, in one line naming the need, the tile and workers that fit (or that none
@@ -327,7 +319,7 @@ def check_tiled_memory(
     from wavetex.encoder.decoder import format_bytes
     from wavetex.encoder.errors import MemoryLimitError
 
-    need = tiled_memory(shape, channels, run, held)
+    need = tiled_memory(shape, channels, run, held, dtype)
     if need <= limit:
         return
     how = f"tiles of {run.tile} texels per axis"
@@ -339,7 +331,7 @@ def check_tiled_memory(
         tile = run.tile
         while tile >= SMALLEST_TILE and fits is None:
             smaller = replace(run, tile=tile, workers=workers)
-            if tiled_memory(shape, channels, smaller, held) <= limit:
+            if tiled_memory(shape, channels, smaller, held, dtype) <= limit:
                 fits = smaller
             tile //= 2
         if fits is not None:
@@ -349,8 +341,8 @@ def check_tiled_memory(
     else:
         least = replace(run, tile=SMALLEST_TILE, workers=1)
         fitting = (
-            f"no tile fits: the merged tree and the container alone need about "
-            f"{format_bytes(tiled_memory(shape, channels, least, held))}"
+            f"no tile fits: tiles of {SMALLEST_TILE} on 1 worker need about "
+            f"{format_bytes(tiled_memory(shape, channels, least, held, dtype))}"
         )
     remedy = f"{fitting}, or {bound}" if flags else bound
     raise MemoryLimitError(
@@ -461,10 +453,11 @@ def encode_input(
     try:
         tile = run.tile if isinstance(run.tile, int) else None
         header: dict[str, Any] = {k: reader[k] for k in ("kind", "shape", "channels_last")}
+        dtype: Any = "float32"  # of an input read whole: at most 4 bytes a sample
         if source is not None:
-            samples, held = source.size, 0
+            samples, held, dtype = source.size, 0, source.dtype
             shape: tuple[int, ...] | None = tuple(source.shape[:-1])
-        else:  # read whole: held in memory beside the tiles (at most 4 bytes a sample)
+        else:  # read whole: held in memory beside the tiles
             samples = declared_samples(path, **header)
             shape = declared_shape(path, **header) if samples else None
             held = 4 * (samples or 0)
@@ -472,21 +465,22 @@ def encode_input(
             check_shape(shape)
         channels = samples // math.prod(shape) if shape and samples else 0
         run_tiles = _tiled_run(shape, channels, tile, run) if shape and channels else None
-        need = None if run_tiles is None else tiled_memory(shape or (), channels, run_tiles, held)
+        need = None
+        if run_tiles is not None:
+            need = tiled_memory(shape or (), channels, run_tiles, held, dtype)
         tiled = choose_tiled(run.tile, run.forced, samples, run.limit, need)
         if tiled and run_tiles is not None:  # up front: before any tile is read
             check_tiled_memory(path, shape or (), channels, run_tiles, run.limit, held,
-                               run.bound, run.flags)  # fmt: skip
-        if tiled and source is not None:
-            encoded, note = _encode_tiled(path, source, options, tile, run, report)
+                               run.bound, run.flags, dtype)  # fmt: skip
+        if tiled and source is not None:  # written as it is produced
+            encoded, note = _encode_tiled(path, source, options, tile, run, report, output)
         else:
             whole = source if _only_chunked(path, source) else None
             encoded, note = _encode_read(path, reader, options, tiled, tile, run, samples,
-                                         report, whole, check_shape)  # fmt: skip
+                                         report, output, whole, check_shape)  # fmt: skip
     finally:
         if source is not None:
             source.close()
-    encoded.write(str(output))
     return EncodedFile(encoded.manifest.to_json(), tiled, note)
 
 
@@ -575,10 +569,11 @@ def _tiled_run(shape: tuple[int, ...], channels: int, tile: int | None,
 
 
 def _encode_tiled(path: str, data: Any, options: Any, tile: int | None, run: EncodeRun,
-                  progress: Any, held: int = 0) -> tuple[Any, str]:  # fmt: skip
-    """Encode ``data`` (a source read a region at a time, or a Dataset's array) in tiles,
-    after :func:`check_tiled_memory`; ``data`` carries the metadata (a FileSource or a
-    Dataset). (Encoded, the words the output line ends with: the tiles and workers)."""
+                  progress: Any, output: Path, held: int = 0) -> tuple[Any, str]:  # fmt: skip
+    """Encode ``data`` (a source read a region at a time, or a Dataset's array) in tiles
+    into ``output`` (written as produced, atomically), after :func:`check_tiled_memory`;
+    ``data`` carries the metadata (a FileSource or a Dataset). (Encoded, the words the
+    output line ends with: the tiles and workers)."""
     from dataclasses import replace as with_fields
 
     from wavetex.encoder.tiled import encode_tiled
@@ -586,7 +581,8 @@ def _encode_tiled(path: str, data: Any, options: Any, tile: int | None, run: Enc
     array = getattr(data, "data", data)  # a Dataset's array, or the source itself
     shape, channels = tuple(array.shape[:-1]), int(array.shape[-1])
     tiles_run = _tiled_run(shape, channels, tile, run)
-    check_tiled_memory(path, shape, channels, tiles_run, run.limit, held, run.bound, run.flags)
+    check_tiled_memory(path, shape, channels, tiles_run, run.limit, held, run.bound, run.flags,
+                       array.dtype)  # fmt: skip
     if data.nodata is not None and options.nodata is None:
         options = with_fields(options, nodata=data.nodata)  # SRTM voids, as encode_dataset
     try:
@@ -603,6 +599,7 @@ def _encode_tiled(path: str, data: Any, options: Any, tile: int | None, run: Enc
             channel_names=data.channel_names,
             extra=data.extra,
             progress=progress,
+            output=output,
         )
     except OSError as exc:  # a worker that cannot read the input, or spill
         raise InputError(f"{path}: the tiled encode failed: {_one_line(exc)}") from None
@@ -635,10 +632,11 @@ def _only_chunked(path: str, source: Any) -> bool:
 
 def _encode_read(path: str, reader: dict[str, Any], options: Any, tiled: bool,
                  tile: int | None, run: EncodeRun, samples: int | None, progress: Any,
-                 source: Any = None, check_shape: Any = None) -> tuple[Any, str]:  # fmt: skip
+                 output: Path, source: Any = None,
+                 check_shape: Any = None) -> tuple[Any, str]:  # fmt: skip
     """An input encoded whole (``--tile none``, or small), or one no chunked reader reads:
     read whole (by ``source`` where only it reads the input), then encoded whole, or in
-    tiles (``tiled``)."""
+    tiles (``tiled``), into ``output``."""
     import numpy as np
 
     from wavetex.encoder.encoding import encode_dataset
@@ -661,10 +659,13 @@ def _encode_read(path: str, reader: dict[str, Any], options: Any, tiled: bool,
     if check_shape is not None:
         check_shape(tuple(ds.data.shape[:-1]))
     if tiled:
-        return _encode_tiled(path, ds, options, tile, run, progress,
+        return _encode_tiled(path, ds, options, tile, run, progress, output,
                              held=ds.data.nbytes)  # fmt: skip
     progress(0.0, "transform")
-    return encode_dataset(ds, options, progress=progress), ""
+    encoded = encode_dataset(ds, options, progress=progress)
+    del ds
+    encoded.write(str(output))
+    return encoded, ""
 
 
 INFO_STATS = (  # the manifest's stats that `info --json` prints, null where absent
