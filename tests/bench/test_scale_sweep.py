@@ -126,3 +126,15 @@ def test_sizes_name_their_series() -> None:
     assert chosen("--quick", "--sizes", "128") == [(2, 128), (3, 128)]  # quick 128² RGB too
     with pytest.raises(SystemExit):
         chosen("--sizes", "4d:16")
+
+
+def test_a_case_is_stopped_when_the_disk_runs_low(tmp_path: Path) -> None:
+    """Less free than min_free (here more than any disk has): stopped within a look or
+    two at the disk, with its child, in one line; the disk's fall is reported."""
+    got = scale.tree_peak([sys.executable, "-c", STUCK], timeout=60, terminal=True,
+                          disks=[tmp_path], min_free=1 << 60)  # fmt: skip
+    assert not got["timed_out"] and got["seconds"] < 30 and got["rc"] != 0
+    assert got["error"].startswith("wavetex: stopped: under ")
+    assert got["disk_peak"] is not None and got["disk_peak"] >= 0
+    ok = scale.tree_peak([sys.executable, "-c", "pass"], timeout=60, disks=[tmp_path])
+    assert ok["rc"] == 0 and ok["error"] == "" and ok["disk_peak"] is not None

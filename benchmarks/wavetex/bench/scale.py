@@ -38,9 +38,12 @@ seconds, peak RSS and anonymous bytes, the CLI's memory model for that path (``m
 :func:`wavetex.encoder.cli.tiled_memory`; for whole, its least ``ENCODE_BYTES_PER_SAMPLE``
 bound), ratio and PSNR from the container's stats, ``same`` (the container equals the
 whole-array encode's but for the stats, i.e. every blob's sha256; None where the whole
-encode did not run), the load averages at the case's start and end, and the commit. A
-case the CLI refuses or that fails or times out is a row with its one line (and, timed
-out, the peak it had reached and its last progress).
+encode did not run), the load averages at the case's start and end, the commit, and
+``disk_peak``: the most the free disk of the work folder and the temporary folder fell
+during the case (the output and the tiled encoder's spill). A case the CLI refuses or
+that fails is a row with its one line; one that runs past ``--timeout``, or leaves less
+than ``--min-free`` disk free (the machine may be shared; the spill may take all but
+8 GiB), is stopped with its workers, with the peak it had reached and its last progress.
 
 Writes OUT/NAME.json and OUT/NAME.md (default benchmarks/results/scale.*), and with
 ``--plot`` a figure of seconds and peak RSS against samples (log-log, the 2D and 3D
@@ -87,6 +90,8 @@ PATHS = {  # name -> the flags of wavetex encode
     "p2": ("--workers", "2", "--processes"),
 }
 SAMPLE_SECONDS = 0.05
+DISK_SECONDS = 1.0  # how often the free disk is looked at
+MIN_FREE = 12 << 30  # a case is stopped when its disks have less free (the machine is shared)
 BAND_BYTES = 1 << 26  # input synthesis: the most bytes generated and written at a time
 TARGET_PEAK = 2 << 30  # issue 14: 65536^2 RGB and 2048^3 u8 within 2 GiB, all processes
 COLUMNS = (
@@ -105,6 +110,7 @@ COLUMNS = (
     "load_start",
     "load_end",
     "commit",
+    "disk_peak",
 )
 DEFAULT_WORK = Path(tempfile.gettempdir()) / "wavetex-scale"
 TILED_NOTE = re.compile(r"; tiled: (\d+) tiles of (\d+) texels per axis on (.+)$")
@@ -206,14 +212,23 @@ def _remove(path: Path) -> None:
         path.unlink(missing_ok=True)
 
 
-def tree_peak(cmd: Sequence[str], timeout: float, *, terminal: bool = False) -> dict[str, Any]:
+def tree_peak(cmd: Sequence[str], timeout: float, *, terminal: bool = False,
+              disks: Sequence[Path] = (), min_free: int = 0) -> dict[str, Any]:  # fmt: skip
     """Run ``cmd``; its exit status, seconds, stderr's last line and the peaks of the RSS
     and anonymous memory summed over its process tree (psutil, every SAMPLE_SECONDS).
     ``terminal``: stderr is a pseudo-terminal (the CLI then draws its progress bar), and
-    ``progress`` is the last one it drew."""
+    ``progress`` is the last one it drew. ``disks``: folders whose file systems are watched
+    (every :data:`DISK_SECONDS`): ``disk_peak`` is the most their free space fell below
+    its start (the output, the spill), and the command is stopped, its tree with it, once
+    one has less than ``min_free`` bytes free (the machine is shared)."""
     import psutil  # type: ignore[import-untyped]  # the scale extra; no stubs
 
+    def free() -> int:
+        return min((shutil.disk_usage(d).free for d in disks), default=0)
+
     started = time.perf_counter()
+    free_start = free()
+    stop = {"disk": False, "least": free_start}
     master = slave = -1
     if terminal:
         master, slave = pty.openpty()
@@ -228,6 +243,7 @@ def tree_peak(cmd: Sequence[str], timeout: float, *, terminal: bool = False) -> 
             root = psutil.Process(proc.pid)
         except psutil.Error:
             return
+        checked = -math.inf
         while not done.is_set():
             rss = anon = 0
             try:
@@ -241,6 +257,12 @@ def tree_peak(cmd: Sequence[str], timeout: float, *, terminal: bool = False) -> 
                     continue
                 rss, anon = rss + m.rss, anon + m.rss - m.shared
             peaks["rss"], peaks["anon"] = max(peaks["rss"], rss), max(peaks["anon"], anon)
+            if disks and time.perf_counter() - checked >= DISK_SECONDS:
+                checked = time.perf_counter()
+                stop["least"] = min(stop["least"], free())
+                if stop["least"] < min_free and not stop["disk"]:
+                    stop["disk"] = True
+                    _kill_tree(proc.pid)
             done.wait(SAMPLE_SECONDS)
 
     def drain() -> None:  # the pseudo-terminal's output, until the child closes it
@@ -267,10 +289,7 @@ def tree_peak(cmd: Sequence[str], timeout: float, *, terminal: bool = False) -> 
         out, err = proc.communicate(timeout=timeout)
     except subprocess.TimeoutExpired:
         timed_out = True
-        for child in _children(proc.pid):  # the Dask workers too
-            with contextlib.suppress(psutil.Error):
-                child.kill()
-        proc.kill()
+        _kill_tree(proc.pid)
         out, err = proc.communicate()
     finally:
         done.set()
@@ -285,10 +304,11 @@ def tree_peak(cmd: Sequence[str], timeout: float, *, terminal: bool = False) -> 
     progress = next((ln for ln in reversed(lines) if PROGRESS.match(ln) and "%" in ln), "")
     said = [ln for ln in lines if ln.startswith("wavetex")]
     error = said[-1] if said else (lines[-1] if lines else "")
+    so_far = f" (progress: {_progress(progress)})" if progress else ""
     if timed_out:
-        error = f"wavetex: timed out after {timeout:.0f} s" + (
-            f" (progress: {_progress(progress)})" if progress else ""
-        )
+        error = f"wavetex: timed out after {timeout:.0f} s{so_far}"
+    elif stop["disk"]:
+        error = f"wavetex: stopped: under {min_free / 2**30:.0f} GiB of disk free{so_far}"
     return {
         "rc": proc.returncode,
         "seconds": time.perf_counter() - started,
@@ -298,16 +318,22 @@ def tree_peak(cmd: Sequence[str], timeout: float, *, terminal: bool = False) -> 
         "error": error,
         "progress": _progress(progress),
         "timed_out": timed_out,
+        "disk_peak": max(0, free_start - stop["least"]) if disks else None,
     }
 
 
-def _children(pid: int) -> list[Any]:
+def _kill_tree(pid: int) -> None:
+    """Kill ``pid`` and its descendants (the Dask workers), the children first."""
     import psutil
 
     try:
-        return list(psutil.Process(pid).children(recursive=True))
+        root = psutil.Process(pid)
+        family = [*root.children(recursive=True), root]
     except psutil.Error:
-        return []
+        return
+    for p in family:
+        with contextlib.suppress(psutil.Error):
+            p.kill()
 
 
 def _progress(line: str) -> str:
@@ -355,14 +381,16 @@ def case_name(shape: tuple[int, ...], channels: int) -> str:
 
 
 def run_case(source: Path, shape: tuple[int, ...], channels: int, kind: str, path: str,
-             work: Path, timeout: float, commit: str = "") -> dict[str, Any]:  # fmt: skip
+             work: Path, timeout: float, commit: str = "",
+             min_free: int = MIN_FREE) -> dict[str, Any]:  # fmt: skip
     """One ``wavetex encode`` of ``source`` along ``path`` (:data:`PATHS`): a row."""
     out = work / f"{source.stem}-{path}.wct"
     out.unlink(missing_ok=True)
     cmd = [sys.executable, "-m", "wavetex.encoder", "encode", str(source), "-o", str(out),
            "--channels-last", "--kind", kind, *PATHS[path]]  # fmt: skip
     load_start = probe.load_average()
-    result = tree_peak(cmd, timeout, terminal=True)
+    disks = (work, Path(tempfile.gettempdir()))  # the output, and the spill
+    result = tree_peak(cmd, timeout, terminal=True, disks=disks, min_free=min_free)
     row: dict[str, Any] = {
         "case": case_name(shape, channels),
         "samples": math.prod(shape) * channels,
@@ -379,6 +407,7 @@ def run_case(source: Path, shape: tuple[int, ...], channels: int, kind: str, pat
         "load_start": load_start,
         "load_end": probe.load_average(),
         "commit": commit,
+        "disk_peak": result["disk_peak"],
         "command": "wavetex " + " ".join(cmd[3:]),
     }
     if result["rc"] == 0:
@@ -439,9 +468,9 @@ def _bytes(n: int | None) -> str:
 
 def table(rows: list[dict[str, Any]]) -> str:
     """The markdown table of ``rows``."""
-    head = ("| case | samples | path | mode | s | peak RSS | peak anon | model | ratio | PSNR "
-            "| same | load |")  # fmt: skip
-    lines = [head, "|" + "---|" * 12]
+    head = ("| case | samples | path | mode | s | peak RSS | peak anon | model | disk | ratio "
+            "| PSNR | same | load |")  # fmt: skip
+    lines = [head, "|" + "---|" * 13]
     for r in rows:
         ratio = "" if r["ratio"] is None else f"{r['ratio']:.2f}"
         psnr = "" if r["psnr"] is None else f"{r['psnr']:.2f}"
@@ -449,12 +478,14 @@ def table(rows: list[dict[str, Any]]) -> str:
         seconds = f"{r['seconds']:.1f}"
         if r["error"] is not None:  # the CLI's up-front refusal, a failure, a timeout
             how = ("refused" if "over the bound" in r["error"] else
-                   "stopped" if "timed out" in r["error"] else "failed")  # fmt: skip
+                   "stopped" if "timed out" in r["error"] or "stopped:" in r["error"] else
+                   "failed")  # fmt: skip
             seconds = f"{how} at {r['seconds']:.0f} s: {r['error']}"
         lines.append(
             f"| {r['case']} | {r['samples']} | {r['path']} | {r.get('mode') or ''} | {seconds} "
             f"| {_bytes(r['peak_rss'])} | {_bytes(r['peak_anon'])} | {_bytes(r['model'])} | "
-            f"{ratio} | {psnr} | {same} | {r.get('load_start') or ''} |"
+            f"{_bytes(r.get('disk_peak'))} | {ratio} | {psnr} | {same} | "
+            f"{r.get('load_start') or ''} |"
         )
     return "\n".join(lines) + "\n"
 
@@ -560,6 +591,8 @@ def parse(argv: Sequence[str] | None) -> argparse.Namespace:
     p.add_argument("--paths", type=lambda t: t.split(","), default=["default"],
                    help=f"of {','.join(PATHS)} (default: default)")  # fmt: skip
     p.add_argument("--timeout", type=float, default=3600, help="seconds per case")
+    p.add_argument("--min-free", type=lambda t: int(float(t) * 2**30), default=MIN_FREE,
+                   help=f"GiB: stop a case below this free disk ({MIN_FREE >> 30})")  # fmt: skip
     p.add_argument("--merge", type=lambda t: [Path(v) for v in t.split(",")], default=[],
                    help="earlier results (JSON) whose rows join this run's")  # fmt: skip
     p.add_argument("--no-run", action="store_true", help="measure nothing: merge and plot")
@@ -607,7 +640,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             harness.log(f"{source.name}: written in {time.perf_counter() - t0:.1f} s")
         kind = "image" if dims == 2 else "volume"
         case_rows = [
-            run_case(source, shape, channels, kind, path, args.work, args.timeout, commit)
+            run_case(
+                source, shape, channels, kind, path, args.work, args.timeout, commit, args.min_free
+            )
             for path in args.paths
         ]
         _same_as_whole(case_rows, args.work, stem)
