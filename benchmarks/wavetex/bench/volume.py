@@ -109,6 +109,7 @@ def volume_row(
             steps[skip] = float(color[..., 0].astype(float).mean())
     off, on = runs[False], runs[True]
     if png is not None:
+        png.parent.mkdir(parents=True, exist_ok=True)
         write_png(png, on["color"])
     diff = np.abs(on["color"].astype(int) - off["color"].astype(int))
     row = {
