@@ -211,3 +211,16 @@ def test_a_bad_scheduler_setting_stops_the_server_with_one_line(tmp_path: Path) 
     with pytest.raises(InputError, match="exited") as caught:
         start_server(tmp_path / "data", job_tile="17")
     assert "WAVETEX_JOB_TILE" in str(caught.value)
+
+
+def test_a_job_on_the_local_cluster_leaves_no_temporary_file(tmp_path: Path) -> None:
+    """No scheduler named: the job's tiles run on a local cluster of processes in its
+    encoder process; once done, nothing of it is left in DATA/tmp (its spilled tiles and
+    Dask's scratch space went with the job)."""
+    with start_server(tmp_path / "data", job_tile="16", job_workers="1", job_processes="true") as s:
+        with s.client() as c:  # type: ignore[attr-defined]
+            body = npy_bytes(_photo((40, 36), 3))
+            job, _ = follow_job(c, upload(c, body, "photo.npy", channels_last="true")["id"])
+            assert job["state"] == "done", job
+    assert "tiled: 9 tiles of 16 texels per axis on 1 local processes" in s.log.read_text()
+    assert not list((s.data / "tmp").iterdir())

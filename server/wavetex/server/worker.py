@@ -21,6 +21,7 @@ from __future__ import annotations
 import multiprocessing
 import os
 import resource
+import shutil
 import sys
 import tempfile
 import threading
@@ -112,6 +113,7 @@ def run_job(
     if not catalog.start_job(job_id, os.getpid()):
         return
     tmp = tmp_dir / f"{job_id}.wct"
+    work = tmp_dir / f"{job_id}.work"
     last_time, last_stage = 0.0, ""
 
     def progress(fraction: float, stage: str) -> None:
@@ -136,7 +138,8 @@ def run_job(
             bound=JOB_MEMORY_REMEDY,
             flags=False,
         )
-        tempfile.tempdir = str(tmp_dir)  # a tiled encode's spilled tiles: removed with it
+        work.mkdir()  # the tiled encode's temporary files (spilled tiles, Dask's scratch)
+        tempfile.tempdir = str(work)
         catalog.report_progress(job_id, 0.05, "read")
         done = encode_input(
             str(upload),
@@ -157,3 +160,4 @@ def run_job(
         catalog.fail_job(job_id, one_line(exc, upload, filename))
     finally:
         tmp.unlink(missing_ok=True)
+        shutil.rmtree(work, ignore_errors=True)
