@@ -14,10 +14,13 @@ state live here too: ``choices``, ``minimum``/``maximum``, ``max_length`` of the
 and :data:`EXCLUSIVE` (at most one selection mode: lossless excludes the targets).
 
 :data:`RUN_OPTIONS` are the other kind: how ``wavetex encode`` runs here (tiles, workers,
-a Dask scheduler), not what it makes (a tiled encode's container is the whole-array
-encode's: tests/encoder/test_tiled.py). They are flags of ``wavetex encode`` only: upload
-does not send them and the server's query model does not take them (its jobs run under the
-server's own settings, never on a scheduler an uploader names).
+a Dask scheduler, the memory budget), not what it makes (a tiled encode's container is
+the whole-array encode's: tests/encoder/test_tiled.py). They are flags of ``wavetex
+encode`` only: upload does not send them and the server's query model does not take
+them. The server's jobs run under its own settings by the same rule
+(:func:`wavetex.encoder.cli.encode_input`), never on a scheduler an uploader names:
+``WAVETEX_JOB_TILE``, ``WAVETEX_DASK_SCHEDULER``, ``WAVETEX_JOB_WORKERS``,
+``WAVETEX_JOB_PROCESSES`` and ``WAVETEX_JOB_MEMORY_BYTES``.
 
 Light on purpose: no encoder machinery is imported, so the server and the dispatcher
 stay fast to start.
