@@ -643,3 +643,25 @@ def test_memory_need_grows_with_the_tile_not_the_input() -> None:
     assert need((65536, 65536), 3, workers=2, tile=2048) > huge
     assert need((65536, 65536), 3, workers=4) > huge
     assert need((65536, 65536), 3, workers=2, processes=True) > huge
+
+
+@pytest.mark.parametrize("parts", [1, 2, 7])
+def test_histogram_sum_is_the_merge(parts: int) -> None:
+    """The histograms folded one tile at a time are those merged at once, to the bit (the
+    client keeps no tile's histograms); a part changed shows."""
+    from wavetex.encoder.selection import level_histogram
+
+    rng = np.random.default_rng(parts)
+    hists = []
+    for _ in range(parts):
+        key = (rng.lognormal(0, 4, 500) * (rng.random(500) < 0.8)).astype(np.float32)
+        hists.append(level_histogram(key, np.sqrt(key), 2))
+    folded = tiled._HistogramSum()
+    for h in hists:
+        folded.add(h)
+    for a, b in zip(folded.result(), tiled._merge_histograms(hists), strict=True):
+        assert np.array_equal(a, b) and a.tobytes() == b.astype(a.dtype).tobytes()
+    other = tiled._HistogramSum()
+    for h in [*hists[:-1], (hists[-1][0], hists[-1][1], hists[-1][2] * 1.0000001)]:
+        other.add(h)
+    assert not np.array_equal(other.result()[2], folded.result()[2])

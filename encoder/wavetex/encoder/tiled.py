@@ -748,6 +748,41 @@ class _MergedSelector(Selector):
         return total
 
 
+class _HistogramSum:
+    """One parent level's histograms summed over the tiles, added one at a time in tile
+    order, so that no tile's need be kept: the sums of :func:`_merge_histograms` of them
+    all (a bin's counts and energies added in the same order, from zero), in arrays of
+    every bin (:data:`~wavetex.encoder.selection.BINS`)."""
+
+    def __init__(self) -> None:
+        self.first: Histogram | None = None
+        self.counts: NDArray[np.int64] | None = None
+        self.energies: NDArray[np.float64] | None = None
+
+    def add(self, part: Histogram) -> None:
+        if self.first is None:
+            self.first = part
+            return
+        if self.counts is None:
+            self.counts = np.zeros(Selector.BINS, np.int64)
+            self.energies = np.zeros(Selector.BINS, np.float64)
+            self.add_dense(self.first)
+        self.add_dense(part)
+
+    def add_dense(self, part: Histogram) -> None:
+        assert self.counts is not None and self.energies is not None
+        bins = part[0].astype(np.int64)
+        self.counts[bins] += part[1]
+        self.energies[bins] += part[2]
+
+    def result(self) -> Histogram:
+        if self.counts is None or self.energies is None:  # one tile: its own
+            assert self.first is not None
+            return self.first
+        used = np.flatnonzero(self.counts)
+        return used, self.counts[used], self.energies[used]
+
+
 def _merge_histograms(parts: Sequence[Histogram]) -> Histogram:
     if len(parts) == 1:
         return parts[0]
@@ -1383,9 +1418,18 @@ def encode_tiled(
         futures = [client.submit(operator.getitem, f, 0, pure=False) for f in transformed]
         del transformed
         surveys: dict[int, _Survey] = {}
+        reduced = {cut: [_HistogramSum() for _ in range(k - 1)] for cut in cuts}
+        folded = 0  # the tiles whose histograms are summed: in tile order, then dropped
         for done in as_completed(futures):
             s = done.result()
             surveys[s.index] = s
+            while folded < len(tiles) and folded in surveys:
+                s = surveys[folded]
+                for cut, part in s.cuts.items():
+                    for lv, hist in enumerate(part.histograms):
+                        reduced[cut][lv].add(hist)
+                    part.histograms.clear()
+                folded += 1
             report(0.35 * len(surveys) / len(tiles), "transform")
         del futures
 
@@ -1454,9 +1498,7 @@ def encode_tiled(
             lost = list(tsel.lost[:r])
             for lv in range(k):
                 lost.append(sum(p.lost[lv] for p in parts))
-            histograms = list(tsel.histograms)
-            for lv in range(k - 1):
-                histograms.append(_merge_histograms([p.histograms[lv] for p in parts]))
+            histograms = list(tsel.histograms) + [h.result() for h in reduced.pop(cut)]
             exact = None
             if fixed is not None:
                 g_top, d_top = _exact(tsel, range(r), fixed)
