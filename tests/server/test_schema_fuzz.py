@@ -42,6 +42,13 @@ OPERATIONS = [
     "DELETE /v1/datasets/{dataset_id}",
     "GET /v1/datasets/{dataset_id}/blobs/{name}",
     "GET /v1/datasets/{dataset_id}/plan",
+    "GET /v1/datasets/{dataset_id}/tiles.json",
+    "GET /v1/datasets/{dataset_id}/tiles/{z}/{x}/{y}.png",
+    "GET /v1/datasets/{dataset_id}/tiles/{z}/{x}/{y}.webp",
+    "GET /v1/datasets/{dataset_id}/view",
+    "GET /v1/datasets/{dataset_id}/viewer.json",
+    "GET /v1/viewer/",
+    "GET /v1/viewer/{name}",
     "GET /v1/jobs/{job_id}",
     "GET /v1/jobs/{job_id}/events",
 ]
@@ -101,6 +108,13 @@ checks.negative_data_rejection.expected-statuses = {NEGATIVE_UPLOAD}
 [[operations]]
 include-name = "GET /v1/datasets/{{dataset_id}}/plan"
 checks.positive_data_acceptance.expected-statuses = ["2xx", "404", "422", "5xx"]
+
+# The display window of tiles and the viewer: LO < HI, both finite (what ``wavetex render
+# --window`` takes), which the pattern of two numbers cannot state: a schema-valid window
+# may be refused (422)
+[[operations]]
+include-path-regex = "/(tiles|viewer)"
+checks.positive_data_acceptance.expected-statuses = ["2xx", "304", "404", "422", "5xx"]
 """
 
 

@@ -30,6 +30,7 @@ from pydantic import BeforeValidator, Field
 
 from wavetex.encoder.container import MANIFEST_HEADER, manifest_sha256
 from wavetex.encoder.plan import DEFAULT_GAP
+from wavetex.encoder.vocabulary import Filter
 from wavetex.server.blobs import MAX_LEVELS, BlobRequest, ServedCache, answer_blob, parse_levels
 from wavetex.server.catalog import TERMINAL, Catalog, new_id
 from wavetex.server.errors import (
@@ -441,6 +442,9 @@ def add_blob_routes(router: APIRouter, deps: Dependencies, settings: Settings) -
             return plan_json(dataset, plan)
 
 
+# ?window=LO,HI of tiles and the viewer (LO < HI is checked by display.parse_window)
+NUMBER = r"[-+]?(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?"
+WINDOW_PATTERN = rf"^{NUMBER},{NUMBER}$"
 TILE_RESPONSES: dict[int | str, dict[str, Any]] = {
     200: {
         "content": {media: {} for media in FORMATS.values()},
@@ -457,9 +461,14 @@ def add_tile_routes(router: APIRouter, deps: Dependencies) -> None:
     ServedDep = Annotated[ServedCache, Depends(deps.served)]
     DatasetId = Annotated[str, Path(pattern=ID)]
     Window = Annotated[
-        str | None, Query(max_length=64, description="LO,HI: data values black..white")
+        str | None,
+        Query(
+            max_length=64,
+            pattern=WINDOW_PATTERN,
+            description="LO,HI (LO < HI): data values black..white",
+        ),
     ]
-    Exposure = Annotated[float | None, Query(description="float images: radiance scale")]
+    Exposure = Annotated[float | None, Query(gt=0, description="float images: radiance scale")]
     readers = TileReaders()
 
     @router.get("/datasets/{dataset_id}/tiles.json", responses=error_responses(404, 422))
@@ -471,9 +480,9 @@ def add_tile_routes(router: APIRouter, deps: Dependencies) -> None:
         exposure: Exposure = None,
     ) -> dict[str, Any]:
         """The TileJSON 3.0.0 of a 2D dataset: its tile URL template, zooms 0..maxzoom."""
+        m = served.get(dataset_id).manifest  # an unknown dataset: 404 before the options
         display_options(window, exposure)  # a bad option: 422 here, not on every tile
         query = urlencode({k: v for k, v in (("window", window), ("exposure", exposure)) if v})
-        m = served.get(dataset_id).manifest
         return tilejson(m, dataset_id, str(request.base_url), query)
 
     def tile(
@@ -488,9 +497,9 @@ def add_tile_routes(router: APIRouter, deps: Dependencies) -> None:
         exposure: float | None,
         if_none_match: str | None,
     ) -> Response:
-        shown = display_options(window, exposure)
-        key = catalog.dataset(dataset_id)["key"]
+        key = catalog.dataset(dataset_id)["key"]  # an unknown dataset: 404 before the options
         dataset = served.get(dataset_id)
+        shown = display_options(window, exposure)
         check_tile(dataset.manifest, z, x, y)
         etag = tile_etag(key, z, x, y, fmt, *shown)
         headers = {"ETag": etag, "Cache-Control": IMMUTABLE}
@@ -537,21 +546,20 @@ def add_viewer_routes(router: APIRouter, deps: Dependencies) -> None:
     ServedDep = Annotated[ServedCache, Depends(deps.served)]
     DatasetId = Annotated[str, Path(pattern=ID)]
 
-    @router.get("/viewer/", response_class=HTMLResponse, responses=PAGE)
+    @router.get("/viewer/", responses=PAGE)
     def viewer_index() -> HTMLResponse:
         """A page listing the datasets, each linked to its viewer."""
         return HTMLResponse(page("index.html"))
 
-    @router.get("/viewer/{name}", responses={200: {"content": {"text/javascript": {}}}})
+    @router.get(
+        "/viewer/{name}",
+        responses={200: {"content": {"text/javascript": {}}}, **error_responses(404)},
+    )
     def viewer_file(name: Annotated[str, Path(max_length=64)]) -> Response:
         """The viewer's ES module (served here: the page needs no CDN)."""
         return Response(web_file(name), 200, {"Cache-Control": "no-cache"}, STATIC[name])
 
-    @router.get(
-        "/datasets/{dataset_id}/view",
-        response_class=HTMLResponse,
-        responses={**PAGE, **error_responses(404)},
-    )
+    @router.get("/datasets/{dataset_id}/view", responses={**PAGE, **error_responses(404)})
     def view_dataset(dataset_id: DatasetId, served: ServedDep) -> HTMLResponse:
         """The WebGL2 viewer of a dataset (query: width, height, region, leading, level,
         filter, window, exposure)."""
@@ -564,9 +572,9 @@ def add_viewer_routes(router: APIRouter, deps: Dependencies) -> None:
     def viewer_json(
         dataset_id: DatasetId,
         served: ServedDep,
-        filter: Annotated[str, Query(max_length=16)] = "nearest",
-        window: Annotated[str | None, Query(max_length=64)] = None,
-        exposure: float | None = None,
+        filter: Annotated[Filter, Query()] = "nearest",
+        window: Annotated[str | None, Query(max_length=64, pattern=WINDOW_PATTERN)] = None,
+        exposure: Annotated[float | None, Query(gt=0)] = None,
     ) -> dict[str, Any]:
         """What the viewer compiles and fetches to draw the dataset."""
         m = served.get(dataset_id).manifest
