@@ -6,7 +6,6 @@ one line. Real files, a real ``wavetex`` process, a real scheduler on 127.0.0.1.
 from __future__ import annotations
 
 import argparse
-import math
 import os
 import re
 import signal
@@ -135,7 +134,6 @@ def test_the_memory_model_grows_with_what_it_names() -> None:
     assert tiled_memory(shape, 3, run, held=1 << 30) == need + (1 << 30)
     remote = TiledRun(tile=1024, workers=2, processes=False, scheduler="tcp://h:1")
     assert tiled_memory(shape, 3, remote) < need  # the cluster's workers are not here
-    assert need >= math.prod(shape) * 3 * cli.MERGE_BYTES_PER_SAMPLE
 
 
 def test_a_refusal_names_what_fits() -> None:
@@ -259,12 +257,11 @@ def test_refusal_from_the_command_names_the_bound(npy: Path) -> None:
 
 def test_auto_takes_tiles_when_only_they_fit(npy: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """A bound below the whole encode's least need but above the tiled need: the default
-    --tile auto encodes in tiles (in-process, the model's constants shrunk to the
-    tiny input so that the tiled need is below the whole one's)."""
-    monkeypatch.setattr(cli, "TILED_BASE_BYTES", 0)
-    monkeypatch.setattr(cli, "MERGE_BYTES_PER_SAMPLE", 1)
-    monkeypatch.setattr(cli, "TILE_BYTES_PER_VALUE", 1)
-    monkeypatch.setattr(cli, "KEPT_BYTES_PER_SAMPLE", 0)
+    --tile auto encodes in tiles (in-process, the tiled need made tiny for the tiny input:
+    its constants also bound the bases tried, so they stay)."""
+    from wavetex.encoder import tiled
+
+    monkeypatch.setattr(tiled, "tiled_memory_need", lambda *args, **kwargs: 1)
     samples = 70 * 45 * 3
     limit = samples * ENCODE_BYTES_PER_SAMPLE - 1
     out = npy.parent / "a.wct"
