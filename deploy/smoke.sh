@@ -121,6 +121,10 @@ done
 [ "$state" = done ] || fail "the job ended $state: $(curl -fsS "$URL/v1/jobs/$JOB")"
 DATASET=$(curl -fsS "$URL/v1/jobs/$JOB" | json "['dataset_id']")
 log "dataset $DATASET encoded"
+# the installed image serves the viewer's page and module and the dataset's tiles
+curl -fsS "$URL/v1/datasets/$DATASET/view" | grep -q viewer.js || fail "no viewer page"
+curl -fsS "$URL/v1/viewer/viewer.js" | grep -q "export async function open" || fail "no viewer module"
+curl -fsS -o "$WORK/tile.png" "$URL/v1/datasets/$DATASET/tiles/0/0/0.png" || fail "no tile"
 
 mkdir -m 777 "$WORK/out"
 quad=(--width 320 --height 240 --frames 1)
