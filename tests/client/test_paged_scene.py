@@ -81,3 +81,39 @@ def test_paged_plane_equals_unpaged(gl: HeadlessContext):
     assert (np.asarray(want)[..., 3] > 0).mean() > 0.5  # the plane fills the frame
     assert np.array_equal(frames[-1], want)
     assert not np.array_equal(frames[0], want)  # the check can fail: the first is coarser
+
+
+@pytest.mark.gl
+def test_paged_terrain_equals_the_unpaged_frame(gl: HeadlessContext):
+    """The terrain scene with a GPU budget below its view's level prefix renders paged and
+    refines to the unpaged frame's RGBA bytes (the PNG ``wavetex render`` writes)."""
+    pytest.importorskip("pyrender")
+    scenes = importlib.import_module("wavetex.client.scenes")
+    from wavetex.encoder.plan import level_prefix
+
+    rng = np.random.default_rng(8)
+    y, x = np.mgrid[0:192, 0:256] / 64.0
+    rgb = np.stack([0.5 + 0.4 * np.sin(3 * x), 0.5 + 0.4 * np.cos(2 * y), 0.3 + 0.2 * x / 4], -1)
+    data = np.clip(rgb + 0.05 * rng.random(rgb.shape), 0, 1)
+    container = encode((data * 255).astype(np.uint8), EncodeOptions(threshold=1.0),
+                       kind="image").container()  # fmt: skip
+    m = container.manifest
+    # a close-up of one corner at the finest level: it reads a part of the pages only
+    close = scenes.Camera(eye=(0.55, -0.45, 0.35), target=(0.55, 0.25, 0.0))
+    base = {"width": 96, "height": 72, "frames": 0, "grid": 33, "camera": close,
+            "level": m.levels}  # fmt: skip
+    flat = scenes.render_frames("terrain", container, scenes.SceneArgs(**base))
+    assert (flat.color[..., 3] > 0).mean() > 0.5  # the terrain fills the frame
+    budget = level_prefix(m, flat.level).nbytes // 2
+    paged = scenes.render_frames(
+        "terrain", container, scenes.SceneArgs(**base, budget=budget, page_nodes=64)
+    )
+    stats = paged.stats["paging"]
+    assert stats["converged"] and stats["rounds"] >= 2, stats
+    assert stats["resident_bytes"] <= budget
+    assert paged.level == flat.level
+    np.testing.assert_array_equal(paged.color, flat.color)
+    # a budget the prefix fits renders unpaged, as before
+    roomy = scenes.render_frames("terrain", container, scenes.SceneArgs(**base, budget=1 << 30))
+    assert "paging" not in roomy.stats
+    np.testing.assert_array_equal(roomy.color, flat.color)

@@ -56,6 +56,7 @@ from OpenGL import EGL, GL
 from pyrender.constants import MAX_N_LIGHTS, RenderFlags
 
 from wavetex.client.context import HeadlessContext
+from wavetex.client.paging import PagedTextures, refine, use_paging
 from wavetex.client.scene_renderer import Shading, Uniform, WavetexRenderer, scene_glsl
 from wavetex.client.textures import Textures, upload
 from wavetex.encoder import brdf
@@ -68,6 +69,7 @@ from wavetex.encoder.display import (
     manifest_nodata,
     valid_samples,
 )
+from wavetex.encoder.plan import DEFAULT_PAGE_NODES, PageLayout
 from wavetex.encoder.readers import read_dataset
 from wavetex.encoder.vocabulary import Filter
 from wavetex.shaders import sampler_source
@@ -146,9 +148,14 @@ class SceneArgs:
     exposure: float | None = None  # linear radiance scale (None: 1; float images: the key)
     floor: bool | None = None  # a pyrender-lit floor (None: under the sphere, not the volume)
     frames: int = 1  # timed frames after the first (which compiles and uploads)
+    # terrain: GPU texture bytes; a view whose level prefix exceeds it renders paged
+    # (wavetex.client.paging), refined until it converges (None: never paged)
+    budget: int | None = None
+    page_nodes: int = DEFAULT_PAGE_NODES  # node rows per page of a paged render
 
 
-TexturesFor = Callable[[int], Textures]  # uploads the blobs' prefix down to a level
+# uploads the blobs' prefix down to a level, or (a budget the prefix exceeds) the pages
+TexturesFor = Callable[[int], Textures | PagedTextures]
 
 
 @dataclass
@@ -187,12 +194,14 @@ def _glsl_float(value: float) -> str:
     return f"{float(value):.9e}"
 
 
-def _fragment(m: Manifest, filter: Filter, *parts: str) -> str:
-    """Sampler of ``m``, the scene defines and ``scene_common.glsl``, then ``parts``."""
+def _fragment(m: Manifest, filter: Filter, *parts: str, pages: PageLayout | None = None) -> str:
+    """Sampler of ``m`` (``pages``: the paged one, with feedback), the scene defines and
+    ``scene_common.glsl``, then ``parts``."""
     defines = (
         f"#define WT_MAX_LIGHTS {MAX_N_LIGHTS}\n#define WT_HORIZON {_glsl_float(brdf.HORIZON)}\n"
     )
-    return sampler_source(m, filter) + defines + scene_glsl("scene_common.glsl") + "".join(parts)
+    sampler = sampler_source(m, filter, pages=pages, feedback=pages is not None)
+    return sampler + defines + scene_glsl("scene_common.glsl") + "".join(parts)
 
 
 def _level(m: Manifest, level: int | None) -> int:
@@ -501,7 +510,10 @@ def _terrain(container: Container, textures_for: TexturesFor, a: SceneArgs) -> B
     uniforms: dict[str, Uniform] = {"wt_level": level, **color_uniforms}
     head = f"#define WT_TERRAIN_COLOR {mode}\n#define WT_DATA_CHANNELS {_data_channels(m)}\n"
     head += f"#define WT_VOID_COLOR vec3({', '.join(_glsl_float(c) for c in VOID_COLOR)})\n"
-    fragment = _fragment(m, a.filter, head, _tint_source(), scene_glsl("scene_terrain.glsl"))
+    pages = textures.layout if isinstance(textures, PagedTextures) else None
+    fragment = _fragment(
+        m, a.filter, head, _tint_source(), scene_glsl("scene_terrain.glsl"), pages=pages
+    )
     shading = Shading(fragment, textures, uniforms)
     size = sum(x.nbytes for x in (positions, normals, uv, faces))
     ny = int(np.count_nonzero(uv[:, 0] == 0))
@@ -805,12 +817,18 @@ def render_frames(scene: str, container: Container, args: Any = None) -> Frames:
     if scene not in SCENES:
         raise ValueError(f"unknown scene {scene!r} (one of {', '.join(SCENES)})")
     a = _scene_args(args if args is not None else SceneArgs())
-    uploaded: list[Textures] = []
+    uploaded: list[Textures | PagedTextures] = []
+    levels: list[int] = []  # the level each was made for
+    m = container.manifest
 
-    def textures_for(level: int) -> Textures:
-        if not 0 <= level <= container.manifest.levels:
-            raise ValueError(f"level {level} outside 0..{container.manifest.levels}")
-        uploaded.append(upload(container, max_level=level))
+    def textures_for(level: int) -> Textures | PagedTextures:
+        if not 0 <= level <= m.levels:
+            raise ValueError(f"level {level} outside 0..{m.levels}")
+        if scene == "terrain" and a.budget is not None and use_paging(m, level, a.budget):
+            uploaded.append(PagedTextures(container, a.budget, a.page_nodes))
+        else:
+            uploaded.append(upload(container, max_level=level))
+        levels.append(level)
         return uploaded[-1]
 
     renderer = WavetexRenderer(a.width, a.height)
@@ -820,7 +838,18 @@ def render_frames(scene: str, container: Container, args: Any = None) -> Frames:
             renderer.shade(mesh, shading)
         flags = RenderFlags.OFFSCREEN | RenderFlags.RGBA
         start = time.perf_counter()
-        color, depth = renderer.render(built.scene, flags)
+        paged = uploaded[0] if isinstance(uploaded[0], PagedTextures) else None
+        if paged is None:
+            color, depth = renderer.render(built.scene, flags)
+        else:  # refined until every page the frame reads is resident: the unpaged frame
+            drawn: list[Any] = []
+            refined = refine(paged, lambda: drawn.append(renderer.render(built.scene, flags)))
+            color, depth = drawn[-1]
+            built.stats["paging"] = {
+                k: getattr(refined, k)
+                for k in ("rounds", "converged", "fetched_bytes", "requests",
+                          "resident_bytes", "touched_bytes", "first_ms")
+            }  # fmt: skip
         first = time.perf_counter() - start
         fragments, samples = renderer.take_fragments()
         frames = max(int(a.frames), 0)
@@ -845,7 +874,7 @@ def render_frames(scene: str, container: Container, args: Any = None) -> Frames:
         depth=np.asarray(depth, np.float32),
         first_seconds=first,
         seconds=seconds,
-        level=uploaded[0].max_level,
+        level=levels[0],
         texture_bytes=sum(t.nbytes for t in uploaded),
         fragments=int(fragments),
         samples=int(samples),
