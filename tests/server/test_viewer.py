@@ -164,3 +164,23 @@ def test_the_viewer_on_a_real_photo_and_its_screenshot(
     target = os.environ.get("WAVETEX_VIEWER_SCREENSHOT")
     if target:
         shutil.copyfile(shot, target)
+
+
+def test_the_viewer_caps_the_level_where_textures_exceed_webgl(monkeypatch):
+    """Node textures with more rows than WebGL allows: the document names the finest level
+    whose prefix fits (the page shows no finer), every prefix of it within the limit."""
+    from wavetex.encoder.encoding import EncodeOptions, encode
+    from wavetex.server import viewer
+
+    m = encode(make_data((64, 96), 3, "uint8", "noise", 1), EncodeOptions(threshold=0.0),
+               kind="image").manifest  # fmt: skip
+    assert viewer.viewer_document(m, "nearest", None, None)["max_level"] == m.levels
+    limit = 4
+    monkeypatch.setattr(viewer, "WEBGL_MAX_TEXTURE", limit)
+    doc = viewer.viewer_document(m, "nearest", None, None)
+    top = doc["max_level"]
+    assert m.base_levels <= top < m.levels
+    rows = {n: b // m.blobs[n].row_bytes for n, b in doc["prefix"][top].items() if n != "base"}
+    assert max(rows.values()) <= limit
+    finer = doc["prefix"][top + 1]
+    assert any(b // m.blobs[n].row_bytes > limit for n, b in finer.items() if n != "base")

@@ -9,7 +9,9 @@ appended where the quad appends ``quad_fragment.glsl``), ``wt_scales``
 (:func:`wavetex.shaders.scale_uniform`), the base textures' sizes, the display mapping of
 the CLI (:func:`wavetex.encoder.display.display_for`; ``?window=`` and ``?exposure=`` as
 in ``wavetex render``) and, per level, the bytes of each blob's prefix
-(:func:`wavetex.encoder.plan.level_prefix`: what ``?levels=L`` answers). The page then
+(:func:`wavetex.encoder.plan.level_prefix`: what ``?levels=L`` answers), and the finest
+level whose textures fit WebGL's :data:`WEBGL_MAX_TEXTURE` (a view of a finer level shows
+that one, and the page says so). The page then
 fetches those prefixes, coarse levels first, through the browser's HTTP cache (strong
 ETags, immutable), and draws each level as it arrives.
 """
@@ -62,14 +64,19 @@ def viewer_document(
     """What the page needs to draw ``m`` (module docstring)."""
     if filter not in FILTERS:
         raise ParameterError(f"unknown filter {filter!r}: use nearest or linear")
-    too_wide = [
-        name
-        for name, spec in m.blobs.items()
-        if name != "base" and max(spec.width, spec.height) > WEBGL_MAX_TEXTURE
-    ]
     base = [list(base_texture_size(m.level_shape(lv))) for lv in range(m.base_levels + 1)]
+    too_wide = [name for name, spec in m.blobs.items() if spec.width > WEBGL_MAX_TEXTURE]
     if max(max(s) for s in base) > WEBGL_MAX_TEXTURE:
         too_wide.append("base")
+    prefixes = [level_prefix(m, lv).blobs for lv in range(m.levels + 1)]
+    # the finest level whose prefix textures fit WebGL's limit (the page shows no finer)
+    max_level = m.levels
+    while max_level > 0 and any(
+        n // m.blobs[name].row_bytes > WEBGL_MAX_TEXTURE
+        for name, n in prefixes[max_level].items()
+        if name != "base"
+    ):
+        max_level -= 1
     display = display_for(
         m.kind, m.source_dtype, m.stats, window=window, exposure=exposure, transform=m.transform
     )
@@ -89,7 +96,8 @@ def viewer_document(
             "log": display.log_scale is not None,
             "mapping": display.mapping,
         },
-        "prefix": [level_prefix(m, lv).blobs for lv in range(m.levels + 1)],
+        "prefix": prefixes,
+        "max_level": max_level,
         "too_wide": too_wide,
         "filter": filter,
         "max_texture": WEBGL_MAX_TEXTURE,

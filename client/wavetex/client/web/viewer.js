@@ -87,7 +87,7 @@ export class Viewer {
     this.region = options.region || [0, 0, 1, 1];
     this.leading = options.leading || new Array(Math.max(m.shape.length - 2, 0)).fill(0.5);
     this.fixedLevel = options.level ?? null;
-    this.state = { converged: false, level: -1, loaded: -1, fetched: 0, requests: 0, error: null };
+    this.state = { converged: false, level: -1, loaded: -1, fetched: 0, requests: 0, capped: false };
     this.blobs = {}; // name -> Uint8Array of the loaded prefix
     this.textures = null;
     this.program = link(this.gl, doc.vertex, doc.fragment);
@@ -95,10 +95,11 @@ export class Viewer {
     this.onchange = options.onchange || (() => {});
   }
 
-  // The level the current view shows.
+  // The level the current view shows: the view's, at most the finest whose textures fit.
   viewLevel() {
-    if (this.fixedLevel !== null) return this.fixedLevel;
-    return quadLevel(this.m, [this.canvas.width, this.canvas.height], this.region);
+    const want = this.fixedLevel ?? quadLevel(this.m, [this.canvas.width, this.canvas.height], this.region);
+    this.state.capped = want > this.doc.max_level;
+    return Math.min(want, this.doc.max_level);
   }
 
   async fetchPrefix(level) {
