@@ -184,3 +184,23 @@ def test_the_viewer_caps_the_level_where_textures_exceed_webgl(monkeypatch):
     assert max(rows.values()) <= limit
     finer = doc["prefix"][top + 1]
     assert any(b // m.blobs[n].row_bytes > limit for n, b in finer.items() if n != "base")
+
+
+def test_a_close_up_fetches_only_its_region_plan(server: Server, client, browser, tmp_path):
+    """A region of a sixteenth of the image: the page fetches the plan's node runs by Range
+    (far less than the level prefix) and draws what ``wavetex render --region`` draws."""
+    pixels = make_data((384, 640), 3, "uint8", "noise", 12)  # fine levels hold the bytes
+    dataset_id = encode_file(client, png_bytes(tmp_path, pixels), "big.png")
+    url = f"{server.url}/v1/datasets/{dataset_id}"
+    region = "0.5,0.25,0.75,0.5"
+    rendered = render(url, tmp_path / "ref.png", region=region)
+    shown, state = view(browser, url, f"&region={region}")
+    assert_close(shown, rendered)
+    prefix = prefix_bytes(client, dataset_id, state["level"])
+    plan = client.get(
+        f"/v1/datasets/{dataset_id}/plan", params={"level": state["level"], "region": region}
+    ).json()
+    assert state["fetched"] <= 0.5 * prefix, (state, prefix)
+    assert state["fetched"] <= 1.1 * plan["bytes"] + prefix_bytes(
+        client, dataset_id, state["level"] - 3
+    ), (state, plan["bytes"])

@@ -11,7 +11,8 @@
 // level loaded. A view is a region (x0, y0, x1, y1, normalized, texture order: x = the last
 // array axis, y = the one before, row 0 at the top) of the slice at `leading` (3D/4D);
 // the wheel zooms about the cursor, a drag pans, and a view that shows a finer level
-// fetches it. `viewer.state` says what was fetched and whether the view has converged
+// fetches it: the whole level prefix for an overview, only the region plan's node runs
+// (Range requests of what is not loaded yet) for a close-up. `viewer.state` says what was fetched and whether the view has converged
 // (every level it shows loaded and drawn); `viewer.pixels()` reads the canvas back (RGBA,
 // row 0 at the top).
 
@@ -88,7 +89,8 @@ export class Viewer {
     this.leading = options.leading || new Array(Math.max(m.shape.length - 2, 0)).fill(0.5);
     this.fixedLevel = options.level ?? null;
     this.state = { converged: false, level: -1, loaded: -1, fetched: 0, requests: 0, capped: false };
-    this.blobs = {}; // name -> Uint8Array of the loaded prefix
+    this.blobs = {}; // name -> Uint8Array [0, prefix size): the bytes loaded, zeros elsewhere
+    this.have = {}; // name -> the loaded [start, end) ranges, merged
     this.textures = null;
     this.program = link(this.gl, doc.vertex, doc.fragment);
     this.vao = this.gl.createVertexArray();
@@ -102,20 +104,86 @@ export class Viewer {
     return Math.min(want, this.doc.max_level);
   }
 
+  // The bytes [0, size) of blob `name` as a buffer (grown, kept), and its loaded ranges.
+  buffer(name, size) {
+    const old = this.blobs[name];
+    if (!old || old.byteLength < size) {
+      const grown = new Uint8Array(size);
+      if (old) grown.set(old);
+      this.blobs[name] = grown;
+      this.have[name] = this.have[name] || [];
+    }
+    return this.blobs[name];
+  }
+
+  loaded(name, start, end) {
+    const merged = [];
+    for (const [a, b] of [...this.have[name], [start, end]].sort((x, y) => x[0] - y[0])) {
+      const last = merged[merged.length - 1];
+      if (last && a <= last[1]) last[1] = Math.max(last[1], b);
+      else merged.push([a, b]);
+    }
+    this.have[name] = merged;
+  }
+
+  // The parts of [start, end) of blob `name` not loaded yet.
+  missing(name, start, end) {
+    const out = [];
+    let at = start;
+    for (const [a, b] of this.have[name] || []) {
+      if (b <= at) continue;
+      if (a >= end) break;
+      if (a > at) out.push([at, a]);
+      at = Math.max(at, b);
+    }
+    if (at < end) out.push([at, end]);
+    return out;
+  }
+
+  async fetchRange(name, start, end, whole) {
+    const headers = whole ? {} : { Range: `bytes=${start}-${end - 1}` };
+    const query = whole ? `?levels=${whole}` : "";
+    const r = await fetch(`${this.url}/blobs/${name}${query}`, { headers });
+    if (!r.ok) throw new Error(`${name}: HTTP ${r.status}`);
+    const bytes = new Uint8Array(await r.arrayBuffer());
+    if (bytes.byteLength !== end - start) throw new Error(`${name}: ${bytes.byteLength} bytes, expected ${end - start}`);
+    this.state.fetched += bytes.byteLength;
+    this.state.requests += 1;
+    this.buffer(name, end).set(bytes, start);
+    this.loaded(name, start, end);
+  }
+
+  // Every byte of the level prefix (the overview: what the Python client uploads).
   async fetchPrefix(level) {
-    const want = this.doc.prefix[level];
-    for (const [name, nbytes] of Object.entries(want)) {
-      const have = this.blobs[name];
-      if (!nbytes || (have && have.byteLength >= nbytes)) continue;
-      const r = await fetch(`${this.url}/blobs/${name}?levels=${level}`);
-      if (!r.ok) throw new Error(`${name}: HTTP ${r.status}`);
-      const bytes = new Uint8Array(await r.arrayBuffer());
-      if (bytes.byteLength !== nbytes) throw new Error(`${name}: ${bytes.byteLength} bytes, expected ${nbytes}`);
-      this.state.fetched += bytes.byteLength;
-      this.state.requests += 1;
-      this.blobs[name] = bytes;
+    for (const [name, nbytes] of Object.entries(this.doc.prefix[level])) {
+      if (!nbytes || !this.missing(name, 0, nbytes).length) continue;
+      await this.fetchRange(name, 0, nbytes, level);
     }
     this.upload(level);
+  }
+
+  // Only the nodes under the view's region (the server's region plan), as the Python
+  // client streams a close-up: one Range request per missing run.
+  async fetchPlan(level) {
+    const q = new URLSearchParams({ level: String(level), region: this.region.map((v) => Math.min(Math.max(v, 0), 1)).join(",") });
+    if (this.leading.length) q.set("leading", this.leading.join(","));
+    const r = await fetch(`${this.url}/plan?${q}`);
+    if (!r.ok) throw new Error(`plan: HTTP ${r.status}`);
+    const plan = await r.json();
+    for (const [name, blob] of Object.entries(plan.blobs)) {
+      this.buffer(name, blob.size);
+      for (const [a, b] of blob.ranges) {
+        for (const [start, end] of this.missing(name, a, b)) await this.fetchRange(name, start, end, 0);
+      }
+    }
+    this.upload(level);
+  }
+
+  // A close-up: a region small enough that its plan is worth a request (a quarter of the
+  // extent or less along the shown axes), past the base levels.
+  closeUp(level) {
+    const [x0, y0, x1, y1] = this.region;
+    return level > this.m.base_levels && (x1 - x0) * (y1 - y0) <= 0.25;
   }
 
   upload(level) {
@@ -136,7 +204,7 @@ export class Viewer {
     const node = (name) => {
       const spec = m.blobs[name];
       const row = spec.width * spec.components * ARRAYS[spec.dtype].BYTES_PER_ELEMENT;
-      const bytes = prefix[name] ? this.blobs[name].subarray(0, prefix[name]) : emptyBytes(spec, spec.width);
+      const bytes = prefix[name] && this.blobs[name] ? this.blobs[name].subarray(0, prefix[name]) : emptyBytes(spec, spec.width);
       return texture(gl, gl.TEXTURE_2D, spec, [spec.width, Math.max(bytes.byteLength / row, 1), 1], bytes);
     };
     const children = node("children");
@@ -198,8 +266,9 @@ export class Viewer {
     const target = this.viewLevel();
     const steps = [...new Set([Math.min(m.base_levels, target), Math.max(Math.min(m.base_levels, target), target - 3), target])];
     for (const level of steps) {
-      if (level <= this.state.loaded) continue;
-      await this.fetchPrefix(level);
+      const close = level === target && this.closeUp(level);
+      if (level <= this.state.loaded && !close) continue;
+      await (close ? this.fetchPlan(level) : this.fetchPrefix(level));
       this.draw();
       this.onchange(this);
     }
@@ -242,7 +311,10 @@ export class Viewer {
       this.setRegion([cx - (cx - x0) * k, cy - (cy - y0) * k, cx + (x1 - cx) * k, cy + (y1 - cy) * k]);
     }, { passive: false });
     c.addEventListener("pointerdown", (e) => { drag = [at(e), this.region]; });
-    c.addEventListener("pointerup", () => { drag = null; });
+    c.addEventListener("pointerup", () => { // fetch what the panned view lacks
+      if (drag) this.refine();
+      drag = null;
+    });
     c.addEventListener("pointermove", (e) => {
       if (!drag) return;
       const [[sx, sy], [x0, y0, x1, y1]] = drag;
