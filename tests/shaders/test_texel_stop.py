@@ -47,7 +47,7 @@ def _volume(shape: tuple[int, ...]) -> np.ndarray:
 
 
 @cache
-def _container(shape: tuple[int, ...], early_exit: bool = True) -> Container:
+def _container(shape: tuple[int, ...]) -> Container:
     options = EncodeOptions(threshold=0.01, quant="f32", base_levels=1)
     return encode(_volume(shape), options).container()
 
