@@ -65,8 +65,19 @@ measured from those files, per tile, in the workers. The chosen attempt's files 
 the container (:func:`~wavetex.encoder.container.write_container_files`: hashes and page
 digests read back a chunk at a time, the bytes copied file to file, temporary file,
 fsync, rename); on any failure nothing is left, neither the output nor a temporary file.
-The client holds per tile its survey's facts, the top of the tree (the pyramid of the
-tiles' roots) and the base (auto bases over :data:`BASE_BYTES` are not tried).
+The client holds per tile its survey's facts (the keys' histograms are summed as the
+surveys arrive, in tile order: :class:`_HistogramSum`), the top of the tree (the pyramid
+of the tiles' roots) and the base (auto bases over :data:`BASE_BYTES` are not tried).
+What bounds the peak, all processes summed: the client and cluster themselves, each
+worker's tile in work (about 40 bytes per value: its data, float32 pyramid, norms and
+keys; later its cut, or its decoded region and errors), the kept transforms
+(``keep_bytes``), the base; measured: 16384² RGB u8 on 2 threads 0.92 GiB (was 6.0 GB with
+the tree and the container held whole).
+
+Speed: numpy's OpenBLAS runs on one thread during an encode on in-process workers
+(:func:`_one_blas_thread`): the color transforms are ``(n, 3) @ (3, 3)`` products, and
+OpenBLAS's own spinning threads on the same two cores made them 15 times slower and the
+second worker thread nearly useless (1 -> 2 threads was 1.08x).
 
 Disk: the kept transforms beyond ``keep_bytes`` are spilled while the spill's folder
 keeps :data:`DISK_RESERVE` free; the tiles beyond are not kept and are transformed again
