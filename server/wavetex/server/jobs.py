@@ -117,6 +117,18 @@ class JobRunner:
     def discard_upload(self, folder: Path) -> None:
         shutil.rmtree(folder, ignore_errors=True)
 
+    def discard_job_files(self, job_id: str) -> None:
+        """Remove what a job's encoder process may leave in ``DATA/tmp`` when it dies
+        (killed, out of memory) before its own cleanup: its container being written
+        (``JOB.wct``, the tiled encoder's ``.JOB.wct.*`` parts) and its work folder
+        (``JOB.work``: spilled tiles, a local Dask cluster's scratch space)."""
+        (self.tmp / f"{job_id}.wct").unlink(missing_ok=True)
+        for path in [self.tmp / f"{job_id}.work", *self.tmp.glob(f".{job_id}.wct.*")]:
+            if path.is_dir():
+                shutil.rmtree(path, ignore_errors=True)
+            else:
+                path.unlink(missing_ok=True)
+
     async def start(self) -> None:
         """Clear what a previous server left half done and start the fork server."""
         for folder in (self.uploads, self.tmp):
@@ -173,6 +185,7 @@ class JobRunner:
                 log.error("job %s (%s) failed: %s", job_id, filename, reason)
         finally:
             self._processes.pop(job_id, None)
+            self.discard_job_files(job_id)
             self.discard_upload(upload.parent)
             held.release()  # in the same step: once the folder is gone, so are its bytes
 
