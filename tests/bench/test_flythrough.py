@@ -36,8 +36,12 @@ def test_quick_flythrough(gl: object, tmp_path: Path):
     assert all(r["converged"] and r["resident_bytes"] <= budget for r in rows)
     assert rows[0]["level"] < rows[-1]["level"] == local.manifest.levels
     assert rows[0]["fetched_bytes"] > 0 and rows[0]["requests"] > 0
+    base = local.manifest.blobs["base"].nbytes  # fetched when the paged textures are made
+    assert rows[0]["open_fetched_bytes"] == base and "open_fetched_bytes" not in rows[1]
     s = summary(rows, budget)
     assert s["matches_unpaged"] and s["all_converged"] and s["frames"] == 6
-    assert 0 < cold["fetched_bytes"] and cold["resident_page_bytes"] > 0
+    assert cold["fetched_bytes"] > cold["base_fetched_bytes"] == base
+    assert cold["resident_page_bytes"] > 0
+    assert s["fetched_bytes"] == base + sum(r["fetched_bytes"] for r in rows)
     s["cold_close_up"] = cold
     assert table([s]).count("\n") == 3

@@ -14,7 +14,9 @@ to a region where one finest texel spans ``ZOOM`` pixels, ``--frames`` frames (d
 quick 8), each at the level it shows, refined until it converges. Per frame:
 
 - ``fetched_bytes``, ``requests``: what its refinement fetched (whole verified container
-  pages, a run of adjacent pages one Range GET);
+  pages, a run of adjacent pages one Range GET); frame 0 also has ``open_fetched_bytes``
+  and ``open_requests``, the base pyramid fetched when the paged textures are created
+  (counted in the totals);
 - ``resident_bytes``: GPU texture bytes holding data after it (base pyramid, resident
   pages, page table, feedback image); ``allocated_bytes`` the budget actually allocated;
 - ``touched_bytes``: what its samples read, exact to the texel
@@ -85,6 +87,8 @@ def fly(
     try:
         with quad.QuadRenderer(remote, "linear", budget=budget, page_nodes=page_nodes) as r:
             assert isinstance(r.textures, PagedTextures)
+            opened = {"open_fetched_bytes": remote.stats.fetched_bytes,
+                      "open_requests": remote.stats.requests}  # fmt: skip
             for i, region in enumerate(path):
                 level = quad_level(m, size, region)
                 start = time.perf_counter()
@@ -105,6 +109,7 @@ def fly(
                     "touched_bytes": touched, "touched_page_bytes": stats.touched_bytes,
                     "evicted_pages": stats.evicted, "ms": seconds * 1e3,
                     "first_ms": stats.first_ms, "matches_unpaged": same,
+                    **(opened if i == 0 else {}),
                 })  # fmt: skip
                 row = rows[-1]
                 harness.log(
@@ -134,6 +139,7 @@ def cold_close_up(
     remote = RemoteContainer.open(url, cache=cache)
     try:
         with quad.QuadRenderer(remote, "linear", budget=budget, page_nodes=page_nodes) as r:
+            opened = remote.stats.fetched_bytes, remote.stats.requests  # the base pyramid
             _, stats = r.refine(size, level, (), region)
             t = r.textures
             assert isinstance(t, PagedTextures)
@@ -144,8 +150,9 @@ def cold_close_up(
     points = quad.pixel_points(m.dims, size, (), region).reshape(-1, m.dims)
     touched = touched_bytes(local, points, level, "linear")
     return {
-        "level": level, "rounds": stats.rounds, "fetched_bytes": stats.fetched_bytes,
-        "requests": stats.requests, "touched_bytes": sum(touched.values()),
+        "level": level, "rounds": stats.rounds,
+        "fetched_bytes": opened[0] + stats.fetched_bytes, "base_fetched_bytes": opened[0],
+        "requests": opened[1] + stats.requests, "touched_bytes": sum(touched.values()),
         "touched_node_bytes": sum(v for k, v in touched.items() if k != "base"),
         "resident_bytes": stats.resident_bytes, "resident_page_bytes": pages,
         "base_bytes": base, "table_bytes": table,
@@ -155,7 +162,7 @@ def cold_close_up(
 def summary(rows: list[dict[str, Any]], budget: int) -> dict[str, Any]:
     """Totals of one dataset's frames: fetched / touched summed and per frame, resident
     against the budget and the touched bytes, rounds, times, exactness."""
-    fetched = sum(r["fetched_bytes"] for r in rows)
+    fetched = sum(r["fetched_bytes"] + r.get("open_fetched_bytes", 0) for r in rows)
     touched = sum(r["touched_bytes"] for r in rows)
     last = rows[-1]
     checked = [r["matches_unpaged"] for r in rows if r["matches_unpaged"] is not None]
@@ -163,7 +170,7 @@ def summary(rows: list[dict[str, Any]], budget: int) -> dict[str, Any]:
         "dataset": rows[0]["dataset"],
         "frames": len(rows),
         "fetched_bytes": fetched,
-        "requests": sum(r["requests"] for r in rows),
+        "requests": sum(r["requests"] + r.get("open_requests", 0) for r in rows),
         "touched_bytes": touched,
         "fetched_over_touched": fetched / max(touched, 1),
         "max_resident_bytes": max(r["resident_bytes"] for r in rows),
