@@ -11,6 +11,10 @@ valid extent. Uniforms to set (all prefixed ``wt_``):
 - ``wt_coeffs[t]``: blob ``coeff_textures[t]``, ``sampler2D`` (f32, f16) or ``isampler2D``
   (u8); ``wt_children``: the ``children`` blob, ``usampler2D`` (RG32UI). All texelFetch'ed.
 - ``wt_scales``: ``vec4[node levels * textures]`` from :func:`scale_uniform` (f16, u8).
+- paged (``pages=``, :mod:`wavetex.client.paging`): ``wt_children`` and ``wt_coeffs[t]`` are
+  page caches (page slot ``s`` in row ``s``), ``wt_page_table`` an ``isampler2D`` (R32I: slot
+  or -1 per page), and with ``feedback=True`` ``wt_feedback`` an R8UI ``uimage2D`` on image
+  unit 0 (GLSL 4.20, or 3.30 with GL_ARB_shader_image_load_store; not GLSL ES 3.00).
 
 ``wt_sample*`` return the data channels in source units (the value transform's inverse
 applied, ``WT_ASINH`` and ``WT_LOG_SCALE``); with nodata the mask channel comes back raw in
