@@ -218,3 +218,22 @@ def test_a_budget_without_room_for_a_page_is_refused(quad: ModuleType):
     base = tree_less.manifest.blobs["base"].nbytes
     with pytest.raises(InputError, match="holds no page"):
         quad.QuadRenderer(tree_less, budget=base - 1)
+
+
+@pytest.mark.gl
+def test_a_frame_beyond_the_budget_stops_coarser_and_exact(quad: ModuleType):
+    """The whole 128^2 image at its finest level needs more pages than 8 slots: refinement
+    stops (not converged) after a few rounds, and the frame is still an exact render of
+    what is resident (the numpy walk stopping at the same pages)."""
+    container, span = _tiled()
+    m = container.manifest
+    layout = PageLayout(m, PAGE_NODES)
+    fixed = m.blobs["base"].level_ranges[m.base_levels][1]
+    fixed += 5 * layout.table_width * layout.table_height
+    size = (128, 128)
+    with quad.QuadRenderer(container, budget=fixed + 8 * layout.nbytes, page_nodes=32) as r:
+        got, stats = r.refine(size, m.levels)
+        resident = set(r.textures.lru)
+    assert not stats.converged and stats.rounds < 10 and len(resident) == 8
+    points = quad.pixel_points(m.dims, size).reshape(-1, m.dims)
+    _check(got, _paged_walk(container, points, m.levels, resident, PAGE_NODES), span, "stopped")
