@@ -49,7 +49,8 @@ touched and the bytes resident on the GPU. ``--path x0,y0,x1,y1`` with ``--frame
 renders a fly-through: N frames zooming from ``--region`` to that region (the region's
 size interpolated geometrically, its centre linearly), each at its own level
 (``--level auto``) at ``--width`` x ``--height`` (default 512 wide); the PNG and
-``--float`` are the last frame. ``--json`` adds ``frames`` (one object per frame).
+``--float`` are the last frame (paged without ``--path``: one refined frame, ``--frames``
+unused). ``--json`` adds ``frames`` (one object per frame).
 """
 
 from __future__ import annotations
