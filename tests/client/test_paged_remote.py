@@ -104,3 +104,28 @@ def test_render_cli_gpu_budget_prints_each_frame(
         assert "--path needs --gpu-budget" in capsys.readouterr().err
     finally:
         env.undo()
+
+
+@pytest.mark.gl
+def test_render_cli_paged_terrain_equals_unpaged(
+    gl: object, served: tuple[Server, str, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+):
+    """--scene terrain --gpu-budget below the finest level's prefix, from the server: one
+    frame line, converged, the same PNG bytes as the unpaged terrain of the local file."""
+    pytest.importorskip("pyrender")
+    _, url, path = served
+    paged, flat = tmp_path / "paged.png", tmp_path / "flat.png"
+    args = ["--scene", "terrain", "--level", "9", "--width", "160", "--height", "120"]
+    args += ["--camera", "0.0,-0.25,0.3,0.0,0.0,0.0"]  # a close-up: half the pages
+    env = pytest.MonkeyPatch()
+    env.setenv("WAVETEX_CACHE_DIR", str(tmp_path / "cache"))
+    try:
+        assert main(["render", url, "-o", str(paged), "--gpu-budget", "0.75", *args]) == 0
+        out = capsys.readouterr().out
+        assert out.startswith("frame 0: level 9/9, ") and " converged, fetched " in out, out
+        assert "paged" in out
+        assert main(["render", str(path), "-o", str(flat), *args]) == 0
+        assert "frame 0" not in capsys.readouterr().out
+        assert paged.read_bytes() == flat.read_bytes()
+    finally:
+        env.undo()

@@ -51,6 +51,8 @@ size interpolated geometrically, its centre linearly), each at its own level
 (``--level auto``) at ``--width`` x ``--height`` (default 512 wide); the PNG and
 ``--float`` are the last frame (paged without ``--path``: one refined frame, ``--frames``
 unused). ``--json`` adds ``frames`` (one object per frame).
+The terrain scene takes ``--gpu-budget`` too (:func:`wavetex.client.scenes.render_frames`:
+paged when the view's level prefix exceeds it), printing the same line for its frame.
 """
 
 from __future__ import annotations
@@ -148,7 +150,7 @@ SCENE_FLAGS: dict[str, tuple[str, ...]] = {
     "dem": ("terrain",),
     "slices": ("volume",),
     "window": ("quad", "terrain", "volume"),
-    "gpu_budget": ("quad",),
+    "gpu_budget": ("quad", "terrain"),
     "path": ("quad",),
 }
 
@@ -354,6 +356,7 @@ def _render_scene(container: Container, args: argparse.Namespace) -> Frame:
         ) from None
     keys = ("width", "height", "filter", "camera", "frames", "dem", "slices", "exposure")
     given = {k: getattr(args, k) for k in keys} | {"window": parse_window(args.window)}
+    given["budget"] = _budget(args.gpu_budget)
     try:
         pixels, stats = scenes.render(
             args.scene, container, argparse.Namespace(**given, level=level)
@@ -366,7 +369,19 @@ def _render_scene(container: Container, args: argparse.Namespace) -> Frame:
     note = f", +{other} other bytes (meshes)" if other else ""
     seconds = stats["ms_per_frame"] / 1e3
     rate = stats["samples_per_second"]
-    return Frame(pixels, None, seconds, rate, uploaded, what, note, stats.get("display"))
+    frames = None
+    if (paging := stats.get("paging")) is not None:  # a paged terrain view (module docstring)
+        frames = [{"frame": 0, "level": stats["level"], **paging}]
+        if not args.json:
+            state = "converged" if paging["converged"] else "NOT converged (budget)"
+            print(
+                f"frame 0: level {stats['level']}/{m.levels}, {paging['rounds']} rounds {state}, "
+                f"fetched {paging['fetched_bytes']} bytes in {paging['requests']} requests, "
+                f"touched {paging['touched_bytes']}, resident {paging['resident_bytes']} "
+                f"of {given['budget']} bytes (first render {paging['first_ms']:.1f} ms)"
+            )
+        what += " paged"
+    return Frame(pixels, None, seconds, rate, uploaded, what, note, stats.get("display"), frames)
 
 
 def quad_pixels(
