@@ -237,3 +237,16 @@ def test_a_frame_beyond_the_budget_stops_coarser_and_exact(quad: ModuleType):
     assert not stats.converged and stats.rounds < 10 and len(resident) == 8
     points = quad.pixel_points(m.dims, size).reshape(-1, m.dims)
     _check(got, _paged_walk(container, points, m.levels, resident, PAGE_NODES), span, "stopped")
+
+
+@pytest.mark.gl
+def test_max_rounds_returns_the_render_of_what_is_resident(quad: ModuleType):
+    container, span = _tiled()
+    m = container.manifest
+    size = (64, 64)
+    points = quad.pixel_points(m.dims, size).reshape(-1, m.dims)
+    with quad.QuadRenderer(container, budget=8 << 20, page_nodes=PAGE_NODES) as r:
+        got, stats = r.refine(size, m.levels, max_rounds=2)
+        resident = set(r.textures.lru)
+    assert stats.rounds == 2 and not stats.converged and resident
+    _check(got, _paged_walk(container, points, m.levels, resident, PAGE_NODES), span, "2 rounds")

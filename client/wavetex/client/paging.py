@@ -297,13 +297,14 @@ def refine(textures: PagedTextures, draw: Callable[[], None], max_rounds: int = 
     """Render with ``draw`` (which binds ``textures`` to a feedback program and draws the
     frame) until the feedback reports no missing page, fetching and loading the missing
     pages between renders (module docstring); at most ``max_rounds`` renders. A frame
-    whose pages do not all fit in the slots loads what fits and stops (not converged)."""
+    whose pages do not all fit in the slots loads what fits and stops (not converged).
+    The last render is always of the pages resident on return."""
     stats = FrameStats(history=[])
     stats_of = getattr(textures.container, "stats", None)
     fetched0 = (stats_of.fetched_bytes, stats_of.requests) if stats_of is not None else (0, 0)
     frame: set[int] = set()  # pages this frame read or loaded: never evicted by it
     touched = np.zeros(0, np.int64)
-    for _ in range(max_rounds):
+    for round in range(max_rounds):
         start = time.perf_counter()
         textures.clear_feedback()
         draw()
@@ -317,6 +318,8 @@ def refine(textures: PagedTextures, draw: Callable[[], None], max_rounds: int = 
         frame.update(touched.tolist())
         if not len(missing):
             stats.converged = True
+            break
+        if round + 1 == max_rounds:  # no load after the last render: it shows what is resident
             break
         fetch_pages(textures.container, textures.layout, missing)
         loaded, evicted = textures.load(missing, frame)
