@@ -199,6 +199,7 @@ ERRORS = {  # extra arguments (after INPUT -o OUT.png), expected message
     "width": (["--width", "0"], "--width 0 outside"),
     "camera on quad": (["--camera", "0,0,1"], "takes --region, not --camera"),
     "slices on quad": (["--slices", "32"], "--slices is for the volume scene only"),
+    "no-skip on quad": (["--no-skip"], "--no-skip is for the volume scene only"),
     "dem on quad": (["--dem", "x.npy"], "--dem is for the terrain scene only"),
     "window text": (["--window", "1"], "--window '1': expected LO,HI"),
     "window order": (["--window", "5,1"], "needs finite LO < HI"),
@@ -301,6 +302,9 @@ def test_scene_dispatch(
                     "--exposure", "2")  # fmt: skip
     assert rc == 0 and calls[-1].level is None  # auto: the scene's finest
     assert calls[-1].window == (-1.0, 2.5) and calls[-1].exposure == 2.0
+    assert calls[-1].skip is None  # not given: the scene's default (skipping)
+    rc, _, _ = _run(capsys, files.image, "-o", png, "--scene", "volume", "--no-skip")
+    assert rc == 0 and calls[-1].skip is False
 
 
 @pytest.mark.parametrize(

@@ -149,10 +149,14 @@ SCENE_FLAGS: dict[str, tuple[str, ...]] = {
     "camera": ("terrain", "volume", "brdf"),
     "dem": ("terrain",),
     "slices": ("volume",),
+    "skip": ("volume",),
     "window": ("quad", "terrain", "volume"),
     "gpu_budget": ("quad", "terrain"),
     "path": ("quad",),
 }
+
+
+FLAG_NAMES = {"skip": "no-skip"}  # the flag that sets an argument, where not its name
 
 
 def check_scene_flags(args: argparse.Namespace) -> None:
@@ -163,7 +167,7 @@ def check_scene_flags(args: argparse.Namespace) -> None:
         if name == "camera":
             raise InputError("the quad scene takes --region, not --camera")
         names = scenes[0] if len(scenes) == 1 else f"{', '.join(scenes[:-1])} and {scenes[-1]}"
-        flag = name.replace("_", "-")
+        flag = FLAG_NAMES.get(name, name.replace("_", "-"))
         plural = "s" if len(scenes) > 1 else ""
         raise InputError(f"--{flag} is for the {names} scene{plural} only")
 
@@ -354,7 +358,7 @@ def _render_scene(container: Container, args: argparse.Namespace) -> Frame:
             f"scene {args.scene!r} is not available: wavetex.client.scenes does not import"
             f" ({type(exc).__name__}: {exc})"
         ) from None
-    keys = ("width", "height", "filter", "camera", "frames", "dem", "slices", "exposure")
+    keys = ("width", "height", "filter", "camera", "frames", "dem", "slices", "skip", "exposure")
     given = {k: getattr(args, k) for k in keys} | {"window": parse_window(args.window)}
     given["budget"] = _budget(args.gpu_budget)
     try:
@@ -474,7 +478,14 @@ def render_main(argv: Sequence[str]) -> int:
         help="terrain: elevation (SRTM .hgt, .npy, or an image); default: the container"
         " itself when it is elevation data (one channel, not a photo), else matplotlib's DEM",
     )
-    p.add_argument("--slices", type=int, help="volume: view-aligned slices (default 128)")
+    p.add_argument("--slices", type=int, help="volume: samples along each ray (default 128)")
+    p.add_argument(
+        "--no-skip",
+        dest="skip",
+        action="store_false",
+        default=None,
+        help="volume: march every sample (no empty-space skipping, no early termination)",
+    )
     p.add_argument(
         "--window",
         metavar="LO,HI",
