@@ -7,16 +7,15 @@
 # wavetex-data; see the README's deployment section for upgrades and backups.
 #
 # The object-store variant (profile s3): containers in an S3-compatible bucket, served by
-# two server processes (ports 8000 and 8001) that share the bucket and the catalog volume
-# wavetex-s3-data. MinIO stands in for the bucket here; for another endpoint set
-# WAVETEX_STORE, WAVETEX_S3_ENDPOINT_URL (empty for AWS) and the AWS_* variables, and
-# start only the servers.
+# two server processes (ports 8000 and 8001), as if on two machines: each has its own data
+# volume (catalog cache, uploads, jobs), and the bucket is all they share (the datasets'
+# records and claims beside the containers: a dataset encoded by one is served by both).
+# MinIO stands in for the bucket here; for another endpoint set WAVETEX_STORE,
+# WAVETEX_S3_ENDPOINT_URL (empty for AWS) and the AWS_* variables, and start only the
+# servers.
 #
 #   WAVETEX_TOKEN=... S3_SECRET_KEY=... docker compose -f deploy/compose.yaml --profile s3 \
 #       up -d server-s3 server-s3-b
-#
-# Start both servers before uploading: a server that starts marks the jobs still running
-# on the other failed (one catalog; /tmp/wt/requests-H.md R3).
 name: wavetex
 
 x-server-s3: &server-s3
@@ -37,8 +36,6 @@ x-server-s3: &server-s3
     AWS_ACCESS_KEY_ID: ${AWS_ACCESS_KEY_ID:-${S3_ACCESS_KEY:-wavetex}}
     AWS_SECRET_ACCESS_KEY: ${AWS_SECRET_ACCESS_KEY:-${S3_SECRET_KEY:?set S3_SECRET_KEY (MinIO's password) or AWS_SECRET_ACCESS_KEY}}
     AWS_DEFAULT_REGION: ${AWS_DEFAULT_REGION:-us-east-1}
-  volumes:
-    - wavetex-s3-data:/data  # the catalog both servers read; containers are in the bucket
   depends_on:
     bucket:
       condition: service_completed_successfully
@@ -91,14 +88,15 @@ services:
     <<: *server-s3
     ports:
       - "${WAVETEX_PORT:-8000}:8000"
+    volumes:
+      - wavetex-s3-data:/data  # this server's own: a data dir is held by one live server
 
   server-s3-b:
     <<: *server-s3
     ports:
       - "${WAVETEX_PORT_B:-8001}:8000"
-    depends_on:
-      server-s3:
-        condition: service_healthy  # one at a time: the first prepares the catalog
+    volumes:
+      - wavetex-s3-data-b:/data
 
   minio:
     image: minio/minio:${MINIO_TAG:-RELEASE.2025-04-22T22-12-26Z}
@@ -136,4 +134,5 @@ services:
 volumes:
   wavetex-data:
   wavetex-s3-data:
+  wavetex-s3-data-b:
   wavetex-minio:
