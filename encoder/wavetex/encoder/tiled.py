@@ -1817,6 +1817,10 @@ def encode_tiled(
         plan, manifest, files, stats = _search_files(
             res, planner, bases, samples, report, pack, measure
         )
+        # no cut is left: the kept transforms go before the container is written (their
+        # spilled files deleted before the output's fsync, so never written back)
+        kept.clear()
+        _remove_all(spill_dirs[1:])
         sized = {name: _map(p, np.uint8, (-1,)) for name, p in files.paths.items()}
         stats.update(_size_stats(sized, plan, res, source_bytes))
         del sized
