@@ -535,6 +535,7 @@ def plot(rows: list[dict[str, Any]], path: Path, paths: Sequence[str] | None = N
     matplotlib.use("Agg")
     matplotlib.rcParams["svg.fonttype"] = "none"  # text stays text: smaller, searchable
     import matplotlib.pyplot as plt
+    from matplotlib import ticker
 
     fig, (left, right) = plt.subplots(1, 2, figsize=(11, 4.4))
     series: dict[str, list[dict[str, Any]]] = {}
@@ -562,6 +563,9 @@ def plot(rows: list[dict[str, Any]], path: Path, paths: Sequence[str] | None = N
     for axis, what in ((left, "seconds, end to end"), (right, "peak RSS, all processes (GiB)")):
         axis.set_xscale("log")
         axis.set_yscale("log")
+        plain = ticker.FuncFormatter(lambda v, _: f"{v:g}")  # 2, not 2 x 10^0
+        axis.yaxis.set_major_formatter(plain)
+        axis.yaxis.set_minor_formatter(plain)
         axis.set_xlabel("input samples (texels x channels)")
         axis.set_ylabel(what)
         axis.grid(True, which="both", alpha=0.3)
