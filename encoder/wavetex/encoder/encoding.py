@@ -626,26 +626,47 @@ def _search(
                 transform=r.transform,
                 metric=r.metric,
             )
-        if r.mode != "psnr" or stats["psnr"] is None or stats["psnr"] >= r.value:
+        step = next_attempt(r, plan, stats, bases, samples, target_sq, attempt)
+        if step is None:
             break
-        # Quantization added error on top of what was dropped: drop less, by measurement;
-        # when nothing is dropped any more, only a deeper (float32) base can help.
-        if plan.dropped == 0.0:
-            bases = [b for b in bases if b > plan.base_levels]
-            allowed = target_sq
-        else:
-            # in the coded domain, where the pyramid and its dropped energy are
-            coded_rms = stats.get("coded_rms", stats["rms"])
-            quant_sq = max(coded_rms**2 * samples - plan.dropped, 0.0)
-            allowed = max((target_sq - quant_sq) * 0.97, 0.0) if attempt < 4 else 0.0
+        bases, allowed = step
         if not bases:
             break
+    check_reached(r, stats)
+    return plan, manifest, blobs, stats
+
+
+def next_attempt(
+    r: _Resolved,
+    plan: _Plan,
+    stats: dict[str, Any],
+    bases: list[int],
+    samples: float,
+    target_sq: float,
+    attempt: int,
+) -> tuple[list[int], float] | None:
+    """After attempt ``attempt`` of a search: None when it is the last (not a PSNR target,
+    or the target reached), else the bases and the dropped energy allowed for the next.
+    Quantization added error on top of what was dropped: drop less, by measurement; when
+    nothing is dropped any more, only a deeper (float32) base can help (no bases left:
+    give up). The one rule of :func:`_search` and the tiled encoder's search."""
+    if r.mode != "psnr" or stats["psnr"] is None or stats["psnr"] >= r.value:
+        return None
+    if plan.dropped == 0.0:
+        return [b for b in bases if b > plan.base_levels], target_sq
+    # in the coded domain, where the pyramid and its dropped energy are
+    coded_rms = stats.get("coded_rms", stats["rms"])
+    quant_sq = max(coded_rms**2 * samples - plan.dropped, 0.0)
+    return bases, (max((target_sq - quant_sq) * 0.97, 0.0) if attempt < 4 else 0.0)
+
+
+def check_reached(r: _Resolved, stats: dict[str, Any]) -> None:
+    """A :class:`TargetError` where a search ended below its PSNR target."""
     if r.mode == "psnr" and stats["psnr"] is not None and stats["psnr"] < r.value:
         raise TargetError(
             f"PSNR {r.value:g} dB is not reachable with --quant {r.quant} "
             f"(best {stats['psnr']:.2f} dB): use f16 or f32, or more base levels"
         )
-    return plan, manifest, blobs, stats
 
 
 def _size_stats(

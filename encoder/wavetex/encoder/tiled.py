@@ -135,15 +135,17 @@ from wavetex.encoder.encoding import (
     _Resolved,
     _size_stats,
     _spec,
+    check_reached,
     default_class,
     encode,
+    next_attempt,
     resolve_color,
     resolve_quant,
     selection_record,
     texture_plan,
     transform_kind,
 )
-from wavetex.encoder.errors import InputError, MemoryLimitError, TargetError, WavetexError
+from wavetex.encoder.errors import InputError, MemoryLimitError, WavetexError
 from wavetex.encoder.haar import (
     MAX_CHANNELS,
     check_range,
@@ -1181,9 +1183,9 @@ def _search_files(
 ) -> tuple[_Plan, Manifest, _BlobFiles, dict[str, Any]]:
     """:func:`~wavetex.encoder.encoding._search`'s steps over blob files: choose a plan,
     pack it into files, measure those; for a PSNR target again with less dropped while
-    quantization pushed the measured PSNR below it. The same rule (``_search`` measures a
-    container made in memory, which this encoder never holds); tiled == whole on targets
-    (tests/encoder/test_tiled.py) holds the two to the same choices."""
+    quantization pushed the measured PSNR below it, by the same rule
+    (:func:`~wavetex.encoder.encoding.next_attempt`; ``_search`` measures a container made
+    in memory, which this encoder never holds)."""
     target_sq = (r.peak / 10 ** (r.value / 20)) ** 2 * samples if r.mode == "psnr" else 0.0
     allowed = target_sq
     for attempt in range(8):
@@ -1192,22 +1194,13 @@ def _search_files(
         manifest, files = pack(plan)
         report(0.7, "measure")
         stats = measure(files)
-        if r.mode != "psnr" or stats["psnr"] is None or stats["psnr"] >= r.value:
+        step = next_attempt(r, plan, stats, bases, samples, target_sq, attempt)
+        if step is None:
             break
-        if plan.dropped == 0.0:
-            bases = [b for b in bases if b > plan.base_levels]
-            allowed = target_sq
-        else:
-            coded_rms = stats.get("coded_rms", stats["rms"])
-            quant_sq = max(coded_rms**2 * samples - plan.dropped, 0.0)
-            allowed = max((target_sq - quant_sq) * 0.97, 0.0) if attempt < 4 else 0.0
+        bases, allowed = step
         if not bases:
             break
-    if r.mode == "psnr" and stats["psnr"] is not None and stats["psnr"] < r.value:
-        raise TargetError(
-            f"PSNR {r.value:g} dB is not reachable with --quant {r.quant} "
-            f"(best {stats['psnr']:.2f} dB): use f16 or f32, or more base levels"
-        )
+    check_reached(r, stats)
     return plan, manifest, files, stats
 
 
