@@ -668,30 +668,26 @@ def test_histogram_sum_is_the_merge(parts: int) -> None:
 
 
 def test_one_blas_thread_in_process(monkeypatch: pytest.MonkeyPatch) -> None:
-    """On a local cluster of threads, numpy's OpenBLAS runs on one thread while the tiles
-    are encoded (its own threads spinning on the workers' cores made the color products
-    15 times slower), and gets its thread count back after."""
-    import ctypes
+    """On a local cluster of threads, numpy's BLAS runs on one thread while the tiles are
+    encoded (its own threads spinning on the workers' cores made the color products 15
+    times slower), and gets its thread count back after."""
+    from threadpoolctl import threadpool_info, threadpool_limits
 
-    with open("/proc/self/maps") as maps:
-        path = next(line.split()[-1] for line in maps if "openblas" in line.lower())
-    lib = ctypes.CDLL(path)
-    setter, getter = next((a, b) for a, b in tiled._BLAS_THREADS if hasattr(lib, a))
-    set_threads, get_threads = getattr(lib, setter), getattr(lib, getter)
-    seen: list[int] = []
+    def blas_threads() -> set[int]:
+        return {int(i["num_threads"]) for i in threadpool_info() if i["user_api"] == "blas"}
+
+    assert blas_threads(), "numpy's BLAS is not seen by threadpoolctl"
+    seen: list[set[int]] = []
     real = tiled._tile_values
 
     def recording(*args: Any) -> Any:
-        seen.append(int(get_threads()))
+        seen.append(blas_threads())
         return real(*args)
 
     monkeypatch.setattr(tiled, "_tile_values", recording)
-    set_threads(2)
-    try:
+    with threadpool_limits(limits=2, user_api="blas"):
         data = _photo((40, 37), 3)
         result = encode_tiled(data, EncodeOptions(threshold=3.0), tile=16, workers=2)
-        assert int(get_threads()) == 2
-    finally:
-        set_threads(1)
-    assert seen and set(seen) == {1}
+        assert blas_threads() == {2}
+    assert seen and all(s == {1} for s in seen)
     assert_same(wavetex.encode(data, threshold=3.0), result)

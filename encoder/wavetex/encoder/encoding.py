@@ -696,6 +696,16 @@ def _size_stats(
     return stats
 
 
+def one_blas_thread() -> Any:
+    """numpy's BLAS on one thread meanwhile (threadpoolctl; restored after): the colour
+    transforms are ``(n, 3) @ (3, 3)`` products, which BLAS's own threads, spinning on the
+    cores the encoder's threads (or other work) use, made up to 15 times slower on this
+    2-core machine; each output is one row's sum, so the bits do not depend on it."""
+    from threadpoolctl import threadpool_limits
+
+    return threadpool_limits(limits=1, user_api="blas")
+
+
 def encode(
     data: NDArray,
     options: EncodeOptions | None = None,
@@ -716,22 +726,23 @@ def encode(
     started = time.perf_counter()
     options = options or EncodeOptions()
     report = progress or (lambda fraction, stage: None)
-    r = _resolve(data, options, kind)
-    dims, channels = r.source.ndim - 1, r.source.shape[-1]
-    pyr, selectors = _transform(r, report)
-    source_bytes = r.source.size * r.source_dtype.itemsize
-    planner = _Planner(pyr, selectors, replace(options, quant=r.quant), r.color, source_bytes)
-    bases = _candidate_bases(pyr, options)
-    meta = _Meta(
-        kind=kind,
-        name=name,
-        axes=tuple(axes) if axes else tuple(f"a{i}" for i in range(dims)),
-        channel_names=tuple(channel_names)
-        if channel_names
-        else tuple(f"c{i}" for i in range(channels)),
-        extra={**(extra or {}), **r.notes},
-    )
-    plan, manifest, blobs, stats = _search(r, planner, bases, meta, options.max_width, report)
+    with one_blas_thread():
+        r = _resolve(data, options, kind)
+        dims, channels = r.source.ndim - 1, r.source.shape[-1]
+        pyr, selectors = _transform(r, report)
+        source_bytes = r.source.size * r.source_dtype.itemsize
+        planner = _Planner(pyr, selectors, replace(options, quant=r.quant), r.color, source_bytes)
+        bases = _candidate_bases(pyr, options)
+        meta = _Meta(
+            kind=kind,
+            name=name,
+            axes=tuple(axes) if axes else tuple(f"a{i}" for i in range(dims)),
+            channel_names=tuple(channel_names)
+            if channel_names
+            else tuple(f"c{i}" for i in range(channels)),
+            extra={**(extra or {}), **r.notes},
+        )
+        plan, manifest, blobs, stats = _search(r, planner, bases, meta, options.max_width, report)
     stats.update(_size_stats(blobs, plan, r, source_bytes))
     stats["encode_seconds"] = time.perf_counter() - started
     manifest, _ = finalize_manifest(replace(manifest, stats=stats), blobs)

@@ -75,7 +75,8 @@ keys; later its cut, or its decoded region and errors), the kept transforms
 the tree and the container held whole).
 
 Speed: numpy's OpenBLAS runs on one thread during an encode on in-process workers
-(:func:`_one_blas_thread`): the color transforms are ``(n, 3) @ (3, 3)`` products, and
+(:func:`~wavetex.encoder.encoding.one_blas_thread`): the color transforms are
+``(n, 3) @ (3, 3)`` products, and
 OpenBLAS's own spinning threads on the same two cores made them 15 times slower and the
 second worker thread nearly useless (1 -> 2 threads was 1.08x).
 
@@ -139,6 +140,7 @@ from wavetex.encoder.encoding import (
     default_class,
     encode,
     next_attempt,
+    one_blas_thread,
     resolve_color,
     resolve_quant,
     selection_record,
@@ -634,45 +636,6 @@ def _dask_client(scheduler: str | None, processes: bool, workers: int | None) ->
         )
     with cluster, Client(cluster) as client:
         yield client
-
-
-_BLAS_THREADS = (  # OpenBLAS's setter and getter of its thread count, as numpy's wheels name them
-    ("scipy_openblas_set_num_threads64_", "scipy_openblas_get_num_threads64_"),
-    ("openblas_set_num_threads64_", "openblas_get_num_threads64_"),
-    ("openblas_set_num_threads", "openblas_get_num_threads"),
-)
-
-
-@contextlib.contextmanager
-def _one_blas_thread() -> Iterator[None]:
-    """numpy's OpenBLAS on one thread meanwhile (Linux; elsewhere nothing changes), as
-    dask's worker processes have it (``distributed.nanny.pre-spawn-environ``): the tiles'
-    color transforms are small matrix products, and the in-process workers' threads each
-    starting OpenBLAS's spinning threads on the same cores ran them 15 times slower (the
-    products are the same bits on any thread count: each output is one row's sum)."""
-    found = None
-    with contextlib.suppress(OSError, StopIteration):
-        import ctypes
-
-        with open("/proc/self/maps") as maps:
-            path = next(
-                line.split()[-1] for line in maps if "openblas" in line.lower() and ".so" in line
-            )
-        lib = ctypes.CDLL(path)
-        found = next(
-            ((getattr(lib, a), getattr(lib, b)) for a, b in _BLAS_THREADS if hasattr(lib, a)),
-            None,
-        )
-    if found is None:
-        yield
-        return
-    set_threads, get_threads = found
-    before = int(get_threads())
-    set_threads(1)
-    try:
-        yield
-    finally:
-        set_threads(before)
 
 
 class WorkerLost(WavetexError, RuntimeError):
@@ -1358,7 +1321,7 @@ def encode_tiled(
     with contextlib.ExitStack() as stack:
         stack.enter_context(_lost_workers())
         if not processes:  # this process's threads run tiles (or a named scheduler's)
-            stack.enter_context(_one_blas_thread())
+            stack.enter_context(one_blas_thread())
         spill_dirs: list[str] = []  # removed once the cluster is closed (no writer left)
         stack.callback(_remove_all, spill_dirs)
         out_dir = None if output is None else os.path.dirname(os.path.abspath(output))
