@@ -2,6 +2,9 @@
 
 - GPU block compression: BC1 and BC7 of RGB (etcpak encodes, texture2ddecoder decodes)
   and BC4 of one channel scaled to 8 bits (:func:`bc4_encode`);
+- ASTC, 2D and 3D blocks, through Debian's astcenc 4.2 command line (``apt-get install
+  astcenc``; LDR linear, ``-cl`` then ``-dl``), of 8-bit data (:func:`astc_encode`), or of
+  one channel scaled to 8 bits as BC4 (:func:`astc_scaled`);
 - ZFP (zfpy) per channel, fixed rate or fixed accuracy;
 - JPEG 2000 (glymur on OpenJPEG, the 9/7 wavelet);
 - a separable rank-k SVD (:func:`svd_factors`), of the values or of their log domain;
@@ -17,6 +20,11 @@ optional packages load when a baseline is used (``pip install -e '.[bench]'``).
 from __future__ import annotations
 
 import math
+import shutil
+import struct
+import subprocess
+import tempfile
+import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -160,6 +168,152 @@ def bc4_decode(bc4: BC4) -> NDArray[np.float32]:
     )[:, : bc4.shape[-2], : bc4.shape[-1]]
     values = bc4.lo + dec.astype(np.float32) / 255 * bc4.span
     return values.astype(np.float32).reshape(bc4.shape)
+
+
+# --- ASTC (astcenc) ---------------------------------------------------------------------------
+
+ASTC_2D = ("4x4", "5x4", "5x5", "6x5", "6x6", "8x5", "8x6", "8x8")  # 8.00 down to 2.00 bpt
+ASTC_3D = ("4x4x4", "5x5x5", "6x6x6")  # 2.00, 1.024, 0.593 bpt
+_KTX_CHANNELS = {0x1903: 1, 0x8227: 2, 0x1907: 3, 0x1908: 4}  # GL_RED, RG, RGB, RGBA
+
+
+def astc_block(block: str) -> tuple[int, ...]:
+    """``"6x5"`` as (6, 5): texels along x, y (and z) of one 128-bit block."""
+    return tuple(int(n) for n in block.split("x"))
+
+
+def astc_bits(block: str) -> float:
+    """Bits per texel of an ASTC block size: 128 over the block's texels (fixed rate)."""
+    return 128 / math.prod(astc_block(block))
+
+
+def astcenc() -> str:
+    """The astcenc executable, or a one-line InputError saying how to install it."""
+    from wavetex.encoder.errors import InputError
+
+    exe = shutil.which("astcenc")
+    if exe is None:
+        raise InputError("astcenc not found (the ASTC baseline): apt-get install astcenc")
+    return exe
+
+
+def _astcenc(*args: str, threads: int | None = None) -> None:
+    from wavetex.encoder.errors import InputError
+
+    cmd = [astcenc(), *args, "-silent", *(["-j", str(threads)] if threads else [])]
+    done = subprocess.run(cmd, capture_output=True, text=True)
+    if done.returncode != 0:
+        why = (done.stderr or done.stdout).strip().splitlines() or [f"status {done.returncode}"]
+        raise InputError(f"astcenc {args[0]} failed: {why[-1]}")
+
+
+def _write_png(path: Path, img: NDArray[np.uint8]) -> None:
+    import OpenImageIO as oiio
+
+    h, w, c = img.shape
+    out = oiio.ImageOutput.create(str(path))
+    out.open(str(path), oiio.ImageSpec(w, h, c, "uint8"))
+    out.write_image(np.ascontiguousarray(img))
+    out.close()
+
+
+def _read_png(path: Path) -> NDArray[np.uint8]:
+    import OpenImageIO as oiio
+
+    inp = oiio.ImageInput.open(str(path))
+    img = np.asarray(inp.read_image("uint8"))
+    inp.close()
+    return img.reshape(*img.shape[:2], -1)
+
+
+def _read_ktx(path: Path) -> NDArray[np.uint8]:
+    """A KTX 1 file of 8-bit texels (what astcenc writes for a 3D decode): ``(d, h, w, C)``,
+    rows unpadded or padded to 4 bytes (the KTX 1 row alignment)."""
+    b = path.read_bytes()
+    head = struct.unpack("<13I", b[12:64])
+    fmt, w, h, d, kv = head[3], head[6], head[7], max(head[8], 1), head[12]
+    c = _KTX_CHANNELS[fmt]
+    size = struct.unpack("<I", b[64 + kv : 68 + kv])[0]
+    row = w * c
+    pitch = row if size == d * h * row else -(-row // 4) * 4
+    raw = np.frombuffer(b, np.uint8, d * h * pitch, 68 + kv).reshape(d, h, pitch)
+    return np.ascontiguousarray(raw[..., :row].reshape(d, h, w, c))
+
+
+@dataclass(frozen=True)
+class ASTC:
+    """An ASTC texture: ``data`` the .astc file (16-byte header, then 16 bytes per block),
+    ``shape`` the source's spatial shape (array order), ``channels`` its channels."""
+
+    data: bytes
+    block: str
+    shape: tuple[int, ...]
+    channels: int
+    seconds: float  # astcenc's compression, wall clock
+
+    @property
+    def nbytes(self) -> int:
+        """The blocks' bytes (what a GPU holds), the file header left out."""
+        return len(self.data) - 16
+
+
+def astc_encode(
+    img: NDArray[np.uint8], block: str, quality: str = "thorough", threads: int | None = None
+) -> ASTC:
+    """ASTC of ``img`` ``(h, w, C)`` or ``(d, h, w, C)`` uint8 (C 1 to 4; 3D: slices along
+    axis 0) at ``block`` (``"6x6"``; 3D ``"4x4x4"``), LDR linear (``astcenc -cl``, sRGB
+    off), the ``-<quality>`` preset."""
+    spatial, c = img.shape[:-1], img.shape[-1]
+    if len(astc_block(block)) != len(spatial):
+        raise ValueError(f"block {block} does not fit a {len(spatial)}D array")
+    pix = np.concatenate([img, np.zeros((*spatial, 1), np.uint8)], -1) if c == 2 else img
+    with tempfile.TemporaryDirectory(prefix="wavetex-astc-") as tmp:
+        src, out = Path(tmp) / "in.png", Path(tmp) / "out.astc"
+        extra: list[str] = []
+        if len(spatial) == 2:
+            _write_png(src, pix)
+        else:
+            for i, s in enumerate(pix):
+                _write_png(Path(tmp) / f"in_{i}.png", s)
+            extra = ["-zdim", str(spatial[0])]
+        t = time.perf_counter()
+        _astcenc("-cl", str(src), str(out), block, f"-{quality}", *extra, threads=threads)
+        sec = time.perf_counter() - t
+        return ASTC(out.read_bytes(), block, tuple(spatial), c, sec)
+
+
+def astc_decode(astc: ASTC, threads: int | None = None) -> NDArray[np.uint8]:
+    """The texels of :func:`astc_encode` (``astcenc -dl``): its input's shape, uint8."""
+    with tempfile.TemporaryDirectory(prefix="wavetex-astc-") as tmp:
+        src = Path(tmp) / "in.astc"
+        src.write_bytes(astc.data)
+        out = Path(tmp) / ("out.png" if len(astc.shape) == 2 else "out.ktx")
+        _astcenc("-dl", str(src), str(out), threads=threads)
+        dec = _read_png(out) if len(astc.shape) == 2 else _read_ktx(out)
+    if dec.shape[-1] < astc.channels:  # a grey decode of one channel's data stays one
+        dec = np.repeat(dec, astc.channels, axis=-1)
+    return np.ascontiguousarray(dec[..., : astc.channels]).reshape(*astc.shape, astc.channels)
+
+
+def to_u8(values: NDArray) -> tuple[NDArray[np.uint8], float, float]:
+    """``values`` as 8 bits: (texels, lo, span), ``lo + texel / 255 * span`` the value;
+    uint8 data as it is, anything else its range scaled to 0..255 (as :func:`bc4_encode`)."""
+    if values.dtype == np.uint8:
+        return values, 0.0, 255.0
+    lo, hi = float(values.min()), float(values.max())
+    span = hi - lo or 1.0
+    return np.rint((values.astype(np.float64) - lo) / span * 255).astype(np.uint8), lo, span
+
+
+def astc_scaled(
+    values: NDArray, block: str, quality: str = "thorough", threads: int | None = None
+) -> tuple[ASTC, NDArray[np.float32]]:
+    """ASTC of ``values`` (*spatial, C) of any type through :func:`to_u8`: (the texture,
+    the values it decodes to, float32)."""
+    v8, lo, span = to_u8(values)
+    astc = astc_encode(v8, block, quality, threads)
+    rec = lo + astc_decode(astc, threads).astype(np.float32) / 255 * span
+    return astc, rec.astype(np.float32)
 
 
 # --- ZFP --------------------------------------------------------------------------------------
