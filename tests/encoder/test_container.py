@@ -140,11 +140,11 @@ def test_unknown_version_is_refused_by_name(wct_bytes):
     with pytest.raises(UnsupportedVersion, match=f"version 99; this build reads {FORMAT_VERSION}"):
         Container.from_buffer(bytes(raw))
     manifest = _manifest_json(wct_bytes)
-    for version in (FORMAT_VERSION + 1, 1, "3", True):  # version 5 (a later build), ...
+    for version in (FORMAT_VERSION + 1, 1, "3", True):  # version 6 (a later build), ...
         with pytest.raises(UnsupportedVersion, match=f"version {version!r}"):
             parse_manifest({**manifest, "version": version})
-    with pytest.raises(UnsupportedVersion, match="version 5; this build reads 4 \\(and 2, 3\\)"):
-        Container.from_buffer(_with_manifest(wct_bytes, {**manifest, "version": 5}, 5))
+    with pytest.raises(UnsupportedVersion, match="version 6; this build reads 5 \\(and 2, 3, 4\\)"):
+        Container.from_buffer(_with_manifest(wct_bytes, {**manifest, "version": 6}, 6))
 
 
 def _without_pages(manifest: dict) -> dict:
@@ -159,7 +159,7 @@ def test_page_digests_cover_every_blob(wct_bytes):
     c = Container.from_buffer(wct_bytes)
     m = c.manifest
     total = sum(spec.nbytes for spec in m.blobs.values())
-    assert m.version == 4 and m.page_size == page_size_for(total) == PAGE_SIZES[0] == 512
+    assert m.version == 5 and m.page_size == page_size_for(total) == PAGE_SIZES[0] == 512
     small = 128  # smaller pages: a changed byte names its page
     for name, spec in m.blobs.items():
         data = bytes(c.blob_bytes(name))
@@ -181,7 +181,9 @@ def test_page_digests_that_do_not_match_the_bytes_are_refused(wct_bytes):
     pages = manifest["blobs"]["coeffs0"]["pages"]
     wrong = ("1" if pages[0] == "0" else "0") + pages[1:]
     blobs = {**manifest["blobs"], "coeffs0": {**manifest["blobs"]["coeffs0"], "pages": wrong}}
-    c = Container.from_buffer(_with_manifest(wct_bytes, {**manifest, "blobs": blobs}, 4))
+    c = Container.from_buffer(
+        _with_manifest(wct_bytes, {**manifest, "blobs": blobs}, FORMAT_VERSION)
+    )
     with pytest.raises(ContainerError, match="blob coeffs0: its page digests do not match"):
         c.blob_bytes("coeffs0")
 
@@ -224,7 +226,7 @@ def test_the_page_size_keeps_the_digests_small():
 def test_version_3_reads_without_page_digests(wct_bytes):
     """A version 3 file (no page_size, no page digests) reads and decodes as before; a
     version 3 manifest with page digests, or a version 4 one without, is refused."""
-    assert FORMAT_VERSION == 4
+    assert FORMAT_VERSION == 5
     manifest = _manifest_json(wct_bytes)
     old = _without_pages(manifest)
     c = Container.from_buffer(_with_manifest(wct_bytes, {**old, "version": 3}, 3))

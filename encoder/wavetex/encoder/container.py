@@ -77,8 +77,9 @@ if TYPE_CHECKING:
     from wavetex.encoder.plan import View
 
 MAGIC = b"WAVETEX\0"
-FORMAT_VERSION = 4
-READ_VERSIONS = (2, 3, 4)  # 2: no value transform, no nodata; 3: no page digests (docs/format.md)
+FORMAT_VERSION = 5
+# 2: no value transform, no nodata; 3: no page digests; 4: no fine levels (docs/format.md)
+READ_VERSIONS = (2, 3, 4, 5)
 HEADER = struct.Struct("<8sIIQQ32s")
 ALIGN = 4096
 # numpy dtype, GL internal format per component count
@@ -86,9 +87,12 @@ _GL_FORMATS = {
     "<f4": ("R32F", "RG32F", "RGB32F", "RGBA32F"),
     "<f2": ("R16F", "RG16F", "RGB16F", "RGBA16F"),
     "|i1": ("R8I", "RG8I", "RGB8I", "RGBA8I"),
+    "|u1": ("R8UI", "RG8UI", "RGB8UI", "RGBA8UI"),  # version 5: fine blobs, two nibbles a byte
     "<u4": ("R32UI", "RG32UI", "RGB32UI", "RGBA32UI"),
 }
 QUANT_DTYPE: dict[str, str] = {"f32": "<f4", "f16": "<f2", "u8": "|i1"}  # Quant -> stored
+FINE_DTYPE = "|u1"  # version 5: a fine blob's bytes, node 2m low nibble, 2m+1 high
+FINE_MAX = 7  # a fine coefficient's nibble is two's complement in [-7, 7] (-8 never written)
 PAGE_SIZES = (1 << 9, 1 << 24)  # the page sizes a reader accepts: powers of two in this range
 PAGE_DIGESTS_FLOOR = 64 << 10  # the writer's page digests may take this much (page_size_for)
 SMALL_CONTAINER = 128 << 20  # blob bytes up to which the writer's pages are at most 4 KiB
@@ -207,6 +211,11 @@ class Manifest:
     nodata      : None (every sample valid), or ``{"value": V}``: the last stored channel
                   ("valid") is the validity mask, decoders return V (None: NaN) where it
                   is below 0.5 and drop it (:attr:`data_channels` are returned)
+    fine_levels : version 5: the last ``fine_levels`` node levels hold their coefficients
+                  at 4 bits in ``fine_textures`` (same ``first``/``components`` as the
+                  coefficient texture of their class; ``levels`` counted from the first
+                  fine level); rows from :attr:`fine_start` on, two nodes a texel
+                  (:func:`fine_texel_range`); the coefficient textures stop before them
     """
 
     kind: Kind
@@ -234,6 +243,8 @@ class Manifest:
     extra: dict[str, Any] = field(default_factory=dict)
     version: int = FORMAT_VERSION
     page_size: int = 0  # version 4: bytes per page digest (the writer: page_size_for)
+    fine_levels: int = 0  # version 5: the finest node levels stored at 4 bits (0: none)
+    fine_textures: tuple[CoeffTexture, ...] = ()  # version 5: their blobs ("fine0", ...)
 
     @property
     def dims(self) -> int:
@@ -275,6 +286,26 @@ class Manifest:
         """Rows of node levels b .. b+levels-1, with the zero group."""
         return tree.nodes_through(self.level_nodes, self.dims, levels)
 
+    @property
+    def coarse_levels(self) -> int:
+        """Node levels whose coefficients are in the 8-bit (or float) coefficient textures:
+        all but the last :attr:`fine_levels`."""
+        return len(self.level_nodes) - self.fine_levels
+
+    @property
+    def fine_start(self) -> int:
+        """Version 5: the first node row of the fine levels (node level h - fine_levels);
+        the node count when there are none. Fine row ``i`` is nibble ``(i - fine_start)
+        & 1`` of texel ``(i - fine_start) >> 1`` of a fine blob."""
+        if self.fine_levels == 0:
+            return self.node_count
+        return self.level_nodes[self.coarse_levels][0]
+
+    def fine_texels(self, levels: int) -> int:
+        """Texels of a fine blob holding fine levels ``0 .. levels-1`` (two rows a texel)."""
+        end = self.level_nodes[self.coarse_levels + levels - 1][1] if levels > 0 else 0
+        return -(-max(end - self.fine_start, 0) // 2)
+
     def level_shape(self, level: int) -> tuple[int, ...]:
         return level_shape(self.shape, self.levels, level)
 
@@ -284,7 +315,10 @@ class Manifest:
     def to_json(self) -> dict[str, Any]:
         out = asdict(self)
         out["coeff_textures"] = [t.to_json() for t in self.coeff_textures]
+        out["fine_textures"] = [t.to_json() for t in self.fine_textures]
         out["format"] = "wavetex"
+        if self.version < 5:  # the fields of version 5
+            del out["fine_levels"], out["fine_textures"]
         if self.version < 4:  # the fields of version 4 do not exist in earlier versions
             del out["page_size"]
             for spec in out["blobs"].values():
@@ -383,8 +417,8 @@ def parse_manifest(raw: Any, path: object = "<container>") -> Manifest:
     """Validate a decoded JSON manifest and build the in-memory :class:`Manifest`.
 
     Version 2 manifests read as transform none, nodata null; version 3 ones as page size 0
-    and no page digests. A NaN or infinity anywhere, or an ``extra`` of more than
-    :data:`MAX_EXTRA_BYTES`, is refused."""
+    and no page digests; versions before 5 as no fine levels. A NaN or infinity anywhere,
+    or an ``extra`` of more than :data:`MAX_EXTRA_BYTES`, is refused."""
     if not isinstance(raw, dict) or raw.get("format") != "wavetex":
         raise _fail(path, "not a wavetex manifest")
     version = raw.get("version")
@@ -433,6 +467,10 @@ def parse_manifest(raw: Any, path: object = "<container>") -> Manifest:
             extra=dict(raw.get("extra", {})),
             version=version,
             page_size=_as_int(raw["page_size"], "page_size", path, 1) if version >= 4 else 0,
+            fine_levels=_as_int(raw["fine_levels"], "fine_levels", path) if version >= 5 else 0,
+            fine_textures=tuple(CoeffTexture.from_json(t) for t in raw["fine_textures"])
+            if version >= 5
+            else (),
         )
     except (KeyError, TypeError, ValueError) as exc:
         if isinstance(exc, ContainerError):
@@ -483,19 +521,22 @@ def check_manifest(m: Manifest, path: object = "<container>") -> None:
         raise _fail(path, "nodata needs a last channel 'valid' beside the data channels")
     if len(m.scales) != len(m.level_nodes) or any(len(r) != m.coefficients for r in m.scales):
         raise _fail(path, "scales must be one row of K values per node level")
+    if not 0 <= m.fine_levels <= len(m.level_nodes) or (m.fine_levels and m.quant != "u8"):
+        raise _fail(
+            path,
+            f"fine_levels {m.fine_levels} needs quant u8 and at most"
+            f" {len(m.level_nodes)} node levels (quant {m.quant})",
+        )
     covered = 0
     for t in m.coeff_textures:
-        if (
-            t.first != covered
-            or not 1 <= t.components <= 4
-            or not 0 <= t.levels <= len(m.level_nodes)
-        ):
+        if t.first != covered or not 1 <= t.components <= 4 or not 0 <= t.levels <= m.coarse_levels:
             raise _fail(path, f"coefficient texture {t.blob!r} is invalid")
         rows = -(-m.nodes_through(t.levels) // w)
         _check_node_blob(m, t.blob, QUANT_DTYPE[m.quant], t.components, w, rows, path)
         covered += t.components
     if covered != m.coefficients:
         raise _fail(path, "coefficient textures do not cover the K coefficients")
+    check_fine_textures(m, path)
     words = tree.word_count(m.inner_node_count)
     cw = m.blobs["children"].width if "children" in m.blobs else 0
     if cw < 1 or cw & (cw - 1):
@@ -521,6 +562,43 @@ def check_manifest(m: Manifest, path: object = "<container>") -> None:
         if spec.offset % ALIGN or spec.nbytes < 0:
             raise _fail(path, f"blob {name} is not aligned")
     check_pages_shape(m, path)
+
+
+def check_fine_textures(m: Manifest, path: object = "<container>") -> None:
+    """Version 5: the fine textures are ``fine0, fine1, ...``, each beside the coefficient
+    texture of its class (same ``first`` and ``components``, which covers every coarse
+    level), in the order of those, for 1 .. ``fine_levels`` levels, and each blob is an
+    unsigned 8-bit texture of ``texture_width`` holding its rows two a texel."""
+    w = m.texture_width
+    by_first = {t.first: t for t in m.coeff_textures}
+    last = -1
+    for i, f in enumerate(m.fine_textures):
+        t = by_first.get(f.first)
+        if (
+            f.blob != f"fine{i}"
+            or t is None
+            or f.first <= last
+            or f.components != t.components
+            or t.levels != m.coarse_levels
+            or not 1 <= f.levels <= m.fine_levels
+        ):
+            raise _fail(path, f"fine texture {f.blob!r} does not match the coefficient textures")
+        last = f.first
+        rows = max(-(-m.fine_texels(f.levels) // w), 1)
+        _check_node_blob(m, f.blob, FINE_DTYPE, f.components, w, rows, path)
+    if m.fine_levels and not m.fine_textures:
+        raise _fail(path, f"fine_levels {m.fine_levels} without fine textures")
+    named = {f.blob for f in m.fine_textures}
+    if any(n.startswith("fine") and n not in named for n in m.blobs):
+        raise _fail(path, "a fine blob that no fine texture names")
+
+
+def fine_texel_range(m: Manifest, nodes: tuple[int, int]) -> tuple[int, int]:
+    """The texels ``[start, end)`` of a fine blob holding node rows ``nodes`` (rows at or
+    after :attr:`Manifest.fine_start`)."""
+    start, end = nodes
+    s = m.fine_start
+    return (max(start - s, 0) >> 1, -(-max(end - s, 0) // 2))
 
 
 def check_pages_shape(m: Manifest, path: object = "<container>") -> None:
@@ -561,6 +639,12 @@ def expected_level_ranges(m: Manifest) -> dict[str, tuple[tuple[int, int], ...]]
     for t in m.coeff_textures:
         texel = t.components * np.dtype(QUANT_DTYPE[m.quant]).itemsize
         out[t.blob] = tuple((a * texel, b * texel) for a, b in m.level_nodes[: t.levels])
+    for f in m.fine_textures:  # version 5: every node level up to its last, coarse ones empty
+        spans = [(0, 0)] * m.coarse_levels
+        for r in m.level_nodes[m.coarse_levels : m.coarse_levels + f.levels]:
+            a, b = fine_texel_range(m, r)
+            spans.append((a * f.components, b * f.components))
+        out[f.blob] = tuple(spans)
     return out
 
 
