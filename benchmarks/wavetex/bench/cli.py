@@ -19,6 +19,10 @@ render      wavetex.bench.render    ms per frame of the four scenes: all levels 
 table1      wavetex.bench.sampler   the paper's Table 1 on this renderer
 stream      wavetex.bench.stream    bytes fetched and resident per view, against the
                                     dataset and the bytes its samples touch
+levels      wavetex.bench.levels    where the bytes and the error go: per node level and
+                                    channel class, bytes of coefficients, child words and
+                                    base, and the error each level leaves (dropped /
+                                    quantization), photos, a volume and a BRDF
 ==========  ======================  ====================================================
 
 Output in ``--out`` (quick: a temporary folder unless given; full: benchmarks/results/
@@ -57,6 +61,7 @@ SECTIONS = (
     ("render", "render", "Rendering"),
     ("table1", "sampler", "The paper's Table 1"),
     ("stream", "stream", "Streaming"),
+    ("levels", "levels", "Where the bytes and the error go"),
 )
 TIMEOUT = {"quick": 900, "full": 3600}
 
