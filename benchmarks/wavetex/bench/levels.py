@@ -16,8 +16,9 @@ base pyramid (levels ``0 .. b``, one row):
 - nodes stored (node rows of the level, padding children included), groups stored and the
   fraction of the level's possible groups (one per texel of level ``L - 1``);
 - bytes per blob from the manifest's ``level_ranges`` (byte ``[start, end)`` per level):
-  each coefficient texture by its channel class (``Y``, chroma ``C1C2``, ``alpha`` with
-  the opponent transform, else ``all``; ``mask`` with nodata), the child words, the base.
+  each coefficient texture (and format 5's 4-bit fine textures) by its channel class
+  (``Y``, chroma ``C1C2``, ``alpha`` with the opponent transform, else ``all``; ``mask``
+  with nodata), the child words, the base.
   The rest of each blob (the zero group, the padding to whole texture rows, and a child
   word shared by two levels, counted once, at the coarser) is the ``overhead`` row; the
   per-level bytes plus the overhead equal each blob's size and, over the blobs,
@@ -94,7 +95,7 @@ def texture_classes(m: Manifest) -> dict[str, str]:
     d = (1 << m.dims) - 1
     classes = channel_classes(m)
     out = {}
-    for t in m.coeff_textures:
+    for t in (*m.coeff_textures, *m.fine_textures):
         names = {classes[k // d] for k in range(t.first, t.first + t.components)}
         if len(names) != 1:
             raise AssertionError(f"{t.blob} mixes channel classes {sorted(names)}")
@@ -114,7 +115,9 @@ def level_bytes(m: Manifest) -> dict[str, Any]:
     overhead: dict[str, int] = {}
     nbytes: dict[str, int] = {}
     base = 0
+    fine = {t.blob for t in m.fine_textures}  # version 5: from node level b + coarse_levels
     for name, spec in m.blobs.items():
+        first = b + (m.coarse_levels if name in fine else 0)
         counted, end_before = 0, 0
         for i, (start, end) in enumerate(spec.level_ranges):
             if not 0 <= start <= end <= spec.nbytes or end < end_before:
@@ -125,7 +128,7 @@ def level_bytes(m: Manifest) -> dict[str, Any]:
             if name == "base":
                 base += part
             else:
-                levels[b + i][name] = part
+                levels[first + i][name] = part
         nbytes[name] = spec.nbytes
         overhead[name] = spec.nbytes - counted
     return {"levels": levels, "base": base, "overhead": overhead, "nbytes": nbytes}
@@ -148,6 +151,10 @@ def check_bytes(m: Manifest, by_level: dict[str, Any]) -> None:
                 raise AssertionError(f"{t.blob} level {i}: {got} bytes, {end - start} nodes")
         spare = by_level["overhead"][t.blob]
         if spare > (m.zero_nodes + m.texture_width) * texel:
+            raise AssertionError(f"{t.blob}: {spare} bytes in no level")
+    for t in m.fine_textures:  # two nodes a texel, no zero group: at most one row spare
+        spare = by_level["overhead"][t.blob]
+        if spare > m.blobs[t.blob].width * t.components:
             raise AssertionError(f"{t.blob}: {spare} bytes in no level")
     if "children" in m.blobs:
         spec = m.blobs["children"]
@@ -258,6 +265,10 @@ def analyse(container: BlobSource, source: NDArray) -> dict[str, Any]:
     for t in m.coeff_textures:
         for k in range(t.first, t.first + t.components):
             covered[b : b + t.levels, k // d] = True
+    for t in m.fine_textures:  # version 5: the finest levels at 4 bits
+        lo = b + m.coarse_levels
+        for k in range(t.first, t.first + t.components):
+            covered[lo : lo + t.levels, k // d] = True
     by_level = level_bytes(m)
     check_bytes(m, by_level)
     blob_class = texture_classes(m)
