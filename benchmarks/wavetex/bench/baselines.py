@@ -212,6 +212,8 @@ def _write_png(path: Path, img: NDArray[np.uint8]) -> None:
 
     h, w, c = img.shape
     out = oiio.ImageOutput.create(str(path))
+    if out is None:
+        raise OSError(f"OpenImageIO cannot write {path}: {oiio.geterror()}")
     out.open(str(path), oiio.ImageSpec(w, h, c, "uint8"))
     out.write_image(np.ascontiguousarray(img))
     out.close()
@@ -221,6 +223,8 @@ def _read_png(path: Path) -> NDArray[np.uint8]:
     import OpenImageIO as oiio
 
     inp = oiio.ImageInput.open(str(path))
+    if inp is None:
+        raise OSError(f"OpenImageIO cannot read {path}: {oiio.geterror()}")
     img = np.asarray(inp.read_image("uint8"))
     inp.close()
     return img.reshape(*img.shape[:2], -1)
