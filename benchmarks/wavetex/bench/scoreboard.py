@@ -1,7 +1,7 @@
 """The scoreboard of issue 17's targets: wavetex against its anchors, side by side in one run.
 
     .venv/bin/python -m wavetex.bench.scoreboard --out DIR [--data DIR] [--quick]
-        [--photos N] [--volumes N] [--astc-3d-quality Q]
+        [--photos N] [--volumes N] [--astc-3d-quality Q] [--label TEXT]
 
 Datasets: the aerial photos of ../shared/data/aerial, each a centre 2048^2 crop (8-bit
 RGB, :func:`wavetex.bench.datasets.photos`: the 8-bit 2D images of the data), and the
@@ -274,7 +274,7 @@ def rule(target: Target) -> str:
 
 def markdown(rows: list[dict[str, Any]], summ: list[dict[str, Any]], meta: dict) -> str:
     lines = [
-        "# Scoreboard: issue 17's targets",
+        "# Scoreboard: issue 17's targets" + (f" ({meta['label']})" if meta.get("label") else ""),
         "",
         f"Commit {meta['commit']} (at the end {meta['commit_end']}), {meta['date']} UTC, "
         f"{meta['machine']}, load {meta['load_start']} at start, "
@@ -318,6 +318,7 @@ def run(
     n_photos: int | None = None,
     n_volumes: int | None = None,
     astc_3d_quality: str = "thorough",
+    label: str = "",
 ) -> dict[str, Any]:
     """Measure every target on the shared data under ``data`` and write
     ``out/scoreboard.{json,md}``; the record (rows, summary, meta)."""
@@ -327,7 +328,7 @@ def run(
         raise InputError(f"no shared data under {data}: the scoreboard needs aerial/ or volume/")
     baselines.astcenc()  # a missing astcenc fails now, not after the first encode
     started = time.perf_counter()
-    meta = harness.meta(quick, data, astc_3d_quality=astc_3d_quality)
+    meta = harness.meta(quick, data, astc_3d_quality=astc_3d_quality, label=label)
     items = photos(data, quick)[:n_photos] + volumes(data, quick)[:n_volumes]
     rows: list[dict[str, Any]] = []
     for item in items:
@@ -366,9 +367,11 @@ def main(argv: list[str] | None = None) -> int:
         "--astc-3d-quality", default="thorough", choices=("fast", "medium", "thorough"),
         help="astcenc's preset for the 3D blocks (2D is always -thorough)",
     )  # fmt: skip
+    p.add_argument("--label", default="", help="what the run measured, in the title")
     args = p.parse_args(argv)
     try:
-        run(args.out, args.data, args.quick, args.photos, args.volumes, args.astc_3d_quality)
+        run(args.out, args.data, args.quick, args.photos, args.volumes, args.astc_3d_quality,
+            args.label)  # fmt: skip
     except WavetexError as exc:
         print(f"wavetex.bench.scoreboard: {exc}", file=sys.stderr)
         return 2
