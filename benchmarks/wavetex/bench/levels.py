@@ -397,8 +397,8 @@ def case_table(case: dict[str, Any]) -> list[str]:
     a = case["analysis"]
     cols = [c for c in a["classes"] if any(r["bytes_by_class"].get(c) for r in a["rows"])]
     head = ["level", "texels", "nodes", "groups (of possible)", *(f"{c} KiB" for c in cols),
-            "children KiB", "total KiB", "bytes %", "dropped SSE", "quant SSE", "error %",
-            "PSNR without"]  # fmt: skip
+            "children KiB", "total KiB", "bytes %", "dropped SSE", "of which chroma cut",
+            "quant SSE", "error %", "PSNR without"]  # fmt: skip
     lines = [
         f"#### {case['dataset']}, {case['case']}: {a['bits_per_texel']:.2f} bpt, "
         f"PSNR {_db(a['psnr'])} dB ({a['metric']}), {a['quant']}, b = {a['base_levels']}, "
@@ -418,6 +418,7 @@ def case_table(case: dict[str, Any]) -> list[str]:
             _kib(r["level_bytes"]),
             f"{100 * r['byte_share']:.1f}",
             f"{r['sse_dropped']:.4g}",
+            f"{r['sse_cut']:.4g}",
             f"{r['sse_quant']:.4g}",
             f"{100 * r['error_share']:.1f}",
             _db(r["psnr_without"]),
@@ -427,13 +428,13 @@ def case_table(case: dict[str, Any]) -> list[str]:
     lines.append(
         f"| base {base['levels']} | {'x'.join(map(str, base['texels']))} | | | "
         + " | ".join("" for _ in cols)
-        + f" | | {_kib(base['bytes'])} | {100 * base['byte_share']:.1f} | | "
+        + f" | | {_kib(base['bytes'])} | {100 * base['byte_share']:.1f} | | | "
         f"{base['sse']:.4g} | {100 * base['error_share']:.1f} | {_db(base['psnr_without'])} |"
     )
     over = sum(a["overhead"].values())
     lines.append(
         f"| overhead | | | | {' | '.join('' for _ in cols)} | | {_kib(over)} | "
-        f"{100 * over / a['gpu_bytes']:.1f} | | | | |"
+        f"{100 * over / a['gpu_bytes']:.1f} | | | | | |"
     )
     lines += ["", "| class | KiB | dropped SSE | quant SSE | base SSE | error % |"]
     lines.append("|---|---|---|---|---|---|")
@@ -483,9 +484,9 @@ def markdown(res: dict[str, Any]) -> str:
         "stored (of one per texel of level L-1), bytes per channel class from the "
         "manifest's level_ranges, and the squared error the level leaves (dropped: "
         "coefficients not stored, chroma past its cut; quant: the quantization of stored "
-        "ones), in the PSNR's own units; PSNR without: the PSNR if that level's error were "
-        "zero. Exact by orthogonality of the Haar transform (levels + base = the total, "
-        "checked to 1e-6).",
+        "ones; the base row's error is the float32 rounding of the base), in the PSNR's own "
+        "units; PSNR without: the PSNR if that level's error were zero. Exact by "
+        "orthogonality of the Haar transform (levels + base = the total, checked to 1e-6).",
         "",
     ]
     done = [c for c in res["cases"] if "analysis" in c]
