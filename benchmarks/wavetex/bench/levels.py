@@ -476,6 +476,32 @@ def finding(case: dict[str, Any]) -> str:
     )
 
 
+def summary_table(cases: list[dict[str, Any]]) -> list[str]:
+    """One row per case: the two finest node levels' shares of the bytes and the error,
+    the error's split (dropped, of which the chroma cut; quantization), the child words'
+    and the chroma's share of the bytes."""
+    head = ["dataset", "case", "bpt", "PSNR", "finest: bytes / error %",
+            "next: bytes / error %", "dropped % (chroma cut)", "quant %", "child words %",
+            "chroma bytes %"]  # fmt: skip
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for c in cases:
+        a = c["analysis"]
+        rows, total, gpu = a["rows"], a["sse_total"] or 1.0, a["gpu_bytes"]
+        shares = [
+            f"{100 * r['byte_share']:.0f} / {100 * r['error_share']:.0f}" for r in rows[-1:-3:-1]
+        ]
+        shares += ["-"] * (2 - len(shares))
+        dropped = sum(r["sse_dropped"] for r in rows) / total
+        cut = sum(r["sse_cut"] for r in rows) / total
+        quant = sum(r["sse_quant"] for r in rows) / total
+        chroma = a["classes"].get("C1C2", {}).get("bytes", 0) / gpu
+        cells = [c["dataset"], c["case"], f"{a['bits_per_texel']:.2f}", _db(a["psnr"]), *shares,
+                 f"{100 * dropped:.0f} ({100 * cut:.0f})", f"{100 * quant:.0f}",
+                 f"{100 * a['children_bytes'] / gpu:.1f}", f"{100 * chroma:.0f}"]  # fmt: skip
+        lines.append("| " + " | ".join(cells) + " |")
+    return lines + [""]
+
+
 def markdown(res: dict[str, Any]) -> str:
     lines = [
         "### Where the bytes and the error go",
@@ -490,6 +516,7 @@ def markdown(res: dict[str, Any]) -> str:
         "",
     ]
     done = [c for c in res["cases"] if "analysis" in c]
+    lines += summary_table(done)
     for case in done:
         lines += case_table(case)
     lines += [f"{c['dataset']}, {c['case']}: skipped ({c['skipped']})" for c in res["cases"]
