@@ -219,6 +219,11 @@ class Costs:
     vq_codebook_bytes: int = 0
 
 
+def full_values(s: Subject) -> int:
+    """Coefficients per node of the full class (luma with opponent, else every channel)."""
+    return s.d if s.color == "opponent" else s.d * s.pyr.channels
+
+
 def base_bytes(s: Subject) -> int:
     pyr = s.pyr
     return 4 * pyr.channels * sum(math.prod(pyr.level_shape(lv)) for lv in range(s.base_levels + 1))
@@ -248,18 +253,17 @@ def count_bytes(
         n8 = 0
         while n8 < levels and bits[n8] == 8:
             n8 += 1
-        if costs.saved_nodes:
-            total += (s.z + sum(nodes[:n8])) * comps
-        else:
-            total += w * layout.rows(layout.nodes_through(n8)) * comps
+        # the 8-bit prefix, padded to whole rows (as the encoder's textures)
+        total += w * -(-(s.z + sum(nodes[:n8])) // w) * comps
         rest = 0.0
+        coded = costs.vq_index_bits and first < full_values(s)  # the codebook's class
         for lv in range(n8, levels):
-            if costs.vq_index_bits and lv == len(nodes) - 1 and first == 0:
-                rest += nodes[lv] / s.z * costs.vq_index_bits / 8
+            if coded and lv == len(nodes) - 1:
+                rest += nodes[lv] / s.z * costs.vq_index_bits / 8 if first == 0 else 0.0
             else:
                 rest += nodes[lv] * comps * bits[lv] / 8
         if rest:
-            row = w * (comps if not (costs.vq_index_bits and first == 0) else 1)
+            row = w * (1 if coded else comps)
             total += math.ceil(rest / row) * row
     return total + costs.vq_codebook_bytes
 
@@ -482,17 +486,19 @@ def run_bits(s: Subject, base: float) -> tuple[list[dict[str, Any]], int]:
                         gpu_friendly=bits == 4))  # fmt: skip
         if o is not None and bits == 4 and s.psnr(o.error) > best:
             best, best_cut = s.psnr(o.error), o.cut
-    # greedy per level, finest first, among 4/6/8, at the best 4-bit cut
-    depth = list(today_bits(s))
-    current = evaluate(s, best_cut, depth)
-    for lv in range(len(depth) - 1, -1, -1):
-        for choice in (4, 6):
-            trial = depth.copy()
-            trial[lv] = choice
-            o = evaluate(s, best_cut, trial)
-            if o is not None and (current is None or o.error < current.error):
-                depth, current = trial, o
-    rows.append(row(s, "bits", "greedy 4/6/8 per level", current, base, depths=depth))
+    # greedy per level, finest first, at the best 4-bit cut: among 4/6/8, and among 4/8
+    # (the GPU-friendly packings)
+    for choices, label in (((4, 6), "greedy 4/6/8 per level"), ((4,), "greedy 4/8 per level")):
+        depth = list(today_bits(s))
+        current = evaluate(s, best_cut, depth)
+        for lv in range(len(depth) - 1, -1, -1):
+            for choice in choices:
+                trial = depth.copy()
+                trial[lv] = choice
+                o = evaluate(s, best_cut, trial)
+                if o is not None and (current is None or o.error < current.error):
+                    depth, current = trial, o
+        rows.append(row(s, "bits", label, current, base, depths=depth))
     return rows, best_cut
 
 
@@ -557,7 +563,7 @@ def run_rdo(s: Subject, base: float, cut4: int) -> list[dict[str, Any]]:
         for _ in range(3):
             saved_t = prune_zero_groups(s, sel, t, c, bits)
             costs = Costs(saved_nodes=saved_t)
-            if saved_t and count_bytes(s, sel, c, t, bits, costs) <= s.budget:
+            if any(saved_t) and count_bytes(s, sel, c, t, bits, costs) <= s.budget:
                 o = evaluate(s, c, bits, t=t, costs=costs)
                 if o is not None and (best is None or o.error <= best.error):
                     best, saved = o, saved_t
@@ -660,7 +666,7 @@ def finest_groups(s: Subject) -> tuple[NDArray[np.float32], NDArray[np.float64],
     """The finest node level's full-class groups: ``(G, 2**n * kv)`` vectors, their
     per-coefficient error weight ``(G, 2**n * kv)`` (w V, 0 outside the data), and kv."""
     level = s.h - 1
-    kv = s.d if s.color == "opponent" else s.d * s.pyr.channels
+    kv = full_values(s)
     det = s.pyr.details[level][..., :kv]
     vol = s.volume(level) * s.weights[0]
     parent = s.pyr.level_shape(level - 1)
@@ -870,14 +876,14 @@ def measure(s: Subject, quick: bool, log: Callable[[str], None]) -> dict[str, An
 
 
 def items(data: Path, quick: bool) -> list[tuple[Item, float]]:
-    out: list[tuple[Item, float]] = []
-    for item in photos(data, quick):
-        for bpt in PHOTO_BPT[:1] if quick else PHOTO_BPT:
-            out.append((item, bpt))
-    vols = [v for v in volumes(data, quick) if "brainmask" in v.name]
+    """The subjects in run order: photos at the lower budget, the volume, the BRDF, then
+    photos at the higher budget (quick: one budget)."""
+    pics = photos(data, quick)
+    vols = [v for v in volumes(data, quick) if "brainmask" in v.name or quick]
+    out = [(p, PHOTO_BPT[0]) for p in pics]
     out += [(v, OTHER_BPT) for v in vols[:1]]
     out += [(b, OTHER_BPT) for b in brdfs(data, quick)[:1]]
-    return out
+    return out + ([] if quick else [(p, bpt) for bpt in PHOTO_BPT[1:] for p in pics])
 
 
 def markdown(results: list[dict[str, Any]], machine: str) -> str:
