@@ -15,7 +15,7 @@ import pytest
 from tests.conftest import SHARED_DATA
 from wavetex.client.context import HeadlessContext
 
-SECTIONS = ("rd", "speed", "render", "table1", "stream")
+SECTIONS = ("rd", "speed", "render", "table1", "stream", "levels")
 PNG = b"\x89PNG\r\n\x1a\n"
 DECODERS = ("numpy", "onnx", "gl")
 
