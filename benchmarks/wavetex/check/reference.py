@@ -70,6 +70,14 @@ class Float64Walk:
             (container.blob(t.blob).reshape(-1, t.components), t.first, t.components, t.levels)
             for t in m.coeff_textures
         ]
+        # format version 5: the last fine_levels node levels, 4-bit nibbles two a byte
+        # from row fine_start (docs/format.md "Version 5"), unpacked here on their own
+        self.coarse = len(m.level_nodes) - m.fine_levels
+        self.fine_start = m.level_nodes[self.coarse][0] if m.fine_levels else m.node_count
+        self.fine = [
+            (container.blob(f.blob).reshape(-1, f.components), f.first, f.components, f.levels)
+            for f in m.fine_textures
+        ]
         self.words = container.blob("children").reshape(-1, 2).astype(np.int64)
         self.base = [container.base_level(lv).astype(np.float64) for lv in range(m.base_levels + 1)]
         z = 1 << m.dims
@@ -93,6 +101,14 @@ class Float64Walk:
         for stored, first, comps, levels in self.textures:
             if lv < levels:
                 out[:, first : first + comps] = stored[node].astype(np.float64)
+        for packed, first, comps, levels in self.fine:
+            if 0 <= lv - self.coarse < levels:
+                j = node - self.fine_start
+                inside = j >= 0  # a walk in the zero group reads zeros
+                byte = packed[np.where(inside, j, 0) // 2].astype(np.int64)
+                nibble = (byte >> (4 * (np.where(inside, j, 0) % 2))[:, None]) & 15
+                value = np.where(nibble >= 8, nibble - 16, nibble).astype(np.float64)
+                out[:, first : first + comps] = np.where(inside[:, None], value, 0.0)
         out *= self.scales[lv]
         return out.reshape(node.size, m.channels, (1 << m.dims) - 1)
 

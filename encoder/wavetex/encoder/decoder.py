@@ -68,6 +68,14 @@ class TreeReader:
             rows = min(m.nodes_through(t.levels), self.rows)
             texels = self.container.blob(t.blob).reshape(-1, t.components)
             stored[:rows, t.first : t.first + t.components] = texels[:rows]
+        start = m.fine_start
+        for f in m.fine_textures:  # version 5: rows from fine_start, two nibbles a byte
+            end = min(m.nodes_through(m.coarse_levels + f.levels), self.rows)
+            if end > start:
+                packed = self.container.blob(f.blob).reshape(-1, f.components)
+                stored[start:end, f.first : f.first + f.components] = unpack_nibbles(
+                    packed, end - start
+                )
         levels = m.level_nodes[: self.node_levels]
         return dequantize(stored, m.scale_array()[: self.node_levels], levels)
 
@@ -100,6 +108,18 @@ class TreeReader:
     @cached_property
     def base(self) -> list[NDArray[np.float32]]:
         return [self.container.base_level(lv) for lv in range(self.m.base_levels + 1)]
+
+
+def unpack_nibbles(packed: NDArray[np.uint8], rows: int) -> NDArray[np.int8]:
+    """Fine rows ``0 .. rows-1`` of a fine blob's texels ``(texels, comps)``: row ``j`` is
+    the low (even ``j``) or high (odd ``j``) nibble of texel ``j >> 1``, sign-extended
+    (two's complement, so a nibble 8 reads as -8)."""
+    texels = packed[: -(-rows // 2)]
+    nibbles = np.empty((2 * texels.shape[0], texels.shape[1]), np.int8)
+    nibbles[0::2] = texels & 0xF
+    nibbles[1::2] = texels >> 4
+    nibbles[nibbles >= 8] -= 16
+    return nibbles[:rows]
 
 
 def tree_prefix(m: Manifest, level: int | None = None) -> tuple[int, int, int]:

@@ -44,7 +44,7 @@ from wavetex.encoder.errors import InputError, TargetError
 from wavetex.encoder.haar import MAX_CHANNELS, check_range, check_shape
 from wavetex.encoder.metrics import describe_values, measure_error, metric_name, peak_from_range
 from wavetex.encoder.nodata import fill_nodata, valid_mask
-from wavetex.encoder.packing import Tree, pack_tree
+from wavetex.encoder.packing import Tree, pack_nibbles, pack_tree
 from wavetex.encoder.selection import (
     Pyramid,
     Selector,
@@ -80,6 +80,8 @@ class EncodeOptions:
     nodata: float | None = None  # samples equal to this (in every channel) carry no value
     # the value transform: auto is asinh for BRDFs and float images, none otherwise
     transform: Literal["auto", "none", "asinh"] = "auto"
+    # format version 5: the finest node levels at 4 bits (u8 only; at most the node levels)
+    fine_levels: int | Literal["auto"] = 0
 
     def mode(self) -> tuple[str, float]:
         given = {
@@ -288,6 +290,7 @@ class _Plan:
     threshold: float
     gpu_bytes: int
     dropped: float  # predicted squared error, before quantization
+    fine_levels: int = 0  # format version 5: the finest node levels at 4 bits
 
 
 class _Planner:
@@ -310,23 +313,33 @@ class _Planner:
         groups = self.selectors[cut].groups(b, t)
         return plan_layout(pyr.dims, roots, groups, self.options.max_width)
 
-    def bytes(self, b: int, cut: int, t: float) -> int:
+    def bytes(self, b: int, cut: int, t: float, fine: int = 0) -> int:
+        """GPU bytes of the plan; ``fine``: the finest node levels at half a byte per
+        coefficient (format version 5, whole texture rows as the blobs hold them)."""
         layout = self.layout(b, cut, t)
         itemsize = np.dtype(QUANT_DTYPE[self.options.quant]).itemsize
         total = _base_bytes(self.pyr, b) + 8 * layout.children_width * -(
             -layout.children_words // layout.children_width
         )
-        for _, comps, levels in texture_plan(self.pyr, self.color, len(layout.level_nodes), cut):
-            total += layout.width * layout.rows(layout.nodes_through(levels)) * comps * itemsize
+        node_levels = len(layout.level_nodes)
+        coarse = node_levels - fine
+        start = layout.level_nodes[coarse][0] if fine else 0
+        for _, comps, levels in texture_plan(self.pyr, self.color, node_levels, cut):
+            rows = layout.nodes_through(min(levels, coarse))
+            total += layout.width * layout.rows(rows) * comps * itemsize
+            if levels > coarse:
+                texels = -(-(layout.nodes_through(levels) - start) // 2)
+                total += layout.width * max(-(-texels // layout.width), 1) * comps
         return total
 
-    def plan(self, b: int, cut: int, t: float) -> _Plan:
+    def plan(self, b: int, cut: int, t: float, fine: int = 0) -> _Plan:
         return _Plan(
             base_levels=b,
             chroma_cut=cut,
             threshold=t,
-            gpu_bytes=self.bytes(b, cut, t),
+            gpu_bytes=self.bytes(b, cut, t, fine),
             dropped=self.selectors[cut].dropped(b, t),
+            fine_levels=fine,
         )
 
     def thresholds(self, b: int, cut: int) -> NDArray[np.float64]:
@@ -334,15 +347,15 @@ class _Planner:
         keys = self.selectors[cut].candidates.astype(np.float64)
         return np.concatenate([[0.0], keys, [np.inf]])
 
-    def for_budget(self, b: int, cut: int, budget: float) -> float | None:
+    def for_budget(self, b: int, cut: int, budget: float, fine: int = 0) -> float | None:
         """Smallest threshold whose bytes fit ``budget`` (bytes fall as T rises), or None."""
         cands = self.thresholds(b, cut)
         lo, hi = 0, cands.size - 1
-        if self.bytes(b, cut, cands[hi]) > budget:
+        if self.bytes(b, cut, cands[hi], fine) > budget:
             return None
         while lo < hi:
             mid = (lo + hi) // 2
-            if self.bytes(b, cut, cands[mid]) <= budget:
+            if self.bytes(b, cut, cands[mid], fine) <= budget:
                 hi = mid
             else:
                 lo = mid + 1
@@ -371,6 +384,7 @@ def _choose(
     1% of the fewest, as it evaluates fastest); the least predicted error for a ratio."""
     plans: list[_Plan] = []
     for b in bases:
+        fine = fine_for_base(planner.options.fine_levels, planner.pyr.levels - b)
         for cut in planner.selectors:
             if cut > planner.pyr.levels - b:
                 continue
@@ -378,13 +392,13 @@ def _choose(
             if mode in ("threshold", "lossless") and lost > 0 and lost >= value:
                 continue  # a cut may only drop chroma that the threshold drops anyway
             if mode == "ratio":
-                t = planner.for_budget(b, cut, planner.source_bytes / value)
+                t = planner.for_budget(b, cut, planner.source_bytes / value, fine)
             elif mode == "psnr":
                 t = planner.for_error(b, cut, allowed_sq)
             else:
                 t = value
             if t is not None:
-                plans.append(planner.plan(b, cut, t))
+                plans.append(planner.plan(b, cut, t, fine))
     if not plans:
         if mode == "psnr":
             raise TargetError(f"PSNR {value:g} dB is not reachable with these options")
@@ -400,6 +414,31 @@ def _choose(
         fewest = min(p.gpu_bytes for p in plans)
         near = [p for p in plans if p.gpu_bytes <= fewest * 1.01]
     return max(near, key=lambda p: (p.base_levels, -p.chroma_cut))
+
+
+def fine_for_base(option: int | str, node_levels: int) -> int:
+    """The fine levels of a plan with ``node_levels`` node levels: the option's count, at
+    most the node levels (a deeper base leaves fewer)."""
+    if not isinstance(option, int) or isinstance(option, bool):
+        raise InputError(f"fine levels {option!r}: expected a count >= 0")
+    return min(option, node_levels)
+
+
+def check_fine_levels(options: EncodeOptions, quant: Quant, nodata: object) -> None:
+    """Refuse fine levels (format version 5) that this encoder cannot write: they need
+    u8 coefficients, and no validity mask (its 4-bit details could flip the mask)."""
+    fine = options.fine_levels
+    if fine == 0:
+        return
+    if not isinstance(fine, int) or isinstance(fine, bool) or fine < 0:
+        raise InputError(f"fine levels {fine!r}: expected a count >= 0")
+    if quant != "u8":
+        raise InputError(f"fine levels need --quant u8 (4-bit finest levels), not {quant}")
+    if nodata is not None:
+        raise InputError(
+            "fine levels are not supported with nodata yet: the validity mask needs its"
+            " 8-bit details; fill the voids or encode without --fine-levels"
+        )
 
 
 def texture_plan(
@@ -728,6 +767,7 @@ def encode(
     report = progress or (lambda fraction, stage: None)
     with one_blas_thread():
         r = _resolve(data, options, kind)
+        check_fine_levels(options, r.quant, r.nodata)
         dims, channels = r.source.ndim - 1, r.source.shape[-1]
         pyr, selectors = _transform(r, report)
         source_bytes = r.source.size * r.source_dtype.itemsize
@@ -801,7 +841,11 @@ def _assemble(
     coeffs = tree.coeffs
     for first, comps, levels in textures:  # nothing beyond a texture's levels is kept
         coeffs[layout.nodes_through(levels) :, first : first + comps] = 0
-    stored, scales = quantization.quantize(coeffs, layout.level_nodes, quant)
+    node_levels = len(layout.level_nodes)
+    fine = plan.fine_levels
+    coarse = node_levels - fine
+    stored, scales = quantization.quantize(coeffs, layout.level_nodes, quant, fine)
+    fine_start = layout.level_nodes[coarse][0] if fine else layout.node_count
     blobs: dict[str, NDArray] = {}
     specs: dict[str, BlobSpec] = {}
 
@@ -829,7 +873,9 @@ def _assemble(
     )
 
     coeff_textures = []
-    for t, (first, comps, levels) in enumerate(textures):
+    fine_parts: list[tuple[CoeffTexture, NDArray[np.uint8], list[tuple[int, int]]]] = []
+    for t, (first, comps, class_levels) in enumerate(textures):
+        levels = min(class_levels, coarse)  # version 5: the fine levels are in fine blobs
         rows = layout.nodes_through(levels)
         tex = np.zeros((w * layout.rows(rows), comps), stored.dtype.newbyteorder("<"))
         tex[:rows] = stored[:rows, first : first + comps]
@@ -838,6 +884,23 @@ def _assemble(
         specs[name] = _spec(**node_blob_spec(blobs[name], layout.level_nodes[:levels]))
         texture = CoeffTexture(blob=name, first=first, components=comps, levels=levels)
         coeff_textures.append(texture)
+        if class_levels > coarse:
+            end = layout.nodes_through(class_levels)
+            packed = pack_nibbles(stored[fine_start:end, first : first + comps], w)
+            ranges = [(0, 0)] * coarse + [
+                (max(a - fine_start, 0) >> 1, -(-(b - fine_start) // 2))
+                for a, b in layout.level_nodes[coarse:class_levels]
+            ]
+            f = CoeffTexture(
+                blob=f"fine{len(fine_parts)}",
+                first=first,
+                components=comps,
+                levels=class_levels - coarse,
+            )
+            fine_parts.append((f, packed, ranges))
+    for f, packed, ranges in fine_parts:
+        blobs[f.blob] = packed
+        specs[f.blob] = _spec(**node_blob_spec(packed, ranges))
 
     manifest = Manifest(
         kind=meta.kind,
@@ -862,6 +925,8 @@ def _assemble(
         nodata=nodata,
         selection=selection,
         extra=meta.extra,
+        fine_levels=fine,
+        fine_textures=tuple(f for f, _, _ in fine_parts),
     )
     return manifest, blobs
 

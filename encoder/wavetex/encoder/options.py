@@ -51,6 +51,7 @@ __all__ = [
     "check_exclusive",
     "option_values",
     "parse_base_levels",
+    "parse_fine_levels",
     "parse_byte_count",
     "parse_scheduler",
     "parse_shape",
@@ -71,6 +72,19 @@ def parse_base_levels(text: str) -> int | str:
         raise ValueError(f"expected 'auto' or an integer, got {text!r}") from None
     if value < 0:
         raise ValueError("base levels must be >= 0")
+    return value
+
+
+def parse_fine_levels(text: str) -> int | str:
+    """``auto`` or a count of fine levels (4-bit finest node levels) >= 0."""
+    if text == "auto":
+        return text
+    try:
+        value = int(text)
+    except ValueError:
+        raise ValueError(f"expected 'auto' or an integer, got {text!r}") from None
+    if value < 0:
+        raise ValueError("fine levels must be >= 0")
     return value
 
 
@@ -204,6 +218,16 @@ ENCODE_OPTIONS: tuple[OptionSpec, ...] = (
         help="levels stored whole in the base texture (auto: the fewest bytes)",
         pattern=r"^(auto|[0-9]{1,2})$",
         parse=parse_base_levels,
+    ),
+    OptionSpec(
+        name="fine_levels",
+        type=int,
+        default=0,
+        metavar="N|auto",
+        help="the N finest node levels at 4 bits per coefficient (u8 only; format version 5;"
+        " auto: 0, 1 or 2 by the predicted error at the target)",
+        pattern=r"^(auto|[0-9]{1,2})$",
+        parse=parse_fine_levels,
     ),
     OptionSpec(
         name="max_width",

@@ -120,3 +120,18 @@ def tree_from_parts(
     tree_coeffs = np.concatenate(coeffs)
     assert tree_coeffs.shape[0] == layout.node_count
     return Tree(layout=layout, coeffs=tree_coeffs, has_children=has_children)
+
+
+def pack_nibbles(q: NDArray[np.generic], width: int) -> NDArray[np.uint8]:
+    """Format version 5: the fine rows ``q`` ``(n, comps)`` (integers in [-7, 7], row 0 =
+    ``fine_start``) as a fine blob ``(height, width, comps)`` uint8: row ``j`` in texel
+    ``j >> 1``, the low nibble for even ``j``, the high one for odd ``j``, two's
+    complement; the texture padded with zeros to whole rows (at least one)."""
+    n, comps = q.shape
+    texels = -(-n // 2)
+    height = max(-(-texels // width), 1)
+    nibbles = np.zeros((2 * texels, comps), np.uint8)
+    nibbles[:n] = (np.asarray(q).astype(np.int16) & 0xF).astype(np.uint8)
+    out = np.zeros((height * width, comps), np.uint8)
+    out[:texels] = nibbles[0::2] | (nibbles[1::2] << 4)
+    return out.reshape(height, width, comps)

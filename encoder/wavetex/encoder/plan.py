@@ -11,7 +11,9 @@ texture rows, child words and runs of node rows.
 - ``coeffs{t}``: the nodes of node levels ``b .. L-1`` (of the texture's own first
   ``levels``), i.e. rows ``[0, level_nodes[m-1][1])``, ``m = min(levels, L - b)``;
 - ``children``: the child words of node levels ``b .. L-2`` (their children lie at node
-  levels up to ``L-1``; the walk takes no child step from level ``L-1``).
+  levels up to ``L-1``; the walk takes no child step from level ``L-1``);
+- ``fine{t}`` (format version 5): the texels of the fine rows of node levels up to
+  ``L-1`` (their ``level_ranges`` list every node level, the coarse ones empty).
 
 Levels ``b..d`` are a byte prefix of every node blob, so each need is the end of one entry
 of the blob's ``level_ranges``, rounded up to whole texture rows (the upload unit; capped at
@@ -115,6 +117,9 @@ def level_prefix(m: Manifest, level: int) -> Prefix:
     for t in m.coeff_textures:
         end = _ranges_end(m.blobs[t.blob].level_ranges, min(t.levels, walked))
         blobs[t.blob] = _rows_bytes(m, t.blob, end)
+    for f in m.fine_textures:  # version 5: level_ranges name every node level up to its last
+        end = _ranges_end(m.blobs[f.blob].level_ranges, min(m.coarse_levels + f.levels, walked))
+        blobs[f.blob] = _rows_bytes(m, f.blob, end)
     return Prefix(level, base, blobs)
 
 
@@ -310,6 +315,16 @@ def region_plan(
         mine = nodes[nodes < end // node_bytes]  # the levels this texture holds
         runs = np.concatenate([[[0, m.zero_nodes]], _runs(mine)]) * node_bytes
         ranges[t.blob] = _clip(whole.blobs[t.blob], runs, size, gap)
+    for f in m.fine_textures:  # version 5: fine rows two a texel from fine_start
+        size = prefix.blobs[f.blob]
+        if size == 0:
+            ranges[f.blob] = []
+            continue
+        end = m.nodes_through(min(m.coarse_levels + f.levels, walked_all))
+        mine = nodes[(nodes >= m.fine_start) & (nodes < end)]
+        texels = np.unique((mine - m.fine_start) >> 1)
+        runs = _runs(texels) * f.components  # one byte per component
+        ranges[f.blob] = _clip(whole.blobs[f.blob], runs, size, gap)
     return Plan(level, full, prefix, ranges)
 
 

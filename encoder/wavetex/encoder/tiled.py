@@ -1238,6 +1238,11 @@ def encode_tiled(
         raise InputError(f"unsupported dtype {dtype}")
     if options.nodata is not None and not math.isfinite(options.nodata):
         raise InputError(f"nodata {options.nodata} is not finite (NaN/Inf are nodata already)")
+    if options.fine_levels != 0:
+        raise InputError(
+            f"fine levels ({options.fine_levels}) are not supported by the tiled encoder yet:"
+            " encode the whole array (--tile none) or without --fine-levels"
+        )
     mode, value = options.mode()
     defaulted = mode == "psnr" and options.target_psnr is None
     quant = resolve_quant(options, mode, dtype)
