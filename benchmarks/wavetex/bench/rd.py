@@ -16,6 +16,14 @@ baselines are :mod:`wavetex.bench.baselines`:
   default-quantization ratio encodes chose, so the two sweeps span the same range);
 - photos: BC1 (4 bpt) and BC7 (8 bpt) (etcpak encodes, texture2ddecoder decodes);
   JPEG 2000 (glymur on OpenJPEG, 9/7 wavelet, ``cratios`` at the same bits per texel);
+- ASTC (Debian's astcenc 4.2, LDR linear, ``-thorough``; :func:`baselines.astc_encode`),
+  ``ASTC_BLOCKS[kind]``: photos the 2D blocks 4x4 to 8x8 (8.00 to 2.00 bpt); the DEM the
+  same and 10x10, 12x12 (1.28, 0.89 bpt), its elevation range scaled to 8 bits as for
+  BC4; volumes the 3D blocks 4x4x4, 5x5x5, 6x6x6 (2.00, 1.02, 0.59 bpt), the value range
+  scaled to 8 bits (uint8 as it is); bits per texel 128 / block texels (fixed rate; the
+  padding blocks over the edges are in ``padded_bits_per_texel``). HDR and BRDFs get none:
+  ASTC's HDR profile is optional in GPUs (and BRDFs are 4D), and an 8-bit LDR encode of
+  float data would measure the 8-bit step, not ASTC;
 - DEM: BC4 (the elevation range scaled to 8 bits), JPEG 2000 (16-bit, offset by the
   minimum); volumes: BC4 per slice (8 bits);
 - HDR, DEM, volumes, BRDFs: ZFP (zfpy, each channel) fixed rate at the same bits per
@@ -27,7 +35,7 @@ baselines are :mod:`wavetex.bench.baselines`:
   texels in the source dtype, float sources as float16, as a GPU would hold them), the
   paper's baseline.
 
-``random_access`` marks what a shader can sample per texel (wavetex, BC, downsampling, SVD;
+``random_access`` marks what a shader can sample per texel (wavetex, BC, ASTC, downsampling, SVD;
 ZFP fixed-rate per 4^d block); JPEG 2000 and ZFP fixed-accuracy are wire formats only.
 Writes OUT/rd.json.
 """
@@ -55,6 +63,12 @@ BPT = {  # bits per texel targets
     "dem": (4.0, 2.0, 1.0, 0.5, 0.25),
     "volume": (4.0, 2.0, 1.0, 0.5, 0.25),
 }
+ASTC_BLOCKS = {  # the ASTC block sizes of each kind that gets ASTC (module docstring)
+    "photo": baselines.ASTC_2D,
+    "dem": (*baselines.ASTC_2D, "10x10", "12x12"),
+    "volume": baselines.ASTC_3D,
+}
+ASTC_QUALITY = "thorough"  # astcenc's preset (issue 17's figures are -thorough)
 QUANTS = ("u8", "f16", "f32")
 TOLERANCE_EXPONENTS = (1, 2, 3, 4, 5, 7)  # ZFP fixed accuracy: tolerance = range * 2**-k
 
@@ -187,6 +201,22 @@ def bc4_rows(item: Item) -> list[dict[str, Any]]:
     return [_row(item, "BC4", setting, blocks.nbytes, rec, sec, True)]
 
 
+def astc_rows(item: Item) -> list[dict[str, Any]]:
+    """ASTC at every block size of ``ASTC_BLOCKS[item.kind]``: 8-bit data as it is, other
+    data its range scaled to 8 bits (as BC4)."""
+    rows = []
+    for block in ASTC_BLOCKS[item.kind]:
+        astc, rec = baselines.astc_scaled(item.data, block, ASTC_QUALITY)
+        bits = baselines.astc_bits(block)
+        scaled = "" if item.data.dtype == np.uint8 else ", range scaled to 8 bits"
+        setting = f"astcenc {block} -{ASTC_QUALITY}, LDR linear{scaled}"
+        rows.append(
+            _row(item, "ASTC", setting, astc.nbytes, rec, astc.seconds, True, block=block,
+                 bits_per_texel=bits, padded_bits_per_texel=8 * astc.nbytes / item.texels)
+        )  # fmt: skip
+    return rows
+
+
 def j2k_rows(item: Item) -> list[dict[str, Any]]:
     """JPEG 2000 at the kind's bits per texel (``cratios`` over the raw bit depth)."""
     a = item.data
@@ -249,6 +279,8 @@ def rows_for(item: Item, full: bool) -> list[dict[str, Any]]:
     rows += downsample_rows(item, sizes)
     if item.kind == "photo":
         rows += bc_rows(item) + j2k_rows(item)
+    if item.kind in ASTC_BLOCKS:
+        rows += astc_rows(item)
     if item.kind in ("dem", "volume"):
         rows += bc4_rows(item)
     if item.kind == "dem":
@@ -303,6 +335,10 @@ def main() -> int:
             "Photos are centre 2048^2 crops and the DEM the centre 2401^2 of the 4801^2 "
             "mosaic, so that the sweep fits the time budget; BRDFs: six neural MERL materials "
             "and the analytic Ward table.",
+            "ASTC (astcenc 4.2 -thorough, LDR linear) on the photos (2D blocks 4x4 to 8x8), "
+            "the DEM (to 12x12, range scaled to 8 bits) and the volumes (3D blocks 4x4x4 to "
+            "6x6x6, range scaled to 8 bits): 128 bits a block, so 128 / block texels bits "
+            "per texel; none for HDR (its HDR profile is optional in GPUs) or BRDFs.",
             "No BC6H encoder is installed (etcpak has none), so HDR has no GPU block format "
             "beside wavetex; OpenJPEG writes no float data, so JPEG 2000 runs on the photos "
             "and the DEM only.",

@@ -41,6 +41,7 @@ BASELINE_STYLE = {  # method -> (color, linestyle, marker)
     "BC1": ("tab:red", "", "v"),
     "BC7": ("tab:red", "", "^"),
     "BC4": ("tab:red", "", "D"),
+    "ASTC": ("tab:olive", "-", "h"),  # 2D blocks for photos and the DEM, 3D for volumes
     "JPEG 2000": ("tab:purple", "-", "P"),
     "ZFP fixed-rate": ("tab:brown", "-", "X"),
     "ZFP fixed-accuracy": ("tab:brown", ":", "x"),
