@@ -274,7 +274,9 @@ def rule(target: Target) -> str:
 
 def markdown(rows: list[dict[str, Any]], summ: list[dict[str, Any]], meta: dict) -> str:
     lines = [
-        "# Scoreboard: issue 17's targets" + (f" ({meta['label']})" if meta.get("label") else ""),
+        "# Scoreboard: issue 17's targets"
+        + (f" ({meta['label']})" if meta.get("label") else "")
+        + (" (partial: the run goes on or was stopped)" if meta.get("partial") else ""),
         "",
         f"Commit {meta['commit']} (at the end {meta['commit_end']}), {meta['date']} UTC, "
         f"{meta['machine']}, load {meta['load_start']} at start, "
@@ -331,19 +333,24 @@ def run(
     meta = harness.meta(quick, data, astc_3d_quality=astc_3d_quality, label=label)
     items = photos(data, quick)[:n_photos] + volumes(data, quick)[:n_volumes]
     rows: list[dict[str, Any]] = []
+    done: list[Item] = []
+    record: dict[str, Any] = {}
     for item in items:
         harness.log(f"scoreboard: {item.name} {item.data.shape} {item.data.dtype}")
         rows += rows_for(item, astc_3d_quality)
-    summ = summary(rows)
-    meta.update(
-        commit_end=harness.probe.commit(),
-        wall_seconds=time.perf_counter() - started,
-        load_end=harness.probe.load_average(),
-        date=time.strftime("%Y-%m-%d %H:%M", time.gmtime()),
-    )
-    record = {"meta": meta, "datasets": [describe(i) for i in items], "rows": rows,
-              "summary": summ}  # fmt: skip
-    harness.write_results(out, "scoreboard", record, markdown(rows, summ, meta))
+        done.append(item)
+        # written after every dataset, so that a stopped run keeps what it measured
+        meta.update(
+            partial=len(done) < len(items),
+            commit_end=harness.probe.commit(),
+            wall_seconds=time.perf_counter() - started,
+            load_end=harness.probe.load_average(),
+            date=time.strftime("%Y-%m-%d %H:%M", time.gmtime()),
+        )
+        summ = summary(rows)
+        record = {"meta": meta, "datasets": [describe(i) for i in done], "rows": rows,
+                  "summary": summ}  # fmt: skip
+        harness.write_results(out, "scoreboard", record, markdown(rows, summ, meta))
     harness.log(f"wrote {out / 'scoreboard'}.json and .md")
     return record
 
