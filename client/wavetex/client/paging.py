@@ -16,6 +16,10 @@ no page is missing (:func:`refine`). Every round is an exact render of coarser l
 where pages are missing, and the converged frame walks every texel to the end over the
 same stored values as the unpaged sampler: the same frame, bit for bit.
 
+Format version 5's 4-bit fine levels are not paged yet: :class:`PagedTextures` refuses a
+container with ``fine_levels`` > 0 in one line (:data:`NO_FINE_LEVELS`) rather than show a
+wrong picture; the unpaged client (:mod:`wavetex.client.textures`) renders it.
+
 Budget: ``budget`` bytes cover every texture this allocates (base, caches, page table,
 feedback image); the slots are what is left divided by a page's bytes over all node
 blobs (at most 16384, the texture height limit). :func:`use_paging` is the client's
@@ -48,6 +52,10 @@ from wavetex.shaders import scale_uniform
 MAX_SLOTS = 16384  # rows of a cache texture (GL_MAX_TEXTURE_SIZE's usual floor)
 DEFAULT_BUDGET = 256 << 20  # fits a small GPU
 RESIDENT, MISSING = 1, 2  # feedback values
+NO_FINE_LEVELS = (
+    "the paged sampler (--gpu-budget) does not read 4-bit fine levels (format 5) yet;"
+    " encode with --fine-levels 0"
+)
 
 
 def use_paging(m: Manifest, level: int, budget: int) -> bool:
@@ -95,6 +103,8 @@ class PagedTextures:
         self, container: BlobSource, budget: int, page_nodes: int = DEFAULT_PAGE_NODES
     ) -> None:
         m = self.manifest = container.manifest
+        if m.fine_levels:
+            raise InputError(f"{container.path}: {NO_FINE_LEVELS}")
         self.container = container
         self.layout = layout = PageLayout(m, page_nodes)
         self.max_level = m.levels

@@ -109,25 +109,25 @@ def _python(value: Uniform) -> Uniform:
 
 
 def texture_units(textures: Textures | PagedTextures) -> int:
-    """Texture units the sampler of ``textures`` uses: base levels, children, coefficients
-    (paged: and the page table)."""
+    """Texture units the sampler of ``textures`` uses: base levels, children, coefficients,
+    fine textures (paged: and the page table)."""
     if isinstance(textures, PagedTextures):
         return textures.units()
-    return len(textures.base) + 1 + len(textures.coeffs)
+    return len(textures.base) + 1 + len(textures.coeffs) + len(textures.fine)
 
 
 def bind_textures(textures: Textures | PagedTextures, program: int, first_unit: int) -> None:
-    """As ``Textures.bind`` but on units ``first_unit..``: bind the base levels, children and
-    coefficient textures and set ``wt_base``, ``wt_children``, ``wt_coeffs`` and
-    ``wt_scales`` of ``program`` (in use); paged textures (:mod:`wavetex.client.paging`)
-    also the page table and the feedback image (image unit 0)."""
+    """As ``Textures.bind`` but on units ``first_unit..``: bind the base levels, children,
+    coefficient and fine textures and set ``wt_base``, ``wt_children``, ``wt_coeffs``,
+    ``wt_fine`` and ``wt_scales`` of ``program`` (in use); paged textures
+    (:mod:`wavetex.client.paging`) also the page table and the feedback image (image unit 0)."""
     if isinstance(textures, PagedTextures):
         textures.bind(program, first_unit)
         return
     m, b = textures.manifest, len(textures.base)
     base_target = GL.GL_TEXTURE_3D if m.dims == 3 else GL.GL_TEXTURE_2D
     names = [(base_target, t) for t in textures.base]
-    names += [(GL.GL_TEXTURE_2D, t) for t in (textures.children, *textures.coeffs)]
+    names += [(GL.GL_TEXTURE_2D, t) for t in (textures.children, *textures.coeffs, *textures.fine)]
     for unit, (target, texture) in enumerate(names, first_unit):
         GL.glActiveTexture(GL.GL_TEXTURE0 + unit)
         GL.glBindTexture(target, texture)
@@ -135,6 +135,7 @@ def bind_textures(textures: Textures | PagedTextures, program: int, first_unit: 
         ("wt_base", first_unit, b),
         ("wt_children", first_unit + b, 1),
         ("wt_coeffs", first_unit + b + 1, len(textures.coeffs)),
+        ("wt_fine", first_unit + b + 1 + len(textures.coeffs), len(textures.fine)),
     ):
         location = GL.glGetUniformLocation(program, name)
         if location >= 0 and count:

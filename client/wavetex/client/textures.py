@@ -7,9 +7,11 @@ level above ``L`` or a texture with no prefix gets no texture (name 0, bound as 
 sampler never reads it at levels ``<= L``). Growing a view later means uploading again.
 
 Every texture has a sized internal format (the manifest's ``gl_internal_format``: R32F..
-RGBA32F, R16F..RGBA16F from GL_HALF_FLOAT, R8I..RGBA8I from GL_BYTE, RG32UI from
-GL_UNSIGNED_INT; integer ones through GL_*_INTEGER), one mip level and GL_NEAREST
-filtering (integer textures are incomplete otherwise), read with texelFetch only.
+RGBA32F, R16F..RGBA16F from GL_HALF_FLOAT, R8I..RGBA8I from GL_BYTE, R8UI..RGBA8UI from
+GL_UNSIGNED_BYTE (format version 5's fine blobs, two 4-bit coefficients a byte), RG32UI
+from GL_UNSIGNED_INT; integer ones through GL_*_INTEGER), unpack alignment 1, one mip
+level and GL_NEAREST filtering (integer textures are incomplete otherwise), read with
+texelFetch only.
 """
 
 from __future__ import annotations
@@ -34,7 +36,7 @@ _TYPES = {
     "|i1": GL.GL_BYTE,
     "<u4": GL.GL_UNSIGNED_INT,
     "<i4": GL.GL_INT,  # the page table (wavetex.client.paging)
-    "|u1": GL.GL_UNSIGNED_BYTE,  # the feedback image
+    "|u1": GL.GL_UNSIGNED_BYTE,  # fine blobs (format 5), the feedback image
 }
 _FORMATS = (GL.GL_RED, GL.GL_RG, GL.GL_RGB, GL.GL_RGBA)
 _INTEGER_FORMATS = (GL.GL_RED_INTEGER, GL.GL_RG_INTEGER, GL.GL_RGB_INTEGER, GL.GL_RGBA_INTEGER)
@@ -74,9 +76,10 @@ def _target(m: Manifest) -> int:
 
 @dataclass(frozen=True)
 class Textures:
-    """GL texture names of one container: ``base[L]`` for levels 0..b, ``children``, and
-    ``coeffs[t]`` for the manifest's ``coeff_textures[t]`` (0: not uploaded); they render
-    levels ``0..max_level``; ``nbytes``: the bytes uploaded."""
+    """GL texture names of one container: ``base[L]`` for levels 0..b, ``children``,
+    ``coeffs[t]`` for the manifest's ``coeff_textures[t]`` and ``fine[f]`` for its
+    ``fine_textures[f]`` (0: not uploaded); they render levels ``0..max_level``;
+    ``nbytes``: the bytes uploaded."""
 
     manifest: Manifest
     base: tuple[int, ...]
@@ -84,21 +87,25 @@ class Textures:
     coeffs: tuple[int, ...]
     max_level: int
     nbytes: int
+    fine: tuple[int, ...] = ()
 
     def bind(self, program: int) -> None:
-        """Bind to units 0.. (base levels, children, coefficients) and set the sampler
-        uniforms and ``wt_scales`` of ``program``, which must be in use."""
-        b = len(self.base)
+        """Bind to units 0.. (base levels, children, coefficients, fine textures) and set
+        the sampler uniforms and ``wt_scales`` of ``program``, which must be in use."""
+        b, c = len(self.base), len(self.coeffs)
         textures = [(_target(self.manifest), t) for t in self.base]
-        textures += [(GL.GL_TEXTURE_2D, t) for t in (self.children, *self.coeffs)]
+        textures += [(GL.GL_TEXTURE_2D, t) for t in (self.children, *self.coeffs, *self.fine)]
         for unit, (target, texture) in enumerate(textures):
             GL.glActiveTexture(GL.GL_TEXTURE0 + unit)
             GL.glBindTexture(target, texture)
         for name, first, count in (
             ("wt_base", 0, b),
             ("wt_children", b, 1),
-            ("wt_coeffs", b + 1, len(self.coeffs)),
+            ("wt_coeffs", b + 1, c),
+            ("wt_fine", b + 1 + c, len(self.fine)),
         ):
+            if not count:
+                continue
             units = np.arange(first, first + count, dtype=np.int32)
             location = GL.glGetUniformLocation(program, name)
             GL.glUniform1iv(location, count, units)  # type: ignore[arg-type]  # stubs: no ndarray
@@ -108,7 +115,7 @@ class Textures:
             GL.glUniform4fv(location, len(scales), scales)  # type: ignore[arg-type]  # stubs: no ndarray
 
     def delete(self) -> None:
-        names = [*self.base, self.children, *self.coeffs]
+        names = [*self.base, self.children, *self.coeffs, *self.fine]
         GL.glDeleteTextures(len(names), names)
 
 
@@ -154,4 +161,5 @@ def upload(
     )
     children = _node_texture(container, "children", need.get("children"))
     coeffs = tuple(_node_texture(container, t.blob, need.get(t.blob)) for t in m.coeff_textures)
-    return Textures(m, base, children, coeffs, max_level, nbytes)
+    fine = tuple(_node_texture(container, f.blob, need.get(f.blob)) for f in m.fine_textures)
+    return Textures(m, base, children, coeffs, max_level, nbytes, fine)

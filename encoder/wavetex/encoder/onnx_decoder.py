@@ -7,10 +7,14 @@ at opset 18 and cached:
 - inputs: ``points`` ``(m, n)`` float64 (normalized, array axis order) or ``texels``
   ``(m, n)`` int64 (integer coordinates of the level), and the blobs, fed as they are
   stored: ``base`` (the base level walked from, ``(prod S, C)`` float32), ``children``
-  (``(words, 2)`` uint32), ``coeffsI`` (``(rows, components)`` float32, float16 or int8);
+  (``(words, 2)`` uint32), ``coeffsI`` (``(rows, components)`` float32, float16 or int8)
+  and, format version 5, ``fineI`` (``(texels, components)`` uint8, two 4-bit
+  coefficients a byte);
 - per node level: the child quadrant ``q`` from the coordinate bits (BitShift,
   BitwiseAnd), a Gather of the node's coefficients from each texture that covers the
-  level, dequantization ``float(stored) * scale``, the sign table ``sign(j, q)`` gathered
+  level (at a fine level: texel ``(node - fine_start) >> 1`` of each fine texture, the low
+  nibble for an even row, the high one for an odd row, sign-extended; 0 for the zero
+  group), dequantization ``float(stored) * scale``, the sign table ``sign(j, q)`` gathered
   by ``q``, a sum per channel, and the next node from the (mask, rank) word: popcount by
   the SWAR bit trick on uint32. A clear bit leads to the zero group, which adds 0;
 - linear filtering walks the ``2**n`` clamped taps as one batch and blends them with
@@ -208,6 +212,10 @@ def _walk(g: _Builder, m: Manifest, level: int, texels: str, inputs: list[Any]) 
         if tex.levels > 0:
             dtype = _NP_TO_ONNX[np.dtype(m.blobs[tex.blob].dtype).name]
             inputs.append(h.make_tensor_value_info(tex.blob, dtype, ["rows", tex.components]))
+    coarse = len(m.level_nodes) - m.fine_levels  # node levels b + coarse ..: 4 bits
+    fine = {f.first: f for f in m.fine_textures} if shift > coarse else {}
+    for ft in fine.values():
+        inputs.append(h.make_tensor_value_info(ft.blob, 2, ["texels", ft.components]))
     if shift > 1:
         inputs.append(h.make_tensor_value_info("children", _UINT32, ["words", 2]))
     count = g.op("Shape", node)
@@ -222,10 +230,15 @@ def _walk(g: _Builder, m: Manifest, level: int, texels: str, inputs: list[Any]) 
             keepdims=0,
         )
         parts = []
+        nibble = _fine_rows(g, m, node) if lv >= coarse else None
         for tex in textures:
-            if lv < tex.levels:
+            scale = scales[lv, tex.first : tex.first + tex.components]
+            fine_tex = fine.get(tex.first)
+            if nibble is not None and fine_tex is not None and lv - coarse < fine_tex.levels:
+                stored = _fine_stored(g, fine_tex.blob, *nibble)
+                parts.append(g.op("Mul", stored, g.const(scale, "float32")))
+            elif nibble is None and lv < tex.levels:
                 stored = g.op("Cast", g.op("Gather", tex.blob, node, axis=0), to=1)
-                scale = scales[lv, tex.first : tex.first + tex.components]
                 parts.append(g.op("Mul", stored, g.const(scale, "float32")))
             else:  # this texture stops above the level: zeros (format.md, "Textures")
                 shape = g.op("Concat", count, g.i64([tex.components]), axis=0)
@@ -239,6 +252,35 @@ def _walk(g: _Builder, m: Manifest, level: int, texels: str, inputs: list[Any]) 
         if lv + 1 < shift:
             node = _child(g, m, node, q)
     return value
+
+
+def _fine_rows(g: _Builder, m: Manifest, node: str) -> tuple[str, str, str]:
+    """Where the nodes ``(M,)`` int64 of a fine level lie in a fine texture: the texel
+    ``(M,)`` int64 (``j >> 1``, ``j = node - fine_start``), the nibble's shift ``(M, 1)``
+    uint8 (0 even row, 4 odd) and ``(M, 1)`` float32 1 for a fine row, 0 for the zero
+    group (rows below fine_start, which add 0; its texel is clamped to 0)."""
+    j = g.op("Sub", node, g.i64(m.fine_start))
+    row = g.op("Cast", g.op("GreaterOrEqual", j, g.i64(0)), to=1)
+    j = g.op("Max", j, g.i64(0))
+    texel = g.op("Div", j, g.i64(2))
+    shift = g.op("Cast", g.op("Mul", g.op("Mod", j, g.i64(2)), g.i64(4)), to=2)
+    unsqueeze = lambda v: g.op("Unsqueeze", v, g.i64([1]))  # noqa: E731
+    return texel, unsqueeze(shift), unsqueeze(row)
+
+
+def _fine_stored(g: _Builder, blob: str, texel: str, shift: str, row: str) -> str:
+    """The 4-bit coefficients ``(M, components)`` float32 of fine texture ``blob`` at the
+    rows of :func:`_fine_rows`: the nibble as two's complement, in [-8, 7]."""
+    byte = g.op("Gather", blob, texel, axis=0)  # (M, components) uint8
+    low = g.op("BitwiseAnd", g.op("BitShift", byte, shift, direction="RIGHT"), g.const(15, "uint8"))
+    v = g.op("Cast", low, to=1)
+    signed = g.op(
+        "Where",
+        g.op("Greater", v, g.const(7.5, "float32")),
+        g.op("Sub", v, g.const(16.0, "float32")),
+        v,
+    )
+    return g.op("Mul", signed, row)
 
 
 def _child(g: _Builder, m: Manifest, node: str, q: str) -> str:
@@ -310,6 +352,9 @@ class OnnxDecoder:
                     feeds[tex.blob] = c.blob(tex.blob).reshape(-1, tex.components)
             if level - m.base_levels > 1:
                 feeds["children"] = c.blob("children").reshape(-1, 2)
+            if level - m.base_levels > len(m.level_nodes) - m.fine_levels:
+                for f in m.fine_textures:
+                    feeds[f.blob] = c.blob(f.blob).reshape(-1, f.components)
         return feeds
 
     def _session(self, level: int, filter: Filter, source: str) -> Any:

@@ -1,4 +1,4 @@
-"""wavetex.shaders: the GLSL sampler of ``.wct`` containers (format version 3).
+"""wavetex.shaders: the GLSL sampler of ``.wct`` containers (format version 5).
 
 ``sampler_source(manifest)`` returns GLSL that defines ``vec4 wt_sample(WT_VEC uv)`` and
 ``vec4 wt_sample_lod(WT_VEC uv, int level)`` for that container: the ``#version`` line, a
@@ -10,7 +10,13 @@ valid extent. Uniforms to set (all prefixed ``wt_``):
   ``sampler3D`` (3D), float textures of the ``base`` blob's level ranges.
 - ``wt_coeffs[t]``: blob ``coeff_textures[t]``, ``sampler2D`` (f32, f16) or ``isampler2D``
   (u8); ``wt_children``: the ``children`` blob, ``usampler2D`` (RG32UI). All texelFetch'ed.
-- ``wt_scales``: ``vec4[node levels * textures]`` from :func:`scale_uniform` (f16, u8).
+- ``wt_fine[f]`` (format version 5, ``fine_levels`` > 0): blob ``fine_textures[f]``,
+  ``usampler2D`` (R8UI..RGBA8UI, two 4-bit coefficients a byte), texelFetch'ed at the
+  fine levels instead of ``wt_coeffs`` (``WT_FINE_LEVELS``, ``WT_FINE_LEVEL`` the first
+  fine node level counted from b, ``WT_FINE_START`` its first node row; all compiled out
+  when ``fine_levels`` is 0). Not with ``pages=`` (refused: ``ValueError``).
+- ``wt_scales``: ``vec4[node levels * textures]`` from :func:`scale_uniform` (f16, u8; a
+  fine level's row holds its 4-bit steps).
 - paged (``pages=``, :mod:`wavetex.client.paging`): ``wt_children`` and ``wt_coeffs[t]`` are
   page caches (page slot ``s`` in row ``s``), ``wt_page_table`` an ``isampler2D`` (R32I: slot
   or -1 per page), and with ``feedback=True`` ``wt_feedback`` an R8UI ``uimage2D`` on image
@@ -65,6 +71,8 @@ def defines(
     :mod:`wavetex.client.paging`), with ``feedback`` also ``WT_FEEDBACK``."""
     if feedback and pages is None:
         raise ValueError("feedback needs pages")
+    if pages is not None and m.fine_levels:
+        raise ValueError("the paged sampler does not read 4-bit fine levels (format 5) yet")
     paged = {}
     if pages is not None:
         paged = {
@@ -102,12 +110,33 @@ def defines(
         "WT_WORD_SHIFT": str(WORD_SHIFT),
         "WT_COEFF_TEXTURES": str(len(m.coeff_textures)),
         "WT_COEFF_CALLS": calls,
+        **_fine_defines(m),
         "WT_BASE_CASES": " ".join(f"WT_BASE_CASE({i})" for i in range(m.base_levels + 1)),
         "WT_OPPONENT": str(int(m.color_transform == "opponent")),
         "WT_OPPONENT_INVERSE": _mat3(OPPONENT_INVERSE),
         "WT_LINEAR": str(int(filter == "linear")),
         **({} if early_exit else {"WT_NO_EARLY_EXIT": "1"}),
         **paged,
+    }
+
+
+def _fine_defines(m: Manifest) -> dict[str, str]:
+    """The macros of format version 5's fine levels: ``WT_FINE_LEVELS`` (0: the fine code
+    is compiled out), ``WT_FINE_LEVEL`` (the first fine node level, counted from b),
+    ``WT_FINE_START`` (its first node row), ``WT_FINE_TEXTURES`` and ``WT_FINE_CALLS``:
+    ``WT_FINE(f, t, first, components, levels)`` per fine texture ``f``, ``t`` the
+    coefficient texture of the same class (its ``wt_scales`` entries)."""
+    index = {t.first: i for i, t in enumerate(m.coeff_textures)}
+    calls = " ".join(
+        f"WT_FINE({i}, {index[f.first]}, {f.first}, {f.components}, {f.levels})"
+        for i, f in enumerate(m.fine_textures)
+    )
+    return {
+        "WT_FINE_LEVELS": str(m.fine_levels),
+        "WT_FINE_LEVEL": str(len(m.level_nodes) - m.fine_levels),
+        "WT_FINE_START": str(m.fine_start),
+        "WT_FINE_TEXTURES": str(len(m.fine_textures)),
+        "WT_FINE_CALLS": calls,
     }
 
 

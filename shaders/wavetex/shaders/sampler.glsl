@@ -1,4 +1,4 @@
-// wavetex sampler, container format version 3 (docs/format.md).
+// wavetex sampler, container format version 3 and later (docs/format.md; 5: fine levels).
 //
 //   vec4 wt_sample(WT_VEC uv)                 the finest level, filter WT_LINEAR
 //   vec4 wt_sample_lod(WT_VEC uv, int level)  level 0..WT_LEVELS (clamped)
@@ -32,6 +32,12 @@
 // load/store: GLSL 4.20, or 3.30 with GL_ARB_shader_image_load_store) also marks in
 // wt_feedback every page the frame read and every absent one it needed. Without
 // WT_PAGED (the default) the sampler is the unpaged one, GLSL ES 3.00 included.
+//
+// WT_FINE_LEVELS > 0 (format version 5, u8 only): node levels WT_FINE_LEVEL .. (counted
+// from b) hold their coefficients at 4 bits in wt_fine[f] (usampler2D, R8UI..RGBA8UI):
+// fine row i >= WT_FINE_START is nibble (j & 1) of texel j >> 1, j = i - WT_FINE_START, a
+// two's complement q in [-8, 7], value = float(q) * the same wt_scales entry as the 8-bit
+// texture of its class. Compiled out (#if) when WT_FINE_LEVELS is 0; not with WT_PAGED.
 //
 // WT_VEC is float, vec2, vec3 or vec4 for 1-4 dimensions. uv is in texture order
 // (uv.x = the last array axis), normalized so that [0, 1] spans the valid extent. The C
@@ -171,9 +177,34 @@ int wt_slot(int node) {
 
 // Texture t covers coefficients first .. first+comps-1 of node levels b .. b+levels-1.
 #define WT_COEFF(t, first, comps, levels) if (l < levels) wt_terms(d, vec4(texelFetch(wt_coeffs[t], at, 0)), t, first, comps, l, q);
+
+#if WT_FINE_LEVELS > 0
+#ifdef WT_PAGED
+#error "the paged sampler does not read 4-bit fine levels (format 5) yet"
+#endif
+uniform usampler2D wt_fine[WT_FINE_TEXTURES];
+// Fine texture f holds coefficients first .. first+comps-1 (scales: coefficient texture t)
+// of fine levels 0 .. levels-1 (node levels b + WT_FINE_LEVEL ..): the nibble at `shift`
+// (28 even row, 24 odd row) of each byte, sign-extended by the arithmetic shift.
+#define WT_FINE(f, t, first, comps, levels) if (l - WT_FINE_LEVEL < levels) wt_terms(d, vec4((ivec4(texelFetch(wt_fine[f], at, 0)) << shift) >> 28), t, first, comps, l, q);
+#endif
+
 vec4 wt_details(int node, int slot, int l, int q) {
-    ivec2 at = WT_NODE_AT(node, slot);
     vec4 d = vec4(0.0);
+#if WT_FINE_LEVELS > 0
+    if (l >= WT_FINE_LEVEL) {
+        int j = node - WT_FINE_START;
+#ifdef WT_NO_EARLY_EXIT
+        if (j < 0) return d;  // the zero group (rows 0 .. Z-1): no fine row, adds 0
+#endif
+        int texel = j >> 1;
+        ivec2 at = ivec2(texel & ((1 << WT_TEXTURE_WIDTH_LOG2) - 1), texel >> WT_TEXTURE_WIDTH_LOG2);
+        int shift = 28 - 4 * (j & 1);
+        WT_FINE_CALLS
+        return d;
+    }
+#endif
+    ivec2 at = WT_NODE_AT(node, slot);
     WT_COEFF_CALLS
     return d;
 }

@@ -340,6 +340,10 @@ export async function open(canvas, url, options = {}) {
       return body;
     }),
   ]);
+  if (dataset.manifest.fine_levels > 0) {
+    // format 5's 4-bit fine levels: not read here yet (the server's viewer.json says so too)
+    throw new Error("the browser viewer does not read 4-bit fine levels (format 5) yet; encode with --fine-levels 0");
+  }
   if (doc.too_wide.length) {
     throw new Error(`textures wider than WebGL's ${doc.max_texture}: ${doc.too_wide.join(", ")} (encode with a smaller --max-width)`);
   }
