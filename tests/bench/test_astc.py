@@ -108,3 +108,33 @@ def test_no_astcenc_one_line(monkeypatch: pytest.MonkeyPatch) -> None:
 def test_block_must_fit_the_array() -> None:
     with pytest.raises(ValueError, match="4x4x4"):
         baselines.astc_encode(np.zeros((8, 8, 3), np.uint8), "4x4x4")
+
+
+def test_scoreboard_rows_and_rules() -> None:
+    """The scoreboard's rows on a small synthetic photo and volume: every target of the
+    kind, ASTC at its exact bits, wavetex at the target's bits, diff = wavetex - anchor,
+    pass/miss by the target's rule, and the summary's averages of those rows."""
+    from wavetex.bench import scoreboard
+    from wavetex.bench.datasets import synthetic
+
+    rows = []
+    for item in (synthetic((128, 128), 3, seed=1), synthetic((24, 24, 24), 1, seed=2)):
+        mine = scoreboard.rows_for(item, "medium")
+        want = [(t.name, t.against) for t in scoreboard.TARGETS if t.kind == item.kind]
+        assert [(r["target"], r["against"]) for r in mine] == want
+        rows += mine
+    for r in rows:
+        key = (r["kind"], r["target"], r["against"])
+        t = next(t for t in scoreboard.TARGETS if (t.kind, t.name, t.against) == key)
+        assert r["diff_db"] == r["wavetex"]["psnr"] - r["baseline"]["psnr"]
+        assert r["met"] == (r["diff_db"] > t.margin if t.strict else r["diff_db"] >= t.margin)
+        if t.bits is not None:  # wavetex never over the target's bits; under by at most
+            # 10%: the bytes come in whole nodes, coarse on 24^3 (measured 1.935 of 2.0)
+            assert 0.9 * t.bits <= r["wavetex"]["bits_per_texel"] <= t.bits * (1 + 1e-9)
+        if r["against"].startswith("ASTC"):
+            assert r["baseline"]["bits_per_texel"] == baselines.astc_bits(r["against"][5:])
+    for s in scoreboard.summary(rows):
+        mine = [r for r in rows if (r["kind"], r["target"], r["against"]) ==
+                (s["kind"], s["target"], s["against"])]  # fmt: skip
+        assert s["rows"] == len(mine) == 1
+        assert s["average_diff_db"] == pytest.approx(mine[0]["diff_db"])
