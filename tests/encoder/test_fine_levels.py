@@ -354,3 +354,34 @@ def test_more_fine_levels_than_node_levels_are_clipped():
     pts = _points(2)
     ref = reference_sample(enc.container(), pts)
     assert (np.abs(sample(enc.container(), pts) - ref.values) <= ref.bound).all()
+
+
+def test_auto_picks_the_count_of_least_error_at_a_ratio():
+    """``fine_levels="auto"`` at a target ratio: the PSNR of the best fixed count (0, 1 or
+    2) to within 0.1 dB, at 8, 3.56 and 2 bits per texel; measured here it is the best
+    one each time (the estimate need only rank them)."""
+    img = pink_noise(256)
+    for ratio in (3.0, 24 / 3.56, 12.0):
+        fixed = [
+            encode(img, EncodeOptions(target_ratio=ratio, quant="u8", fine_levels=f)).manifest
+            for f in (0, 1, 2)
+        ]
+        auto = encode(img, EncodeOptions(target_ratio=ratio, quant="u8", fine_levels="auto"))
+        best = max(m.stats["psnr"] for m in fixed)
+        assert auto.manifest.stats["psnr"] >= best - 0.1, (ratio, best, auto.manifest.stats)
+        assert auto.manifest.stats["ratio"] >= ratio
+
+
+def test_auto_at_a_psnr_target_reaches_it_in_fewer_bytes():
+    """At a PSNR target, auto reaches it (measured) with fewer bytes than no fine level."""
+    img = pink_noise(256)
+    plain = encode(img, EncodeOptions(target_psnr=36.0, quant="u8")).manifest.stats
+    auto = encode(img, EncodeOptions(target_psnr=36.0, quant="u8", fine_levels="auto"))
+    assert auto.manifest.stats["psnr"] >= 36.0 and auto.manifest.fine_levels > 0
+    assert auto.manifest.stats["gpu_bytes"] < plain["gpu_bytes"] * 0.9
+
+
+def test_auto_needs_a_target():
+    img = make_data((16, 16), 1, "uint8", "noise", 1)
+    with pytest.raises(InputError, match="needs a target"):
+        encode(img, EncodeOptions(threshold=1.0, quant="u8", fine_levels="auto"))

@@ -745,6 +745,7 @@ def info_record(m: dict[str, Any]) -> dict[str, Any]:
         "nodata": m.get("nodata"),
         "selection": m.get("selection", {}),
         "version": m["version"],
+        "fine_levels": m.get("fine_levels", 0),  # version 5: the finest levels at 4 bits
     }
 
 
@@ -780,9 +781,12 @@ def _summary(m: dict[str, Any], path: object) -> str:
         channels = f"x{r['channels'] - 1} + validity mask"
     voids = f", {r['void_samples']} void samples" if r["void_samples"] else ""
     note = f"; note: {r['note']}" if r["note"] else ""
+    quant = r["quant"]
+    if r["fine_levels"]:
+        quant += f" (finest {r['fine_levels']} at 4 bits)"
     return (
         f"{path}: {r['kind']} {'x'.join(map(str, r['shape']))} {channels} {r['dtype']}, "
-        f"{r['levels']} levels (base {r['base_levels']}), {r['quant']}, {r['node_count']} nodes, "
+        f"{r['levels']} levels (base {r['base_levels']}), {quant}, {r['node_count']} nodes, "
         f"{_shown(r['gpu_bytes'], '')} GPU bytes, ratio {_shown(r['ratio'], '.2f')}, "
         f"{_psnr_words(r)}, max error {_shown(r['max_abs_error'], '.4g')}{voids}, "
         f"{_shown(r['encode_seconds'], '.2f')} s{note}"

@@ -49,6 +49,7 @@ from wavetex.encoder.selection import (
     Pyramid,
     Selector,
     build_pyramid,
+    keep_threshold,
     mask_groups,
     measure_norms,
 )
@@ -332,6 +333,60 @@ class _Planner:
                 total += layout.width * max(-(-texels // layout.width), 1) * comps
         return total
 
+    def quant_error(self, b: int, cut: int, t: float, fine: int) -> float:
+        """Predicted squared error of quantizing the last :data:`AUTO_FINE` node levels of
+        the plan (``fine`` of them at 4 bits, the others at 8), for ``fine_levels`` auto:
+        per level and coefficient, the rounding (and clipping) error of the stored nodes'
+        values at the step the encoder would choose (:func:`quantization.fine_step`, or
+        peak / 127), measured on a sample of them, times the channel's weight and the
+        samples under a node (the energy of a detail is ``d**2 V``). Stored nodes: the
+        children of the groups the threshold keeps (every root at the base level)."""
+        pyr = self.pyr
+        h, dims = pyr.levels, pyr.dims
+        d = (1 << dims) - 1
+        weights = (
+            OPPONENT_WEIGHTS[: pyr.channels] if self.color == "opponent" else (1.0,) * pyr.channels
+        )
+        selector = self.selectors[cut]
+        total = 0.0
+        for level in range(max(b, h - AUTO_FINE), h):
+            details = pyr.details[level].reshape(-1, pyr.channels * d)
+            if level == b:
+                rows = np.arange(details.shape[0])
+            else:
+                parents = selector.key[level - 1] >= keep_threshold(t)
+                parents &= selector.key[level - 1] > 0
+                stored = parents
+                for axis in range(dims):
+                    stored = np.repeat(stored, 2, axis=axis)
+                shape = pyr.level_shape(level)
+                stored = stored[tuple(slice(0, s) for s in shape)]
+                rows = np.flatnonzero(stored.reshape(-1))
+            if rows.size == 0:
+                continue
+            sample = rows[:: -(-rows.size // AUTO_SAMPLE)]
+            scale = rows.size / sample.size
+            samples = float((1 << dims) ** (h - level))
+            chroma_cut = level >= h - cut
+            for k in range(details.shape[1]):
+                channel = k // d
+                if chroma_cut and self.color == "opponent" and channel in (1, 2):
+                    continue  # not stored: in the dropped energy already
+                x = details[sample, k]
+                x = x[x != 0]
+                if x.size == 0:
+                    continue
+                if level >= h - fine:
+                    step, limit = quantization.fine_step(x), quantization.FINE_MAX
+                else:
+                    step, limit = float(np.abs(x).max()) / 127, 127
+                if step <= 0:
+                    continue
+                q = np.clip(np.rint(x / np.float32(step)), -limit, limit) * np.float32(step)
+                err = float(np.square(x - q, dtype=np.float64).sum())
+                total += err * scale * weights[channel] * samples
+        return total
+
     def plan(self, b: int, cut: int, t: float, fine: int = 0) -> _Plan:
         return _Plan(
             base_levels=b,
@@ -382,9 +437,12 @@ def _choose(
 ) -> _Plan:
     """The fewest bytes for threshold, lossless and PSNR targets (the deepest base within
     1% of the fewest, as it evaluates fastest); the least predicted error for a ratio."""
+    option = planner.options.fine_levels
+    if option == "auto":
+        return _choose_fine(planner, mode, value, allowed_sq, bases)
     plans: list[_Plan] = []
     for b in bases:
-        fine = fine_for_base(planner.options.fine_levels, planner.pyr.levels - b)
+        (fine,) = fine_for_base(option, planner.pyr.levels - b)
         for cut in planner.selectors:
             if cut > planner.pyr.levels - b:
                 continue
@@ -416,12 +474,60 @@ def _choose(
     return max(near, key=lambda p: (p.base_levels, -p.chroma_cut))
 
 
-def fine_for_base(option: int | str, node_levels: int) -> int:
-    """The fine levels of a plan with ``node_levels`` node levels: the option's count, at
-    most the node levels (a deeper base leaves fewer)."""
+AUTO_FINE = 2  # fine_levels auto chooses 0 .. AUTO_FINE fine levels
+AUTO_SAMPLE = 1 << 16  # stored values per (level, k) the auto choice's error estimate reads
+
+
+def _choose_fine(
+    planner: _Planner, mode: str, value: float, allowed_sq: float, bases: list[int]
+) -> _Plan:
+    """``fine_levels`` auto: per count 0 .. :data:`AUTO_FINE`, the plan :func:`_choose`
+    makes with it; then, for a ratio, the one of least predicted error (dropped plus
+    :meth:`_Planner.quant_error`), for a PSNR target the fewest bytes once the predicted
+    quantization error is taken from what may be dropped (one correction, then the
+    search measures)."""
+    counts = sorted({f for b in bases for f in fine_for_base("auto", planner.pyr.levels - b)})
+    options = planner.options
+    best: tuple[float, _Plan] | None = None
+    try:
+        for fine in counts:
+            planner.options = replace(options, fine_levels=fine)
+            try:
+                plan = _choose(planner, mode, value, allowed_sq, bases)
+            except TargetError:
+                continue
+            b, cut, t = plan.base_levels, plan.chroma_cut, plan.threshold
+            q_err = planner.quant_error(b, cut, t, plan.fine_levels)
+            if mode == "psnr":
+                left = allowed_sq - q_err
+                if left > 0:
+                    t2 = planner.for_error(b, cut, left)
+                    if t2 is not None:
+                        plan = planner.plan(b, cut, t2, plan.fine_levels)
+                score = float(plan.gpu_bytes)
+            else:
+                score = plan.dropped + q_err
+            if best is None or score < best[0]:
+                best = (score, plan)
+    finally:
+        planner.options = options
+    if best is None:
+        planner.options = replace(options, fine_levels=0)
+        try:
+            return _choose(planner, mode, value, allowed_sq, bases)  # its refusal
+        finally:
+            planner.options = options
+    return best[1]
+
+
+def fine_for_base(option: int | str, node_levels: int) -> list[int]:
+    """The fine levels a plan with ``node_levels`` node levels may have: the option's count,
+    at most the node levels (a deeper base leaves fewer); auto: 0 .. :data:`AUTO_FINE`."""
+    if option == "auto":
+        return sorted({min(f, node_levels) for f in range(AUTO_FINE + 1)})
     if not isinstance(option, int) or isinstance(option, bool):
-        raise InputError(f"fine levels {option!r}: expected a count >= 0")
-    return min(option, node_levels)
+        raise InputError(f"fine levels {option!r}: expected a count >= 0 or auto")
+    return [min(option, node_levels)]
 
 
 def check_fine_levels(options: EncodeOptions, quant: Quant, nodata: object) -> None:
@@ -430,8 +536,11 @@ def check_fine_levels(options: EncodeOptions, quant: Quant, nodata: object) -> N
     fine = options.fine_levels
     if fine == 0:
         return
-    if not isinstance(fine, int) or isinstance(fine, bool) or fine < 0:
-        raise InputError(f"fine levels {fine!r}: expected a count >= 0")
+    if fine == "auto":
+        if options.threshold is not None or options.lossless:
+            raise InputError("fine levels auto needs a target (ratio or PSNR), not a threshold")
+    elif not isinstance(fine, int) or isinstance(fine, bool) or fine < 0:
+        raise InputError(f"fine levels {fine!r}: expected a count >= 0 or auto")
     if quant != "u8":
         raise InputError(f"fine levels need --quant u8 (4-bit finest levels), not {quant}")
     if nodata is not None:
@@ -643,6 +752,8 @@ def _search(
     blobs: dict[str, NDArray] = {}
     for attempt in range(8):
         plan = _choose(planner, r.mode, r.value, allowed, bases)
+        if planner.options.fine_levels == "auto":  # chosen once: the search measures it
+            planner.options = replace(planner.options, fine_levels=plan.fine_levels)
         report(0.5, "pack")
         blobs = {}  # the last attempt's container, freed before the next is packed
         if pack is not None:
