@@ -2,6 +2,7 @@
 plain texture fetches, measured side by side on the same renderer.
 
     .venv/bin/python -m wavetex.bench.sampler [--quick] [--frames N] [--out DIR]
+        [--fine-levels 0,1] [--image PHOTO] [--sizes 2048] [--rows "last 4"]
 
 Datasets: synthetic RGB u8 images of 1024^2 and 2048^2 texels (smooth color waves plus
 detail: fine noise over a disc and sharp stripes), encoded at ``target_ratio`` 6 (u8
@@ -19,6 +20,15 @@ many plain fetches one sample costs. The target is at most ``2 * (h - b) + 1`` (
 coefficient and one child fetch per evaluated level, plus the base texel), marked met or
 missed. The paper's Table 1 (NVIDIA GeForce 6800, millions of texels per second) stands
 beside ours; it has no linear "all levels" entry.
+
+``--fine-levels 0,1`` (format version 5): each (size, levels) cell is encoded once per
+count of 4-bit fine levels at the same ``target_ratio`` (so the same GPU bytes), and their
+``wt_sample`` frames run interleaved in the same rounds (one frame of each, then the plain
+frames): the cost per sample of the fine-level fetch against the 8-bit path (fine levels
+0, where the fine code is compiled out) on the same machine load; each cell records
+``fine_levels`` and, beside the first count's cell, ``relative_cost`` (its rate / this
+cell's rate). ``--image PHOTO``: the centre ``n x n`` crop of an 8-bit RGB photo instead
+of the synthetic image; ``--sizes``, ``--rows``: a subset of the table.
 
 ``--quick``: 64^2 and 128^2, 2 frames, written to a temporary folder unless ``--out``.
 Writes OUT/sampler.json and OUT/sampler.md (default OUT: benchmarks/results), naming the
@@ -44,6 +54,8 @@ from wavetex.bench.harness import RESULTS, write_results
 from wavetex.client.context import HeadlessContext
 from wavetex.encoder.container import Container
 from wavetex.encoder.encoding import EncodeOptions, encode
+from wavetex.encoder.errors import InputError
+from wavetex.encoder.readers import read_dataset
 from wavetex.encoder.vocabulary import FILTERS, Filter
 from wavetex.shaders import quad_vertex_source
 
@@ -87,22 +99,33 @@ def synthetic(n: int, seed: int = 0) -> NDArray[np.uint8]:
     return np.clip(np.rint(image * 255), 0, 255).astype(np.uint8)
 
 
-def rates(quad: Any, container: Container, filter: Filter, frames: int) -> tuple[float, float]:
-    """Samples per second of ``wt_sample`` and of the plain fetch, ``n x n`` (the dataset's
-    size): rounds of one ``wt_sample`` frame then ``PLAIN_FRAMES`` plain frames in one
-    framebuffer (both see the same machine load), the first round a warm-up; medians."""
-    n = container.manifest.shape[0]
-    wt: list[float] = []
+def rates(
+    quad: Any, containers: list[Container], filter: Filter, frames: int
+) -> tuple[list[float], float]:
+    """Samples per second of ``wt_sample`` on each container (all ``n x n``, the datasets'
+    size) and of the plain fetch: rounds of one ``wt_sample`` frame per container then
+    ``PLAIN_FRAMES`` plain frames in one framebuffer (all see the same machine load), the
+    first round a warm-up; medians."""
+    n = containers[0].manifest.shape[0]
+    wt: list[list[float]] = [[] for _ in containers]
     plain: list[float] = []
     fetch = Plain(quad, n, filter)
-    with quad.QuadRenderer(container, filter) as renderer, quad.framebuffer((n, n)):
-        for _ in range(frames + 1):
-            renderer.use((n, n))
-            wt += quad.timed_draws(renderer.vao, 1)
-            fetch.use()
-            plain += quad.timed_draws(fetch.vao, PLAIN_FRAMES)
-    fetch.close()
-    return n * n / statistics.median(wt[1:]), n * n / statistics.median(plain[PLAIN_FRAMES:])
+    renderers = [quad.QuadRenderer(c, filter) for c in containers]
+    try:
+        with quad.framebuffer((n, n)):
+            for _ in range(frames + 1):
+                for renderer, times in zip(renderers, wt, strict=True):
+                    renderer.use((n, n))
+                    times += quad.timed_draws(renderer.vao, 1)
+                fetch.use()
+                plain += quad.timed_draws(fetch.vao, PLAIN_FRAMES)
+    finally:
+        for renderer in renderers:
+            renderer.close()
+        fetch.close()
+    return [n * n / statistics.median(t[1:]) for t in wt], n * n / statistics.median(
+        plain[PLAIN_FRAMES:]
+    )
 
 
 class Plain:
@@ -150,52 +173,87 @@ class Plain:
         GL.glDeleteVertexArrays(1, [self.vao])
 
 
-def cells(quad: Any, sizes: tuple[int, ...], frames: int) -> list[dict[str, Any]]:
-    """Every (size, row, filter) cell, measured."""
+def photo_crop(path: Path, n: int) -> NDArray[np.uint8]:
+    """The centre ``(n, n, 3)`` crop of an 8-bit RGB(A) photo (its first three channels)."""
+    data = read_dataset(path).data
+    if data.dtype != np.uint8 or data.ndim != 3 or data.shape[2] < 3:
+        raise InputError(f"{path}: --image takes an 8-bit RGB photo")
+    h, w = data.shape[:2]
+    if min(h, w) < n:
+        raise InputError(f"{path}: {h}x{w} is smaller than a {n}^2 crop")
+    y, x = (h - n) // 2, (w - n) // 2
+    return np.ascontiguousarray(data[y : y + n, x : x + n, :3])
+
+
+def cells(
+    quad: Any,
+    sizes: tuple[int, ...],
+    frames: int,
+    fine: tuple[int, ...] = (0,),
+    image: Path | None = None,
+    rows: tuple[tuple[str, int], ...] = ROWS,
+) -> list[dict[str, Any]]:
+    """Every (size, row, filter) cell, measured, once per count of fine levels in ``fine``
+    (their frames interleaved: :func:`rates`)."""
     out = []
     for n in sizes:
-        data = synthetic(n)
-        for row, last in ROWS:
+        data = synthetic(n) if image is None else photo_crop(image, n)
+        for row, last in rows:
             h = int(np.ceil(np.log2(n)))
             b = 0 if last == 0 else h - last
-            start = time.perf_counter()
-            container = encode(data, EncodeOptions(target_ratio=6, base_levels=b)).container()
-            m = container.manifest
-            log(f"{n}^2 {row}: b={b}, encoded in {time.perf_counter() - start:.1f} s")
+            containers = []
+            for f in fine:
+                start = time.perf_counter()
+                options = EncodeOptions(target_ratio=6, base_levels=b, fine_levels=f)
+                containers.append(encode(data, options).container())
+                log(
+                    f"{n}^2 {row}: b={b}, fine levels {f}, encoded in "
+                    f"{time.perf_counter() - start:.1f} s"
+                )
             for filter in FILTERS:
-                wt, plain = rates(quad, container, filter, frames)
+                wts, plain = rates(quad, containers, filter, frames)
                 evaluated = h - b
                 target = 2 * evaluated + 1
-                out.append(
-                    {
-                        "size": n,
-                        "row": row,
-                        "base_levels": b,
-                        "evaluated_levels": evaluated,
-                        "filter": filter,
-                        "wt_sample_per_s": wt,
-                        "plain_per_s": plain,
-                        "fetches_per_sample": plain / wt,
-                        "target_fetches": target,
-                        "met": plain / wt <= target,
-                        "paper_mtexels_per_s": PAPER.get((row, filter), {}).get(n),
-                        "gpu_bytes": m.stats.get("gpu_bytes"),
-                        "psnr": m.stats.get("psnr"),
-                        "nodes": m.node_count,
-                    }
-                )
-                c = out[-1]
-                log(
-                    f"  {filter}: wt_sample {wt / 1e6:.2f} M/s, plain {plain / 1e6:.2f} M/s, "
-                    f"{c['fetches_per_sample']:.1f} fetches/sample (target <= {target})"
-                )
+                for f, container, wt in zip(fine, containers, wts, strict=True):
+                    m = container.manifest
+                    out.append(
+                        {
+                            "size": n,
+                            "row": row,
+                            "base_levels": b,
+                            "evaluated_levels": evaluated,
+                            "filter": filter,
+                            "wt_sample_per_s": wt,
+                            "plain_per_s": plain,
+                            "fetches_per_sample": plain / wt,
+                            "target_fetches": target,
+                            "met": plain / wt <= target,
+                            "paper_mtexels_per_s": PAPER.get((row, filter), {}).get(n),
+                            "gpu_bytes": m.stats.get("gpu_bytes"),
+                            "psnr": m.stats.get("psnr"),
+                            "nodes": m.node_count,
+                            **(
+                                {"fine_levels": f, "relative_cost": wts[0] / wt}
+                                if len(fine) > 1
+                                else {}
+                            ),
+                        }
+                    )
+                    c = out[-1]
+                    log(
+                        f"  {filter} fine {f}: wt_sample {wt / 1e6:.3f} M/s "
+                        f"({1e9 / wt:.0f} ns/sample), plain {plain / 1e6:.2f} M/s, "
+                        f"{c['fetches_per_sample']:.1f} fetches/sample (target <= {target})"
+                    )
     return out
 
 
 def markdown(res: dict[str, Any]) -> str:
     meta = res["meta"]
     sizes = sorted({c["size"] for c in res["cells"]})
-    by = {(c["size"], c["row"], c["filter"]): c for c in res["cells"]}
+    by: dict[tuple[int, str, str], dict[str, Any]] = {}
+    for c in res["cells"]:  # with several fine-level counts, the first one's
+        by.setdefault((c["size"], c["row"], c["filter"]), c)
     lines = [
         "# Sampler benchmark (paper Table 1 layout)",
         "",
@@ -233,6 +291,22 @@ def markdown(res: dict[str, Any]) -> str:
             f"| {c['fetches_per_sample']:.1f} | {c['target_fetches']} "
             f"| {'met' if c['met'] else 'missed'} | {'-' if paper is None else paper} |"
         )
+    if any("fine_levels" in c for c in res["cells"]):
+        lines += [
+            "",
+            "## 4-bit fine levels (format 5) against the 8-bit path, interleaved frames",
+            "",
+            "| size | levels | filter | fine levels | GPU bytes | PSNR | M samples/s "
+            "| ns/sample | cost vs first |",
+            "|---:|---|---|---:|---:|---:|---:|---:|---:|",
+        ]
+        for c in res["cells"]:
+            psnr = "-" if c["psnr"] is None else f"{c['psnr']:.2f}"
+            lines.append(
+                f"| {c['size']}^2 | {c['row']} | {c['filter']} | {c['fine_levels']} "
+                f"| {c['gpu_bytes']} | {psnr} | {c['wt_sample_per_s'] / 1e6:.3f} "
+                f"| {1e9 / c['wt_sample_per_s']:.0f} | {c['relative_cost']:.3f} |"
+            )
     met = sum(c["met"] for c in res["cells"])
     lines += [
         "",
@@ -248,8 +322,28 @@ def main() -> int:
     p.add_argument("--quick", action="store_true", help="64^2 and 128^2, 2 frames")
     p.add_argument("--frames", type=int, help="timed frames per cell (default 5; quick 2)")
     p.add_argument("--out", type=Path, help="output folder (default benchmarks/results)")
+    p.add_argument(
+        "--fine-levels",
+        default="0",
+        help="comma-separated counts of 4-bit fine levels, measured side by side (default 0)",
+    )
+    p.add_argument("--image", type=Path, help="an 8-bit RGB photo: its centre crops")
+    p.add_argument("--sizes", help="comma-separated sizes (default 1024,2048; quick 64,128)")
+    p.add_argument("--rows", help="comma-separated rows of the table (default all)")
     args = p.parse_args()
-    sizes = (64, 128) if args.quick else (1024, 2048)
+    try:
+        sizes: tuple[int, ...] = (64, 128) if args.quick else (1024, 2048)
+        if args.sizes:
+            sizes = tuple(int(v) for v in args.sizes.split(","))
+        fine = tuple(int(v) for v in args.fine_levels.split(","))
+    except ValueError:
+        p.error("--sizes and --fine-levels take comma-separated integers")
+    rows: tuple[tuple[str, int], ...] = ROWS
+    if args.rows:
+        wanted = [v.strip() for v in args.rows.split(",")]
+        rows = tuple(r for r in ROWS if r[0] in wanted)
+        if len(rows) != len(wanted):
+            p.error(f"--rows: expected some of {', '.join(r for r, _ in ROWS)}")
     frames = args.frames or (2 if args.quick else 5)
     out = args.out or (Path(tempfile.mkdtemp()) if args.quick else RESULTS)
     context = HeadlessContext()  # before OpenGL loads
@@ -267,7 +361,12 @@ def main() -> int:
             "date": datetime.date.today().isoformat(),
         }
         log(f"{meta['renderer']}: sizes {sizes}, {frames} frames")
-        res = {"meta": meta, "cells": cells(quad, sizes, frames)}
+        if args.image is not None:
+            meta["image"] = str(args.image)
+        res = {"meta": meta, "cells": cells(quad, sizes, frames, fine, args.image, rows)}
+    except InputError as exc:
+        log(f"wavetex.bench.sampler: {exc}")
+        return 2
     finally:
         context.close()
     text = markdown(res)
