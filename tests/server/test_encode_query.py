@@ -29,6 +29,7 @@ ARGVS = [
     [],
     ["--lossless", "--channels-last", "--shape", "4x5x2", "--dtype", "uint8"],
     ["--target-ratio", "6", "--quant", "u8", "--base-levels", "3", "--max-width", "4096"],
+    ["--target-ratio", "6", "--quant", "u8", "--fine-levels", "1"],
     ["--threshold", "0.5", "--nonfinite", "0", "--kind", "volume", "--material", "gold"],
 ]
 

@@ -215,6 +215,35 @@ def test_oversized_headers_are_refused(tmp_path: Path):
         server.stop()
 
 
+def test_a_refused_body_still_arriving_is_not_counted_as_headers(tmp_path: Path):
+    """A 413 answered from the Content-Length while the body is still on its way: the
+    rest of that body is the old request's, not the next request's headers (it once drew
+    a 431 and a closed connection once 64 KiB of it had come after the answer)."""
+    server = start_server(tmp_path / "data", max_upload_bytes="100000", access_log="false")
+    try:
+        host = f"127.0.0.1:{server.port}"
+        with socket.create_connection(("127.0.0.1", server.port)) as s:
+            size = 1_000_000
+            s.sendall(
+                f"POST /v1/datasets?filename=big.npy HTTP/1.1\r\nHost: {host}\r\n"
+                f"Content-Type: application/octet-stream\r\nContent-Length: {size}\r\n\r\n".encode()
+            )
+            status, body = _http_answer(s)
+            assert status == 413, body
+            with contextlib.suppress(OSError):  # the server may close: that is allowed
+                s.sendall(b"\0" * size)  # the refused body arrives after its answer
+                s.sendall(f"GET /v1/health HTTP/1.1\r\nHost: {host}\r\n\r\n".encode())
+            s.settimeout(CLOSE_SLACK)
+            answer = b""
+            with contextlib.suppress(OSError):
+                while b"\r\n\r\n" not in answer and (chunk := s.recv(65536)):
+                    answer += chunk
+            # the connection kept (the health answer) or closed after the 413, never a 431
+            assert answer == b"" or answer.startswith(b"HTTP/1.1 200"), answer[:200]
+    finally:
+        server.stop()
+
+
 DISK_BUDGET = 1_000_000  # WAVETEX_MAX_UPLOAD_DISK_BYTES of the budget test's server
 SEEN_TIMEOUT = 30.0  # seconds to wait for the server to show it received an upload's start
 

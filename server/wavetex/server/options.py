@@ -58,6 +58,7 @@ class EncodeRequest:
     lossless: bool = False
     quant: Quant | Literal["auto"] = "auto"
     base_levels: int | Literal["auto"] = "auto"
+    fine_levels: int | Literal["auto"] = 0
     max_width: int = DEFAULT_MAX_WIDTH
     nonfinite: float | None = None
     nodata: float | None = None

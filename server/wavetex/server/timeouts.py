@@ -65,7 +65,11 @@ def header_guarded(base: type[Any], header_timeout: float) -> type[Any]:
             self._arm_header_timer()
 
         def data_received(self, data: bytes) -> None:
-            if self._header_timer is None and (self.cycle is None or self.cycle.response_complete):
+            # a next request can only begin once the last one's body has all arrived: a
+            # body still coming after an early answer (a 413 from its Content-Length) is
+            # not the next request's headers
+            idle = self.cycle is None or (self.cycle.response_complete and not self.cycle.more_body)
+            if self._header_timer is None and idle:
                 self._arm_header_timer()
             seen = self.cycle
             super().data_received(data)
