@@ -257,7 +257,14 @@ def test_ids_and_names_are_validated(server: Server, client: httpx.Client, image
     content = npy_bytes(np.ones((4, 4), np.uint8))
     job, _ = follow_job(client, upload(client, content, "../../../escape.npy")["id"])
     assert job["state"] == "done" and job["filename"] == "escape.npy"
-    assert not list(server.data.parent.rglob("escape.npy"))
+    # only ever inside its own upload folder, which goes once the job has ended (the job
+    # is done in the catalog a moment before its runner removes the folder)
+    uploads = server.data / "uploads"
+    deadline = time.monotonic() + JOB_TIMEOUT
+    while found := list(server.data.parent.rglob("escape.npy")):
+        assert all(p.parent.parent == uploads for p in found), found
+        assert time.monotonic() < deadline, f"still there: {found}"
+        time.sleep(0.05)
 
 
 def test_writes_need_the_token_when_one_is_configured(tmp_path: Path):
