@@ -2,7 +2,7 @@
 plain texture fetches, measured side by side on the same renderer.
 
     .venv/bin/python -m wavetex.bench.sampler [--quick] [--frames N] [--out DIR]
-        [--fine-levels 0,1] [--image PHOTO] [--sizes 2048] [--rows "last 4"]
+        [--fine-levels 0,1 [--same-tree]] [--image PHOTO] [--sizes 2048] [--rows "last 4"]
 
 Datasets: synthetic RGB u8 images of 1024^2 and 2048^2 texels (smooth color waves plus
 detail: fine noise over a disc and sharp stripes), encoded at ``target_ratio`` 6 (u8
@@ -20,6 +20,11 @@ many plain fetches one sample costs. The target is at most ``2 * (h - b) + 1`` (
 coefficient and one child fetch per evaluated level, plus the base texel), marked met or
 missed. The paper's Table 1 (NVIDIA GeForce 6800, millions of texels per second) stands
 beside ours; it has no linear "all levels" entry.
+
+``--same-tree`` adds each count again at the first one's threshold in threshold mode (no
+chroma cut): one tree for all of them in fewer bytes as the count grows, so the walks are
+as deep and only the fetch differs; their ``relative_cost`` is against the first count's
+same-tree cell.
 
 ``--fine-levels 0,1`` (format version 5): each (size, levels) cell is encoded once per
 count of 4-bit fine levels at the same ``target_ratio`` (so the same GPU bytes), and their
@@ -192,29 +197,40 @@ def cells(
     fine: tuple[int, ...] = (0,),
     image: Path | None = None,
     rows: tuple[tuple[str, int], ...] = ROWS,
+    same_tree: bool = False,
 ) -> list[dict[str, Any]]:
     """Every (size, row, filter) cell, measured, once per count of fine levels in ``fine``
-    (their frames interleaved: :func:`rates`)."""
+    (their frames interleaved: :func:`rates`); ``same_tree``: also each count at the first
+    one's threshold in threshold mode (one tree for all, fewer bytes as the count grows)."""
     out = []
     for n in sizes:
         data = synthetic(n) if image is None else photo_crop(image, n)
         for row, last in rows:
             h = int(np.ceil(np.log2(n)))
             b = 0 if last == 0 else h - last
-            containers = []
-            for f in fine:
+            containers: list[Container] = []
+            kinds: list[tuple[int, bool]] = []  # (fine levels, same tree as the first)
+            for f, same in [(f, False) for f in fine] + [(f, True) for f in fine if same_tree]:
                 start = time.perf_counter()
                 options = EncodeOptions(target_ratio=6, base_levels=b, fine_levels=f)
+                if same:  # the first one's threshold, no chroma cut: the same nodes for all
+                    threshold = containers[0].manifest.selection["threshold"]
+                    options = EncodeOptions(
+                        threshold=threshold, quant="u8", base_levels=b, fine_levels=f
+                    )
                 containers.append(encode(data, options).container())
+                kinds.append((f, same))
                 log(
-                    f"{n}^2 {row}: b={b}, fine levels {f}, encoded in "
-                    f"{time.perf_counter() - start:.1f} s"
+                    f"{n}^2 {row}: b={b}, fine levels {f}{' (same tree)' if same else ''},"
+                    f" {containers[-1].manifest.node_count} nodes,"
+                    f" encoded in {time.perf_counter() - start:.1f} s"
                 )
             for filter in FILTERS:
                 wts, plain = rates(quad, containers, filter, frames)
                 evaluated = h - b
                 target = 2 * evaluated + 1
-                for f, container, wt in zip(fine, containers, wts, strict=True):
+                first = {same: wts[kinds.index((fine[0], same))] for _, same in kinds}
+                for (f, same), container, wt in zip(kinds, containers, wts, strict=True):
                     m = container.manifest
                     out.append(
                         {
@@ -233,7 +249,11 @@ def cells(
                             "psnr": m.stats.get("psnr"),
                             "nodes": m.node_count,
                             **(
-                                {"fine_levels": f, "relative_cost": wts[0] / wt}
+                                {
+                                    "fine_levels": f,
+                                    "same_tree": same,
+                                    "relative_cost": first[same] / wt,
+                                }
                                 if len(fine) > 1
                                 else {}
                             ),
@@ -241,7 +261,8 @@ def cells(
                     )
                     c = out[-1]
                     log(
-                        f"  {filter} fine {f}: wt_sample {wt / 1e6:.3f} M/s "
+                        f"  {filter} fine {f}{' same tree' if same else ''}: "
+                        f"wt_sample {wt / 1e6:.3f} M/s "
                         f"({1e9 / wt:.0f} ns/sample), plain {plain / 1e6:.2f} M/s, "
                         f"{c['fetches_per_sample']:.1f} fetches/sample (target <= {target})"
                     )
@@ -265,7 +286,7 @@ def markdown(res: dict[str, Any]) -> str:
         "| levels | " + " | ".join(f"{n}^2 {f}" for n in sizes for f in FILTERS) + " |",
         "|---|" + "---:|" * (len(sizes) * len(FILTERS)),
     ]
-    for row, _ in ROWS:
+    for row in dict.fromkeys(c["row"] for c in res["cells"]):  # the rows measured
         cells_ = []
         for n in sizes:
             for f in FILTERS:
@@ -296,14 +317,15 @@ def markdown(res: dict[str, Any]) -> str:
             "",
             "## 4-bit fine levels (format 5) against the 8-bit path, interleaved frames",
             "",
-            "| size | levels | filter | fine levels | GPU bytes | PSNR | M samples/s "
+            "| size | levels | filter | fine levels | nodes | GPU bytes | PSNR | M samples/s "
             "| ns/sample | cost vs first |",
-            "|---:|---|---|---:|---:|---:|---:|---:|---:|",
+            "|---:|---|---|---|---:|---:|---:|---:|---:|---:|",
         ]
         for c in res["cells"]:
             psnr = "-" if c["psnr"] is None else f"{c['psnr']:.2f}"
+            fine = f"{c['fine_levels']}{' (same tree)' if c['same_tree'] else ''}"
             lines.append(
-                f"| {c['size']}^2 | {c['row']} | {c['filter']} | {c['fine_levels']} "
+                f"| {c['size']}^2 | {c['row']} | {c['filter']} | {fine} | {c['nodes']} "
                 f"| {c['gpu_bytes']} | {psnr} | {c['wt_sample_per_s'] / 1e6:.3f} "
                 f"| {1e9 / c['wt_sample_per_s']:.0f} | {c['relative_cost']:.3f} |"
             )
@@ -326,6 +348,11 @@ def main() -> int:
         "--fine-levels",
         default="0",
         help="comma-separated counts of 4-bit fine levels, measured side by side (default 0)",
+    )
+    p.add_argument(
+        "--same-tree",
+        action="store_true",
+        help="also each fine count at the first count's threshold (one tree, fewer bytes)",
     )
     p.add_argument("--image", type=Path, help="an 8-bit RGB photo: its centre crops")
     p.add_argument("--sizes", help="comma-separated sizes (default 1024,2048; quick 64,128)")
@@ -363,7 +390,10 @@ def main() -> int:
         log(f"{meta['renderer']}: sizes {sizes}, {frames} frames")
         if args.image is not None:
             meta["image"] = str(args.image)
-        res = {"meta": meta, "cells": cells(quad, sizes, frames, fine, args.image, rows)}
+        res = {
+            "meta": meta,
+            "cells": cells(quad, sizes, frames, fine, args.image, rows, args.same_tree),
+        }
     except InputError as exc:
         log(f"wavetex.bench.sampler: {exc}")
         return 2
