@@ -385,3 +385,16 @@ def test_auto_needs_a_target():
     img = make_data((16, 16), 1, "uint8", "noise", 1)
     with pytest.raises(InputError, match="needs a target"):
         encode(img, EncodeOptions(threshold=1.0, quant="u8", fine_levels="auto"))
+
+
+def test_export_reads_fine_levels(tmp_path):
+    """``wavetex export`` decodes with the numpy decoder, so a fine container exports as
+    it decodes (OME-Zarr's finest level: the decode, channels first)."""
+    zarr = pytest.importorskip("zarr")
+    from wavetex.encoder.export import export_ome_zarr
+
+    _, enc = _encoded("2d-rgb-opponent", 1)
+    c = enc.container()
+    export_ome_zarr(c, tmp_path / "out.ome.zarr")
+    finest = np.asarray(zarr.open_group(str(tmp_path / "out.ome.zarr"), mode="r")["0"])
+    np.testing.assert_array_equal(np.moveaxis(finest, 0, -1), decode(c))
