@@ -476,6 +476,7 @@ def _choose(
 
 AUTO_FINE = 2  # fine_levels auto chooses 0 .. AUTO_FINE fine levels
 AUTO_SAMPLE = 1 << 16  # stored values per (level, k) the auto choice's error estimate reads
+AUTO_ROUNDS = 3  # a PSNR target: rounds of (threshold for what the rounding leaves, rounding)
 
 
 def _choose_fine(
@@ -484,11 +485,11 @@ def _choose_fine(
     """``fine_levels`` auto: per count 0 .. :data:`AUTO_FINE`, the plan :func:`_choose`
     makes with it; then, for a ratio, the one of least predicted error (dropped plus
     :meth:`_Planner.quant_error`), for a PSNR target the fewest bytes once the predicted
-    quantization error is taken from what may be dropped (one correction, then the
-    search measures)."""
+    quantization error is taken from what may be dropped (:data:`AUTO_ROUNDS` rounds, as a
+    lower threshold stores more nodes to round; then the search measures)."""
     counts = sorted({f for b in bases for f in fine_for_base("auto", planner.pyr.levels - b)})
     options = planner.options
-    best: tuple[float, _Plan] | None = None
+    best: tuple[tuple[float, float], _Plan] | None = None
     try:
         for fine in counts:
             planner.options = replace(options, fine_levels=fine)
@@ -496,17 +497,28 @@ def _choose_fine(
                 plan = _choose(planner, mode, value, allowed_sq, bases)
             except TargetError:
                 continue
-            b, cut, t = plan.base_levels, plan.chroma_cut, plan.threshold
-            q_err = planner.quant_error(b, cut, t, plan.fine_levels)
+            q_err = planner.quant_error(
+                plan.base_levels, plan.chroma_cut, plan.threshold, plan.fine_levels
+            )
+            score: tuple[float, float]
             if mode == "psnr":
-                left = allowed_sq - q_err
-                if left > 0:
-                    t2 = planner.for_error(b, cut, left)
-                    if t2 is not None:
-                        plan = planner.plan(b, cut, t2, plan.fine_levels)
-                score = float(plan.gpu_bytes)
+                # drop less by the predicted rounding; more stored nodes round more: a few
+                # rounds toward the fixed point (any base and cut)
+                for _ in range(AUTO_ROUNDS):
+                    left = allowed_sq - q_err
+                    if left <= 0:
+                        break
+                    try:
+                        plan = _choose(planner, mode, value, left, bases)
+                    except TargetError:
+                        break
+                    b, cut, t = plan.base_levels, plan.chroma_cut, plan.threshold
+                    q_err = planner.quant_error(b, cut, t, plan.fine_levels)
+                # predicted to miss the target: only when every count does
+                misses = plan.dropped + q_err > allowed_sq * 1.02
+                score = (float(misses), float(plan.gpu_bytes))
             else:
-                score = plan.dropped + q_err
+                score = (plan.dropped + q_err, 0.0)
             if best is None or score < best[0]:
                 best = (score, plan)
     finally:
