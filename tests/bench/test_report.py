@@ -70,10 +70,10 @@ def test_rate_distortion(result: dict) -> None:
             assert r["stats_psnr"] is None or abs(r["stats_psnr"] - r["psnr"]) < 1e-6
     kinds = {d["kind"] for d in rd["datasets"]}
     expected = {
-        "photo": {"BC1", "BC7", "JPEG 2000", "bilinear"},
+        "photo": {"BC1", "BC7", "ASTC", "JPEG 2000", "bilinear"},
         "hdr": {"ZFP fixed-rate", "ZFP fixed-accuracy", "bilinear"},
-        "dem": {"BC4", "JPEG 2000", "ZFP fixed-rate", "ZFP fixed-accuracy", "bilinear"},
-        "volume": {"BC4", "ZFP fixed-rate", "ZFP fixed-accuracy", "trilinear"},
+        "dem": {"BC4", "ASTC", "JPEG 2000", "ZFP fixed-rate", "ZFP fixed-accuracy", "bilinear"},
+        "volume": {"BC4", "ASTC", "ZFP fixed-rate", "ZFP fixed-accuracy", "trilinear"},
         "brdf": {"SVD rank-k", "ZFP fixed-rate", "ZFP fixed-accuracy", "quadrilinear"},
     }
     assert kinds == (set(expected) if SHARED_DATA.is_dir() else {"photo", "brdf"})
@@ -85,6 +85,9 @@ def test_rate_distortion(result: dict) -> None:
         assert expected[kind] <= {r["method"] for r in mine}, kind
         bc = [r for r in mine if r["method"] in ("BC1", "BC7")]
         assert all(r["bits_per_texel"] == (4.0 if r["method"] == "BC1" else 8.0) for r in bc)
+        astc = [r for r in mine if r["method"] == "ASTC"]  # fixed rate: 128 bits a block
+        blocks = [math.prod(int(b) for b in r["block"].split("x")) for r in astc]
+        assert all(r["bits_per_texel"] == 128 / b for r, b in zip(astc, blocks, strict=True))
 
 
 @pytest.mark.slow
