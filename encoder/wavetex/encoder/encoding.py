@@ -334,13 +334,13 @@ class _Planner:
         return total
 
     def quant_error(self, b: int, cut: int, t: float, fine: int) -> float:
-        """Predicted squared error of quantizing the last :data:`AUTO_FINE` node levels of
-        the plan (``fine`` of them at 4 bits, the others at 8), for ``fine_levels`` auto:
-        per level and coefficient, the rounding (and clipping) error of the stored nodes'
-        values at the step the encoder would choose (:func:`quantization.fine_step`, or
-        peak / 127), measured on a sample of them, times the channel's weight and the
-        samples under a node (the energy of a detail is ``d**2 V``). Stored nodes: the
-        children of the groups the threshold keeps (every root at the base level)."""
+        """Predicted squared error of quantizing the plan's node levels (the last ``fine``
+        at 4 bits, the others at 8), for ``fine_levels`` auto: per level and coefficient,
+        the rounding (and clipping) error of the stored nodes' values at the step the
+        encoder would choose (:func:`quantization.fine_step`, or peak / 127), measured on a
+        sample of them, times the channel's weight and the samples under a node (the
+        energy of a detail is ``d**2 V``). Stored nodes: the children of the groups the
+        threshold keeps (every root at the base level)."""
         pyr = self.pyr
         h, dims = pyr.levels, pyr.dims
         d = (1 << dims) - 1
@@ -349,7 +349,7 @@ class _Planner:
         )
         selector = self.selectors[cut]
         total = 0.0
-        for level in range(max(b, h - AUTO_FINE), h):
+        for level in range(b, h):
             details = pyr.details[level].reshape(-1, pyr.channels * d)
             if level == b:
                 rows = np.arange(details.shape[0])
