@@ -3,8 +3,9 @@
     .venv/bin/python -m wavetex.bench.candidates --out DIR [--data DIR] [--quick]
 
 Writes DIR/candidates.json and DIR/candidates.md. Subjects: 2048^2 centre crops of the
-aerial photos (u8 RGB) at 3.56 and 8 bits per texel, the volume ``brainmask.mgz`` and the
-first BRDF of :func:`wavetex.bench.datasets.brdfs` at 2 bits per texel, all in ``u8``
+aerial photos (u8 RGB) at 3.56 and 8 bits per texel, the volume ``brainmask.mgz`` at 2 and
+0.5 (its whole tree fits in 1.1: 2 does not bind) and the first BRDF of
+:func:`wavetex.bench.datasets.brdfs` at 2 bits per texel, all in ``u8``
 (quick: the quick items of :mod:`wavetex.bench.datasets`, one budget each).
 
 The model. The encoder's own pyramid and selectors (``encoding._resolve``, ``_transform``:
@@ -97,6 +98,7 @@ from wavetex.encoder.tree import plan_layout
 
 PHOTO_BPT = (3.56, 8.0)
 OTHER_BPT = 2.0
+VOLUME_BPT = (2.0, 0.5)  # brainmask's whole tree fits in 1.1 bpt: 2.0 does not bind
 SEARCH_EVERY = 4  # step search of a low-bit quantizer on every 4th stored coefficient
 STEP_GRID = 2.0 ** (-np.arange(0, 6.01, 0.25))  # step / (peak / qmax): 6 octaves, 2**(1/4)
 DEAD_ZONES = (1 / 6, 1 / 3)
@@ -876,12 +878,12 @@ def measure(s: Subject, quick: bool, log: Callable[[str], None]) -> dict[str, An
 
 
 def items(data: Path, quick: bool) -> list[tuple[Item, float]]:
-    """The subjects in run order: photos at the lower budget, the volume, the BRDF, then
-    photos at the higher budget (quick: one budget)."""
+    """The subjects in run order: photos at the lower budget, the volume (at 2 and 0.5
+    bpt), the BRDF, then photos at the higher budget (quick: one budget each)."""
     pics = photos(data, quick)
     vols = [v for v in volumes(data, quick) if "brainmask" in v.name or quick]
     out = [(p, PHOTO_BPT[0]) for p in pics]
-    out += [(v, OTHER_BPT) for v in vols[:1]]
+    out += [(v, bpt) for v in vols[:1] for bpt in (VOLUME_BPT[:1] if quick else VOLUME_BPT)]
     out += [(b, OTHER_BPT) for b in brdfs(data, quick)[:1]]
     return out + ([] if quick else [(p, bpt) for bpt in PHOTO_BPT[1:] for p in pics])
 
