@@ -2,6 +2,7 @@
 
     .venv/bin/python -m wavetex.bench.scoreboard --out DIR [--data DIR] [--quick]
         [--photos N] [--volumes N] [--astc-3d-quality Q] [--label TEXT]
+        [--option KEY=VALUE ...]
 
 Datasets: the aerial photos of ../shared/data/aerial, each a centre 2048^2 crop (8-bit
 RGB, :func:`wavetex.bench.datasets.photos`: the 8-bit 2D images of the data), and the
@@ -39,6 +40,7 @@ Writes DIR/scoreboard.json (every row, the summary, the machine) and DIR/scorebo
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import sys
 import tempfile
@@ -113,11 +115,12 @@ def psnr(item: Item, rec: NDArray) -> float:
     return math.inf if e["psnr"] is None else float(e["psnr"])
 
 
-def wavetex_point(item: Item, ratio: float) -> dict[str, Any]:
-    """wavetex at ``target_ratio`` ``ratio``, u8: bytes, bits per texel, PSNR, seconds."""
+def wavetex_point(item: Item, ratio: float, **options: Any) -> dict[str, Any]:
+    """wavetex at ``target_ratio`` ``ratio``, u8 (and ``options``, more EncodeOptions):
+    bytes, bits per texel, PSNR, seconds."""
     from wavetex.encoder.decoder import decode
 
-    encoded, sec = harness.encode_item(item, target_ratio=ratio, quant="u8")
+    encoded, sec = harness.encode_item(item, target_ratio=ratio, **{"quant": "u8", **options})
     gpu = int(encoded.manifest.stats["gpu_bytes"])
     rec = decode(encoded.container())
     return {
@@ -204,7 +207,7 @@ def ratio_for(item: Item, target: Target) -> float:
     return item.source_bits_per_texel / target.bits
 
 
-def rows_for(item: Item, astc_3d_quality: str) -> list[dict[str, Any]]:
+def rows_for(item: Item, astc_3d_quality: str, **options: Any) -> list[dict[str, Any]]:
     """Every target of ``item``'s kind: wavetex (once per distinct ratio) beside its anchor."""
     ours: dict[float, dict[str, Any]] = {}
     anchors = Baselines(item, astc_3d_quality)
@@ -213,7 +216,7 @@ def rows_for(item: Item, astc_3d_quality: str) -> list[dict[str, Any]]:
         ratio = ratio_for(item, target)
         if ratio not in ours:
             harness.log(f"  wavetex {item.name} {target.name} (ratio {ratio:.4g})")
-            ours[ratio] = wavetex_point(item, ratio)
+            ours[ratio] = wavetex_point(item, ratio, **options)
         wt = ours[ratio]
         harness.log(f"  {target.against} {item.name} {target.name}")
         base = anchors.get(target, wt)
@@ -280,9 +283,10 @@ def markdown(rows: list[dict[str, Any]], summ: list[dict[str, Any]], meta: dict)
         "",
         f"Commit {meta['commit']} (at the end {meta['commit_end']}), {meta['date']} UTC, "
         f"{meta['machine']}, load {meta['load_start']} at start, "
-        f"{meta['load_end']} at end, {meta['wall_seconds']:.0f} s. PSNR in dB, the data's "
-        "own terms; bpt = bits per texel in GPU memory (baselines: their stored bytes; ASTC "
-        "128 bits per block, the blocks' padding over the edges left out).",
+        f"{meta['load_end']} at end, {meta['wall_seconds']:.0f} s; wavetex "
+        f"EncodeOptions {meta.get('encode_options', {})} beside the target ratio. "
+        "PSNR in dB, the data's own terms; bpt = bits per texel in GPU memory (baselines: "
+        "their stored bytes; ASTC 128 bits per block, the padding over the edges left out).",
         "",
         "| dataset | target | wavetex dB (bpt) | against | baseline dB (bpt) | diff | rule "
         "| | encode s |",
@@ -321,6 +325,7 @@ def run(
     n_volumes: int | None = None,
     astc_3d_quality: str = "thorough",
     label: str = "",
+    options: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     """Measure every target on the shared data under ``data`` and write
     ``out/scoreboard.{json,md}``; the record (rows, summary, meta)."""
@@ -330,14 +335,16 @@ def run(
         raise InputError(f"no shared data under {data}: the scoreboard needs aerial/ or volume/")
     baselines.astcenc()  # a missing astcenc fails now, not after the first encode
     started = time.perf_counter()
-    meta = harness.meta(quick, data, astc_3d_quality=astc_3d_quality, label=label)
+    options = options or {}
+    meta = harness.meta(quick, data, astc_3d_quality=astc_3d_quality, label=label,
+                        encode_options={"quant": "u8", **options})  # fmt: skip
     items = photos(data, quick)[:n_photos] + volumes(data, quick)[:n_volumes]
     rows: list[dict[str, Any]] = []
     done: list[Item] = []
     record: dict[str, Any] = {}
     for item in items:
         harness.log(f"scoreboard: {item.name} {item.data.shape} {item.data.dtype}")
-        rows += rows_for(item, astc_3d_quality)
+        rows += rows_for(item, astc_3d_quality, **options)
         done.append(item)
         # written after every dataset, so that a stopped run keeps what it measured
         meta.update(
@@ -361,6 +368,16 @@ def describe(item: Item) -> dict[str, Any]:
             "note": item.note}  # fmt: skip
 
 
+def _option(text: str) -> tuple[str, Any]:
+    key, sep, value = text.partition("=")
+    if not sep:
+        raise SystemExit(f"--option {text}: KEY=VALUE")
+    try:
+        return key, json.loads(value)
+    except json.JSONDecodeError:
+        return key, value
+
+
 def main(argv: list[str] | None = None) -> int:
     from wavetex.encoder.errors import WavetexError
 
@@ -375,10 +392,14 @@ def main(argv: list[str] | None = None) -> int:
         help="astcenc's preset for the 3D blocks (2D is always -thorough)",
     )  # fmt: skip
     p.add_argument("--label", default="", help="what the run measured, in the title")
+    p.add_argument(
+        "--option", action="append", default=[], metavar="KEY=VALUE",
+        help="more EncodeOptions for wavetex (e.g. fine_levels=auto); VALUE as JSON, else text",
+    )  # fmt: skip
     args = p.parse_args(argv)
     try:
         run(args.out, args.data, args.quick, args.photos, args.volumes, args.astc_3d_quality,
-            args.label)  # fmt: skip
+            args.label, dict(map(_option, args.option)))  # fmt: skip
     except WavetexError as exc:
         print(f"wavetex.bench.scoreboard: {exc}", file=sys.stderr)
         return 2
