@@ -2,7 +2,7 @@
 
     .venv/bin/python -m wavetex.bench.scoreboard --out DIR [--data DIR] [--quick]
         [--photos N] [--volumes N] [--astc-3d-quality Q] [--label TEXT]
-        [--option KEY=VALUE ...]
+        [--option KEY=VALUE ...] [--store FILE]
 
 Datasets: the aerial photos of ../shared/data/aerial, each a centre 2048^2 crop (8-bit
 RGB, :func:`wavetex.bench.datasets.photos`: the 8-bit 2D images of the data), and the
@@ -40,8 +40,11 @@ Writes DIR/scoreboard.json (every row, the summary, the machine) and DIR/scorebo
 from __future__ import annotations
 
 import argparse
+import functools
+import hashlib
 import json
 import math
+import subprocess
 import sys
 import tempfile
 import time
@@ -132,21 +135,60 @@ def wavetex_point(item: Item, ratio: float, **options: Any) -> dict[str, Any]:
     }
 
 
-class Baselines:
-    """The anchors of one dataset, each measured once (several targets share one)."""
+FIXED = ("ASTC", "BC7")  # anchors that do not depend on wavetex's bytes: kept in the store
 
-    def __init__(self, item: Item, astc_3d_quality: str) -> None:
+
+@functools.cache
+def astcenc_version() -> str:
+    done = subprocess.run([baselines.astcenc(), "-version"], capture_output=True, text=True)
+    return (done.stdout.strip().splitlines() or ["astcenc"])[0]
+
+
+def data_key(item: Item) -> str:
+    """``item``'s name, shape, dtype and a hash of its values (a store's key part)."""
+    digest = hashlib.sha1(np.ascontiguousarray(item.data).tobytes()).hexdigest()[:16]
+    return f"{item.name}|{'x'.join(map(str, item.data.shape))}|{item.data.dtype}|{digest}"
+
+
+class Baselines:
+    """The anchors of one dataset, each measured once (several targets share one); those
+    that do not depend on wavetex (ASTC, BC7) are also kept in ``store`` (the file of
+    ``--store``), keyed by the data's hash, the anchor, astcenc's version and preset, so
+    that a rerun after an encoder change measures only wavetex and the equal-byte anchors."""
+
+    def __init__(
+        self, item: Item, astc_3d_quality: str, store: dict[str, Any] | None = None
+    ) -> None:
         self.item = item
         self.q3 = astc_3d_quality
         self.cache: dict[tuple[str, float], dict[str, Any]] = {}
+        self.store = {} if store is None else store
+
+    def store_key(self, target: Target) -> str | None:
+        if not target.against.startswith(FIXED):
+            return None
+        tool = (
+            "etcpak" if target.against == "BC7" else f"{astcenc_version()} -{self.quality(target)}"
+        )
+        return f"{data_key(self.item)}|{target.against}|{tool}"
+
+    def quality(self, target: Target) -> str:
+        block = target.against.split()[-1]
+        return "thorough" if len(baselines.astc_block(block)) == 2 else self.q3
 
     def get(self, target: Target, wt: dict[str, Any]) -> dict[str, Any]:
         key = (target.against, target.bits or wt["bytes"])
         if key not in self.cache:
+            skey = self.store_key(target)
+            if skey is not None and skey in self.store:
+                self.cache[key] = dict(self.store[skey], stored=True)
+                return self.cache[key]
             t = time.perf_counter()
             point = self.measure(target, wt)
             point.setdefault("seconds", time.perf_counter() - t)
             self.cache[key] = point
+            if skey is not None:
+                self.store[skey] = point
         return self.cache[key]
 
     def measure(self, target: Target, wt: dict[str, Any]) -> dict[str, Any]:
@@ -155,7 +197,7 @@ class Baselines:
         rec: NDArray
         if name.startswith("ASTC"):
             block = name.split()[1]
-            quality = "thorough" if len(baselines.astc_block(block)) == 2 else self.q3
+            quality = self.quality(target)
             astc, rec = baselines.astc_scaled(a, block, quality)
             out = point(item, astc.nbytes, rec, f"astcenc -{quality}", astc.seconds)
             # fixed rate: 128 bits a block; the blocks over the edge are padding
@@ -207,10 +249,12 @@ def ratio_for(item: Item, target: Target) -> float:
     return item.source_bits_per_texel / target.bits
 
 
-def rows_for(item: Item, astc_3d_quality: str, **options: Any) -> list[dict[str, Any]]:
+def rows_for(
+    item: Item, astc_3d_quality: str, store: dict[str, Any] | None = None, **options: Any
+) -> list[dict[str, Any]]:
     """Every target of ``item``'s kind: wavetex (once per distinct ratio) beside its anchor."""
     ours: dict[float, dict[str, Any]] = {}
-    anchors = Baselines(item, astc_3d_quality)
+    anchors = Baselines(item, astc_3d_quality, store)
     rows = []
     for target in (t for t in TARGETS if t.kind == item.kind):
         ratio = ratio_for(item, target)
@@ -326,6 +370,7 @@ def run(
     astc_3d_quality: str = "thorough",
     label: str = "",
     options: dict[str, Any] | None = None,
+    store: Path | None = None,
 ) -> dict[str, Any]:
     """Measure every target on the shared data under ``data`` and write
     ``out/scoreboard.{json,md}``; the record (rows, summary, meta)."""
@@ -340,11 +385,15 @@ def run(
                         encode_options={"quant": "u8", **options})  # fmt: skip
     items = photos(data, quick)[:n_photos] + volumes(data, quick)[:n_volumes]
     rows: list[dict[str, Any]] = []
+    stored: dict[str, Any] = json.loads(store.read_text()) if store and store.exists() else {}
     done: list[Item] = []
     record: dict[str, Any] = {}
     for item in items:
         harness.log(f"scoreboard: {item.name} {item.data.shape} {item.data.dtype}")
-        rows += rows_for(item, astc_3d_quality, **options)
+        rows += rows_for(item, astc_3d_quality, stored, **options)
+        if store is not None:
+            store.parent.mkdir(parents=True, exist_ok=True)
+            store.write_text(json.dumps(stored, indent=1) + "\n")
         done.append(item)
         # written after every dataset, so that a stopped run keeps what it measured
         meta.update(
@@ -393,13 +442,18 @@ def main(argv: list[str] | None = None) -> int:
     )  # fmt: skip
     p.add_argument("--label", default="", help="what the run measured, in the title")
     p.add_argument(
+        "--store", type=Path,
+        help="JSON file of the anchors that do not depend on wavetex (ASTC, BC7): read, "
+        "and written after each dataset, so that a rerun skips them",
+    )  # fmt: skip
+    p.add_argument(
         "--option", action="append", default=[], metavar="KEY=VALUE",
         help="more EncodeOptions for wavetex (e.g. fine_levels=auto); VALUE as JSON, else text",
     )  # fmt: skip
     args = p.parse_args(argv)
     try:
         run(args.out, args.data, args.quick, args.photos, args.volumes, args.astc_3d_quality,
-            args.label, dict(map(_option, args.option)))  # fmt: skip
+            args.label, dict(map(_option, args.option)), args.store)  # fmt: skip
     except WavetexError as exc:
         print(f"wavetex.bench.scoreboard: {exc}", file=sys.stderr)
         return 2
