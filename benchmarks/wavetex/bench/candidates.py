@@ -488,18 +488,22 @@ def run_bits(s: Subject, base: float) -> tuple[list[dict[str, Any]], int]:
                         gpu_friendly=bits == 4))  # fmt: skip
         if o is not None and bits == 4 and s.psnr(o.error) > best:
             best, best_cut = s.psnr(o.error), o.cut
-    # greedy per level, finest first, at the best 4-bit cut: among 4/6/8, and among 4/8
-    # (the GPU-friendly packings)
+    # greedy per level, finest first, among 4/6/8 and among 4/8 (the GPU-friendly
+    # packings), from today's depths at today's cut and at the best 4-bit cut: the better
     for choices, label in (((4, 6), "greedy 4/6/8 per level"), ((4,), "greedy 4/8 per level")):
-        depth = list(today_bits(s))
-        current = evaluate(s, best_cut, depth)
-        for lv in range(len(depth) - 1, -1, -1):
-            for choice in choices:
-                trial = depth.copy()
-                trial[lv] = choice
-                o = evaluate(s, best_cut, trial)
-                if o is not None and (current is None or o.error < current.error):
-                    depth, current = trial, o
+        found: list[tuple[Outcome | None, list[int]]] = []
+        for cut in sorted({best_cut, s.real["chroma_cut"]}):
+            depth = list(today_bits(s))
+            current = evaluate(s, cut, depth)
+            for lv in range(len(depth) - 1, -1, -1):
+                for choice in choices:
+                    trial = depth.copy()
+                    trial[lv] = choice
+                    o = evaluate(s, cut, trial)
+                    if o is not None and (current is None or o.error < current.error):
+                        depth, current = trial, o
+            found.append((current, depth))
+        current, depth = min(found, key=lambda f: math.inf if f[0] is None else f[0].error)
         rows.append(row(s, "bits", label, current, base, depths=depth))
     return rows, best_cut
 
