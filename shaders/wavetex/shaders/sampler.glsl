@@ -190,24 +190,27 @@ uniform usampler2D wt_fine[WT_FINE_TEXTURES];
 #endif
 
 vec4 wt_details(int node, int slot, int l, int q) {
-    vec4 d = vec4(0.0);
-#if WT_FINE_LEVELS > 0
-    if (l >= WT_FINE_LEVEL) {
-        int j = node - WT_FINE_START;
-#ifdef WT_NO_EARLY_EXIT
-        if (j < 0) return d;  // the zero group (rows 0 .. Z-1): no fine row, adds 0
-#endif
-        int texel = j >> 1;
-        ivec2 at = ivec2(texel & ((1 << WT_TEXTURE_WIDTH_LOG2) - 1), texel >> WT_TEXTURE_WIDTH_LOG2);
-        int shift = 28 - 4 * (j & 1);
-        WT_FINE_CALLS
-        return d;
-    }
-#endif
     ivec2 at = WT_NODE_AT(node, slot);
+    vec4 d = vec4(0.0);
     WT_COEFF_CALLS
     return d;
 }
+
+#if WT_FINE_LEVELS > 0
+// The same at a fine level l >= WT_FINE_LEVEL: row node is nibble (j & 1) of texel j >> 1.
+vec4 wt_fine_details(int node, int l, int q) {
+    vec4 d = vec4(0.0);
+    int j = node - WT_FINE_START;
+#ifdef WT_NO_EARLY_EXIT
+    if (j < 0) return d;  // the zero group (rows 0 .. Z-1): no fine row, adds 0
+#endif
+    int texel = j >> 1;
+    ivec2 at = ivec2(texel & ((1 << WT_TEXTURE_WIDTH_LOG2) - 1), texel >> WT_TEXTURE_WIDTH_LOG2);
+    int shift = 28 - 4 * (j & 1);
+    WT_FINE_CALLS
+    return d;
+}
+#endif
 
 #if WT_NODE_LEVELS > 1
 uniform usampler2D wt_children;  // RG32UI per WT_WORD_BITS nodes: (child mask, set bits before)
@@ -248,7 +251,15 @@ vec4 wt_texel_stop(ivec4 t, int level, out int stop) {
         vec4 value = wt_base_texel(WT_BASE_LEVELS, p);
         int node = WT_Z + ((p.w * s.z + p.z) * s.y + p.y) * s.x + p.x;
         int slot = 0;
-        for (int l = 0; l < shift; ++l) {
+#if WT_FINE_LEVELS > 0
+        // the 8-bit levels, then the fine ones in a loop of their own: each level runs only
+        // its own fetch (a renderer that runs both sides of a branch pays for one)
+        bool done = false;
+#define WT_COARSE_END min(shift, WT_FINE_LEVEL)
+#else
+#define WT_COARSE_END shift
+#endif
+        for (int l = 0; l < WT_COARSE_END; ++l) {
 #ifdef WT_PAGED
             slot = wt_slot(node);
             if (slot < 0) {  // not resident: the exact value of level b + l
@@ -265,10 +276,31 @@ vec4 wt_texel_stop(ivec4 t, int level, out int stop) {
             node = wt_child(node, slot, q);
             if (inner && node < WT_Z) stop = WT_BASE_LEVELS + l + 1;
 #if !defined(WT_NO_EARLY_EXIT) || defined(WT_PAGED)
+            if (node < WT_Z) {  // the zero group adds nothing below
+#if WT_FINE_LEVELS > 0
+                done = true;
+#endif
+                break;
+            }
+#endif
+#endif
+        }
+#if WT_FINE_LEVELS > 0
+        for (int l = WT_FINE_LEVEL; l < shift && !done; ++l) {  // not WT_PAGED (#error above)
+            ivec4 bit = (t >> (shift - 1 - l)) & 1;
+            int q = bit.x + 2 * bit.y + 4 * bit.z + 8 * bit.w;
+            value += wt_fine_details(node, l, q);
+#if WT_NODE_LEVELS > 1
+            if (l + 1 == shift) break;
+            bool inner = node >= WT_Z;
+            node = wt_child(node, slot, q);
+            if (inner && node < WT_Z) stop = WT_BASE_LEVELS + l + 1;
+#if !defined(WT_NO_EARLY_EXIT)
             if (node < WT_Z) break;  // the zero group adds nothing below
 #endif
 #endif
         }
+#endif
         return value;
     }
 #endif
