@@ -281,3 +281,42 @@ def test_browser_viewer_refuses_fine_levels_in_one_line():
     assert "\n" not in str(info.value)
     plain = encode(_data((37, 53), 1), EncodeOptions(threshold=0.02, quant="u8")).manifest
     assert plain.fine_levels == 0 and viewer_document(plain, "nearest", None, None)["fragment"]
+
+
+@pytest.mark.gl
+def test_volume_scene_reads_fine_levels(gl: HeadlessContext):
+    """The pyrender volume scene (scene_renderer.bind_textures binds wt_fine): one slice
+    through the box centre, seen orthographically, is the transfer function of the numpy
+    decoder's value at each pixel, within tests/client/test_scenes.py's 2 of 255 (8-bit
+    output rounding and float32 shading)."""
+    import wavetex.client.scenes as scenes
+
+    grids = np.meshgrid(*[np.linspace(0, 1, s) for s in (12, 16, 20)], indexing="ij")
+    data = 0.5 + 0.25 * np.sin(3 * grids[0] + 1) * np.cos(2 * grids[1]) + 0.2 * grids[2]
+    options = EncodeOptions(threshold=1e-3, quant="u8", fine_levels=1)
+    c = encode(data[..., None].astype(np.float32), options, kind="volume").container()
+    assert c.manifest.fine_levels == 1
+    width, height, ortho, window = 96, 72, 1.2, (0.3, 0.9)
+    camera = scenes.Camera(eye=(0.0, 0.0, 4.0), up=(0.0, 1.0, 0.0), ortho=ortho)
+    args = scenes.SceneArgs(
+        width=width,
+        height=height,
+        camera=camera,
+        slices=1,
+        floor=False,
+        window=window,
+        filter="linear",
+    )
+    image, stats = scenes.render("volume", c, args)
+    box = scenes.volume_box(c.manifest)
+    cols, rows = np.meshgrid(np.arange(width), np.arange(height))
+    x = ((cols + 0.5) / width * 2 - 1) * ortho * width / height
+    y = (1 - (rows + 0.5) / height * 2) * ortho
+    u = np.stack([x, y, np.zeros_like(x)], -1) @ np.linalg.inv(box).T + 0.5  # array order
+    inside = np.all((u > 0.05) & (u < 0.95), axis=-1)
+    assert inside.sum() > 1000
+    values = sample(c, u[inside], filter="linear")[:, 0]
+    spacing = stats["slice_spacing"] / scenes.REFERENCE_SPACING
+    rgba = scenes.transfer_function(values, window, spacing)
+    expected = rgba[:, :3] + (1 - rgba[:, 3:]) * np.asarray(scenes.BACKGROUND[:3])
+    np.testing.assert_allclose(image[inside][:, :3], expected * 255, atol=2.0)
