@@ -320,3 +320,52 @@ def test_volume_scene_reads_fine_levels(gl: HeadlessContext):
     rgba = scenes.transfer_function(values, window, spacing)
     expected = rgba[:, :3] + (1 - rgba[:, 3:]) * np.asarray(scenes.BACKGROUND[:3])
     np.testing.assert_allclose(image[inside][:, :3], expected * 255, atol=2.0)
+
+
+class _Planned(Container):
+    """``container`` with only the bytes of ``ranges`` (what a streamed client fetched for
+    a view); every other byte reads 0."""
+
+    def __init__(self, container: Container, ranges: dict[str, list[tuple[int, int]]]) -> None:
+        super().__init__(container.manifest, b"", "planned")
+        self.planned = {}
+        for name, spec in container.manifest.blobs.items():
+            buf = bytearray(spec.nbytes)
+            for s, e in ranges.get(name, []):
+                buf[s:e] = container.blob_bytes(name)[s:e]
+            self.planned[name] = buf
+
+    def blob_bytes(self, name: str) -> memoryview:
+        return memoryview(self.planned[name])
+
+
+@pytest.mark.gl
+@pytest.mark.parametrize("name", ["2d-rgb-opponent", "2d-rgb-opponent-chroma-cut", "3d-1ch-b1"])
+def test_a_region_plan_renders_its_region_bit_identical(quad: ModuleType, name: str):
+    """The bytes of a region plan (plan.region_plan: the fine blobs' texels of the nodes
+    under the region) uploaded as a level prefix render the region as the whole container
+    does, bit for bit; without the plan's fine runs they do not."""
+    from wavetex.client.streaming import texel_size
+    from wavetex.encoder.plan import quad_box, region_plan
+
+    container, _ = _container(name, 2)
+    m = container.manifest
+    leading = (0.3,) * max(m.dims - 2, 0)
+    differs = False
+    with quad.QuadRenderer(container, "linear") as full:
+        for region in [(0.25, 0.5, 0.5, 0.75), (0.0, 0.0, 0.2, 1.0)]:
+            box = quad_box(m.dims, region, leading)
+            for level in range(m.levels - 2, m.levels + 1):
+                plan = region_plan(container, level, box, gap=0)
+                size = tuple(2 * s for s in texel_size(m, level, region))
+                want = full.render(size, level, leading, region)
+                with quad.QuadRenderer(
+                    _Planned(container, plan.ranges), "linear", max_level=level
+                ) as part:
+                    assert np.array_equal(part.render(size, level, leading, region), want)
+                no_fine = {k: v for k, v in plan.ranges.items() if not k.startswith("fine")}
+                with quad.QuadRenderer(
+                    _Planned(container, no_fine), "linear", max_level=level
+                ) as part:
+                    differs |= not np.array_equal(part.render(size, level, leading, region), want)
+    assert differs
