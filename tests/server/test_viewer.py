@@ -93,6 +93,12 @@ CASES = {
                         "dem.npy", {"kind": "image"}, {}),
     "volume": lambda tmp: (npy_bytes(make_data((40, 48, 64), 1, "uint8", "smooth", 4)[..., 0]),
                            "ct.npy", {"kind": "volume"}, {"leading": "0.4"}),
+    # format 5: the finest two node levels at 4 bits (the wt_fine textures)
+    "image-fine": lambda tmp: (png_bytes(tmp, make_data((96, 160), 3, "uint8", "noise", 6)),
+                               "fine.png", {"target_ratio": 6, "fine_levels": 2}, {}),
+    "volume-fine": lambda tmp: (npy_bytes(make_data((40, 96, 160), 1, "uint8", "noise", 7)[..., 0]),
+                                "fine.npy", {"kind": "volume", "target_ratio": 4, "fine_levels": 1},
+                                {"leading": "0.4"}),
     "table4d": lambda tmp: (npy_bytes(make_data((6, 8, 24, 40), 1, "float32", "smooth", 5)[..., 0]),
                             "brdf.npy", {}, {"leading": "0.5,0.3"}),
 }  # fmt: skip
@@ -109,6 +115,9 @@ def test_the_viewer_draws_what_wavetex_render_draws(
     query = "".join(f"&{k}={v}" for k, v in view_options.items())
     shown, state = view(browser, url, query)
     assert_close(shown, rendered)
+    m = client.get(f"/v1/datasets/{dataset_id}").json()["manifest"]
+    if m["fine_levels"]:  # the view walks the 4-bit levels (the page's wt_fine textures)
+        assert state["level"] == m["levels"], (state, m["levels"])
     # the page fetched the level prefix it shows, what the Python client uploads, within
     # 10% (the coarse levels it drew first are fetched twice)
     want = prefix_bytes(client, dataset_id, state["level"])

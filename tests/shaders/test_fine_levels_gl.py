@@ -1,7 +1,7 @@
 """Format version 5's 4-bit fine levels in the GLSL sampler: a float quad render of every
 level of fine-level containers equals the numpy decoder at the same pixel centres; a
 sampler that ignores the fine textures, swaps the nibbles or drops the sign is caught; the
-clients that do not read fine levels yet (paged, browser viewer) refuse them in one line."""
+clients that do not read fine levels yet (the paged path) refuse them in one line."""
 
 from __future__ import annotations
 
@@ -269,18 +269,17 @@ def test_paged_sampler_refuses_fine_levels_in_one_line(gl: HeadlessContext):
         defines(container.manifest, pages=PageLayout(container.manifest, 256))
 
 
-def test_browser_viewer_refuses_fine_levels_in_one_line():
+def test_browser_viewer_document_carries_the_fine_textures():
+    """viewer.json of a fine container: the ES sampler declares wt_fine and every level
+    prefix that walks a fine level names the fine blobs (tests/server/test_viewer.py draws
+    it in chromium)."""
     from wavetex.server.viewer import viewer_document
 
     m = _container("2d-1ch-b0", 1)[0].manifest
-    with pytest.raises(
-        InputError,
-        match=f"browser viewer {REFUSAL}",
-    ) as info:
-        viewer_document(m, "nearest", None, None)
-    assert "\n" not in str(info.value)
-    plain = encode(_data((37, 53), 1), EncodeOptions(threshold=0.02, quant="u8")).manifest
-    assert plain.fine_levels == 0 and viewer_document(plain, "nearest", None, None)["fragment"]
+    doc = viewer_document(m, "nearest", None, None)
+    assert "usampler2D wt_fine" in doc["fragment"]
+    finest = doc["prefix"][m.levels]
+    assert all(finest.get(f.blob, 0) > 0 for f in m.fine_textures), finest
 
 
 @pytest.mark.gl

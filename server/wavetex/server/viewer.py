@@ -15,9 +15,8 @@ that one, and the page says so). The page then
 fetches those prefixes, coarse levels first, through the browser's HTTP cache (strong
 ETags, immutable), and draws each level as it arrives.
 
-Format version 5's 4-bit fine levels are not read by the page yet: ``viewer.json`` of a
-container with ``fine_levels`` > 0 is refused in one line (an :class:`InputError`, 422,
-:data:`NO_FINE_LEVELS`), which the page shows, rather than a wrong picture.
+Format version 5's 4-bit fine levels are uploaded as the sampler's ``wt_fine`` textures
+(R8UI..RGBA8UI), their prefixes listed with the other blobs'.
 """
 
 from __future__ import annotations
@@ -28,7 +27,6 @@ from typing import Any
 
 from wavetex.encoder.container import Manifest, base_texture_size
 from wavetex.encoder.display import display_for
-from wavetex.encoder.errors import InputError
 from wavetex.encoder.plan import level_prefix
 from wavetex.encoder.vocabulary import FILTERS
 from wavetex.server.errors import NotFound, ParameterError
@@ -37,9 +35,6 @@ from wavetex.shaders import quad_vertex_source, sampler_source, scale_uniform
 GLSL_ES = "300 es"
 STATIC = {"viewer.js": "text/javascript; charset=utf-8"}  # the files /v1/viewer/ serves
 WEBGL_MAX_TEXTURE = 8192  # what every WebGL2 here offers (SwiftShader; most GPUs more)
-NO_FINE_LEVELS = (
-    "the browser viewer does not read 4-bit fine levels (format 5) yet; encode with --fine-levels 0"
-)
 
 
 def web_file(name: str) -> bytes:
@@ -72,8 +67,6 @@ def viewer_document(
     """What the page needs to draw ``m`` (module docstring)."""
     if filter not in FILTERS:
         raise ParameterError(f"unknown filter {filter!r}: use nearest or linear")
-    if m.fine_levels:
-        raise InputError(f"{m.name}: {NO_FINE_LEVELS}")
     base = [list(base_texture_size(m.level_shape(lv))) for lv in range(m.base_levels + 1)]
     too_wide = [name for name, spec in m.blobs.items() if spec.width > WEBGL_MAX_TEXTURE]
     if max(max(s) for s in base) > WEBGL_MAX_TEXTURE:

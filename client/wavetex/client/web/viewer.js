@@ -16,8 +16,8 @@
 // (every level it shows loaded and drawn); `viewer.pixels()` reads the canvas back (RGBA,
 // row 0 at the top).
 
-const TYPES = { "<f4": "FLOAT", "<f2": "HALF_FLOAT", "|i1": "BYTE", "<u4": "UNSIGNED_INT" };
-const ARRAYS = { "<f4": Float32Array, "<f2": Uint16Array, "|i1": Int8Array, "<u4": Uint32Array };
+const TYPES = { "<f4": "FLOAT", "<f2": "HALF_FLOAT", "|i1": "BYTE", "|u1": "UNSIGNED_BYTE", "<u4": "UNSIGNED_INT" };
+const ARRAYS = { "<f4": Float32Array, "<f2": Uint16Array, "|i1": Int8Array, "|u1": Uint8Array, "<u4": Uint32Array };
 const FORMATS = ["RED", "RG", "RGB", "RGBA"];
 const INTEGER_FORMATS = ["RED_INTEGER", "RG_INTEGER", "RGB_INTEGER", "RGBA_INTEGER"];
 
@@ -209,7 +209,9 @@ export class Viewer {
     };
     const children = node("children");
     const coeffs = m.coeff_textures.map((t) => node(t[0])); // [blob, first, components, levels]
-    this.textures = { base, children, coeffs, all: [...base, children, ...coeffs] };
+    // format 5: the 4-bit fine levels' textures (usampler2D wt_fine, R8UI..RGBA8UI)
+    const fine = (m.fine_textures || []).map((t) => node(t[0]));
+    this.textures = { base, children, coeffs, fine, all: [...base, children, ...coeffs, ...fine] };
     this.state.loaded = level;
   }
 
@@ -225,7 +227,7 @@ export class Viewer {
     gl.useProgram(p);
     const t = this.textures;
     const target = m.shape.length === 3 ? gl.TEXTURE_3D : gl.TEXTURE_2D;
-    const units = [...t.base.map((x) => [target, x]), [gl.TEXTURE_2D, t.children], ...t.coeffs.map((x) => [gl.TEXTURE_2D, x])];
+    const units = [...t.base.map((x) => [target, x]), [gl.TEXTURE_2D, t.children], ...[...t.coeffs, ...t.fine].map((x) => [gl.TEXTURE_2D, x])];
     units.forEach(([tg, tex], i) => {
       gl.activeTexture(gl.TEXTURE0 + i);
       gl.bindTexture(tg, tex);
@@ -237,6 +239,8 @@ export class Viewer {
     if (ch) gl.uniform1i(ch, b);
     const co = uniform("wt_coeffs");
     if (co) gl.uniform1iv(co, t.coeffs.map((_, i) => b + 1 + i));
+    const fi = uniform("wt_fine");
+    if (fi) gl.uniform1iv(fi, t.fine.map((_, i) => b + 1 + t.coeffs.length + i));
     const sc = uniform("wt_scales");
     if (sc && this.doc.scales.length) gl.uniform4fv(sc, new Float32Array(this.doc.scales));
     const [x0, y0, x1, y1] = this.region;
@@ -340,10 +344,6 @@ export async function open(canvas, url, options = {}) {
       return body;
     }),
   ]);
-  if (dataset.manifest.fine_levels > 0) {
-    // format 5's 4-bit fine levels: not read here yet (the server's viewer.json says so too)
-    throw new Error("the browser viewer does not read 4-bit fine levels (format 5) yet; encode with --fine-levels 0");
-  }
   if (doc.too_wide.length) {
     throw new Error(`textures wider than WebGL's ${doc.max_texture}: ${doc.too_wide.join(", ")} (encode with a smaller --max-width)`);
   }
