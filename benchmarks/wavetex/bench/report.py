@@ -552,12 +552,19 @@ def stream_markdown(stream: dict, plots_dir: Path, md_dir: Path) -> list[str]:
     return lines
 
 
+def levels_markdown(section: dict, plots_dir: Path, md_dir: Path) -> list[str]:
+    from wavetex.bench.levels import report_markdown
+
+    return report_markdown(section, plots_dir, md_dir)
+
+
 SECTION_MARKDOWN = {
     "rd": rd_markdown,
     "speed": speed_markdown,
     "render": render_markdown,
     "table1": table1_markdown,
     "stream": stream_markdown,
+    "levels": levels_markdown,
 }
 
 
