@@ -110,7 +110,7 @@ def test_block_must_fit_the_array() -> None:
         baselines.astc_encode(np.zeros((8, 8, 3), np.uint8), "4x4x4")
 
 
-def test_scoreboard_rows_and_rules() -> None:
+def test_scoreboard_rows_and_rules(tmp_path: Path) -> None:
     """The scoreboard's rows on a small synthetic photo and volume: every target of the
     kind, ASTC at its exact bits, wavetex at the target's bits, diff = wavetex - anchor,
     pass/miss by the target's rule, and the summary's averages of those rows."""
@@ -138,3 +138,16 @@ def test_scoreboard_rows_and_rules() -> None:
                 (s["kind"], s["target"], s["against"])]  # fmt: skip
         assert s["rows"] == len(mine) == 1
         assert s["average_diff_db"] == pytest.approx(mine[0]["diff_db"])
+    # the plot of those rows: one panel per dataset, a line per run, every anchor named
+    record = {
+        "rows": rows,
+        "datasets": [{"dataset": n} for n in dict.fromkeys(r["dataset"] for r in rows)],
+    }
+    path = tmp_path / "scoreboard.png"
+    labels = scoreboard.plot([("a", record), ("b", record)], path)
+    assert path.read_bytes().startswith(b"\x89PNG")
+    assert labels == [
+        "wavetex a",
+        "wavetex b",
+        *dict.fromkeys("ASTC" if r["against"].startswith("ASTC") else r["against"] for r in rows),
+    ]

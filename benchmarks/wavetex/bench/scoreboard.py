@@ -2,7 +2,7 @@
 
     .venv/bin/python -m wavetex.bench.scoreboard --out DIR [--data DIR] [--quick]
         [--photos N] [--volumes N] [--astc-3d-quality Q] [--label TEXT]
-        [--option KEY=VALUE ...] [--store FILE]
+        [--option KEY=VALUE ...] [--store FILE] [--plot PNG [--compare RUN.json ...]]
 
 Datasets: the aerial photos of ../shared/data/aerial, each a centre 2048^2 crop (8-bit
 RGB, :func:`wavetex.bench.datasets.photos`: the 8-bit 2D images of the data), and the
@@ -33,7 +33,10 @@ for photos, the valid range for volumes. ASTC runs through Debian's astcenc 4.2
 (and any non-8-bit data) scaled to 8 bits first, as the BC4 baseline does. Encode seconds
 are wavetex's (the target search, whole array) on whatever machine ran it.
 
-Writes DIR/scoreboard.json (every row, the summary, the machine) and DIR/scoreboard.md.
+Writes DIR/scoreboard.json (every row, the summary, the machine) and DIR/scoreboard.md;
+``--plot PNG`` draws PSNR against bits per texel per dataset (:func:`plot`): this run's
+wavetex points, those of each ``--compare`` run (an earlier scoreboard.json, its label in
+the legend), and the anchors.
 :func:`run` does it all from Python, for a rerun after the encoder changes.
 """
 
@@ -411,6 +414,61 @@ def run(
     return record
 
 
+ANCHOR_STYLE = {  # family of the "against" column: matplotlib format
+    "ASTC": "o-",
+    "BC7": "^",
+    "bilinear": "s-",
+    "trilinear": "s-",
+    "JPEG 2000": "P-",
+    "ZFP fixed-rate": "D-",
+}
+
+
+def plot(runs: list[tuple[str, dict[str, Any]]], path: Path) -> list[str]:
+    """PSNR against bits per texel, one panel per dataset of the first run: the wavetex
+    points of every run (label, record) as a line each, and the first run's anchors; the
+    legend's labels."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = [d["dataset"] for d in runs[0][1]["datasets"]]
+    cols = min(4, len(names))
+    rows_n = -(-len(names) // cols)
+    fig, axes = plt.subplots(rows_n, cols, figsize=(4.2 * cols, 3.6 * rows_n), squeeze=False)
+    for ax, name in zip(axes.flat, names, strict=False):
+        for label, record in runs:
+            rows = [r for r in record["rows"] if r["dataset"] == name]
+            points = sorted({(r["wavetex"]["bits_per_texel"], r["wavetex"]["psnr"]) for r in rows})
+            ax.plot(*zip(*points, strict=True), "-", lw=2, label=f"wavetex {label}")
+        anchors: dict[str, set[tuple[float, float]]] = {}
+        for r in runs[0][1]["rows"]:
+            if r["dataset"] == name:
+                family = "ASTC" if r["against"].startswith("ASTC") else r["against"]
+                b = r["baseline"]
+                anchors.setdefault(family, set()).add((b["bits_per_texel"], b["psnr"]))
+        for family, pts in anchors.items():
+            style = ANCHOR_STYLE.get(family, "x-")
+            ax.plot(*zip(*sorted(pts), strict=True), style, ms=5, lw=1, label=family)
+        ax.set_xscale("log", base=2)
+        ax.set_title(name, fontsize=9)
+        ax.set_xlabel("bits per texel (GPU memory)")
+        ax.set_ylabel("PSNR (dB)")
+        ax.grid(alpha=0.3)
+    for ax in list(axes.flat)[len(names) :]:
+        ax.axis("off")
+    legend: dict[str, Any] = {}  # every panel's series once (volumes have ZFP, photos BC7)
+    for ax in axes.flat:
+        for handle, label in zip(*ax.get_legend_handles_labels(), strict=True):
+            legend.setdefault(label, handle)
+    fig.legend(legend.values(), legend.keys(), loc="upper center", ncol=len(legend), fontsize=8)
+    fig.tight_layout(rect=(0, 0, 1, 0.94))
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return list(legend)
+
+
 def describe(item: Item) -> dict[str, Any]:
     return {"dataset": item.name, "kind": item.kind, "shape": list(item.data.shape[:-1]),
             "channels": item.data.shape[-1], "dtype": item.data.dtype.name,
@@ -450,10 +508,22 @@ def main(argv: list[str] | None = None) -> int:
         "--option", action="append", default=[], metavar="KEY=VALUE",
         help="more EncodeOptions for wavetex (e.g. fine_levels=auto); VALUE as JSON, else text",
     )  # fmt: skip
+    p.add_argument("--plot", type=Path, help="PNG of PSNR against bits per texel (plot)")
+    p.add_argument(
+        "--compare", type=Path, action="append", default=[], metavar="RUN.json",
+        help="an earlier scoreboard.json whose wavetex points the plot shows too",
+    )  # fmt: skip
     args = p.parse_args(argv)
     try:
-        run(args.out, args.data, args.quick, args.photos, args.volumes, args.astc_3d_quality,
-            args.label, dict(map(_option, args.option)), args.store)  # fmt: skip
+        record = run(args.out, args.data, args.quick, args.photos, args.volumes,
+                     args.astc_3d_quality, args.label, dict(map(_option, args.option)),
+                     args.store)  # fmt: skip
+        if args.plot:
+            runs = [(args.label or "this run", record)]
+            for f in args.compare:
+                earlier = json.loads(f.read_text())
+                runs.append((earlier["meta"].get("label") or f.stem, earlier))
+            plot(runs, args.plot)
     except WavetexError as exc:
         print(f"wavetex.bench.scoreboard: {exc}", file=sys.stderr)
         return 2
