@@ -62,8 +62,8 @@ __all__ = [
 ]
 
 
-def parse_base_levels(text: str) -> int | str:
-    """``auto`` or a count of base levels >= 0 (ValueError otherwise)."""
+def _auto_or_count(text: str, what: str) -> int | str:
+    """``auto`` or a count >= 0 of ``what`` (ValueError otherwise)."""
     if text == "auto":
         return text
     try:
@@ -71,21 +71,18 @@ def parse_base_levels(text: str) -> int | str:
     except ValueError:
         raise ValueError(f"expected 'auto' or an integer, got {text!r}") from None
     if value < 0:
-        raise ValueError("base levels must be >= 0")
+        raise ValueError(f"{what} must be >= 0")
     return value
+
+
+def parse_base_levels(text: str) -> int | str:
+    """``auto`` or a count of base levels >= 0 (ValueError otherwise)."""
+    return _auto_or_count(text, "base levels")
 
 
 def parse_fine_levels(text: str) -> int | str:
     """``auto`` or a count of fine levels (4-bit finest node levels) >= 0."""
-    if text == "auto":
-        return text
-    try:
-        value = int(text)
-    except ValueError:
-        raise ValueError(f"expected 'auto' or an integer, got {text!r}") from None
-    if value < 0:
-        raise ValueError("fine levels must be >= 0")
-    return value
+    return _auto_or_count(text, "fine levels")
 
 
 def parse_shape(text: str) -> tuple[int, ...]:
