@@ -94,6 +94,7 @@ def test_sample_agrees_with_decode(data, base, level, quant, drop, seed):
     # a reader of the level's prefix only (the server's tiles): the same walk, bit for bit
     prefix = TreeReader(enc.container(), level)
     np.testing.assert_array_equal(sample(prefix, pts, level, "linear"), lin)
+    assert prefix.pointer.shape == (prefix.inner_rows,)  # checked even with no node level
     assert prefix.memory() <= TreeReader(enc.container()).memory()
     m = enc.manifest
     if level > m.base_levels:  # it reads only node levels b .. level - 1

@@ -84,7 +84,10 @@ def test_tiles_are_the_decoded_level_through_the_display(server, client, request
     assert tj["tiles"][0] == f"{server.url}/v1/datasets/{dataset_id}/tiles/{{z}}/{{x}}/{{y}}.png"
     url = f"{server.url}/v1/datasets/{dataset_id}"
     rows, cols = m.shape
-    for z, x, y in [(m.levels, 0, 0), (m.levels, cols // TILE, rows // TILE), (m.levels - 2, 0, 0)]:
+    # z 0 first: its reader, the first this dataset gets, walks no node level (z <= b)
+    assert m.base_levels > 0
+    zs = [(m.levels, 0, 0), (m.levels, cols // TILE, rows // TILE), (m.levels - 2, 0, 0)]
+    for z, x, y in [(0, 0, 0), (m.base_levels, 0, 0), *zs]:
         r = client.get(f"/v1/datasets/{dataset_id}/tiles/{z}/{x}/{y}.png")
         assert r.status_code == 200 and r.headers["content-type"] == "image/png"
         got, want = pixels_of(r.content), expected_tile(url, z, x, y)

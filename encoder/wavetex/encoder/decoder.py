@@ -91,7 +91,7 @@ class TreeReader:
         bits = np.unpackbits(words[:, 0].astype("<u4").view(np.uint8), bitorder="little")
         has = bits[:inner].astype(bool)
         counts = bits.reshape(-1, WORD_BITS).sum(axis=1, dtype=np.int64)
-        ranks = np.concatenate([[0], np.cumsum(counts)[:-1]])
+        ranks = np.cumsum(counts) - counts  # set bits in all earlier words (none: empty)
         ok = np.array_equal(words[:, 1], ranks)
         if inner == m.inner_node_count:  # the whole tree: no bit past the last inner node
             ok = ok and not bits[inner:].any()
