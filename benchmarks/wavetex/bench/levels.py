@@ -62,10 +62,10 @@ from wavetex.bench import datasets as ds
 from wavetex.bench import harness
 from wavetex.encoder.color import OPPONENT_WEIGHTS, to_opponent
 from wavetex.encoder.container import QUANT_DTYPE, BlobSource, Manifest
-from wavetex.encoder.decoder import TreeReader, decode, to_output
+from wavetex.encoder.decoder import TreeReader, decode, to_output, walk_to_level
 from wavetex.encoder.encoding import EncodeOptions, encode
 from wavetex.encoder.errors import InputError, TargetError
-from wavetex.encoder.haar import child_offsets, child_positions, inverse_level, sign_matrix
+from wavetex.encoder.haar import child_offsets, inverse_level, sign_matrix
 from wavetex.encoder.transform import forward
 from wavetex.encoder.tree import WORD_BYTES
 
@@ -175,34 +175,28 @@ def coded_source(source: NDArray, m: Manifest) -> NDArray[np.float32]:
 
 
 def walk_coded(container: BlobSource) -> tuple[NDArray[np.float32], dict[int, NDArray[np.bool_]]]:
-    """The finest level in the coded domain ``(*shape, C)`` float32, walked level by level as
-    :func:`wavetex.encoder.decoder.walk_to_level` does, and per node level ``L`` the
-    nodes the walk reaches (stored nodes), ``(*S[L])`` bool."""
+    """The finest level in the coded domain ``(*shape, C)`` float32 (the decoder's
+    :func:`wavetex.encoder.decoder.walk_to_level`, then the finest details), and per node
+    level ``L`` the nodes the walk reaches (stored nodes), ``(*S[L])`` bool."""
     r = TreeReader(container)
     m = r.m
-    z = m.zero_nodes
-    b = m.base_levels
-    averages = r.base[b]
-    positions = np.arange(averages[..., 0].size, dtype=np.int64)
+    b, h = m.base_levels, m.levels
+    if b == h:  # no node level: the base is the data
+        return r.base[b], {}
+    visited: dict[int, NDArray[np.int64]] = {}
+    averages, _ = walk_to_level(r, h - 1, visited)
     stored: dict[int, NDArray[np.bool_]] = {}
-    for i in range(m.levels - b):
-        lv = b + i
-        start, end = m.level_nodes[i]
-        shape, next_shape = m.level_shape(lv), m.level_shape(lv + 1)
-        valid = positions >= 0
-        details = np.zeros((math.prod(shape), m.coefficients), np.float32)
-        details[positions[valid]] = r.coeffs[start:end][valid]
-        flags = np.zeros(math.prod(shape), bool)
-        flags[positions[valid]] = True
-        stored[lv] = flags.reshape(shape)
-        averages = inverse_level(averages, details.reshape(*shape, -1), next_shape)
-        if i + 1 < m.levels - b:
-            ptr = r.pointer[start:end]
-            has = (ptr != 0) & valid
-            nstart, nend = m.level_nodes[i + 1]
-            children = child_positions(positions[has], shape, next_shape).reshape(-1)
-            positions = np.full(nend - nstart, -1, np.int64)
-            positions[(ptr[has][:, None] + np.arange(z)[None, :] - nstart).reshape(-1)] = children
+    for lv, positions in visited.items():
+        flags = np.zeros(math.prod(m.level_shape(lv)), bool)
+        flags[positions[positions >= 0]] = True
+        stored[lv] = flags.reshape(m.level_shape(lv))
+    start, end = m.level_nodes[h - 1 - b]  # the finest node level's details, to level h
+    positions = visited[h - 1]
+    valid = positions >= 0
+    shape = m.level_shape(h - 1)
+    details = np.zeros((math.prod(shape), m.coefficients), np.float32)
+    details[positions[valid]] = r.coeffs[start:end][valid]
+    averages = inverse_level(averages, details.reshape(*shape, -1), m.level_shape(h))
     return averages, stored
 
 

@@ -43,8 +43,8 @@ from OpenGL.raw.GL.VERSION import (  # type: ignore[attr-defined]  # not in PyOp
     GL_1_1,
 )
 
-from wavetex.client.textures import _TYPES, _target, _texture
-from wavetex.encoder.container import BlobSource, Manifest, base_texture_size
+from wavetex.client.textures import _TYPES, _target, _texture, base_textures
+from wavetex.encoder.container import BlobSource, Manifest
 from wavetex.encoder.errors import InputError
 from wavetex.encoder.plan import DEFAULT_PAGE_NODES, PageLayout, Ranges, level_prefix
 from wavetex.shaders import scale_uniform
@@ -109,8 +109,7 @@ class PagedTextures:
         self.layout = layout = PageLayout(m, page_nodes)
         self.max_level = m.levels
         container.require(m.base_levels)  # the base pyramid (a prefix of the base blob)
-        spec, raw = m.blobs["base"], container.blob_bytes("base")
-        self.base_bytes = spec.level_ranges[m.base_levels][1]
+        self.base_bytes = m.blobs["base"].level_ranges[m.base_levels][1]
         count, width, height = layout.count, layout.table_width, layout.table_height
         self.table_bytes = 4 * width * height + width * height  # table + feedback
         fixed = self.base_bytes + self.table_bytes
@@ -120,17 +119,7 @@ class PagedTextures:
                 f"a GPU budget of {budget} bytes holds no page: the base pyramid and page"
                 f" table need {fixed}, a page {layout.nbytes}"
             )
-        self.base = tuple(
-            _texture(
-                _target(m),
-                spec.gl_internal_format,
-                spec.dtype,
-                spec.components,
-                base_texture_size(m.level_shape(level)),
-                raw[start:end],
-            )
-            for level, (start, end) in enumerate(spec.level_ranges)
-        )
+        self.base = base_textures(container, m.base_levels + 1)
         self.caches: dict[str, int] = {}
         for blob in layout.blobs:
             s = m.blobs[blob]

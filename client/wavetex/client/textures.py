@@ -130,6 +130,26 @@ def _node_texture(container: BlobSource, name: str, nbytes: int | None = None) -
     return _texture(GL.GL_TEXTURE_2D, s.gl_internal_format, s.dtype, s.components, size, data)
 
 
+def base_textures(container: BlobSource, levels: int) -> tuple[int, ...]:
+    """The base pyramid's textures, one per level, its first ``levels`` created (the bytes
+    must be there), 0 (no texture) for the others."""
+    m = container.manifest
+    spec, raw = m.blobs["base"], container.blob_bytes("base")
+    return tuple(
+        _texture(
+            _target(m),
+            spec.gl_internal_format,
+            spec.dtype,
+            spec.components,
+            base_texture_size(m.level_shape(level)),
+            raw[start:end],
+        )
+        if level < levels
+        else 0
+        for level, (start, end) in enumerate(spec.level_ranges)
+    )
+
+
 def upload(
     container: BlobSource, max_level: int | None = None, view: View | None = None
 ) -> Textures:
@@ -145,20 +165,7 @@ def upload(
     else:
         prefix = level_prefix(m, max_level)
         need, bases, nbytes = prefix.blobs, prefix.base_levels, prefix.nbytes
-    spec, raw = m.blobs["base"], container.blob_bytes("base")
-    base = tuple(
-        _texture(
-            _target(m),
-            spec.gl_internal_format,
-            spec.dtype,
-            spec.components,
-            base_texture_size(m.level_shape(level)),
-            raw[start:end],
-        )
-        if level < bases
-        else 0
-        for level, (start, end) in enumerate(spec.level_ranges)
-    )
+    base = base_textures(container, bases)
     children = _node_texture(container, "children", need.get("children"))
     coeffs = tuple(_node_texture(container, t.blob, need.get(t.blob)) for t in m.coeff_textures)
     fine = tuple(_node_texture(container, f.blob, need.get(f.blob)) for f in m.fine_textures)

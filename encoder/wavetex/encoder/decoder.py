@@ -178,14 +178,19 @@ def _reader(source: BlobSource | TreeReader) -> TreeReader:
     return source if isinstance(source, TreeReader) else TreeReader(source)
 
 
-def walk_to_level(r: TreeReader, level: int) -> tuple[NDArray[np.float32], NDArray[np.int64]]:
+def walk_to_level(
+    r: TreeReader, level: int, visited: dict[int, NDArray[np.int64]] | None = None
+) -> tuple[NDArray[np.float32], NDArray[np.int64]]:
     """Dense averages of ``level`` (b <= level < h) and the flat position of each node of
-    node level ``level`` (-1 for a padding child), following the child ranks down."""
+    node level ``level`` (-1 for a padding child), following the child ranks down;
+    ``visited``, when given, gets those positions of every node level b .. ``level``."""
     m = r.m
     z = m.zero_nodes
     averages = r.base[m.base_levels]
     positions = np.arange(averages[..., 0].size, dtype=np.int64)
     for i in range(level - m.base_levels):
+        if visited is not None:
+            visited[m.base_levels + i] = positions
         lv = m.base_levels + i
         start, end = m.level_nodes[i]
         shape, next_shape = m.level_shape(lv), m.level_shape(lv + 1)
@@ -199,6 +204,8 @@ def walk_to_level(r: TreeReader, level: int) -> tuple[NDArray[np.float32], NDArr
         children = child_positions(positions[has], shape, next_shape).reshape(-1)
         positions = np.full(nend - nstart, -1, np.int64)
         positions[(ptr[has][:, None] + np.arange(z)[None, :] - nstart).reshape(-1)] = children
+    if visited is not None:
+        visited[level] = positions
     return averages, positions
 
 

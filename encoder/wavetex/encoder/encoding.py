@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING, Any, Literal
 
@@ -165,6 +165,28 @@ class _Meta:
     axes: tuple[str, ...] = ()
     channel_names: tuple[str, ...] = ()
     extra: dict[str, Any] = field(default_factory=dict)
+
+    @classmethod
+    def named(
+        cls,
+        kind: Kind,
+        name: str,
+        dims: int,
+        channels: int,
+        axes: Sequence[str] | None,
+        channel_names: Sequence[str] | None,
+        extra: dict[str, Any],
+    ) -> _Meta:
+        """The manifest's names: the given axes and channel names, else a0.. and c0.."""
+        return cls(
+            kind=kind,
+            name=name,
+            axes=tuple(axes) if axes else tuple(f"a{i}" for i in range(dims)),
+            channel_names=tuple(channel_names)
+            if channel_names
+            else tuple(f"c{i}" for i in range(channels)),
+            extra=extra,
+        )
 
 
 def _prepare(
@@ -896,14 +918,8 @@ def encode(
         source_bytes = r.source.size * r.source_dtype.itemsize
         planner = _Planner(pyr, selectors, replace(options, quant=r.quant), r.color, source_bytes)
         bases = _candidate_bases(pyr, options)
-        meta = _Meta(
-            kind=kind,
-            name=name,
-            axes=tuple(axes) if axes else tuple(f"a{i}" for i in range(dims)),
-            channel_names=tuple(channel_names)
-            if channel_names
-            else tuple(f"c{i}" for i in range(channels)),
-            extra={**(extra or {}), **r.notes},
+        meta = _Meta.named(
+            kind, name, dims, channels, axes, channel_names, {**(extra or {}), **r.notes}
         )
         plan, manifest, blobs, stats = _search(r, planner, bases, meta, options.max_width, report)
     stats.update(_size_stats(blobs, plan, r, source_bytes))

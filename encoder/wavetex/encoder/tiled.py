@@ -1532,14 +1532,8 @@ def encode_tiled(
 
         source_bytes = total * channels * source_dtype.itemsize
         planner = _Planner(outline, selectors, replace(options, quant=quant), color, source_bytes)
-        meta = _Meta(
-            kind=kind,
-            name=name,
-            axes=tuple(axes) if axes else tuple(f"a{i}" for i in range(dims)),
-            channel_names=tuple(channel_names)
-            if channel_names
-            else tuple(f"c{i}" for i in range(channels)),
-            extra={**(extra or {}), **notes},
+        meta = _Meta.named(
+            kind, name, dims, channels, axes, channel_names, {**(extra or {}), **notes}
         )
         pack_job = replace(job, threshold=None)
         shared = scheduler is None or _shared_folder(client, work)
