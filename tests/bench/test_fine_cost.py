@@ -19,7 +19,7 @@ def test_fine_cost_quick(tmp_path: Path) -> None:
 
     record = fine_cost.run(tmp_path, SHARED_DATA, quick=True, repeats=1, bpts=[3.56])
     rows = {r["fine_levels"]: r for r in record["rows"]}
-    assert list(rows) == [0, 1, "auto"]
+    assert list(rows) == [0, 1, "auto"] and {r["target"] for r in rows.values()} == {"3.56 bpt"}
     assert rows[0]["chosen"] == 0 and rows[1]["chosen"] == 1 and rows[0]["vs_fine0"] == 1.0
     texels = 256 * 256
     assert all(8 * r["bytes"] <= 3.56 * texels for r in rows.values())
