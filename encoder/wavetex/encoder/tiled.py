@@ -1427,8 +1427,10 @@ def encode_tiled(
                 spilled += nbytes
                 spill = spill_dir if spilled <= room else ""  # "": not kept, made again
             transformed.append(client.submit(_survey_tile, src, t, job, p, spill, fill, pure=False))
-        kept = [client.submit(operator.getitem, f, 1, pure=False) for f in transformed]
-        futures = [client.submit(operator.getitem, f, 0, pure=False) for f in transformed]
+        # the two halves of each survey, their keys named after it: a worker lost while
+        # one runs is reported as the survey's (the one-line WorkerLost names the stage)
+        kept = [client.submit(operator.getitem, f, 1, key=f"{f.key}-kept") for f in transformed]
+        futures = [client.submit(operator.getitem, f, 0, key=f"{f.key}-part") for f in transformed]
         del transformed
         surveys: dict[int, _Survey] = {}
         reduced = {cut: [_HistogramSum() for _ in range(k - 1)] for cut in cuts}
